@@ -1,0 +1,84 @@
+"""torchcranio: statistical modelling of craniofacial shape in PyTorch.
+
+Frame and units used throughout: millimetres; x towards the subject's left, y up, z forward;
+symmetry plane x = 0; rigid motions act as ``points @ R.T + t``; model coefficients are in units of
+standard deviations.
+"""
+
+from __future__ import annotations
+
+from torchcranio.errors import (
+    ConvergenceError,
+    DegenerateInputError,
+    DependencyError,
+    FileFormatError,
+    MeshError,
+    ModelError,
+    NonFiniteError,
+    NotOrthonormalError,
+    NumericalError,
+    ParameterError,
+    ShapeError,
+    TorchcranioError,
+)
+from torchcranio.structures import Mesh, as_mesh
+
+__version__ = "0.1.0"
+
+# Public names that live in subpackages, imported on first use so that ``import torchcranio`` stays
+# cheap and a subpackage's optional dependencies load only when that part is used.
+_LAZY: dict[str, str] = {
+    "LinearModel": "torchcranio.models.linear",
+    "ShapeTextureModel": "torchcranio.models.linear",
+    "SymmetryFactoredModel": "torchcranio.models.symmetry_factored",
+    "ProfileModel": "torchcranio.models.profile",
+    "JointProfileModel": "torchcranio.models.profile",
+    "load": "torchcranio.io.model_files",
+    "save": "torchcranio.io.model_files",
+    "build_model": "torchcranio.building.build",
+    "build_symmetry_factored_model": "torchcranio.building.symmetry_factored",
+    "build_profile_model": "torchcranio.building.profile",
+    "build_joint_profile_model": "torchcranio.building.profile",
+    "render": "torchcranio.rendering",
+}
+_SUBMODULES = {
+    "building", "camera", "export", "fitting", "geometry", "io", "metrics", "models",
+    "profiles", "registration", "rendering", "symmetry", "synthetic",
+}
+
+
+def __getattr__(name: str):
+    import importlib
+
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    if name in _SUBMODULES:
+        module = importlib.import_module(f"torchcranio.{name}")
+        globals()[name] = module
+        return module
+    raise AttributeError(f"module 'torchcranio' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY) | _SUBMODULES)
+
+__all__ = [
+    "__version__",
+    *_LAZY,
+    "Mesh",
+    "as_mesh",
+    "TorchcranioError",
+    "ShapeError",
+    "NonFiniteError",
+    "ParameterError",
+    "ModelError",
+    "NotOrthonormalError",
+    "FileFormatError",
+    "MeshError",
+    "DegenerateInputError",
+    "NumericalError",
+    "ConvergenceError",
+    "DependencyError",
+]

@@ -1,0 +1,121 @@
+"""The mesh container the library hands out and accepts.
+
+Every mesh torchcranio returns (the synthetic template, a simulated scan, a loaded OBJ) carries
+the same attribute names: ``.vertices`` (V, 3), ``.triangles`` (F, 3), ``.landmarks`` (name → vertex
+index, or name → (3,) position for scans), ``.regions`` (name → vertex indices) and ``.sym`` (the
+symmetric-partner permutation, when the topology is symmetric). :func:`as_mesh` turns what users
+pass in (a ``trimesh.Trimesh``, a ``(vertices, triangles)`` tuple, any object with those attributes)
+into a :class:`Mesh`.
+
+Frame and units, used everywhere: millimetres; x towards the subject's left, y up, z forward; the
+symmetry plane is x = 0; rigid motions act as ``points @ R.T + t``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from torchcranio._checks import as_tensor, check_finite
+from torchcranio.errors import MeshError, ShapeError
+
+__all__ = ["Mesh", "as_mesh"]
+
+
+@dataclass
+class Mesh:
+    """A triangle mesh with optional landmarks, regions and symmetry.
+
+    Attributes:
+        vertices: (V, 3) float tensor, millimetres.
+        triangles: (F, 3) int64 tensor of 0-based vertex indices, counter-clockwise seen from
+            outside.
+        landmarks: name → vertex index (int) or name → (3,) tensor position.
+        regions: name → (R,) int64 tensor of vertex indices.
+        sym: (V,) int64 permutation with ``sym[sym[i]] == i``, or None.
+    """
+
+    vertices: torch.Tensor
+    triangles: torch.Tensor
+    landmarks: dict[str, Any] = field(default_factory=dict)
+    regions: dict[str, torch.Tensor] = field(default_factory=dict)
+    sym: torch.Tensor | None = None
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.vertices.shape[0])
+
+    @property
+    def n_triangles(self) -> int:
+        return int(self.triangles.shape[0])
+
+    def landmark_positions(self, names: list[str] | None = None) -> torch.Tensor:
+        """(L, 3) positions of the named landmarks (all, in insertion order, when ``names`` is None)."""
+        names = list(self.landmarks) if names is None else names
+        rows = []
+        for n in names:
+            if n not in self.landmarks:
+                raise MeshError(f"landmark {n!r} is not defined on this mesh")
+            v = self.landmarks[n]
+            if isinstance(v, (int,)) or (isinstance(v, torch.Tensor) and v.dim() == 0):
+                rows.append(self.vertices[int(v)])
+            else:
+                rows.append(as_tensor(v, f"landmarks[{n!r}]", dtype=self.vertices.dtype))
+        return torch.stack(rows) if rows else self.vertices.new_zeros((0, 3))
+
+    def to_trimesh(self) -> Any:
+        """A ``trimesh.Trimesh`` copy (float64 vertices), without processing."""
+        import trimesh
+
+        return trimesh.Trimesh(
+            self.vertices.detach().cpu().double().numpy(),
+            self.triangles.cpu().numpy(),
+            process=False,
+        )
+
+
+def as_mesh(obj: Any, name: str = "mesh", dtype: torch.dtype | None = None) -> Mesh:
+    """Read a :class:`Mesh` from a Mesh, a ``trimesh.Trimesh``, a ``(vertices, triangles)`` tuple,
+    or any object with ``.vertices`` and ``.triangles`` (or ``.faces``).
+
+    Validates shapes, finiteness and index range; raises :class:`MeshError` or
+    :class:`ShapeError` naming ``name``.
+    """
+    if isinstance(obj, Mesh):
+        src_v, src_f = obj.vertices, obj.triangles
+        extra = {"landmarks": obj.landmarks, "regions": obj.regions, "sym": obj.sym}
+    elif isinstance(obj, (tuple, list)) and len(obj) == 2:
+        src_v, src_f = obj
+        extra = {}
+    elif hasattr(obj, "vertices") and (hasattr(obj, "triangles") or hasattr(obj, "faces")):
+        src_v = obj.vertices
+        src_f = obj.triangles if hasattr(obj, "triangles") else obj.faces
+        extra = {k: getattr(obj, k) for k in ("landmarks", "regions", "sym") if hasattr(obj, k)}
+    else:
+        raise MeshError(
+            f"{name}: expected a Mesh, a trimesh.Trimesh, a (vertices, triangles) tuple or an "
+            f"object with .vertices and .triangles, got {type(obj).__name__}"
+        )
+    v = as_tensor(src_v, f"{name}.vertices")
+    v = v.to(dtype) if dtype is not None else (v if v.is_floating_point() else v.double())
+    f = as_tensor(src_f, f"{name}.triangles")
+    if v.dim() != 2 or v.shape[1] != 3:
+        raise ShapeError(f"{name}.vertices: expected shape (V, 3), got {tuple(v.shape)}")
+    if f.dim() != 2 or f.shape[1] != 3:
+        raise ShapeError(f"{name}.triangles: expected shape (F, 3), got {tuple(f.shape)}")
+    if f.is_floating_point():
+        raise ShapeError(f"{name}.triangles: expected integer indices, got dtype {f.dtype}")
+    check_finite(v, f"{name}.vertices")
+    f = f.long()
+    if f.numel() and (int(f.min()) < 0 or int(f.max()) >= v.shape[0]):
+        raise MeshError(
+            f"{name}.triangles: indices must lie in [0, {v.shape[0]}), got range "
+            f"[{int(f.min())}, {int(f.max())}] (1-based indices? subtract 1)"
+        )
+    landmarks = dict(extra.get("landmarks") or {})
+    regions = {k: as_tensor(r, f"{name}.regions[{k!r}]").long() for k, r in (extra.get("regions") or {}).items()}
+    sym = extra.get("sym")
+    sym = None if sym is None else as_tensor(sym, f"{name}.sym").long()
+    return Mesh(v, f, landmarks, regions, sym)
