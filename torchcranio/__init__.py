@@ -42,8 +42,19 @@ _LAZY: dict[str, str] = {
     "render": "torchcranio.rendering",
 }
 _SUBMODULES = {
-    "building", "camera", "export", "fitting", "geometry", "io", "metrics", "models",
-    "profiles", "registration", "rendering", "symmetry", "synthetic",
+    "building",
+    "camera",
+    "export",
+    "fitting",
+    "geometry",
+    "io",
+    "metrics",
+    "models",
+    "profiles",
+    "registration",
+    "rendering",
+    "symmetry",
+    "synthetic",
 }
 
 
@@ -63,6 +74,7 @@ def __getattr__(name: str):
 
 def __dir__() -> list[str]:
     return sorted(set(globals()) | set(_LAZY) | _SUBMODULES)
+
 
 __all__ = [
     "__version__",

@@ -35,7 +35,9 @@ def as_tensor(
         try:
             arr = np.asarray(x)
         except Exception as exc:  # ragged sequences and the like
-            raise ShapeError(f"{name}: expected an array-like of numbers, got {type(x).__name__}") from exc
+            raise ShapeError(
+                f"{name}: expected an array-like of numbers, got {type(x).__name__}"
+            ) from exc
         if arr.dtype == object or not (
             np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_
         ):
@@ -88,7 +90,9 @@ def check_points(
             f"{name}: expected the last dimension D in {tuple(dims)}, got shape {tuple(t.shape)}"
         )
     if t.shape[-2] < min_points:
-        raise ShapeError(f"{name}: expected at least {min_points} points, got shape {tuple(t.shape)}")
+        raise ShapeError(
+            f"{name}: expected at least {min_points} points, got shape {tuple(t.shape)}"
+        )
     check_finite(t, name)
     batched = t.dim() == 3
     return (t if batched else t.unsqueeze(0)), batched

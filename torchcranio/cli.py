@@ -1,4 +1,4 @@
-"""The ``torchcranio`` command line: ``demo``, ``info MODEL_FILE``, ``export MODEL_FILE OUT.onnx``."""
+"""The ``torchcranio`` command line: ``demo``, ``info MODEL``, ``export MODEL OUT.onnx``."""
 
 from __future__ import annotations
 
@@ -22,8 +22,12 @@ def _build_parser() -> argparse.ArgumentParser:
         "demo",
         help="build a head model from the embedded synthetic population and report on it",
     )
-    demo.add_argument("--out", default="torchcranio-demo", help="output folder (default: %(default)s)")
-    demo.add_argument("--n", type=int, default=300, help="number of synthetic heads (default: %(default)s)")
+    demo.add_argument(
+        "--out", default="torchcranio-demo", help="output folder (default: %(default)s)"
+    )
+    demo.add_argument(
+        "--n", type=int, default=300, help="number of synthetic heads (default: %(default)s)"
+    )
     demo.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
     demo.add_argument("--quiet", action="store_true", help="no progress display")
 

@@ -52,7 +52,7 @@ class Mesh:
         return int(self.triangles.shape[0])
 
     def landmark_positions(self, names: list[str] | None = None) -> torch.Tensor:
-        """(L, 3) positions of the named landmarks (all, in insertion order, when ``names`` is None)."""
+        """(L, 3) positions of the named landmarks (all of them when ``names`` is None)."""
         names = list(self.landmarks) if names is None else names
         rows = []
         for n in names:
@@ -115,7 +115,10 @@ def as_mesh(obj: Any, name: str = "mesh", dtype: torch.dtype | None = None) -> M
             f"[{int(f.min())}, {int(f.max())}] (1-based indices? subtract 1)"
         )
     landmarks = dict(extra.get("landmarks") or {})
-    regions = {k: as_tensor(r, f"{name}.regions[{k!r}]").long() for k, r in (extra.get("regions") or {}).items()}
+    regions = {
+        k: as_tensor(r, f"{name}.regions[{k!r}]").long()
+        for k, r in (extra.get("regions") or {}).items()
+    }
     sym = extra.get("sym")
     sym = None if sym is None else as_tensor(sym, f"{name}.sym").long()
     return Mesh(v, f, landmarks, regions, sym)
