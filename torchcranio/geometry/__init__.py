@@ -1,1 +1,33 @@
-"""geometry."""
+"""Mesh operators and point-set geometry: Laplacians, mass matrices, neighbours, distances,
+normals, subdivision, mesh checks and the factorised sparse least-squares solver."""
+
+from torchcranio.geometry._common import from_scipy_sparse, to_scipy_sparse
+from torchcranio.geometry.laplacian import (
+    cotangent_laplacian,
+    edges,
+    mass_matrix,
+    triangle_areas,
+    uniform_laplacian,
+)
+from torchcranio.geometry.neighbours import (
+    MutualNeighbours,
+    NearestNeighbourIndex,
+    Neighbours,
+    mutual_nearest_neighbours,
+    nearest_neighbours,
+)
+
+__all__ = [
+    "cotangent_laplacian",
+    "mass_matrix",
+    "uniform_laplacian",
+    "edges",
+    "triangle_areas",
+    "to_scipy_sparse",
+    "from_scipy_sparse",
+    "nearest_neighbours",
+    "mutual_nearest_neighbours",
+    "NearestNeighbourIndex",
+    "Neighbours",
+    "MutualNeighbours",
+]

@@ -1,0 +1,83 @@
+"""Helpers shared by the mesh operators: triangle validation and torch <-> scipy sparse conversion.
+
+The operators in this package return ``torch`` sparse COO tensors; the direct solvers they feed
+(scipy SuperLU, cholespy) work on scipy CSC/CSR matrices, so the two conversions live here once.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from torchcranio._checks import as_tensor, check_finite
+from torchcranio.errors import MeshError, ShapeError
+
+__all__ = ["check_vertices", "check_triangles", "to_scipy_sparse", "from_scipy_sparse"]
+
+
+def check_vertices(vertices: Any, name: str = "vertices") -> torch.Tensor:
+    """Validate an unbatched ``(V, 3)`` vertex array; integers become float64."""
+    v = as_tensor(vertices, name)
+    if not v.is_floating_point():
+        v = v.double()
+    if v.dim() != 2 or v.shape[1] != 3:
+        raise ShapeError(f"{name}: expected shape (V, 3), got {tuple(v.shape)}")
+    check_finite(v, name)
+    return v
+
+
+def check_triangles(
+    triangles: Any, n_vertices: int | None, name: str = "triangles", device: Any = None
+) -> torch.Tensor:
+    """Validate an ``(F, 3)`` integer triangle array against ``n_vertices``; returns int64."""
+    f = as_tensor(triangles, name)
+    if f.is_floating_point() or f.dtype == torch.bool:
+        raise ShapeError(f"{name}: expected integer vertex indices, got dtype {f.dtype}")
+    if f.dim() != 2 or f.shape[1] != 3:
+        raise ShapeError(f"{name}: expected shape (F, 3), got {tuple(f.shape)}")
+    f = f.long()
+    if device is not None:
+        f = f.to(device)
+    if f.numel():
+        lo, hi = int(f.min()), int(f.max())
+        if lo < 0 or (n_vertices is not None and hi >= n_vertices):
+            raise MeshError(
+                f"{name}: indices must lie in [0, {n_vertices}), got range [{lo}, {hi}]"
+            )
+    return f
+
+
+def to_scipy_sparse(matrix: torch.Tensor, fmt: str = "csc") -> sp.spmatrix:
+    """A scipy sparse copy (``fmt`` "csc", "csr" or "coo") of a torch sparse or dense 2-D tensor.
+
+    Values are detached and moved to the CPU; the dtype is kept.
+    """
+    if matrix.dim() != 2:
+        raise ShapeError(f"matrix: expected a 2-D tensor, got shape {tuple(matrix.shape)}")
+    m = matrix.detach().cpu()
+    if m.layout == torch.strided:
+        out = sp.coo_matrix(m.numpy())
+    else:
+        m = m.to_sparse_coo().coalesce()
+        idx = m.indices().numpy()
+        out = sp.coo_matrix((m.values().numpy(), (idx[0], idx[1])), shape=tuple(m.shape))
+    return out.asformat(fmt)
+
+
+def from_scipy_sparse(
+    matrix: sp.spmatrix | sp.sparray,
+    dtype: torch.dtype | None = None,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
+    """A coalesced torch sparse COO tensor holding the scipy sparse ``matrix``."""
+    coo = sp.coo_matrix(matrix)
+    idx = torch.from_numpy(np.vstack([coo.row, coo.col]).astype(np.int64))
+    val = torch.from_numpy(np.ascontiguousarray(coo.data))
+    if dtype is not None:
+        val = val.to(dtype)
+    return torch.sparse_coo_tensor(
+        idx, val, coo.shape, device=device, check_invariants=False
+    ).coalesce()
