@@ -1,0 +1,757 @@
+"""Linear statistical models (PCA morphable models) as PyTorch layers.
+
+A :class:`LinearModel` is a Gaussian over vertex sets of one fixed topology,
+
+    x = mean + Σ_j b_j · stddev_j · component_j,      b ~ N(0, I),
+
+with coefficients ``b`` in units of standard deviations. The components are orthonormal in the
+metric of the optional per-vertex mass ``weights`` (weighted PCA, thesis §4.4.1, eq. 4.5-4.6):
+``Σ_v w_v <c_i[v], c_j[v]> = δ_ij``. Without weights the metric is the plain Euclidean one.
+
+Decoding is one fused matrix product over the flattened basis, so a batch of a thousand heads
+costs about what a bare ``torch.matmul`` of the same shapes costs. The same function,
+:func:`decode`, runs under ONNX export, so the exported graph computes exactly this arithmetic.
+:class:`ShapeTextureModel` pairs a shape model with a per-vertex colour model on one topology.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any, NamedTuple
+
+import torch
+from torch import nn
+
+from torchcranio._checks import as_tensor, check_finite, check_indices, check_points
+from torchcranio.errors import ModelError, NumericalError, ParameterError, ShapeError
+
+__all__ = [
+    "LinearModel",
+    "ShapeTextureModel",
+    "FlexibilityModes",
+    "decode",
+    "orthonormality_error",
+    "orthonormalise",
+]
+
+
+class FlexibilityModes(NamedTuple):
+    """Modes of variation of a shape's free part while a given part moves least.
+
+    Attributes:
+        modes: (k, N, D) displacement fields, each the displacement of the model shape at one
+            standard deviation (Mahalanobis distance 1) along the mode; show ``mean + t * mode``.
+        magnitudes: (k,) generalised eigenvalues μ of thesis eq. 4.11: the ratio of the squared
+            (mass-weighted) displacement of the free part to that of the fixed part, largest
+            first. A large μ means the fixed part barely moves.
+    """
+
+    modes: torch.Tensor
+    magnitudes: torch.Tensor
+
+
+def decode(
+    coeffs: torch.Tensor, mean: torch.Tensor, components: torch.Tensor, stddev: torch.Tensor
+) -> torch.Tensor:
+    """Vertex sets of a linear model: ``mean + Σ_j coeffs_j · stddev_j · components_j``.
+
+    Args:
+        coeffs: (B, k) coefficients in standard deviations, k ≤ K; missing trailing ones are 0.
+        mean: (N, D) mean.
+        components: (K, N, D) basis.
+        stddev: (K,) standard deviations.
+
+    Returns:
+        (B, N, D) vertex sets. Inputs are trusted (validation happens in the callers).
+
+    Example:
+        >>> decode(torch.zeros(2, 3), torch.ones(4, 3), torch.randn(5, 4, 3), torch.ones(5)).shape
+        torch.Size([2, 4, 3])
+    """
+    k = coeffs.shape[-1]
+    n, d = mean.shape
+    # One fused GEMM with the mean as the bias: the (k, N·D) view of the leading components is
+    # contiguous, so no copy of the basis is made.
+    basis = components[:k].reshape(k, n * d)
+    flat = torch.addmm(mean.reshape(1, n * d), coeffs * stddev[:k], basis)
+    return flat.reshape(-1, n, d)
+
+
+def _coord_weights(weights: torch.Tensor | None, d: int) -> torch.Tensor | None:
+    """Per-vertex weights (..., N) repeated over the D coordinates: (..., N·D)."""
+    if weights is None:
+        return None
+    return weights.unsqueeze(-1).expand(*weights.shape, d).reshape(*weights.shape[:-1], -1)
+
+
+def _gram(flat: torch.Tensor, wc: torch.Tensor | None) -> torch.Tensor:
+    """(K, K) Gram matrix ``C W Cᵀ`` of a flattened basis (K, P) under coordinate weights (P,)."""
+    return (flat * wc) @ flat.T if wc is not None else flat @ flat.T
+
+
+def orthonormality_error(components: torch.Tensor, weights: torch.Tensor | None = None) -> float:
+    """Largest entry of ``|Cᵀ W C - I|`` for a basis (K, N, D) and optional mass weights (N,).
+
+    Zero for a basis orthonormal in the metric of ``weights`` (Euclidean when None).
+    Accumulates in float64.
+    """
+    k, _, d = components.shape
+    flat = components.detach().reshape(k, -1).double()
+    wc = _coord_weights(None if weights is None else weights.detach().double(), d)
+    g = _gram(flat, wc)
+    return float((g - torch.eye(k, dtype=g.dtype, device=g.device)).abs().max())
+
+
+def orthonormalise(
+    components: torch.Tensor,
+    stddev: torch.Tensor,
+    weights: torch.Tensor | None = None,
+    rtol: float = 1e-10,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Re-diagonalise the covariance ``Σ_j stddev_j² c_j c_jᵀ`` of a (nearly) orthonormal basis.
+
+    Returns ``(components (K', N, D), stddev (K',))``, orthonormal in the metric of ``weights``
+    (N,), with standard deviations in decreasing order and the same covariance; directions with
+    variance below ``rtol`` times the largest are dropped. Computed in float64, returned in the
+    input dtype.
+    """
+    k, n, d = components.shape
+    flat = components.double().reshape(k, n * d)
+    sd = stddev.double()
+    wc = _coord_weights(None if weights is None else weights.double(), d)
+    # Covariance in the weighted metric, expressed on the span of the given basis: its K x K
+    # representation is Σ (C W Cᵀ) Σ; its eigenvectors give the new basis.
+    g = sd[:, None] * _gram(flat, wc) * sd[None, :]
+    evals, evecs = torch.linalg.eigh(g)
+    evals, evecs = evals.flip(0), evecs.flip(1)
+    keep = evals > rtol * evals[0].clamp_min(torch.finfo(torch.float64).tiny)
+    evals, evecs = evals[keep], evecs[:, keep]
+    new = (evecs.T * sd[None, :]) @ flat / evals.sqrt()[:, None]
+    return new.reshape(-1, n, d).to(components.dtype), evals.sqrt().to(stddev.dtype)
+
+
+def _solve_coefficients(
+    gram: torch.Tensor, rhs: torch.Tensor, sd: torch.Tensor, prior: float, n_obs: int
+) -> torch.Tensor:
+    """Solve the normal equations of a (weighted, regularised) projection in float64.
+
+    With ``Φ = Ψ Σ`` the basis scaled by the standard deviations, the coefficients in SD units
+    minimise ``||r - Φ b||²_W + prior · ||b||²``, that is ``(Σ G Σ + prior I) b = Σ h`` where
+    ``G = Ψᵀ W Ψ`` (``gram``, (K, K) or (B, K, K)) and ``h = Ψᵀ W r`` (``rhs``, (B, K)).
+    Rank-deficient systems (fewer observed coordinates than components) without a prior get
+    the minimum-norm least-squares solution, the noise-free limit of Gaussian conditioning.
+    """
+    k = gram.shape[-1]
+    g = sd[:, None] * gram.double() * sd[None, :]
+    h = (rhs.double() * sd)[..., None]  # (B, K, 1)
+    eye = torch.eye(k, dtype=g.dtype, device=g.device)
+    if prior > 0:
+        chol, info = torch.linalg.cholesky_ex(g + prior * eye)
+        if bool((info == 0).all()):
+            return torch.cholesky_solve(h, chol).squeeze(-1)
+        raise NumericalError(  # pragma: no cover - an SPD matrix plus a positive ridge
+            "project: the regularised normal equations are not positive definite"
+        )
+    if n_obs >= k:
+        chol, info = torch.linalg.cholesky_ex(g)
+        if bool((info == 0).all()):
+            diag = torch.diagonal(chol, dim1=-2, dim2=-1)
+            scale = torch.diagonal(g, dim1=-2, dim2=-1).amax(-1).clamp_min(1e-300)
+            # A successful but near-singular factorisation would amplify noise: use the
+            # pseudo-inverse instead when the smallest pivot is at rounding level.
+            if bool(((diag.amin(-1) ** 2) > 1e-12 * scale).all()):
+                return torch.cholesky_solve(h, chol).squeeze(-1)
+    return (torch.linalg.pinv(g, hermitian=True) @ h).squeeze(-1)
+
+
+def _tracing() -> bool:
+    """True under ONNX export, TorchScript tracing or torch.compile, where checks that read
+    tensor values cannot run."""
+    return bool(
+        torch.jit.is_tracing() or torch.onnx.is_in_onnx_export() or torch.compiler.is_compiling()
+    )
+
+
+class LinearModel(nn.Module):
+    """A linear (PCA) statistical model of vertex sets on one topology, as a layer.
+
+    Args:
+        mean: (N, D) mean vertex set (D = 3 for shapes and colours, 2 for profiles).
+        components: (K, N, D) basis, orthonormal in the metric of ``weights``.
+        stddev: (K,) standard deviations (square roots of the PCA variances), ≥ 0.
+        triangles: (F, 3) 0-based vertex indices, counter-clockwise, or None.
+        landmarks: name → vertex index.
+        weights: (N,) positive per-vertex mass of the weighted-PCA metric, or None (Euclidean).
+        metadata: JSON-serialisable provenance (saved with the model).
+        sym: (N,) symmetric-partner permutation of the topology, or None.
+        dtype: floating dtype of the parameters; default ``torch.get_default_dtype()``
+            (float32).
+
+    ``mean``, ``components`` and ``stddev`` are ``nn.Parameter`` with ``requires_grad=False``;
+    ``model.requires_grad_(True)`` makes the model trainable. Coefficients are in units of
+    standard deviations.
+
+    Example:
+        >>> model = LinearModel(torch.zeros(4, 3), torch.eye(12)[:2].reshape(2, 4, 3),
+        ...                     torch.tensor([2.0, 1.0]))
+        >>> model(torch.tensor([[1.0, 0.0]]))[0, 0]
+        tensor([2., 0., 0.])
+    """
+
+    def __init__(
+        self,
+        mean: Any,
+        components: Any,
+        stddev: Any,
+        triangles: Any = None,
+        landmarks: Mapping[str, int] | None = None,
+        weights: Any = None,
+        metadata: Mapping[str, Any] | None = None,
+        *,
+        sym: Any = None,
+        dtype: torch.dtype | None = None,
+    ) -> None:
+        super().__init__()
+        dtype = dtype or torch.get_default_dtype()
+        if not dtype.is_floating_point:
+            raise ParameterError(f"dtype: expected a floating dtype, got {dtype}")
+        mean_t = as_tensor(mean, "mean").detach().to(dtype)
+        comps_t = as_tensor(components, "components").detach().to(dtype)
+        sd_t = as_tensor(stddev, "stddev").detach().to(dtype)
+        if mean_t.dim() != 2 or mean_t.shape[0] < 1 or mean_t.shape[1] < 1:
+            raise ShapeError(f"mean: expected shape (N, D), got {tuple(mean_t.shape)}")
+        n, d = mean_t.shape
+        if comps_t.dim() == 2 and comps_t.shape[1] == n * d:
+            comps_t = comps_t.reshape(-1, n, d)  # accept a (K, N·D) flat basis
+        if comps_t.dim() != 3 or comps_t.shape[1:] != (n, d) or comps_t.shape[0] < 1:
+            raise ModelError(
+                f"components: expected shape (K, {n}, {d}) with K ≥ 1 to match mean {(n, d)}, "
+                f"got {tuple(comps_t.shape)}"
+            )
+        k = comps_t.shape[0]
+        if sd_t.shape != (k,):
+            raise ModelError(
+                f"stddev: expected shape ({k},) to match components, got {tuple(sd_t.shape)}"
+            )
+        for t, name in ((mean_t, "mean"), (comps_t, "components"), (sd_t, "stddev")):
+            check_finite(t, name)
+        if bool((sd_t < 0).any()):
+            raise ModelError(f"stddev: expected values ≥ 0, got minimum {float(sd_t.min()):.3g}")
+
+        self.mean = nn.Parameter(mean_t.contiguous(), requires_grad=False)
+        self.components = nn.Parameter(comps_t.contiguous(), requires_grad=False)
+        self.stddev = nn.Parameter(sd_t.contiguous(), requires_grad=False)
+
+        tri = None
+        if triangles is not None:
+            tri = as_tensor(triangles, "triangles")
+            if tri.is_floating_point() or tri.dim() != 2 or tri.shape[1] != 3:
+                raise ModelError(
+                    f"triangles: expected an integer (F, 3) array, got {tuple(tri.shape)} "
+                    f"of dtype {tri.dtype}"
+                )
+            tri = tri.long().contiguous()
+            if tri.numel() and (int(tri.min()) < 0 or int(tri.max()) >= n):
+                raise ModelError(
+                    f"triangles: indices must lie in [0, {n}), got range "
+                    f"[{int(tri.min())}, {int(tri.max())}] (1-based indices? subtract 1)"
+                )
+        self.register_buffer("triangles", tri)
+
+        w = None
+        if weights is not None:
+            w = as_tensor(weights, "weights").detach().to(dtype)
+            if w.shape != (n,):
+                raise ModelError(f"weights: expected shape ({n},), got {tuple(w.shape)}")
+            check_finite(w, "weights")
+            if bool((w <= 0).any()):
+                raise ModelError("weights: expected positive per-vertex masses")
+        self.register_buffer("weights", w)
+
+        s = None
+        if sym is not None:
+            s = check_indices(sym, n, "sym")
+            if s.shape != (n,) or not bool((s[s] == torch.arange(n)).all()):
+                raise ModelError("sym: expected an (N,) involution with sym[sym[i]] == i")
+        self.register_buffer("sym", s)
+
+        self.landmarks: dict[str, int] = {}
+        for name, idx in dict(landmarks or {}).items():
+            i = int(idx)
+            if not 0 <= i < n:
+                raise ModelError(f"landmarks[{name!r}]: vertex index {i} outside [0, {n})")
+            self.landmarks[str(name)] = i
+        self.metadata: dict[str, Any] = dict(metadata or {})
+
+    # -- sizes ---------------------------------------------------------------------------------
+    @property
+    def n_components(self) -> int:
+        return int(self.components.shape[0])
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.mean.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.mean.shape[1])
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.mean.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.mean.device
+
+    @property
+    def variance(self) -> torch.Tensor:
+        """(K,) PCA variances, ``stddev ** 2``."""
+        return self.stddev.detach() ** 2
+
+    def extra_repr(self) -> str:
+        w = ", weighted" if self.weights is not None else ""
+        return f"n_vertices={self.n_vertices}, dim={self.dim}, n_components={self.n_components}{w}"
+
+    def onnx_inputs(self) -> dict[str, int]:
+        """Names and widths of the (B, k) inputs of :meth:`forward`, for ONNX export."""
+        return {"coeffs": self.n_components}
+
+    # -- checks --------------------------------------------------------------------------------
+    def _check_coeffs(self, coeffs: Any, name: str = "coeffs") -> tuple[torch.Tensor, bool]:
+        c = as_tensor(coeffs, name)
+        if c.dim() not in (1, 2):
+            raise ShapeError(f"{name}: expected shape (B, k) or (k,), got {tuple(c.shape)}")
+        if c.shape[-1] > self.n_components:
+            raise ShapeError(
+                f"{name}: {c.shape[-1]} coefficients given but the model has only "
+                f"{self.n_components} components"
+            )
+        c = c.to(dtype=self.dtype, device=self.device)
+        if not _tracing():
+            check_finite(c, name)
+        batched = c.dim() == 2
+        return (c if batched else c.unsqueeze(0)), batched
+
+    def _check_vertex_ids(self, vertex_ids: Any, name: str = "vertex_ids") -> torch.Tensor:
+        ids = check_indices(vertex_ids, self.n_vertices, name).to(self.device)
+        if ids.numel() == 0:
+            raise ShapeError(f"{name}: expected at least one vertex index")
+        return ids
+
+    def _check_part(
+        self, points: Any, vertex_ids: Any, name: str = "points"
+    ) -> tuple[torch.Tensor, torch.Tensor | None, bool]:
+        """Points (B, n, D) on ``vertex_ids`` (or (B, N, D) full, subset taken here)."""
+        pts, batched = check_points(points, name, dims=(self.dim,), dtype=self.dtype)
+        pts = pts.to(self.device)
+        ids = None if vertex_ids is None else self._check_vertex_ids(vertex_ids)
+        n_expected = self.n_vertices if ids is None else int(ids.numel())
+        if pts.shape[1] != n_expected:
+            if ids is not None and pts.shape[1] == self.n_vertices:
+                pts = pts[:, ids]
+            else:
+                raise ShapeError(
+                    f"{name}: expected {n_expected} points (one per "
+                    f"{'vertex' if ids is None else 'vertex id'}), got shape {tuple(pts.shape)}"
+                )
+        return pts, ids, batched
+
+    # -- decoding ------------------------------------------------------------------------------
+    def forward(self, coeffs: torch.Tensor) -> torch.Tensor:
+        """Vertex sets for coefficients in standard deviations.
+
+        Args:
+            coeffs: (B, k) or (k,) with k ≤ K; missing trailing coefficients are zero.
+
+        Returns:
+            (B, N, D) vertex sets, or (N, D) for unbatched input.
+        """
+        c, batched = self._check_coeffs(coeffs)
+        out = decode(c, self.mean, self.components, self.stddev)
+        return out if batched else out[0]
+
+    def sample(
+        self,
+        n: int,
+        generator: torch.Generator | None = None,
+        n_components: int | None = None,
+    ) -> torch.Tensor:
+        """(n, N, D) random vertex sets drawn from the model (first ``n_components`` modes)."""
+        if int(n) < 1:
+            raise ParameterError(f"n: expected a positive number of samples, got {n}")
+        k = self.n_components if n_components is None else int(n_components)
+        if not 1 <= k <= self.n_components:
+            raise ParameterError(f"n_components: expected 1..{self.n_components}, got {k}")
+        gen_device = generator.device if generator is not None else self.device
+        b = torch.randn(int(n), k, generator=generator, dtype=self.dtype, device=gen_device)
+        return self(b.to(self.device))
+
+    # -- densities -----------------------------------------------------------------------------
+    def log_prob(self, coeffs: torch.Tensor) -> torch.Tensor:
+        """Standard-normal log density of coefficients (B, k) in SD units → (B,) (or scalar)."""
+        c, batched = self._check_coeffs(coeffs)
+        lp = -0.5 * (c**2).sum(-1) - 0.5 * c.shape[-1] * math.log(2 * math.pi)
+        return lp if batched else lp[0]
+
+    def mahalanobis(self, coeffs_or_points: torch.Tensor) -> torch.Tensor:
+        """Distance from the mean in standard deviations, (B,) (or a scalar when unbatched).
+
+        Accepts coefficients (B, k) / (k,), or vertex sets (B, N, D) / (N, D), which are first
+        projected onto the model (least squares, :meth:`project`).
+        """
+        x = as_tensor(coeffs_or_points, "coeffs_or_points")
+        if x.dim() == 3 or (x.dim() == 2 and tuple(x.shape) == (self.n_vertices, self.dim)):
+            return self.project(x).norm(dim=-1)
+        c, batched = self._check_coeffs(x, "coeffs_or_points")
+        d = c.norm(dim=-1)
+        return d if batched else d[0]
+
+    # -- projection and reconstruction ---------------------------------------------------------
+    def project(
+        self,
+        points: torch.Tensor,
+        weights: torch.Tensor | None = None,
+        vertex_ids: torch.Tensor | None = None,
+        prior: float = 0.0,
+    ) -> torch.Tensor:
+        """Coefficients (SD units) that best explain vertex sets: least squares or MAP.
+
+        Minimises ``Σ_v m_v w_v ||x_v - model(b)_v||² + prior · ||b||²`` over the observed
+        vertices, where ``m`` is the model's mass (``self.weights``, thesis eq. 4.7) and ``w`` the
+        optional per-point ``weights``. ``prior > 0`` is the MAP estimate under the model's
+        Gaussian prior with observation-noise variance ``prior`` (data units squared).
+
+        Args:
+            points: (B, n, D) or (n, D), the vertices ``vertex_ids`` (all N when None); a full
+                (B, N, D) set is also accepted with ``vertex_ids``, which then selects from it.
+            weights: (n,) or (B, n) non-negative per-point confidences, or None.
+            vertex_ids: (n,) observed vertex indices, or None for all vertices.
+            prior: ridge weight ≥ 0 (the noise variance); 0 gives plain least squares
+                (minimum-norm when the observed part does not determine all coefficients).
+
+        Returns:
+            (B, K) coefficients, or (K,) for unbatched input.
+        """
+        pts, ids, batched = self._check_part(points, vertex_ids)
+        prior = float(prior)
+        if not math.isfinite(prior) or prior < 0:
+            raise ParameterError(f"prior: expected a finite value ≥ 0, got {prior}")
+        b_size, n_obs = pts.shape[0], pts.shape[1]
+        w = None
+        if weights is not None:
+            w = as_tensor(weights, "weights").to(dtype=self.dtype, device=self.device)
+            if (
+                w.dim() == 1
+                and w.shape[0] != n_obs
+                and ids is not None
+                and w.shape[0] == (self.n_vertices)
+            ):
+                w = w[ids]
+            elif (
+                w.dim() == 2
+                and w.shape[1] != n_obs
+                and ids is not None
+                and w.shape[1] == (self.n_vertices)
+            ):
+                w = w[:, ids]
+            if w.shape not in ((n_obs,), (b_size, n_obs)):
+                raise ShapeError(
+                    f"weights: expected shape ({n_obs},) or ({b_size}, {n_obs}), "
+                    f"got {tuple(w.shape)}"
+                )
+            check_finite(w, "weights")
+            if bool((w < 0).any()):
+                raise ParameterError("weights: expected non-negative per-point weights")
+        mass = self.weights if ids is None or self.weights is None else self.weights[ids]
+        if mass is not None:
+            w = mass if w is None else w * mass
+
+        mean = self.mean if ids is None else self.mean[ids]
+        comps = self.components if ids is None else self.components[:, ids]
+        k, d = self.n_components, self.dim
+        flat = comps.reshape(k, -1)  # (K, n·D)
+        resid = (pts - mean).reshape(b_size, -1)  # (B, n·D)
+        if w is None or w.dim() == 1:
+            wc = _coord_weights(w, d)
+            gram = _gram(flat, wc)
+            rhs = (resid * wc if wc is not None else resid) @ flat.T
+            n_eff = n_obs if w is None else int((w > 0).sum())
+        else:
+            wc = _coord_weights(w, d)  # (B, n·D)
+            # One K x K Gram per shape: a loop over the batch keeps memory at K·n·D.
+            gram = torch.stack([_gram(flat, wc[i]) for i in range(b_size)])
+            rhs = (resid * wc) @ flat.T
+            n_eff = int((w > 0).sum(-1).min())
+        coeffs = _solve_coefficients(gram, rhs, self.stddev.double(), prior, n_eff * d)
+        coeffs = coeffs.to(self.dtype)
+        return coeffs if batched else coeffs[0]
+
+    def reconstruct_partial(
+        self,
+        points: torch.Tensor,
+        vertex_ids: torch.Tensor,
+        noise: float = 0.0,
+        weights: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The most likely whole vertex set given a part: the Gaussian-conditioning posterior mean.
+
+        Thesis §4.4.2 (incomplete data reconstruction). With observations ``y = x[vertex_ids] + ε``,
+        ``ε ~ N(0, noise / m_v)`` per coordinate, the posterior mean of the coefficients is
+        ``(Φ_aᵀ W Φ_a + noise I)⁻¹ Φ_aᵀ W (y - mean_a)``; the result decodes it over all vertices.
+
+        Args:
+            points: (B, n, D) or (n, D) observed positions of ``vertex_ids``.
+            vertex_ids: (n,) observed vertex indices.
+            noise: observation-noise variance ≥ 0 (data units squared, e.g. mm²); 0 gives the
+                noise-free limit (least squares, minimum-norm when underdetermined).
+            weights: optional (n,) or (B, n) per-point confidences.
+
+        Returns:
+            (B, N, D) full vertex sets (or (N, D) for unbatched input).
+        """
+        if vertex_ids is None:
+            raise ParameterError("vertex_ids: reconstruct_partial needs the observed vertex ids")
+        coeffs = self.project(points, weights=weights, vertex_ids=vertex_ids, prior=noise)
+        return self(coeffs)
+
+    def flexibility_modes(self, vertex_ids: torch.Tensor, k: int = 5) -> FlexibilityModes:
+        """Modes of variation of the rest of the shape while the part ``vertex_ids`` moves least.
+
+        Thesis §4.4.2, eq. 4.10-4.11: maximise the displacement of the free part ``a`` subject to
+        a fixed displacement of the given part ``b``, which is the generalised eigenproblem
+        ``Ψ_aᵀ M_a Ψ_a p = μ Ψ_bᵀ M_b Ψ_b p``. Solved as ``Ψ_aᵀ M_a Ψ_a p = ν G p`` with
+        ``G = Ψᵀ M Ψ`` (the identity for an orthonormal basis) and ``μ = ν / (1 - ν)``, which
+        stays well posed when the part alone does not determine all coefficients.
+
+        Args:
+            vertex_ids: (n,) vertices of the part that should stay (nearly) fixed.
+            k: number of modes, 1 ≤ k ≤ K.
+
+        Returns:
+            :class:`FlexibilityModes` ``(modes (k, N, D), magnitudes (k,))``, each mode scaled to
+            one standard deviation of the model along it.
+        """
+        ids = self._check_vertex_ids(vertex_ids)
+        k = int(k)
+        if not 1 <= k <= self.n_components:
+            raise ParameterError(f"k: expected 1..{self.n_components}, got {k}")
+        n, d = self.n_vertices, self.dim
+        fixed = torch.zeros(n, dtype=torch.bool, device=self.device)
+        fixed[ids] = True
+        if bool(fixed.all()):
+            raise ParameterError("vertex_ids: the fixed part covers every vertex; nothing is free")
+        sd = self.stddev.detach().double()
+        live = sd > 0
+        flat = self.components.detach().double()[live].reshape(int(live.sum()), n * d)
+        mass = self.weights.detach().double() if self.weights is not None else None
+        free_w = (~fixed).double() if mass is None else mass * (~fixed).double()
+        all_w = torch.ones(n, dtype=torch.float64, device=self.device) if mass is None else mass
+        a = _gram(flat, _coord_weights(free_w, d))
+        g = _gram(flat, _coord_weights(all_w, d))
+        chol = torch.linalg.cholesky(g)
+        # L⁻¹ A L⁻ᵀ q = ν q, p = L⁻ᵀ q.
+        tmp = torch.linalg.solve_triangular(chol, a, upper=False)
+        sym_a = torch.linalg.solve_triangular(chol, tmp.T, upper=False)
+        nu, q = torch.linalg.eigh(0.5 * (sym_a + sym_a.T))
+        nu, q = nu.flip(0)[:k], q.flip(1)[:, :k]
+        p = torch.linalg.solve_triangular(chol.T, q, upper=True)  # (K_live, k)
+        # Coefficients in SD units b = p / σ, scaled to unit Mahalanobis norm.
+        b = p / sd[live][:, None]
+        b = b / b.norm(dim=0, keepdim=True)
+        modes = (b.T * sd[live]) @ flat  # (k, N·D)
+        nu = nu.clamp(0.0, 1.0 - 1e-12)
+        mu = nu / (1.0 - nu)
+        return FlexibilityModes(modes.reshape(-1, n, d).to(self.dtype), mu.to(self.dtype))
+
+    # -- derived models ------------------------------------------------------------------------
+    def _derived(self, **overrides: Any) -> LinearModel:
+        kw: dict[str, Any] = {
+            "mean": self.mean.detach().clone(),
+            "components": self.components.detach().clone(),
+            "stddev": self.stddev.detach().clone(),
+            "triangles": None if self.triangles is None else self.triangles.clone(),
+            "landmarks": dict(self.landmarks),
+            "weights": None if self.weights is None else self.weights.detach().clone(),
+            "metadata": dict(self.metadata),
+            "sym": None if self.sym is None else self.sym.clone(),
+            "dtype": self.dtype,
+        }
+        kw.update(overrides)
+        return LinearModel(**kw).to(self.device)
+
+    def truncate(self, k: int) -> LinearModel:
+        """A new model with the first ``k`` components (1 ≤ k ≤ K)."""
+        k = int(k)
+        if not 1 <= k <= self.n_components:
+            raise ParameterError(f"k: expected 1..{self.n_components}, got {k}")
+        return self._derived(
+            components=self.components.detach()[:k].clone(),
+            stddev=self.stddev.detach()[:k].clone(),
+        )
+
+    def subset(self, vertex_ids: torch.Tensor) -> LinearModel:
+        """The marginal model of a region (e.g. the cranium) as a new LinearModel.
+
+        The marginal of a Gaussian is Gaussian with the rows of the basis restricted to the
+        region; those rows are no longer orthonormal, so the covariance is re-diagonalised
+        (:func:`orthonormalise`) in the region's mass metric. Triangles with all three vertices
+        in the region, landmarks on it and the symmetry map (when the region is closed under
+        it) are carried over with the new vertex numbering.
+        """
+        ids = self._check_vertex_ids(vertex_ids)
+        if ids.unique().numel() != ids.numel():
+            raise ParameterError("vertex_ids: expected distinct vertex indices")
+        n = self.n_vertices
+        new_index = torch.full((n,), -1, dtype=torch.long, device=self.device)
+        new_index[ids] = torch.arange(ids.numel(), device=self.device)
+        weights = None if self.weights is None else self.weights.detach()[ids]
+        comps, sd = orthonormalise(self.components.detach()[:, ids], self.stddev.detach(), weights)
+        tri = None
+        if self.triangles is not None:
+            mapped = new_index[self.triangles]
+            tri = mapped[(mapped >= 0).all(1)]
+        sym = None
+        if self.sym is not None:
+            mapped_sym = new_index[self.sym[ids]]
+            sym = mapped_sym if bool((mapped_sym >= 0).all()) else None
+        landmarks = {
+            name: int(new_index[i]) for name, i in self.landmarks.items() if int(new_index[i]) >= 0
+        }
+        return self._derived(
+            mean=self.mean.detach()[ids].clone(),
+            components=comps,
+            stddev=sd,
+            triangles=tri,
+            landmarks=landmarks,
+            weights=weights,
+            sym=sym,
+        )
+
+    def landmark_indices(self, names: list[str] | None = None) -> torch.Tensor:
+        """(L,) vertex indices of the named landmarks (all, in insertion order, when None)."""
+        names = list(self.landmarks) if names is None else list(names)
+        missing = [nm for nm in names if nm not in self.landmarks]
+        if missing:
+            raise ParameterError(f"names: landmarks {missing} are not defined on this model")
+        return torch.tensor([self.landmarks[nm] for nm in names], dtype=torch.long)
+
+    # -- native file format (torchcranio.io.model_files) ---------------------------------------
+    def to_native(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+        """Tensors and JSON metadata for the native ``.safetensors`` format."""
+        tensors = {
+            "mean": self.mean.detach(),
+            "components": self.components.detach(),
+            "stddev": self.stddev.detach(),
+        }
+        for name in ("triangles", "weights", "sym"):
+            value = getattr(self, name)
+            if value is not None:
+                tensors[name] = value.detach()
+        meta = {"landmarks": dict(self.landmarks), "metadata": self.metadata}
+        return tensors, meta
+
+    @classmethod
+    def from_native(
+        cls, tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, Any]
+    ) -> LinearModel:
+        """Inverse of :meth:`to_native`; keeps the stored floating dtype."""
+        for name in ("mean", "components", "stddev"):
+            if name not in tensors:
+                raise ModelError(f"missing tensor {name!r}")
+        return cls(
+            tensors["mean"],
+            tensors["components"],
+            tensors["stddev"],
+            triangles=tensors.get("triangles"),
+            landmarks=metadata.get("landmarks") or {},
+            weights=tensors.get("weights"),
+            metadata=metadata.get("metadata") or {},
+            sym=tensors.get("sym"),
+            dtype=tensors["mean"].dtype,
+        )
+
+
+class ShapeTextureModel(nn.Module):
+    """A shape model and a per-vertex colour model on one topology.
+
+    Args:
+        shape: LinearModel of vertex positions (N, 3), millimetres.
+        texture: LinearModel of per-vertex colours (N, 3), RGB in [0, 1].
+
+    ``model(shape_coeffs, texture_coeffs)`` returns ``(vertices (B, N, 3), colours (B, N, 3))``.
+    """
+
+    def __init__(self, shape: LinearModel, texture: LinearModel) -> None:
+        super().__init__()
+        if not isinstance(shape, LinearModel) or not isinstance(texture, LinearModel):
+            raise ModelError(
+                f"shape, texture: expected two LinearModels, got {type(shape).__name__} and "
+                f"{type(texture).__name__}"
+            )
+        if shape.n_vertices != texture.n_vertices:
+            raise ModelError(
+                f"texture: expected {shape.n_vertices} vertices to match the shape model, got "
+                f"{texture.n_vertices}"
+            )
+        self.shape = shape
+        self.texture = texture
+
+    @property
+    def n_vertices(self) -> int:
+        return self.shape.n_vertices
+
+    @property
+    def triangles(self) -> torch.Tensor | None:
+        return self.shape.triangles
+
+    @property
+    def landmarks(self) -> dict[str, int]:
+        return self.shape.landmarks
+
+    def onnx_inputs(self) -> dict[str, int]:
+        return {
+            "shape_coeffs": self.shape.n_components,
+            "texture_coeffs": self.texture.n_components,
+        }
+
+    def forward(
+        self, shape_coeffs: torch.Tensor, texture_coeffs: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Vertices and colours for shape coefficients (B, k_s) and texture ones (B, k_t).
+
+        ``texture_coeffs=None`` gives the mean colours.
+        """
+        vertices = self.shape(shape_coeffs)
+        if texture_coeffs is None:
+            lead = vertices.shape[:-2]
+            colours = self.texture.mean.expand(*lead, *self.texture.mean.shape)
+        else:
+            colours = self.texture(texture_coeffs)
+            if colours.shape[:-2] != vertices.shape[:-2]:
+                raise ShapeError(
+                    f"texture_coeffs: expected batch {tuple(vertices.shape[:-2])} to match "
+                    f"shape_coeffs, got {tuple(colours.shape[:-2])}"
+                )
+        return vertices, colours
+
+    def to_native(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+        tensors: dict[str, torch.Tensor] = {}
+        meta: dict[str, Any] = {}
+        for part in ("shape", "texture"):
+            t, m = getattr(self, part).to_native()
+            tensors.update({f"{part}.{k}": v for k, v in t.items()})
+            meta[part] = m
+        return tensors, meta
+
+    @classmethod
+    def from_native(
+        cls, tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, Any]
+    ) -> ShapeTextureModel:
+        parts = []
+        for part in ("shape", "texture"):
+            prefix = f"{part}."
+            sub = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
+            parts.append(LinearModel.from_native(sub, metadata.get(part) or {}))
+        return cls(*parts)
