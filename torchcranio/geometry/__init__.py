@@ -16,6 +16,11 @@ from torchcranio.geometry.neighbours import (
     mutual_nearest_neighbours,
     nearest_neighbours,
 )
+from torchcranio.geometry.sparse_solve import (
+    SparseLeastSquares,
+    selection_matrix,
+    sparse_least_squares,
+)
 
 __all__ = [
     "cotangent_laplacian",
@@ -30,4 +35,7 @@ __all__ = [
     "NearestNeighbourIndex",
     "Neighbours",
     "MutualNeighbours",
+    "SparseLeastSquares",
+    "sparse_least_squares",
+    "selection_matrix",
 ]
