@@ -1,6 +1,9 @@
 """Bilateral symmetry: symmetric topology and the T operator, symmetry-plane alignment,
 point-set symmetrisation and symmetry-plane aware GPA (thesis §5.1, §5.4)."""
 
+from torchcranio.symmetry.plane import align_symmetry_plane, plane_alignment, symmetry_plane
+from torchcranio.symmetry.sagpa import SAGPAResult, rotation_x, sa_gpa, x_rotation_angle
+from torchcranio.symmetry.symmetrise import symmetrise
 from torchcranio.symmetry.topology import (
     SymmetricTopology,
     check_symmetry,
@@ -14,6 +17,14 @@ from torchcranio.symmetry.topology import (
 )
 
 __all__ = [
+    "align_symmetry_plane",
+    "plane_alignment",
+    "symmetry_plane",
+    "SAGPAResult",
+    "rotation_x",
+    "sa_gpa",
+    "x_rotation_angle",
+    "symmetrise",
     "SymmetricTopology",
     "check_symmetry",
     "from_reduced",

@@ -1,0 +1,189 @@
+"""Symmetry-plane aware generalised Procrustes analysis, SA-GPA (thesis §5.4.4, eq. 5.29–5.30).
+
+Once every mesh has its symmetry plane at x = 0, the only similarity motions that keep it there
+are a rotation about the x axis, a translation in y and z, and a uniform scale. SA-GPA aligns a
+collection with those alone: remove the (weighted) y, z centre of mass (eq. 5.29–5.30), rotate
+each mesh about x by the closed-form angle θ = atan2(F1, F2) that best matches the current mean,
+optionally rescale, recompute the mean and iterate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from torchcranio._checks import check_points
+from torchcranio.errors import ConvergenceError, ParameterError, ShapeError
+from torchcranio.symmetry.plane import _check_weights
+
+__all__ = ["SAGPAResult", "rotation_x", "x_rotation_angle", "sa_gpa"]
+
+
+@dataclass
+class SAGPAResult:
+    """Output of :func:`sa_gpa`.
+
+    Attributes:
+        aligned: (S, N, 3) aligned meshes, ``s_k * X_k @ R_x(θ_k).T + t_k``.
+        mean: (N, 3) mean of the aligned meshes.
+        theta: (S,) rotation angles about x, radians.
+        scale: (S,) scale factors (ones when ``scale=False``).
+        translation: (S, 3) translations (x component 0).
+        iterations: number of mean updates performed.
+        converged: whether the relative change of the mean fell below ``tol``.
+    """
+
+    aligned: torch.Tensor
+    mean: torch.Tensor
+    theta: torch.Tensor
+    scale: torch.Tensor
+    translation: torch.Tensor
+    iterations: int
+    converged: bool
+
+    @property
+    def rotation(self) -> torch.Tensor:
+        """(S, 3, 3) rotation matrices ``R_x(θ_k)``."""
+        return rotation_x(self.theta)
+
+
+def rotation_x(theta: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices about the x axis, (..., 3, 3), for angles ``theta`` (...,) in radians."""
+    c, s = torch.cos(theta), torch.sin(theta)
+    one, zero = torch.ones_like(theta), torch.zeros_like(theta)
+    rows = [
+        torch.stack([one, zero, zero], -1),
+        torch.stack([zero, c, -s], -1),
+        torch.stack([zero, s, c], -1),
+    ]
+    return torch.stack(rows, -2)
+
+
+def x_rotation_angle(
+    source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Closed-form angle θ minimising ``Σ w_i ‖R_x(θ) p_i − q_i‖²`` (thesis §5.4.4).
+
+    ``F1 = Σ w (y z̄ − z ȳ)``, ``F2 = Σ w (y ȳ + z z̄)``, ``θ = atan2(F1, F2)``, where (y, z) are
+    the source's and (ȳ, z̄) the target's coordinates; both are assumed to have their y, z centre
+    of mass at 0 (the x coordinates play no part).
+
+    Args:
+        source: (B, N, 3) points, millimetres.
+        target: (B, N, 3) or (N, 3) points, millimetres.
+        weights: optional (N,) weights.
+
+    Returns:
+        (B,) angles in radians.
+    """
+    if target.dim() == 2:
+        target = target.unsqueeze(0)
+    y, z = source[..., 1], source[..., 2]
+    yb, zb = target[..., 1], target[..., 2]
+    f1 = y * zb - z * yb
+    f2 = y * yb + z * zb
+    if weights is not None:
+        f1, f2 = f1 * weights, f2 * weights
+    return torch.atan2(f1.sum(-1), f2.sum(-1))
+
+
+def _yz_centre(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Weighted centre of mass with its x component zeroed, (B, 3)."""
+    c = torch.einsum("n,bnd->bd", w, x) / w.sum()
+    c = c.clone()
+    c[:, 0] = 0.0
+    return c
+
+
+def sa_gpa(
+    shapes: Any,
+    scale: bool = False,
+    weights: Any = None,
+    max_iter: int = 100,
+    tol: float = 1e-9,
+    strict: bool = False,
+) -> SAGPAResult:
+    """Align meshes whose symmetry planes are at x = 0 with SA-GPA (thesis §5.4.4, eq. 5.29–5.30).
+
+    Each mesh is moved by ``s_k * X_k @ R_x(θ_k).T + t_k`` with t_k in the y, z directions only,
+    so every symmetry plane stays at x = 0. The mean starts as the first (y, z-centred) mesh; each
+    iteration aligns every mesh to it in closed form and recomputes it. The gauge (the mean's own
+    rotation about x and, with ``scale=True``, its size) is pinned to the first mesh.
+
+    Args:
+        shapes: (S, N, 3) meshes in correspondence, millimetres, symmetry planes at x = 0 (see
+            :func:`torchcranio.symmetry.plane.align_symmetry_plane`).
+        scale: also solve for a uniform scale per mesh.
+        weights: optional (N,) non-negative per-vertex weights.
+        max_iter: maximum number of mean updates.
+        tol: convergence threshold on the relative change of the mean (Frobenius norm).
+        strict: raise :class:`ConvergenceError` instead of returning ``converged=False``.
+
+    Returns:
+        An :class:`SAGPAResult`.
+
+    Example:
+        >>> res = sa_gpa(aligned_meshes)
+        >>> res.aligned.shape
+        torch.Size([S, N, 3])
+    """
+    x, batched = check_points(shapes, "shapes", dims=(3,))
+    if not batched:
+        raise ShapeError(f"shapes: expected a batch (S, N, 3), got shape {tuple(x.shape[1:])}")
+    if max_iter < 1:
+        raise ParameterError(f"max_iter: expected a positive integer, got {max_iter}")
+    if not tol > 0:
+        raise ParameterError(f"tol: expected a positive tolerance, got {tol}")
+    n_shapes, n = x.shape[0], x.shape[1]
+    w = _check_weights(weights, n, x)
+    w = x.new_ones(n) if w is None else w
+
+    # eq. 5.29–5.30: factor out translation in y and z.
+    shift = -_yz_centre(x, w)
+    centred = x + shift[:, None]
+    # Start from the first mesh, as in ordinary GPA: an average of unaligned meshes is blurred.
+    mean = centred[0].clone()
+    reference = mean.clone()
+    ref_size = torch.sqrt((w[:, None] * reference**2).sum())
+
+    theta = x.new_zeros(n_shapes)
+    s = x.new_ones(n_shapes)
+    aligned = centred
+    converged = False
+    iterations = 0
+    for iterations in range(1, max_iter + 1):  # noqa: B007 (reported after the loop)
+        theta = x_rotation_angle(centred, mean, w)
+        rotated = centred @ rotation_x(theta).transpose(1, 2)
+        if scale:
+            num = torch.einsum("n,bnd,nd->b", w, rotated, mean)
+            den = torch.einsum("n,bnd,bnd->b", w, rotated, rotated)
+            s = num / den
+            rotated = rotated * s[:, None, None]
+        aligned = rotated
+        new_mean = aligned.mean(0)
+        # Pin the gauge: rotate the new mean back onto the reference (and restore its size).
+        phi = x_rotation_angle(new_mean[None], reference, w)[0]
+        new_mean = new_mean @ rotation_x(phi).T
+        if scale:
+            new_mean = new_mean * (ref_size / torch.sqrt((w[:, None] * new_mean**2).sum()))
+        change = torch.linalg.norm(new_mean - mean) / torch.linalg.norm(mean).clamp_min(1e-30)
+        mean = new_mean
+        if float(change) < tol:
+            converged = True
+            break
+    if not converged and strict:
+        raise ConvergenceError(f"sa_gpa: mean still changing after {max_iter} iterations")
+
+    # Align once more to the final mean so the outputs are consistent with it.
+    theta = x_rotation_angle(centred, mean, w)
+    rot = rotation_x(theta)
+    aligned = centred @ rot.transpose(1, 2)
+    if scale:
+        num = torch.einsum("n,bnd,nd->b", w, aligned, mean)
+        den = torch.einsum("n,bnd,bnd->b", w, aligned, aligned)
+        s = num / den
+        aligned = aligned * s[:, None, None]
+    translation = s[:, None] * (shift[:, None] @ rot.transpose(1, 2))[:, 0]
+    return SAGPAResult(aligned, aligned.mean(0), theta, s, translation, iterations, converged)
