@@ -1,1 +1,15 @@
-"""building."""
+"""Model building: Procrustes alignment of collections, PCA and weighted PCA, build_model."""
+
+from torchcranio.building.build import build_model, vertex_mass
+from torchcranio.building.gpa import GPAResult, generalized_procrustes
+from torchcranio.building.pca import PCAResult
+
+# ``pca`` stays the module (torchcranio.building.pca.pca is the function), so it is not re-bound.
+
+__all__ = [
+    "build_model",
+    "vertex_mass",
+    "generalized_procrustes",
+    "GPAResult",
+    "PCAResult",
+]

@@ -16,6 +16,9 @@ from torchcranio.geometry.neighbours import (
     mutual_nearest_neighbours,
     nearest_neighbours,
 )
+
+# Not re-bound: ``torchcranio.geometry.procrustes`` stays the module of ``procrustes``.
+from torchcranio.geometry.procrustes import Similarity, apply_similarity, procrustes_align
 from torchcranio.geometry.sparse_solve import (
     SparseLeastSquares,
     selection_matrix,
@@ -23,6 +26,9 @@ from torchcranio.geometry.sparse_solve import (
 )
 
 __all__ = [
+    "procrustes_align",
+    "apply_similarity",
+    "Similarity",
     "cotangent_laplacian",
     "mass_matrix",
     "uniform_laplacian",

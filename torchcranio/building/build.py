@@ -1,0 +1,160 @@
+"""Build a linear statistical model from vertex sets in correspondence.
+
+Thesis §4.4: align the registered meshes by Generalised Procrustes Analysis, then apply PCA or
+weighted PCA with the triangle-area mass matrix (§4.4.1, eq. 4.5-4.6), and keep the leading
+components as a :class:`~torchcranio.models.linear.LinearModel`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any
+
+import torch
+
+from torchcranio._checks import as_tensor, check_finite
+from torchcranio.building.gpa import generalized_procrustes
+from torchcranio.building.pca import pca
+from torchcranio.errors import MeshError, ParameterError, ShapeError
+
+if TYPE_CHECKING:
+    from torchcranio.models.linear import LinearModel
+
+__all__ = ["build_model", "vertex_mass"]
+
+
+def vertex_mass(vertices: torch.Tensor, triangles: torch.Tensor) -> torch.Tensor:
+    """Barycentric (lumped) vertex mass: a third of the area of each incident triangle.
+
+    Args:
+        vertices: (N, 3) float tensor, millimetres.
+        triangles: (F, 3) int64 vertex indices.
+
+    Returns:
+        (N,) float64 areas, mm². Vertices on no triangle get the smallest positive mass, so
+        that the weighted-PCA metric stays positive definite.
+    """
+    v = vertices.double()
+    f = triangles.long()
+    e1 = v[f[:, 1]] - v[f[:, 0]]
+    e2 = v[f[:, 2]] - v[f[:, 0]]
+    area = 0.5 * torch.linalg.cross(e1, e2).norm(dim=-1)
+    mass = torch.zeros(v.shape[0], dtype=torch.float64, device=v.device)
+    mass.index_add_(0, f.reshape(-1), (area / 3.0).repeat_interleave(3))
+    positive = mass > 0
+    if not bool(positive.any()):
+        raise MeshError("triangles: every triangle has zero area; no mass can be computed")
+    return torch.where(positive, mass, mass[positive].min())
+
+
+def _read_meshes(meshes: Any) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(S, N, D) vertices from an array or a sequence of meshes, and the first mesh's triangles."""
+    if isinstance(meshes, Sequence) and meshes and hasattr(meshes[0], "vertices"):
+        verts = [as_tensor(m.vertices, f"meshes[{i}].vertices") for i, m in enumerate(meshes)]
+        shapes = {tuple(v.shape) for v in verts}
+        if len(shapes) != 1:
+            raise ShapeError(f"meshes: expected one topology, got vertex shapes {sorted(shapes)}")
+        first = meshes[0]
+        tri = getattr(first, "triangles", getattr(first, "faces", None))
+        return torch.stack(verts), None if tri is None else as_tensor(tri, "triangles")
+    x = as_tensor(meshes, "meshes")
+    if x.dim() != 3:
+        raise ShapeError(f"meshes: expected shape (S, N, D), got {tuple(x.shape)}")
+    return x, None
+
+
+def build_model(
+    meshes: Any,
+    triangles: Any = None,
+    weighted: bool = False,
+    align: str | None = "gpa",
+    scale: bool = False,
+    n_components: int | None = None,
+    *,
+    landmarks: Mapping[str, int] | None = None,
+    metadata: Mapping[str, Any] | None = None,
+    dtype: torch.dtype | None = None,
+) -> LinearModel:
+    """Build a PCA (or weighted PCA) model from S vertex sets in correspondence.
+
+    Args:
+        meshes: (S, N, D) vertex sets (millimetres), or a sequence of meshes with
+            ``.vertices`` (N, D) and ``.triangles``.
+        triangles: (F, 3) triangles of the common topology (taken from the first mesh when
+            None and meshes are given as objects).
+        weighted: weight vertices by their barycentric area on the aligned mean (thesis
+            eq. 4.5); needs triangles.
+        align: "gpa" (Generalised Procrustes, rigid unless ``scale``) or None to use the
+            vertex sets as given.
+        scale: with "gpa", also remove size (similarity alignment); kept by default because
+            head size carries age.
+        n_components: keep at most this many components (default: all non-zero, ≤ S - 1).
+        landmarks: name → vertex index, stored on the model.
+        metadata: extra provenance, stored with the model.
+        dtype: the model's dtype (default ``torch.get_default_dtype()``).
+
+    Returns:
+        :class:`LinearModel` with the mean, basis, standard deviations, triangles, the mass as
+        ``weights`` when ``weighted``, and provenance in ``metadata`` (including the total
+        variance, used by :func:`torchcranio.metrics.compactness`).
+
+    Example:
+        >>> model = build_model(torch.randn(20, 30, 3), n_components=5)
+        >>> model.n_components
+        5
+    """
+    x, mesh_tri = _read_meshes(meshes)
+    if x.shape[0] < 2:
+        raise ShapeError(f"meshes: expected at least 2 vertex sets, got {x.shape[0]}")
+    if not x.is_floating_point():
+        x = x.to(torch.get_default_dtype())
+    check_finite(x, "meshes")
+    tri_src = triangles if triangles is not None else mesh_tri
+    tri = None
+    if tri_src is not None:
+        tri = as_tensor(tri_src, "triangles")
+        if tri.is_floating_point() or tri.dim() != 2 or tri.shape[1] != 3:
+            raise ShapeError(f"triangles: expected an integer (F, 3) array, got {tuple(tri.shape)}")
+        tri = tri.long()
+        if tri.numel() and (int(tri.min()) < 0 or int(tri.max()) >= x.shape[1]):
+            raise MeshError(
+                f"triangles: indices must lie in [0, {x.shape[1]}), got range "
+                f"[{int(tri.min())}, {int(tri.max())}]"
+            )
+    if weighted and (tri is None or x.shape[2] != 3):
+        raise ParameterError("weighted: the triangle-area mass needs triangles of 3D meshes")
+
+    if align == "gpa":
+        mass = None
+        if weighted:
+            mass = vertex_mass(x.mean(0), tri)
+        aligned = generalized_procrustes(x, scale=scale, weights=mass).aligned
+    elif align is None:
+        aligned = x
+    else:
+        raise ParameterError(f"align: expected 'gpa' or None, got {align!r}")
+
+    mass = vertex_mass(aligned.mean(0), tri) if weighted else None
+    res = pca(aligned, weights=mass, n_components=n_components)
+    meta = {
+        "builder": "torchcranio.build_model",
+        "n_samples": res.n_samples,
+        "total_variance": res.total_variance,
+        "weighted": bool(weighted),
+        "align": align,
+        "scale": bool(scale),
+    }
+    meta.update(dict(metadata or {}))
+    # The model layer sits above building in the pipeline: import it only when a model is made.
+    from torchcranio.models.linear import LinearModel
+
+    return LinearModel(
+        res.mean,
+        res.components,
+        res.stddev,
+        triangles=tri,
+        landmarks=landmarks,
+        weights=None if mass is None else mass / mass.mean(),
+        metadata=meta,
+        dtype=dtype,
+    )

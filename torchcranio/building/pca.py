@@ -1,0 +1,168 @@
+"""PCA and weighted PCA of vertex sets in correspondence.
+
+Thesis §4.4.1, eq. 4.5-4.6 (weighted PCA): with ``Y`` the centred data and ``M`` the per-vertex
+mass (e.g. the triangle-area mass matrix), solve the S x S eigenproblem ``Y M Yᵀ V = λ V`` and set
+``Ψ = Yᵀ V / √λ``, which is orthonormal in the metric M (``Ψᵀ M Ψ = I``). Without weights M = I and
+this is the classical Gram-matrix (snapshot) PCA. When there are more samples than coordinates the
+covariance route (an eigenproblem of size N·D) is used instead.
+
+Both routes accumulate in float64 over column (or row) blocks, so the centred data is never
+copied whole: peak memory stays near the input plus the output basis.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import torch
+
+from torchcranio._checks import as_tensor, check_finite
+from torchcranio.errors import DegenerateInputError, ParameterError, ShapeError
+
+__all__ = ["PCAResult", "pca", "normalise_mass"]
+
+# Block width (columns of the S x N·D data) for the float64 accumulations: ~8 M values a block.
+_BLOCK_VALUES = 1 << 23
+
+
+class PCAResult(NamedTuple):
+    """Result of :func:`pca`.
+
+    Attributes:
+        mean: (N, D) sample mean.
+        components: (K, N, D) principal directions, orthonormal in the metric of the weights,
+            by decreasing variance.
+        stddev: (K,) standard deviations, ``sqrt(λ / (S - 1))``.
+        total_variance: sum of all sample variances (in the weighted metric), so that
+            ``stddev² / total_variance`` is each component's fraction of the total.
+        n_samples: S.
+    """
+
+    mean: torch.Tensor
+    components: torch.Tensor
+    stddev: torch.Tensor
+    total_variance: float
+    n_samples: int
+
+
+def normalise_mass(weights: torch.Tensor) -> torch.Tensor:
+    """Per-vertex mass scaled to mean 1, so that uniform mass gives plain PCA and standard
+    deviations keep the data's units."""
+    return weights / weights.mean()
+
+
+def pca(
+    data: Any,
+    weights: Any = None,
+    n_components: int | None = None,
+    rtol: float = 1e-10,
+) -> PCAResult:
+    """Principal component analysis of S vertex sets (S, N, D), weighted by a per-vertex mass.
+
+    Args:
+        data: (S, N, D) vertex sets in correspondence (S ≥ 2), any float dtype.
+        weights: (N,) positive per-vertex mass (thesis eq. 4.5), scaled internally to mean 1
+            (:func:`normalise_mass`); None for ordinary PCA.
+        n_components: keep at most this many components (default: all with variance above
+            ``rtol`` times the largest, at most S - 1).
+        rtol: relative threshold under which variances count as zero.
+
+    Returns:
+        :class:`PCAResult` in the input's floating dtype (float32 input → float32 basis);
+        the accumulations are float64.
+
+    Example:
+        >>> res = pca(torch.randn(10, 50, 3))
+        >>> res.components.shape, res.stddev.shape
+        (torch.Size([9, 50, 3]), torch.Size([9]))
+    """
+    x = as_tensor(data, "data")
+    if x.dim() != 3 or x.shape[0] < 2 or x.shape[1] < 1:
+        raise ShapeError(f"data: expected shape (S, N, D) with S ≥ 2, got {tuple(x.shape)}")
+    if not x.is_floating_point():
+        x = x.to(torch.get_default_dtype())
+    check_finite(x, "data")
+    s, n, d = x.shape
+    p = n * d
+    w = None
+    if weights is not None:
+        w = as_tensor(weights, "weights").to(dtype=torch.float64, device=x.device)
+        if w.shape != (n,):
+            raise ShapeError(f"weights: expected shape ({n},), got {tuple(w.shape)}")
+        check_finite(w, "weights")
+        if bool((w <= 0).any()):
+            raise ParameterError("weights: expected a positive mass at every vertex")
+        w = normalise_mass(w)
+    if n_components is not None and int(n_components) < 1:
+        raise ParameterError(f"n_components: expected ≥ 1, got {n_components}")
+
+    flat = x.reshape(s, p)
+    wc = None if w is None else w.repeat_interleave(d)  # (P,) coordinate weights
+    mean = torch.zeros(p, dtype=torch.float64, device=x.device)
+    block = max(1, _BLOCK_VALUES // s)
+    for j in range(0, p, block):
+        mean[j : j + block] = flat[:, j : j + block].double().mean(0)
+
+    if s <= p:
+        evals, basis = _gram_route(flat, mean, wc, block)
+    else:
+        evals, basis = _covariance_route(flat, mean, wc)
+    total = float(evals.clamp_min(0).sum()) / (s - 1)
+    if total <= 0:
+        raise DegenerateInputError("data: all samples are identical; there is no variation")
+    keep = int((evals > rtol * evals[0]).sum())
+    if n_components is not None:
+        keep = min(keep, int(n_components))
+    keep = max(1, keep)
+    evals = evals[:keep]
+    comps = basis(keep)
+    # Eigenvectors have arbitrary signs: make each component's largest coordinate positive so
+    # that results are reproducible across routes and machines.
+    peak = comps.gather(1, comps.abs().argmax(1, keepdim=True))
+    comps.mul_(torch.where(peak < 0, -1.0, 1.0).to(comps.dtype))  # in place: no second copy
+    comps = comps.to(x.dtype)
+    comps = comps.reshape(keep, n, d)
+    stddev = (evals / (s - 1)).sqrt().to(x.dtype)
+    return PCAResult(mean.to(x.dtype).reshape(n, d), comps, stddev, total, s)
+
+
+def _gram_route(flat: torch.Tensor, mean: torch.Tensor, wc: torch.Tensor | None, block: int):
+    """Eigenvalues of ``Y M Yᵀ`` (S x S) and a function building ``Ψ = Yᵀ V / √λ`` blockwise."""
+    s, p = flat.shape
+    gram = torch.zeros(s, s, dtype=torch.float64, device=flat.device)
+    for j in range(0, p, block):
+        yb = flat[:, j : j + block].double() - mean[j : j + block]
+        gram += (yb * wc[j : j + block]) @ yb.T if wc is not None else yb @ yb.T
+    evals, evecs = torch.linalg.eigh(gram)
+    evals, evecs = evals.flip(0), evecs.flip(1)
+
+    def basis(k: int) -> torch.Tensor:
+        out = torch.empty(k, p, dtype=flat.dtype, device=flat.device)
+        scaled = evecs[:, :k] / evals[:k].sqrt()  # (S, k)
+        for j in range(0, p, block):
+            yb = flat[:, j : j + block].double() - mean[j : j + block]
+            out[:, j : j + block] = (scaled.T @ yb).to(flat.dtype)
+        return out
+
+    return evals, basis
+
+
+def _covariance_route(flat: torch.Tensor, mean: torch.Tensor, wc: torch.Tensor | None):
+    """Eigen-decomposition of ``M^½ Yᵀ Y M^½`` (P x P), for S > P; ``Ψ = M^-½ U``."""
+    s, p = flat.shape
+    cov = torch.zeros(p, p, dtype=torch.float64, device=flat.device)
+    rows = max(1, _BLOCK_VALUES // p)
+    root = None if wc is None else wc.sqrt()
+    for i in range(0, s, rows):
+        yb = flat[i : i + rows].double() - mean
+        if root is not None:
+            yb = yb * root
+        cov += yb.T @ yb
+    evals, evecs = torch.linalg.eigh(cov)
+    evals, evecs = evals.flip(0), evecs.flip(1)
+
+    def basis(k: int) -> torch.Tensor:
+        u = evecs[:, :k].T
+        return u / root if root is not None else u
+
+    return evals, basis
