@@ -2,6 +2,11 @@
 normals, subdivision, mesh checks and the factorised sparse least-squares solver."""
 
 from torchcranio.geometry._common import from_scipy_sparse, to_scipy_sparse
+from torchcranio.geometry.distance import (
+    SurfaceProjection,
+    closest_point_on_triangles,
+    point_to_surface,
+)
 from torchcranio.geometry.laplacian import (
     cotangent_laplacian,
     edges,
@@ -16,6 +21,7 @@ from torchcranio.geometry.neighbours import (
     mutual_nearest_neighbours,
     nearest_neighbours,
 )
+from torchcranio.geometry.normals import face_normals, vertex_normals
 
 # Not re-bound: ``torchcranio.geometry.procrustes`` stays the module of ``procrustes``.
 from torchcranio.geometry.procrustes import Similarity, apply_similarity, procrustes_align
@@ -44,4 +50,9 @@ __all__ = [
     "SparseLeastSquares",
     "sparse_least_squares",
     "selection_matrix",
+    "point_to_surface",
+    "closest_point_on_triangles",
+    "SurfaceProjection",
+    "face_normals",
+    "vertex_normals",
 ]
