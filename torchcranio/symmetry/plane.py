@@ -1,10 +1,17 @@
 """Symmetry-plane estimation and alignment in closed form (thesis §5.4.2, eq. 5.24–5.25).
 
-The midpoint of every symmetric pair lies on the symmetry plane of an exactly symmetric mesh, so
-the plane that best fits the pair midpoints (its normal is their least-variance principal
-direction, its centre their centroid) is the closed-form answer of eq. 5.25. The alignment is the
-smallest rotation taking that normal to +x, followed by the translation along x that puts the
-plane at x = 0.
+Eq. 5.25 asks for the plane (unit normal n, offset d) whose reflection best maps every vertex
+p_i onto its partner q_i = p_sym(i). With the pair midpoints m_i = (p_i + q_i) / 2 and
+differences u_i = p_i − q_i, the reflection residual expands to
+
+    Σ ‖p_i − 2 (n·p_i − d) n − q_i‖² = Σ ‖u_i‖² − Σ (n·u_i)² + 4 Σ (n·m_i − d)²,
+
+so d = n·m̄ (the plane passes through the midpoints' centroid) and n is the eigenvector of
+smallest eigenvalue of ``4 C_m − C_u`` (C_m the midpoints' scatter, C_u the differences'). The
+thesis' recipe (PCA of the midpoints, least-variance direction) is this with the C_u term
+dropped; keeping it is still closed form and is exact for eq. 5.25 — on a wide, shallow surface
+the midpoints alone leave the rotation about the vertical axis poorly determined. The alignment is
+the smallest rotation taking n to +x, then a translation along x putting the plane at x = 0.
 """
 
 from __future__ import annotations
@@ -32,18 +39,20 @@ def _check_weights(weights: Any, n: int, like: torch.Tensor) -> torch.Tensor | N
 
 
 def symmetry_plane(
-    vertices: Any, sym: Any, weights: Any = None
+    vertices: Any, sym: Any, weights: Any = None, midpoints_only: bool = False
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Best-fit symmetry plane of a mesh with symmetric topology (thesis §5.4.2).
+    """Best-fit symmetry plane of a mesh with symmetric topology (thesis §5.4.2, eq. 5.25).
 
-    The plane through the centroid of the pair midpoints ``(p_i + p_sym(i)) / 2`` whose normal is
-    their least-variance principal direction. The normal's sign is chosen so that it points along
-    +x as far as possible (``normal[0] >= 0``).
+    The exact minimiser of eq. 5.25 (module docstring): through the centroid of the pair
+    midpoints, normal the least eigenvector of ``4 C_mid − C_diff``. Set ``midpoints_only=True``
+    for the thesis' midpoint-PCA approximation. The normal's sign is chosen so that it points
+    along +x as far as possible (``normal[0] >= 0``).
 
     Args:
         vertices: (B, N, 3) or (N, 3) float tensor, millimetres.
         sym: (N,) symmetric-partner permutation or a SymmetricTopology.
         weights: optional (N,) non-negative per-vertex weights.
+        midpoints_only: ignore the pair differences (PCA of the midpoints alone).
 
     Returns:
         ``(normal, centre)``: unit normals (B, 3) and points on the planes (B, 3) (unbatched
@@ -57,7 +66,9 @@ def symmetry_plane(
     if topo.n_vertices != v.shape[1]:
         raise ShapeError(f"sym: has {topo.n_vertices} entries but the mesh has {v.shape[1]}")
     w = _check_weights(weights, v.shape[1], v)
-    mid = 0.5 * (v + v[:, topo.sym.to(v.device)])
+    partner = v[:, topo.sym.to(v.device)]
+    mid = 0.5 * (v + partner)
+    diff = v - partner
     if w is None:
         w = v.new_ones(v.shape[1])
     # A pair's weight is shared by its two (identical) midpoints; average the pair's weights.
@@ -65,10 +76,12 @@ def symmetry_plane(
     w = w / w.sum()
     centre = torch.einsum("n,bnd->bd", w, mid)
     d = mid - centre[:, None]
-    cov = torch.einsum("n,bni,bnj->bij", w, d, d)
+    cov = 4.0 * torch.einsum("n,bni,bnj->bij", w, d, d)
+    if not midpoints_only:
+        cov = cov - torch.einsum("n,bni,bnj->bij", w, diff, diff)
     evals, evecs = torch.linalg.eigh(cov)  # ascending
-    scale = evals[:, 2].clamp_min(torch.finfo(v.dtype).tiny)
-    if bool((evals[:, 1] <= 1e-10 * scale).any()):
+    scale = (evals[:, 2] - evals[:, 0]).clamp_min(torch.finfo(v.dtype).tiny)
+    if bool((evals[:, 1] - evals[:, 0] <= 1e-10 * scale).any()):
         raise DegenerateInputError(
             "vertices: the pair midpoints are collinear (or coincide), so the symmetry plane is "
             "not determined"

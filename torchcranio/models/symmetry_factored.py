@@ -1,0 +1,455 @@
+"""The symmetry-factored linear model as a layer (thesis §5.4.5, eq. 5.31–5.36, §5.5.5).
+
+    x = T (x̄_sym + P_sym b_sym) + P_asym b_asym                          (eq. 5.33)
+
+The symmetric part models only the left vertices and the y, z of the midline vertices
+(``x_sym``, length 3M + 2S); T (eq. 5.1) mirrors it into a whole, exactly symmetric head. The
+asymmetric part is a mean-free PCA of the displacements ``x − T x_sym`` (eq. 5.32). Both
+coefficient vectors are in units of standard deviations, as in :class:`LinearModel`.
+
+T is applied as one gather from ``[x_sym, 0]`` with a per-coordinate sign (+1 left, −1 for the x of
+right vertices, 0 for the x of midline vertices), which autograd and ONNX export handle directly.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import nn
+
+from torchcranio._checks import as_tensor, check_finite, check_indices, check_points
+from torchcranio.errors import DependencyError, ModelError, ParameterError, ShapeError
+from torchcranio.models.linear import LinearModel, _solve_coefficients
+from torchcranio.symmetry.topology import SymmetricTopology, check_symmetry, symmetric_topology
+
+__all__ = ["SymmetryFactoredModel"]
+
+
+def _t_gather(topo: SymmetricTopology) -> tuple[torch.Tensor, torch.Tensor]:
+    """Index (N·3,) into ``[x_sym, 0]`` and sign (N·3,) such that ``T x = sign * ext[index]``."""
+    n, m, s = topo.n_vertices, topo.n_pairs, topo.n_self
+    zero = 3 * m + 2 * s  # position of the appended 0
+    index = torch.full((n, 3), zero, dtype=torch.long)
+    sign = torch.zeros(n, 3)
+    base = 3 * torch.arange(m)
+    for c in range(3):
+        index[topo.left, c] = base + c
+        index[topo.right, c] = base + c
+        sign[topo.left, c] = 1.0
+        sign[topo.right, c] = -1.0 if c == 0 else 1.0
+    mid = 3 * m + 2 * torch.arange(s)
+    index[topo.self_, 1], index[topo.self_, 2] = mid, mid + 1
+    sign[topo.self_, 1], sign[topo.self_, 2] = 1.0, 1.0
+    return index.reshape(-1), sign.reshape(-1)
+
+
+class SymmetryFactoredModel(nn.Module):
+    """A linear model whose coefficients split into symmetric and asymmetric ones (eq. 5.33).
+
+    Args:
+        mean_sym: (3M + 2S,) reduced mean x̄_sym, millimetres.
+        components_sym: (ks, 3M + 2S) reduced symmetric basis P_sym; ``T P_sym`` is orthonormal
+            in R^{3N} when built by :func:`~torchcranio.building.symmetry_factored.
+            build_symmetry_factored_model`.
+        stddev_sym: (ks,) standard deviations of the symmetric modes, millimetres.
+        components_asym: (ka, N, 3) orthonormal asymmetric basis P_asym.
+        stddev_asym: (ka,) standard deviations of the asymmetric modes, millimetres.
+        sym: (N,) symmetric-partner permutation, or a SymmetricTopology fixing the left side.
+        triangles: optional (F, 3) int64 triangles.
+        landmarks: optional name → vertex index.
+        metadata: JSON-serialisable provenance.
+        dtype: floating dtype of the parameters (default ``torch.get_default_dtype()``).
+
+    ``model(b_sym (B, ks), b_asym (B, ka))`` → (B, N, 3). Parameters are ``nn.Parameter`` with
+    ``requires_grad=False``; ``model.requires_grad_(True)`` makes them trainable.
+
+    Example:
+        >>> model = build_symmetry_factored_model(meshes, template.sym, template.triangles)
+        >>> heads = model(torch.zeros(2, model.n_symmetric), torch.zeros(2, model.n_asymmetric))
+    """
+
+    def __init__(
+        self,
+        mean_sym: Any,
+        components_sym: Any,
+        stddev_sym: Any,
+        components_asym: Any,
+        stddev_asym: Any,
+        sym: Any,
+        triangles: Any = None,
+        landmarks: Mapping[str, int] | None = None,
+        metadata: Mapping[str, Any] | None = None,
+        *,
+        dtype: torch.dtype | None = None,
+    ) -> None:
+        super().__init__()
+        dtype = dtype or torch.get_default_dtype()
+        topo = symmetric_topology(sym)
+        n, r = topo.n_vertices, topo.reduced_size
+        tensors = {}
+        for name, value in (
+            ("mean_sym", mean_sym),
+            ("components_sym", components_sym),
+            ("stddev_sym", stddev_sym),
+            ("components_asym", components_asym),
+            ("stddev_asym", stddev_asym),
+        ):
+            t = as_tensor(value, name).detach().to(dtype)
+            check_finite(t, name)
+            tensors[name] = t
+        if tensors["mean_sym"].shape != (r,):
+            raise ModelError(
+                f"mean_sym: expected shape ({r},) (3M+2S for sym), got "
+                f"{tuple(tensors['mean_sym'].shape)}"
+            )
+        ps, pa = tensors["components_sym"], tensors["components_asym"]
+        if ps.dim() != 2 or ps.shape[1] != r:
+            raise ModelError(f"components_sym: expected shape (ks, {r}), got {tuple(ps.shape)}")
+        if pa.dim() != 3 or pa.shape[1:] != (n, 3):
+            raise ModelError(f"components_asym: expected shape (ka, {n}, 3), got {tuple(pa.shape)}")
+        for comp, sd_name in ((ps, "stddev_sym"), (pa, "stddev_asym")):
+            sd = tensors[sd_name]
+            if sd.shape != (comp.shape[0],):
+                raise ModelError(
+                    f"{sd_name}: expected shape ({comp.shape[0]},), got {tuple(sd.shape)}"
+                )
+            if bool((sd < 0).any()):
+                raise ModelError(f"{sd_name}: expected values ≥ 0")
+        for name, t in tensors.items():
+            setattr(self, name, nn.Parameter(t.contiguous(), requires_grad=False))
+
+        self.register_buffer("sym", topo.sym.clone())
+        self.register_buffer("left", topo.left.clone())
+        self.register_buffer("self_", topo.self_.clone())
+        self.register_buffer("right", topo.right.clone())
+        index, sign = _t_gather(topo)
+        self.register_buffer("_t_index", index)
+        self.register_buffer("_t_sign", sign.to(dtype))
+        tri = None
+        if triangles is not None:
+            tri = as_tensor(triangles, "triangles").long()
+            if tri.dim() != 2 or tri.shape[1] != 3 or (tri.numel() and int(tri.max()) >= n):
+                raise ModelError(
+                    f"triangles: expected (F, 3) indices < {n}, got {tuple(tri.shape)}"
+                )
+        self.register_buffer("triangles", tri)
+        self.landmarks: dict[str, int] = {str(k): int(v) for k, v in dict(landmarks or {}).items()}
+        self.metadata: dict[str, Any] = dict(metadata or {})
+
+    # -- sizes -----------------------------------------------------------------------------
+    @property
+    def topology(self) -> SymmetricTopology:
+        """The left / self / right split the reduced representation uses."""
+        return SymmetricTopology(self.sym, self.left, self.self_, self.right)
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.sym.numel())
+
+    @property
+    def n_symmetric(self) -> int:
+        return int(self.stddev_sym.numel())
+
+    @property
+    def n_asymmetric(self) -> int:
+        return int(self.stddev_asym.numel())
+
+    @property
+    def n_components(self) -> int:
+        return self.n_symmetric + self.n_asymmetric
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.mean_sym.dtype
+
+    def extra_repr(self) -> str:
+        return (
+            f"n_vertices={self.n_vertices}, n_symmetric={self.n_symmetric}, "
+            f"n_asymmetric={self.n_asymmetric}"
+        )
+
+    def onnx_inputs(self) -> dict[str, int]:
+        """Input names and widths for :func:`torchcranio.export.to_onnx`."""
+        return {"b_sym": self.n_symmetric, "b_asym": self.n_asymmetric}
+
+    # -- the T operator and the two parts ----------------------------------------------------
+    def expand(self, x_sym: torch.Tensor) -> torch.Tensor:
+        """``T x_sym``: (B, 3M+2S) reduced vectors → (B, N, 3) exactly symmetric meshes."""
+        ext = torch.cat([x_sym, x_sym.new_zeros(x_sym.shape[:-1] + (1,))], dim=-1)
+        full = ext[..., self._t_index] * self._t_sign
+        return full.reshape(x_sym.shape[:-1] + (self.n_vertices, 3))
+
+    @property
+    def mean(self) -> torch.Tensor:
+        """(N, 3) mean head ``T x̄_sym`` (eq. 5.35)."""
+        return self.expand(self.mean_sym)
+
+    def _coeffs(self, b: Any, k: int, name: str) -> tuple[torch.Tensor, bool]:
+        t = as_tensor(b, name, dtype=self.dtype, device=self.mean_sym.device)
+        batched = t.dim() == 2
+        t = t if batched else t.unsqueeze(0)
+        if t.dim() != 2 or t.shape[1] != k:
+            raise ShapeError(f"{name}: expected shape (B, {k}) or ({k},), got {tuple(t.shape)}")
+        return t, batched
+
+    def symmetric(self, b_sym: torch.Tensor) -> torch.Tensor:
+        """The symmetric part ``T (x̄_sym + P_sym b_sym)`` (eq. 5.31 + 5.1): (B, N, 3)."""
+        b, batched = self._coeffs(b_sym, self.n_symmetric, "b_sym")
+        out = self.expand(self.mean_sym + (b * self.stddev_sym) @ self.components_sym)
+        return out if batched else out[0]
+
+    def asymmetric(self, b_asym: torch.Tensor) -> torch.Tensor:
+        """The asymmetric displacement ``P_asym b_asym``: (B, N, 3), millimetres."""
+        b, batched = self._coeffs(b_asym, self.n_asymmetric, "b_asym")
+        flat = self.components_asym.reshape(self.n_asymmetric, -1)
+        out = ((b * self.stddev_asym) @ flat).reshape(-1, self.n_vertices, 3)
+        return out if batched else out[0]
+
+    def forward(self, b_sym: torch.Tensor, b_asym: torch.Tensor) -> torch.Tensor:
+        """Decode eq. 5.33. b_sym: (B, ks), b_asym: (B, ka), SD units → (B, N, 3) millimetres."""
+        if b_sym.dim() == 1 and b_asym.dim() == 1:
+            return self.symmetric(b_sym) + self.asymmetric(b_asym)
+        sym_part = self.expand(self.mean_sym + (b_sym * self.stddev_sym) @ self.components_sym)
+        flat = self.components_asym.reshape(self.n_asymmetric, -1)
+        asym = ((b_asym * self.stddev_asym) @ flat).reshape(-1, self.n_vertices, 3)
+        return sym_part + asym
+
+    # -- the equivalent plain linear model (eq. 5.34–5.36) -----------------------------------
+    def _basis(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(K, N, 3) combined basis [T P_sym, P_asym] and (K,) standard deviations."""
+        sym_full = self.expand(self.components_sym)
+        return (
+            torch.cat([sym_full, self.components_asym], 0),
+            torch.cat([self.stddev_sym, self.stddev_asym]),
+        )
+
+    def as_linear(self) -> LinearModel:
+        """The same model as a :class:`LinearModel` (eq. 5.34–5.36).
+
+        Mean ``T x̄_sym``; components ``[T P_sym, P_asym]`` (symmetric ones first), so
+        ``as_linear()(cat([b_sym, b_asym], 1)) == model(b_sym, b_asym)``. The two blocks need not
+        be mutually orthogonal (the symmetrisation is not an orthogonal projection); its
+        ``project`` solves the full normal equations.
+        """
+        comps, sd = self._basis()
+        meta = dict(self.metadata)
+        meta["n_symmetric"] = self.n_symmetric
+        return LinearModel(
+            self.mean.detach(),
+            comps.detach(),
+            sd.detach(),
+            triangles=self.triangles,
+            landmarks=self.landmarks,
+            metadata=meta,
+            sym=self.sym,
+            dtype=self.dtype,
+        )
+
+    # -- projection and completion -----------------------------------------------------------
+    def _points(
+        self, points: Any, vertex_ids: Any
+    ) -> tuple[torch.Tensor, torch.Tensor | None, bool]:
+        pts, batched = check_points(points, "points", dims=(3,))
+        pts = pts.to(dtype=self.dtype, device=self.mean_sym.device)
+        ids = None
+        if vertex_ids is not None:
+            ids = check_indices(vertex_ids, self.n_vertices, "vertex_ids").to(pts.device)
+            if pts.shape[1] == self.n_vertices and ids.numel() != self.n_vertices:
+                pts = pts[:, ids]
+            if pts.shape[1] != ids.numel():
+                raise ShapeError(
+                    f"points: expected {ids.numel()} points to match vertex_ids, got {pts.shape[1]}"
+                )
+        elif pts.shape[1] != self.n_vertices:
+            raise ShapeError(
+                f"points: expected {self.n_vertices} vertices (or pass vertex_ids), got "
+                f"{pts.shape[1]}"
+            )
+        return pts, ids, batched
+
+    @staticmethod
+    def _fit(
+        basis: torch.Tensor, sd: torch.Tensor, resid: torch.Tensor, prior: float
+    ) -> torch.Tensor:
+        """Least-squares (ridge ``prior``) coefficients in SD units for (K, n, 3) ``basis``."""
+        flat = basis.reshape(basis.shape[0], -1).double()
+        r = resid.reshape(resid.shape[0], -1).double()
+        gram = flat @ flat.T
+        return _solve_coefficients(gram, r @ flat.T, sd.double(), prior, flat.shape[1])
+
+    def project(
+        self, points: Any, vertex_ids: Any = None, prior: float = 0.0
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Coefficients ``(b_sym (B, ks), b_asym (B, ka))`` that best explain vertex sets.
+
+        Joint least squares over both bases (ridge ``prior`` ≥ 0 in mm², the MAP estimate under
+        the model's prior), over all vertices or the observed ``vertex_ids``.
+
+        Args:
+            points: (B, n, 3) or (n, 3) millimetres (n = N, or len(vertex_ids)).
+            vertex_ids: optional (n,) observed vertex indices.
+            prior: ridge weight ≥ 0.
+        """
+        pts, ids, batched = self._points(points, vertex_ids)
+        prior = self._check_prior(prior)
+        basis, sd = self._basis()
+        mean = self.mean
+        if ids is not None:
+            basis, mean = basis[:, ids], mean[ids]
+        coeffs = self._fit(basis, sd, pts - mean, prior).to(self.dtype)
+        b_sym, b_asym = coeffs[:, : self.n_symmetric], coeffs[:, self.n_symmetric :]
+        return (b_sym, b_asym) if batched else (b_sym[0], b_asym[0])
+
+    @staticmethod
+    def _check_prior(prior: float) -> float:
+        prior = float(prior)
+        if not math.isfinite(prior) or prior < 0:
+            raise ParameterError(f"prior: expected a finite value ≥ 0, got {prior}")
+        return prior
+
+    def complete(self, points: Any, vertex_ids: Any, prior: float = 0.0) -> torch.Tensor:
+        """Whole heads from a part (e.g. one half and the midline), in two steps (§5.5.5).
+
+        (i) the closest symmetric head: least squares for ``b_sym`` on the observed vertices;
+        (ii) the asymmetry: least squares for ``b_asym`` on what (i) leaves unexplained there.
+        Then decode eq. 5.33 over all vertices.
+
+        Args:
+            points: (B, n, 3) or (n, 3) observed positions of ``vertex_ids``, millimetres.
+            vertex_ids: (n,) observed vertex indices.
+            prior: ridge weight ≥ 0 for both steps (mm²).
+
+        Returns:
+            (B, N, 3) completed heads, or (N, 3) for unbatched input.
+        """
+        if vertex_ids is None:
+            raise ParameterError("vertex_ids: complete needs the observed vertex ids")
+        pts, ids, batched = self._points(points, vertex_ids)
+        prior = self._check_prior(prior)
+        sym_basis = self.expand(self.components_sym)[:, ids]
+        b_sym = self._fit(sym_basis, self.stddev_sym, pts - self.mean[ids], prior).to(self.dtype)
+        symmetric = self.symmetric(b_sym)
+        b_asym = self._fit(
+            self.components_asym[:, ids], self.stddev_asym, pts - symmetric[:, ids], prior
+        ).to(self.dtype)
+        out = symmetric + self.asymmetric(b_asym)
+        return out if batched else out[0]
+
+    # -- asymmetry of a subject ------------------------------------------------------------
+    def asymmetry(self, points: Any, prior: float = 0.0) -> torch.Tensor:
+        """Per-vertex magnitude of a subject's asymmetry ``‖x − T x_sym‖`` (mm), (B, N) or (N,).
+
+        ``T x_sym`` is the subject's closest symmetric head in the model (the symmetric part of
+        its joint projection), so the magnitude is that of the asymmetric component of the fit.
+        """
+        pts, _, batched = self._points(points, None)
+        b_sym, _ = self.project(pts, prior=prior)
+        mag = (pts - self.symmetric(b_sym)).norm(dim=-1)
+        return mag if batched else mag[0]
+
+    def region_asymmetry(
+        self, points: Any, regions: Mapping[str, Any], prior: float = 0.0
+    ) -> dict[str, torch.Tensor]:
+        """Mean per-vertex asymmetry (mm) over each named region: name → (B,) or scalar."""
+        mag = self.asymmetry(points, prior=prior)
+        out = {}
+        for name, idx in regions.items():
+            ids = check_indices(idx, self.n_vertices, f"regions[{name!r}]").to(mag.device)
+            out[name] = mag[..., ids].mean(-1)
+        return out
+
+    def render_asymmetry(
+        self,
+        points: Any,
+        path: Any = None,
+        vmax: float | None = None,
+        colormap: str = "viridis",
+        **render_kwargs: Any,
+    ) -> torch.Tensor:
+        """Render one subject coloured by its per-vertex asymmetry (mm) → (H, W, 3) uint8.
+
+        Colours come from the matplotlib ``colormap`` over [0, ``vmax``] (default: the
+        subject's maximum); drawing uses :func:`torchcranio.render`.
+        """
+        if self.triangles is None:
+            raise ModelError("render_asymmetry: the model has no triangles")
+        try:
+            from matplotlib import colormaps
+
+            from torchcranio.rendering import render
+        except ImportError as exc:  # pragma: no cover - both are core dependencies
+            raise DependencyError(
+                f"render_asymmetry needs matplotlib and rendering: {exc}"
+            ) from exc
+        pts, _, batched = self._points(points, None)
+        if pts.shape[0] != 1:
+            raise ShapeError(f"points: expected one subject, got a batch of {pts.shape[0]}")
+        mag = self.asymmetry(pts)[0].detach().double()
+        top = float(mag.max()) if vmax is None else float(vmax)
+        rgb = colormaps[colormap]((mag / max(top, 1e-12)).clamp(0, 1).numpy())[:, :3]
+        return render(
+            pts[0].detach(),
+            self.triangles,
+            path=path,
+            colors=torch.from_numpy(rgb),
+            **render_kwargs,
+        )
+
+    # -- native file format ------------------------------------------------------------------
+    def to_native(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+        """Tensors and JSON metadata for the native ``.safetensors`` format."""
+        tensors = {
+            name: getattr(self, name).detach()
+            for name in (
+                "mean_sym",
+                "components_sym",
+                "stddev_sym",
+                "components_asym",
+                "stddev_asym",
+                "sym",
+                "left",
+            )
+        }
+        if self.triangles is not None:
+            tensors["triangles"] = self.triangles
+        return tensors, {"landmarks": dict(self.landmarks), "metadata": self.metadata}
+
+    @classmethod
+    def from_native(
+        cls, tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, Any]
+    ) -> SymmetryFactoredModel:
+        """Inverse of :meth:`to_native`; keeps the stored dtype and the stored left side."""
+        need = ("mean_sym", "components_sym", "stddev_sym", "components_asym", "stddev_asym")
+        for name in (*need, "sym", "left"):
+            if name not in tensors:
+                raise ModelError(f"missing tensor {name!r}")
+        sym = check_symmetry(tensors["sym"], name="tensors['sym']")
+        left = tensors["left"].long()
+        idx = torch.arange(sym.numel())
+        self_ = idx[sym == idx]
+        covered = torch.cat([left, sym[left], self_]).unique()
+        if covered.numel() != sym.numel() or 2 * left.numel() + self_.numel() != sym.numel():
+            raise ModelError("tensors['left']: not one member of every symmetric pair")
+        topo = SymmetricTopology(sym, left, self_, sym[left])
+        return cls(
+            *(tensors[n] for n in need),
+            sym=topo,
+            triangles=tensors.get("triangles"),
+            landmarks=metadata.get("landmarks") or {},
+            metadata=metadata.get("metadata") or {},
+            dtype=tensors["mean_sym"].dtype,
+        )
+
+
+def _register() -> None:
+    try:
+        from torchcranio.io.model_files import register_model_class
+    except ImportError:  # the io package is optional at import time
+        return
+    register_model_class("SymmetryFactoredModel", SymmetryFactoredModel)
+
+
+_register()
