@@ -1,1 +1,10 @@
-"""synthetic."""
+"""Synthetic craniofacial data with known ground truth: a procedural template head, populations
+driven by age and sex, clinical shapes, simulated 3D scans and ears.
+
+Frame: millimetres, x towards the subject's left, y up, z forward, origin midway between the ear
+canals; the template is mirror-symmetric about x = 0.
+"""
+
+from torchcranio.synthetic.template import LANDMARK_NAMES, REGION_NAMES, HeadTemplate, head_template
+
+__all__ = ["HeadTemplate", "head_template", "LANDMARK_NAMES", "REGION_NAMES"]
