@@ -74,8 +74,8 @@ def make_faces(n_subjects: int = 40, n: int = 21, seed: int = 0, noise: float = 
     asym_dirs = np.stack(
         [
             np.stack([nose_w, 0.0 * y, 0.0 * x], 1),  # nose shifted sideways
-            np.stack([0.0 * x, 0.0 * y, (x / 40.0) * np.exp(-((y + 20.0) / 15.0) ** 2)], 1),
-            np.stack([0.0 * x, (x / 40.0) * np.exp(-((y - 20.0) / 15.0) ** 2), 0.0 * x], 1),
+            np.stack([0.0 * x, 0.0 * y, (x / 40.0) * np.exp(-(((y + 20.0) / 15.0) ** 2))], 1),
+            np.stack([0.0 * x, (x / 40.0) * np.exp(-(((y - 20.0) / 15.0) ** 2)), 0.0 * x], 1),
         ]
     )
     sym_dirs = np.stack([_unit(d) for d in sym_dirs])
