@@ -1,0 +1,191 @@
+"""The Liverpool-York Head Model MATLAB files (thesis §4.7, the published LYHM models).
+
+Layout, as published: structs ``shp`` (shape, millimetres) and ``tex`` (per-vertex colour in
+[0, 1]), each with ``mu`` (1, 3N) the mean (x, y, z interleaved per vertex), ``eigVec`` (3N, K) an
+orthonormal basis in columns and ``eigVal`` (K,) the variances; ``tri.faces`` (F, 3) the
+triangles, 1-based and wound clockwise seen from outside. On load the faces become 0-based and
+counter-clockwise (the library's convention). MAT v5 files are read with scipy.io, v7.3 files
+(HDF5 underneath, arrays stored transposed) with h5py.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from torchcranio.errors import FileFormatError, ModelError, NotOrthonormalError
+
+__all__ = ["load_lyhm", "save_lyhm", "ORTHONORMAL_TOL"]
+
+# Largest |VᵀV - I| accepted as orthonormal (float32-stored bases of 10⁵ rows reach ~1e-5).
+ORTHONORMAL_TOL = 1e-4
+_PARTS = {"shape": "shp", "texture": "tex", "color": "tex", "colour": "tex"}
+
+
+def _read_v5(path: Path) -> dict[str, Any]:
+    import scipy.io
+
+    try:
+        data = scipy.io.loadmat(str(path), simplify_cells=True)
+    except Exception as exc:  # scipy raises many kinds (ValueError, struct.error, zlib.error...)
+        raise FileFormatError(f"{path}: corrupt or truncated MAT file ({exc})") from exc
+    return {k: v for k, v in data.items() if not k.startswith("__")}
+
+
+def _read_v73(path: Path) -> dict[str, Any]:
+    import h5py
+
+    def read(node: Any) -> Any:
+        if isinstance(node, h5py.Group):
+            return {k: read(node[k]) for k in node.keys()}  # noqa: SIM118 - h5py group
+        arr = np.asarray(node[()])
+        # MATLAB writes column-major arrays: h5py sees them transposed.
+        return arr.T if arr.ndim >= 2 else arr
+
+    try:
+        with h5py.File(str(path), "r") as fh:
+            return {k: read(fh[k]) for k in fh.keys() if not k.startswith("#")}  # noqa: SIM118
+    except (OSError, KeyError, ValueError) as exc:
+        raise FileFormatError(f"{path}: corrupt or truncated MAT v7.3 file ({exc})") from exc
+
+
+def _field(struct: Any, name: str, where: str, path: Path) -> np.ndarray:
+    if not isinstance(struct, dict) or name not in struct:
+        raise FileFormatError(f"{path}: missing field {where}.{name}")
+    value = struct[name]
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise FileFormatError(f"{path}: field {where}.{name} is not numeric") from exc
+    if not np.isfinite(arr).all():
+        raise FileFormatError(f"{path}: field {where}.{name} holds NaN or infinite values")
+    return arr
+
+
+def _faces(data: dict[str, Any], n: int, path: Path) -> np.ndarray | None:
+    tri = data.get("tri")
+    if tri is None:
+        return None
+    raw = tri.get("faces") if isinstance(tri, dict) else tri
+    if raw is None:
+        raise FileFormatError(f"{path}: missing field tri.faces")
+    f = np.asarray(raw)
+    if f.size % 3 or not np.issubdtype(f.dtype, np.number):
+        raise FileFormatError(f"{path}: tri.faces must be an (F, 3) array, got shape {f.shape}")
+    f = f.reshape(-1, 3) if f.ndim != 2 or f.shape[1] != 3 else f
+    if np.issubdtype(f.dtype, np.floating) and not np.all(f == np.round(f)):
+        raise FileFormatError(f"{path}: tri.faces holds non-integer indices")
+    f = f.astype(np.int64)
+    if f.size and f.min() == 0:
+        raise ModelError(
+            f"{path}: tri.faces holds index 0; LYHM faces are 1-based (was the file written "
+            "with 0-based indices?)"
+        )
+    if f.size and (f.min() < 1 or f.max() > n):
+        raise ModelError(
+            f"{path}: tri.faces indices must lie in [1, {n}], got range [{f.min()}, {f.max()}]"
+        )
+    # 1-based clockwise → 0-based counter-clockwise.
+    return (f - 1)[:, [0, 2, 1]]
+
+
+def _part_model(
+    data: dict[str, Any],
+    key: str,
+    tri: np.ndarray | None,
+    path: Path,
+    reorthonormalise: bool,
+    dtype: torch.dtype | None,
+) -> Any:
+    from torchcranio.models.linear import LinearModel, orthonormalise, orthonormality_error
+
+    struct = data[key]
+    mu = _field(struct, "mu", key, path).ravel()
+    vec = _field(struct, "eigVec", key, path)
+    val = _field(struct, "eigVal", key, path).ravel()
+    if mu.size == 0 or mu.size % 3:
+        raise ModelError(f"{path}: {key}.mu must hold 3N values, got {mu.size}")
+    n = mu.size // 3
+    vec = vec.reshape(mu.size, -1) if vec.ndim < 2 else vec
+    if vec.shape != (mu.size, val.size):
+        raise ModelError(
+            f"{path}: {key}.eigVec has shape {vec.shape}, expected ({mu.size}, {val.size}) to "
+            f"match {key}.mu and {key}.eigVal"
+        )
+    if (val < 0).any():
+        raise ModelError(f"{path}: {key}.eigVal holds negative variances (min {val.min():.3g})")
+    comps = torch.from_numpy(np.ascontiguousarray(vec.T)).reshape(val.size, n, 3)
+    sd = torch.from_numpy(np.sqrt(val))
+    err = orthonormality_error(comps)
+    if err > ORTHONORMAL_TOL:
+        if not reorthonormalise:
+            raise NotOrthonormalError(
+                f"{path}: the columns of {key}.eigVec are not orthonormal (max |VᵀV - I| = "
+                f"{err:.3g}); load(..., reorthonormalise=True) re-diagonalises the covariance"
+            )
+        comps, sd = orthonormalise(comps, sd)
+    meta = {"source": str(path.name), "format": "lyhm", "part": key}
+    return LinearModel(mu.reshape(n, 3), comps, sd, triangles=tri, metadata=meta, dtype=dtype)
+
+
+def load_lyhm(
+    path: str | Path,
+    part: str | None = None,
+    reorthonormalise: bool = False,
+    dtype: torch.dtype | None = None,
+) -> Any:
+    """Read an LYHM ``.mat`` file (v5 or v7.3).
+
+    Returns a ShapeTextureModel when the file has ``tex``, else the shape LinearModel;
+    ``part="shape"`` / ``"texture"`` returns that LinearModel alone.
+    """
+    from torchcranio.io.model_files import detect_format
+
+    p = Path(path)
+    data = _read_v73(p) if detect_format(p) == "mat73" else _read_v5(p)
+    if part is not None and part not in _PARTS:
+        raise FileFormatError(f"{p}: part must be 'shape' or 'texture' in LYHM files, not {part!r}")
+    if "shp" not in data:
+        raise FileFormatError(f"{p}: missing struct 'shp' (is this an LYHM model file?)")
+    n = _field(data["shp"], "mu", "shp", p).size // 3
+    tri = _faces(data, n, p)
+    if part is not None:
+        key = _PARTS[part]
+        if key not in data:
+            raise FileFormatError(f"{p}: missing struct {key!r}")
+        return _part_model(data, key, tri, p, reorthonormalise, dtype)
+    shape = _part_model(data, "shp", tri, p, reorthonormalise, dtype)
+    if "tex" not in data:
+        return shape
+    from torchcranio.models.linear import ShapeTextureModel
+
+    texture = _part_model(data, "tex", tri, p, reorthonormalise, dtype)
+    return ShapeTextureModel(shape, texture)
+
+
+def _struct(model: Any) -> dict[str, np.ndarray]:
+    k = model.n_components
+    return {
+        "mu": model.mean.detach().double().cpu().numpy().reshape(1, -1),
+        "eigVec": model.components.detach().double().cpu().numpy().reshape(k, -1).T,
+        "eigVal": (model.stddev.detach().double().cpu().numpy() ** 2).reshape(-1, 1),
+    }
+
+
+def save_lyhm(model: Any, path: str | Path) -> None:
+    """Write a LinearModel (as ``shp``) or ShapeTextureModel in the LYHM MAT v5 layout."""
+    import scipy.io
+
+    shape = getattr(model, "shape", model) if hasattr(model, "texture") else model
+    if not hasattr(shape, "components") or shape.dim != 3:
+        raise ModelError(f"{path}: the LYHM layout stores 3D LinearModels only")
+    data: dict[str, Any] = {"shp": _struct(shape)}
+    if hasattr(model, "texture"):
+        data["tex"] = _struct(model.texture)
+    if shape.triangles is not None:
+        # 0-based counter-clockwise → 1-based clockwise, as published.
+        data["tri"] = {"faces": (shape.triangles.cpu().numpy()[:, [0, 2, 1]] + 1).astype(float)}
+    scipy.io.savemat(str(path), data, do_compression=False)

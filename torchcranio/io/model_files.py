@@ -1,0 +1,307 @@
+"""Model files: ``load`` / ``save`` with the format read from the file's content.
+
+Formats:
+
+- **native** (``.safetensors``): the tensors of a model plus JSON metadata in the safetensors
+  header (format version, model class, landmarks, symmetry map, provenance). Any model class that
+  implements ``to_native() -> (tensors, metadata)`` and ``from_native(tensors, metadata)`` can be
+  registered with :func:`register_model_class` and then round-trips through this format.
+- **LYHM MATLAB** ``.mat`` (v5 through scipy.io, v7.3 through h5py), see
+  :mod:`torchcranio.io.lyhm`.
+- **statismo / Scalismo HDF5** ``.h5`` (e.g. the Basel Face Model 2017), see
+  :mod:`torchcranio.io.statismo`.
+
+Every failure (missing or truncated file, missing field, inconsistent shapes, NaN, bad indices,
+a basis that is not orthonormal) raises a :class:`~torchcranio.errors.TorchcranioError` subclass
+whose message starts with the file name. No pickle is involved anywhere.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from torchcranio.errors import FileFormatError, ModelError, TorchcranioError
+
+__all__ = [
+    "FORMAT_VERSION",
+    "load",
+    "save",
+    "describe",
+    "detect_format",
+    "register_model_class",
+    "registered_model_classes",
+]
+
+FORMAT_VERSION = 1
+_HEADER_KEY = "torchcranio"
+_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+# name -> class, filled by register_model_class. Built-in classes are resolved lazily from
+# _BUILTIN so that importing torchcranio.io does not import the model layer.
+_REGISTRY: dict[str, type] = {}
+_BUILTIN = {
+    "LinearModel": "torchcranio.models.linear",
+    "ShapeTextureModel": "torchcranio.models.linear",
+    "SymmetryFactoredModel": "torchcranio.models.symmetry_factored",
+    "ProfileModel": "torchcranio.models.profile",
+    "JointProfileModel": "torchcranio.models.profile",
+}
+
+
+def register_model_class(name: str, cls: type) -> type:
+    """Make ``cls`` loadable from and savable to the native format under ``name``.
+
+    ``cls`` must implement ``to_native(self) -> (dict[str, Tensor], dict)`` (JSON-serialisable
+    metadata) and ``@classmethod from_native(cls, tensors, metadata)``. Returns ``cls``.
+    """
+    if not callable(getattr(cls, "to_native", None)) or not callable(
+        getattr(cls, "from_native", None)
+    ):
+        raise ModelError(f"register_model_class: {cls!r} lacks to_native / from_native")
+    _REGISTRY[str(name)] = cls
+    return cls
+
+
+def registered_model_classes() -> dict[str, type]:
+    """The classes registered so far (built-ins appear once they are imported)."""
+    return dict(_REGISTRY)
+
+
+def _class_for_name(name: str, module: str | None) -> type | None:
+    if name not in _REGISTRY:
+        candidates = [_BUILTIN.get(name), module]
+        for mod in candidates:
+            # Only the library's own modules are imported on the file's say-so.
+            if mod and (mod == "torchcranio" or mod.startswith("torchcranio.")):
+                try:
+                    loaded = importlib.import_module(mod)
+                except ImportError:
+                    continue
+                cls = getattr(loaded, name, None)
+                if name not in _REGISTRY and isinstance(cls, type):
+                    try:
+                        register_model_class(name, cls)
+                    except ModelError:
+                        continue
+            if name in _REGISTRY:
+                break
+    return _REGISTRY.get(name)
+
+
+def _name_for_model(model: Any) -> str:
+    for name, cls in _REGISTRY.items():
+        if type(model) is cls:
+            return name
+    name = type(model).__name__
+    if _class_for_name(name, type(model).__module__) is type(model):
+        return name
+    raise ModelError(
+        f"save: {type(model).__name__} is not registered for the native format; call "
+        "torchcranio.io.model_files.register_model_class(name, cls) first"
+    )
+
+
+@contextmanager
+def _about(path: Path) -> Iterator[None]:
+    """Re-raise library errors with the file name in front; wrap foreign errors."""
+    try:
+        yield
+    except TorchcranioError as exc:
+        msg = str(exc)
+        if msg.startswith(f"{path}:"):
+            raise
+        raise type(exc)(f"{path}: {msg}") from exc
+
+
+def _check_file(path: str | os.PathLike) -> Path:
+    p = Path(path)
+    if not p.exists():
+        raise FileFormatError(f"{p}: no such file")
+    if not p.is_file():
+        raise FileFormatError(f"{p}: not a regular file")
+    return p
+
+
+def detect_format(path: str | os.PathLike) -> str:
+    """``"native"``, ``"mat5"``, ``"mat73"`` or ``"statismo"``, read from the file's first bytes."""
+    p = _check_file(path)
+    with p.open("rb") as fh:
+        head = fh.read(1024)
+    if head.startswith(b"MATLAB 5.0 MAT-file") or head[:116].startswith(b"MATLAB 5"):
+        return "mat5"
+    if head.startswith(b"MATLAB 7.3 MAT-file") or head[512:520] == _HDF5_SIGNATURE:
+        return "mat73"
+    if head.startswith(_HDF5_SIGNATURE):
+        return "statismo"
+    if len(head) >= 10:
+        size = int.from_bytes(head[:8], "little")
+        if 0 < size < 100_000_000 and head[8:9] == b"{":
+            return "native"
+    if len(head) == 0:
+        raise FileFormatError(f"{p}: the file is empty")
+    raise FileFormatError(
+        f"{p}: unknown model format (expected native .safetensors, LYHM .mat or statismo .h5)"
+    )
+
+
+# -- native ------------------------------------------------------------------------------------
+def _save_native(model: Any, path: Path) -> None:
+    from safetensors.torch import save_file
+
+    name = _name_for_model(model)
+    tensors, meta = model.to_native()
+    header = {
+        "format_version": FORMAT_VERSION,
+        "class": name,
+        "module": type(model).__module__,
+        "metadata": meta,
+    }
+    try:
+        text = json.dumps(header)
+    except (TypeError, ValueError) as exc:
+        raise ModelError(f"{path}: model metadata is not JSON-serialisable: {exc}") from exc
+    clean = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
+    save_file(clean, str(path), metadata={_HEADER_KEY: text})
+
+
+def _load_native(path: Path) -> Any:
+    from safetensors import SafetensorError, safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as fh:
+            header = fh.metadata() or {}
+            tensors = {k: fh.get_tensor(k) for k in fh.keys()}  # noqa: SIM118 - not a dict
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise FileFormatError(f"{path}: corrupt or truncated safetensors file ({exc})") from exc
+    if _HEADER_KEY not in header:
+        raise FileFormatError(f"{path}: safetensors file without torchcranio metadata")
+    try:
+        info = json.loads(header[_HEADER_KEY])
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(f"{path}: the torchcranio metadata is not valid JSON") from exc
+    version = info.get("format_version")
+    if not isinstance(version, int) or version > FORMAT_VERSION:
+        raise FileFormatError(
+            f"{path}: native format version {version!r} is not supported (this library reads "
+            f"versions up to {FORMAT_VERSION})"
+        )
+    name = info.get("class")
+    cls = _class_for_name(str(name), info.get("module"))
+    if cls is None:
+        raise FileFormatError(f"{path}: unknown model class {name!r} (not registered)")
+    for key, value in tensors.items():
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise FileFormatError(f"{path}: tensor {key!r} holds NaN or infinite values")
+    with _about(path):
+        return cls.from_native(tensors, info.get("metadata") or {})
+
+
+# -- public ------------------------------------------------------------------------------------
+def load(
+    path: str | os.PathLike,
+    part: str | None = None,
+    reorthonormalise: bool = False,
+    dtype: torch.dtype | None = None,
+) -> Any:
+    """Load a model file, its format read from the content.
+
+    Args:
+        path: a native ``.safetensors``, LYHM ``.mat`` (v5 or v7.3) or statismo ``.h5`` file.
+        part: for LYHM / statismo files, ``"shape"``, ``"texture"`` (alias ``"color"``) or
+            ``"expression"`` to get that LinearModel alone; default: the shape model, or a
+            :class:`~torchcranio.models.linear.ShapeTextureModel` when the file has colours.
+        reorthonormalise: re-diagonalise a basis that is not orthonormal instead of raising
+            :class:`~torchcranio.errors.NotOrthonormalError` (LYHM / statismo files).
+        dtype: parameter dtype for LYHM / statismo files (default float32); native files keep
+            their stored dtype.
+
+    Returns:
+        The model (``LinearModel``, ``ShapeTextureModel`` or a registered class).
+    """
+    p = _check_file(path)
+    fmt = detect_format(p)
+    if fmt == "native":
+        if part is not None:
+            raise FileFormatError(f"{p}: part={part!r} applies to LYHM / statismo files only")
+        return _load_native(p)
+    loader: Callable[..., Any]
+    if fmt in ("mat5", "mat73"):
+        from torchcranio.io.lyhm import load_lyhm as loader
+    else:
+        from torchcranio.io.statismo import load_statismo as loader
+    with _about(p):
+        return loader(p, part=part, reorthonormalise=reorthonormalise, dtype=dtype)
+
+
+def save(model: Any, path: str | os.PathLike, format: str = "native") -> Path:
+    """Write ``model`` to ``path``; returns the path.
+
+    Args:
+        model: a LinearModel, ShapeTextureModel or any registered class.
+        path: destination file.
+        format: ``"native"`` (safetensors + JSON, any registered class), ``"statismo"``
+            (HDF5; LinearModel / ShapeTextureModel) or ``"mat"`` (LYHM layout, MAT v5).
+    """
+    p = Path(path)
+    if not p.parent.exists():
+        raise FileFormatError(f"{p}: the folder {p.parent} does not exist")
+    if format == "native":
+        _save_native(model, p)
+    elif format == "statismo":
+        from torchcranio.io.statismo import save_statismo
+
+        save_statismo(model, p)
+    elif format == "mat":
+        from torchcranio.io.lyhm import save_lyhm
+
+        save_lyhm(model, p)
+    else:
+        raise FileFormatError(f"{p}: format must be 'native', 'statismo' or 'mat', got {format!r}")
+    return p
+
+
+def describe(path: str | os.PathLike) -> str:
+    """A short human-readable summary of a model file (used by ``torchcranio info``)."""
+    p = _check_file(path)
+    fmt = detect_format(p)
+    model = load(p)
+    lines = [f"{p}", f"  format: {fmt}", f"  class: {type(model).__name__}"]
+    parts = (
+        [("shape", model.shape), ("texture", model.texture)]
+        if hasattr(model, "texture")
+        else [("model", model)]
+    )
+    for label, sub in parts:
+        if not hasattr(sub, "n_components"):
+            continue
+        var = sub.stddev.detach().double() ** 2
+        total = float(sub.metadata.get("total_variance", 0.0)) if hasattr(sub, "metadata") else 0
+        total = total if total > 0 else float(var.sum())
+        frac = (var.cumsum(0) / total).tolist()
+        marks = ", ".join(f"{m}: {frac[m - 1]:.1%}" for m in (1, 5, 10, 50) if m <= len(frac))
+        lines.append(
+            f"  {label}: {sub.n_vertices} vertices x {sub.dim}, {sub.n_components} components, "
+            f"dtype {str(sub.dtype).replace('torch.', '')}"
+            + (", weighted" if getattr(sub, "weights", None) is not None else "")
+        )
+        sd = sub.stddev.detach()
+        lines.append(f"    stddev: first {float(sd[0]):.4g}, last {float(sd[-1]):.4g}")
+        lines.append(f"    cumulative variance: {marks}")
+        tri = getattr(sub, "triangles", None)
+        if tri is not None:
+            lines.append(f"    triangles: {tri.shape[0]}")
+        if getattr(sub, "landmarks", None):
+            names = ", ".join(list(sub.landmarks)[:6]) + (", ..." if len(sub.landmarks) > 6 else "")
+            lines.append(f"    landmarks: {len(sub.landmarks)} ({names})")
+    if hasattr(model, "metadata") and model.metadata:
+        keys = ", ".join(sorted(model.metadata)[:8])
+        lines.append(f"  metadata: {keys}")
+    return "\n".join(lines)

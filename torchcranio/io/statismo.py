@@ -1,0 +1,206 @@
+"""statismo / Scalismo HDF5 model files (the Basel Face Model 2017 layout).
+
+Lüthi et al., "Statismo - A framework for PCA based statistical models", Insight Journal 2012.
+Each model group (``/shape``, optional ``/color`` and ``/expression``; or a single model at the
+file's root) holds ``model/mean`` (3N,), ``model/pcaBasis`` (3N, K) with orthonormal columns,
+``model/pcaVariance`` (K,) and ``model/noiseVariance``, and ``representer/points`` (3, N) with
+``representer/cells`` (3, F), 0-based. Landmarks stored as BFM-style JSON
+(``/metadata/landmarks/json``: ``[{"id": name, "coordinates": [x, y, z]}, ...]``) are attached to
+the nearest mean vertex.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from torchcranio.errors import FileFormatError, ModelError, NotOrthonormalError
+
+__all__ = ["load_statismo", "save_statismo"]
+
+_PARTS = {
+    "shape": "shape",
+    "texture": "color",
+    "color": "color",
+    "colour": "color",
+    "expression": "expression",
+}
+
+
+def _dataset(fh: Any, name: str, path: Path) -> np.ndarray:
+    import h5py
+
+    if name not in fh or not isinstance(fh[name], h5py.Dataset):
+        raise FileFormatError(f"{path}: missing dataset /{name}")
+    try:
+        arr = np.asarray(fh[name][()])
+    except (OSError, ValueError) as exc:
+        raise FileFormatError(f"{path}: cannot read /{name} (truncated file?): {exc}") from exc
+    if arr.dtype.kind in "fc" and not np.isfinite(arr).all():
+        raise FileFormatError(f"{path}: /{name} holds NaN or infinite values")
+    return arr
+
+
+def _read_part(
+    fh: Any, prefix: str, path: Path, reorthonormalise: bool, dtype: torch.dtype | None
+) -> Any:
+    from torchcranio.io.lyhm import ORTHONORMAL_TOL
+    from torchcranio.models.linear import LinearModel, orthonormalise, orthonormality_error
+
+    g = f"{prefix}/" if prefix else ""
+    mean = _dataset(fh, f"{g}model/mean", path).astype(np.float64).ravel()
+    basis = _dataset(fh, f"{g}model/pcaBasis", path).astype(np.float64)
+    var = _dataset(fh, f"{g}model/pcaVariance", path).astype(np.float64).ravel()
+    if mean.size == 0 or mean.size % 3:
+        raise ModelError(f"{path}: /{g}model/mean must hold 3N values, got {mean.size}")
+    n = mean.size // 3
+    basis = basis.reshape(mean.size, -1) if basis.ndim < 2 else basis
+    if basis.shape != (mean.size, var.size):
+        raise ModelError(
+            f"{path}: /{g}model/pcaBasis has shape {basis.shape}, expected ({mean.size}, "
+            f"{var.size}) to match mean and pcaVariance"
+        )
+    if (var < 0).any():
+        raise ModelError(f"{path}: /{g}model/pcaVariance holds negative variances")
+    noise = 0.0
+    if f"{g}model/noiseVariance" in fh:
+        noise = float(np.asarray(_dataset(fh, f"{g}model/noiseVariance", path)).ravel()[0])
+
+    tri = None
+    if f"{g}representer/cells" in fh:
+        cells = _dataset(fh, f"{g}representer/cells", path)
+        if cells.ndim != 2 or 3 not in cells.shape:
+            raise ModelError(f"{path}: /{g}representer/cells must be (3, F), got {cells.shape}")
+        tri = (cells.T if cells.shape[0] == 3 else cells).astype(np.int64)
+        if tri.size and (tri.min() < 0 or tri.max() >= n):
+            hint = " (1-based indices? statismo cells are 0-based)" if tri.max() == n else ""
+            raise ModelError(
+                f"{path}: /{g}representer/cells indices must lie in [0, {n}), got range "
+                f"[{tri.min()}, {tri.max()}]{hint}"
+            )
+    if f"{g}representer/points" in fh:
+        pts = _dataset(fh, f"{g}representer/points", path)
+        if pts.size != mean.size:
+            raise ModelError(
+                f"{path}: /{g}representer/points has {pts.size // 3} points but the mean has {n}"
+            )
+
+    comps = torch.from_numpy(np.ascontiguousarray(basis.T)).reshape(var.size, n, 3)
+    sd = torch.from_numpy(np.sqrt(var))
+    err = orthonormality_error(comps)
+    if err > ORTHONORMAL_TOL:
+        if not reorthonormalise:
+            raise NotOrthonormalError(
+                f"{path}: the columns of /{g}model/pcaBasis are not orthonormal (max |UᵀU - I| = "
+                f"{err:.3g}); load(..., reorthonormalise=True) re-diagonalises the covariance"
+            )
+        comps, sd = orthonormalise(comps, sd)
+    meta = {
+        "source": path.name,
+        "format": "statismo",
+        "part": prefix or "model",
+        "noise_variance": noise,
+    }
+    return LinearModel(mean.reshape(n, 3), comps, sd, triangles=tri, metadata=meta, dtype=dtype)
+
+
+def _landmarks(fh: Any, mean: torch.Tensor) -> dict[str, int]:
+    if "metadata/landmarks/json" not in fh:
+        return {}
+    raw = fh["metadata/landmarks/json"][()]
+    text = raw.decode() if isinstance(raw, bytes) else str(np.asarray(raw).ravel()[0])
+    try:
+        items = json.loads(text)
+        out = {}
+        for item in items:
+            pos = torch.tensor(item["coordinates"], dtype=mean.dtype)
+            out[str(item["id"])] = int((mean - pos).norm(dim=1).argmin())
+        return out
+    except (ValueError, KeyError, TypeError):
+        return {}  # landmarks are optional decoration; a malformed block is not fatal
+
+
+def load_statismo(
+    path: str | Path,
+    part: str | None = None,
+    reorthonormalise: bool = False,
+    dtype: torch.dtype | None = None,
+) -> Any:
+    """Read a statismo ``.h5`` model.
+
+    Returns the shape LinearModel, or a ShapeTextureModel when the file has ``/color``;
+    ``part`` in ``"shape"``, ``"texture"`` / ``"color"``, ``"expression"`` selects one model.
+    """
+    import h5py
+
+    p = Path(path)
+    if part is not None and part not in _PARTS:
+        raise FileFormatError(f"{p}: part must be 'shape', 'texture' or 'expression', got {part!r}")
+    try:
+        fh = h5py.File(str(p), "r")
+    except OSError as exc:
+        raise FileFormatError(f"{p}: corrupt or truncated HDF5 file ({exc})") from exc
+    with fh:
+        if "shape/model" in fh:
+            root = "shape"
+        elif "model" in fh:
+            root = ""
+        else:
+            raise FileFormatError(f"{p}: missing group /shape/model (is this a statismo model?)")
+        if part is not None:
+            key = root if _PARTS[part] == "shape" else _PARTS[part]
+            if key and f"{key}/model" not in fh:
+                raise FileFormatError(f"{p}: missing group /{key}/model")
+            model = _read_part(fh, key, p, reorthonormalise, dtype)
+            if _PARTS[part] == "shape":
+                model.landmarks = _landmarks(fh, model.mean.detach())
+            return model
+        shape = _read_part(fh, root, p, reorthonormalise, dtype)
+        shape.landmarks = _landmarks(fh, shape.mean.detach())
+        if "color/model" not in fh:
+            return shape
+        from torchcranio.models.linear import ShapeTextureModel
+
+        colour = _read_part(fh, "color", p, reorthonormalise, dtype)
+        if colour.triangles is None and shape.triangles is not None:
+            colour.triangles = shape.triangles.clone()
+        return ShapeTextureModel(shape, colour)
+
+
+def save_statismo(model: Any, path: str | Path) -> None:
+    """Write a LinearModel (as ``/shape``) or ShapeTextureModel (``/shape`` + ``/color``)."""
+    import h5py
+
+    parts = (
+        [("shape", model.shape), ("color", model.texture)]
+        if hasattr(model, "texture")
+        else [("shape", model)]
+    )
+    for _, sub in parts:
+        if not hasattr(sub, "components") or sub.dim != 3:
+            raise ModelError(f"{path}: the statismo layout stores 3D LinearModels only")
+    with h5py.File(str(path), "w") as fh:
+        fh.create_dataset("version/majorVersion", data=0)
+        fh.create_dataset("version/minorVersion", data=9)
+        for key, sub in parts:
+            k = sub.n_components
+            noise = float(sub.metadata.get("noise_variance", 0.0))
+            fh.create_dataset(f"{key}/model/mean", data=sub.mean.detach().cpu().numpy().ravel())
+            basis = sub.components.detach().cpu().numpy().reshape(k, -1).T
+            fh.create_dataset(f"{key}/model/pcaBasis", data=basis)
+            var = sub.stddev.detach().cpu().double().numpy() ** 2
+            fh.create_dataset(f"{key}/model/pcaVariance", data=var)
+            fh.create_dataset(f"{key}/model/noiseVariance", data=noise)
+            fh.create_dataset(f"{key}/representer/points", data=sub.mean.detach().cpu().numpy().T)
+            if sub.triangles is not None:
+                cells = sub.triangles.cpu().numpy().T.astype(np.uint32)
+                fh.create_dataset(f"{key}/representer/cells", data=cells)
+        shape = parts[0][1]
+        if shape.landmarks:
+            mean = shape.mean.detach().cpu().double()
+            items = [{"id": n, "coordinates": mean[i].tolist()} for n, i in shape.landmarks.items()]
+            fh.create_dataset("metadata/landmarks/json", data=json.dumps(items))
