@@ -26,6 +26,15 @@ def perturbed(mesh: trimesh.Trimesh, scale: float, seed: int):
     return np.asarray(v, dtype=float), np.asarray(mesh.faces, dtype=np.int64)
 
 
+def hemisphere():
+    """An icosphere with its bottom cut off: curved, open, one boundary loop."""
+    m = trimesh.creation.icosphere(subdivisions=2)
+    keep = (m.vertices[m.faces][:, :, 2] > -0.2).all(1)
+    h = trimesh.Trimesh(m.vertices, m.faces[keep], process=False)
+    h.remove_unreferenced_vertices()
+    return np.asarray(h.vertices, float), np.asarray(h.faces, np.int64)
+
+
 def _all_meshes():
     ico = trimesh.creation.icosphere(subdivisions=2)
     cap = trimesh.creation.capsule(height=2.0, radius=1.0, count=[8, 8])
@@ -33,6 +42,7 @@ def _all_meshes():
         "icosphere": (np.asarray(ico.vertices, float), np.asarray(ico.faces, np.int64)),
         "icosphere_perturbed": perturbed(ico, 0.05, seed=1),
         "capsule": (np.asarray(cap.vertices, float), np.asarray(cap.faces, np.int64)),
+        "hemisphere": hemisphere(),
         "grid": grid_mesh(),
         "grid_obtuse": grid_mesh(shear=2.5),
         "grid_perturbed": grid_mesh(7, 9, shear=0.7, seed=2),

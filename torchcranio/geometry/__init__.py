@@ -30,6 +30,7 @@ from torchcranio.geometry.sparse_solve import (
     selection_matrix,
     sparse_least_squares,
 )
+from torchcranio.geometry.subdivision import loop_subdivide, loop_subdivision_matrix
 
 __all__ = [
     "procrustes_align",
@@ -55,4 +56,6 @@ __all__ = [
     "SurfaceProjection",
     "face_normals",
     "vertex_normals",
+    "loop_subdivide",
+    "loop_subdivision_matrix",
 ]
