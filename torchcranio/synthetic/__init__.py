@@ -5,6 +5,27 @@ Frame: millimetres, x towards the subject's left, y up, z forward, origin midway
 canals; the template is mirror-symmetric about x = 0.
 """
 
+from torchcranio.synthetic.population import (
+    MODE_SD_MM,
+    ClinicalPair,
+    Population,
+    growth_factors,
+    mode_fields,
+    population,
+    scaphocephaly,
+)
 from torchcranio.synthetic.template import LANDMARK_NAMES, REGION_NAMES, HeadTemplate, head_template
 
-__all__ = ["HeadTemplate", "head_template", "LANDMARK_NAMES", "REGION_NAMES"]
+__all__ = [
+    "HeadTemplate",
+    "head_template",
+    "LANDMARK_NAMES",
+    "REGION_NAMES",
+    "Population",
+    "population",
+    "mode_fields",
+    "growth_factors",
+    "MODE_SD_MM",
+    "ClinicalPair",
+    "scaphocephaly",
+]

@@ -1,0 +1,471 @@
+"""Synthetic head populations with known generating factors.
+
+Every head is the template plus a linear combination of named displacement fields (the *modes*),
+followed by an age- and sex-dependent growth that is a smooth, spatially varying scaling about the
+origin (the mid-point of the ear canals):
+
+    x_i = G(age_i, sex_i) ∘ (template + Σ_k b_ik · D_k),   b_ik ~ N(0, 1)
+
+* Growth (thesis §4.8.3, Headspace): from 0 to 20 years the cranium grows by about 19 % in length,
+  the upper and middle face by about 33 % and the lower face by about 40 %, the face growing later
+  than the cranium; little changes after about 20 years. Men are larger than women after puberty
+  (Farkas 1994: head length 197 vs 188 mm, face height 121 vs 111 mm).
+* Symmetric local modes: vault length, breadth and height, forehead slope, face height and width,
+  eye spacing, nose size, projection and dorsum, lips, jaw width, chin projection, cheeks, ear
+  height, depth and protrusion, head pitch and smooth small-scale detail.
+* Asymmetric modes of known magnitude: head roll and yaw on the neck (the head–neck angle), a
+  lateral nose bend and one-sided posterior vault flattening (positional plagiocephaly).
+
+The displacement fields ``D_k`` are exposed (:attr:`Population.directions`, in the template frame,
+millimetres per unit coefficient), so a test can check that a learnt model spans them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from torchcranio.errors import ParameterError
+from torchcranio.structures import Mesh
+from torchcranio.synthetic.template import HeadTemplate, head_template
+
+__all__ = [
+    "scaphocephaly_field",
+    "Population",
+    "population",
+    "mode_fields",
+    "growth_factors",
+    "grow",
+    "scaphocephaly",
+    "ClinicalPair",
+    "MODE_SD_MM",
+]
+
+
+def _sigmoid(t: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-t))
+
+
+def _gauss(p: np.ndarray, centre, sigma: float) -> np.ndarray:
+    return np.exp(-0.5 * ((p - np.asarray(centre, float)) ** 2).sum(-1) / sigma**2)
+
+
+def _normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    vn = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(vn, f[:, k], fn)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
+
+
+def _weights(v: np.ndarray) -> dict[str, np.ndarray]:
+    """Smooth region weights in [0, 1] on template positions (millimetres)."""
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    face = _sigmoid((z - 35.0) / 14.0) * _sigmoid((40.0 - y) / 12.0)
+    lower = face * _sigmoid((-42.0 - y) / 12.0)
+    lower = np.maximum(lower, _sigmoid((-60.0 - y) / 14.0))  # the jaw carries the neck below
+    head = _sigmoid((y + 95.0) / 14.0)  # 1 on the head, 0 at the bottom of the neck stump
+    cranium = (1.0 - face) * head
+    nose = _gauss(v * [1.0, 1.0, 1.0], (0.0, -5.0, 102.0), 16.0) * _sigmoid((z - 80.0) / 4.0)
+    ax = np.abs(x)
+    ear = _gauss(np.stack([ax, y, z], 1), (76.0, 4.0, -14.0), 22.0) * _sigmoid((ax - 60.0) / 4.0)
+    return {
+        "face": face,
+        "lower": lower,
+        "head": head,
+        "cranium": cranium,
+        "nose": nose,
+        "ear": ear,
+    }
+
+
+# Standard deviation of each mode, as the peak displacement (mm) or the relative size change.
+MODE_SD_MM: dict[str, float] = {
+    "vault_length": 6.0,
+    "vault_breadth": 5.0,
+    "vault_height": 4.0,
+    "forehead_slope": 3.0,
+    "face_height": 5.0,
+    "face_width": 4.0,
+    "eye_spacing": 1.8,
+    "nose_size": 3.0,
+    "nose_projection": 3.0,
+    "nose_dorsum": 1.5,
+    "lips": 1.5,
+    "jaw_width": 4.0,
+    "chin_projection": 3.5,
+    "cheeks": 2.0,
+    "ear_height": 3.0,
+    "ear_depth": 3.0,
+    "ear_protrusion": 4.0,
+    "head_pitch": 6.0,
+    "detail_0": 1.0,
+    "detail_1": 1.0,
+    "detail_2": 1.0,
+    "detail_3": 1.0,
+    "detail_4": 1.0,
+    "detail_5": 1.0,
+    # Asymmetric modes: peak displacement of one standard deviation.
+    "head_roll": 6.0,
+    "head_yaw": 6.0,
+    "nose_bend": 2.0,
+    "plagiocephaly": 4.0,
+}
+_ASYMMETRIC = ("head_roll", "head_yaw", "nose_bend", "plagiocephaly")
+
+
+def _rotation_field(v: np.ndarray, w: np.ndarray, axis, pivot) -> np.ndarray:
+    # Linearised rotation about ``axis`` through ``pivot``, weighted per vertex.
+    return w[:, None] * np.cross(np.asarray(axis, float), v - np.asarray(pivot, float))
+
+
+def _peak(field: np.ndarray, peak: float) -> np.ndarray:
+    m = float(np.linalg.norm(field, axis=1).max())
+    return field * (peak / m) if m > 0 else field
+
+
+def mode_fields(template: HeadTemplate | None = None) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """The generating displacement fields on a template.
+
+    Returns:
+        names: K mode names (see :data:`MODE_SD_MM`).
+        fields: (K, V, 3) float64 displacements in millimetres for a unit (1 SD) coefficient;
+            each field's largest vertex displacement equals ``MODE_SD_MM[name]``.
+        symmetric: (K,) bool, whether the field commutes with the mirror (``D[sym] = F D``).
+    """
+    t = head_template() if template is None else template
+    v = t.vertices.numpy()
+    f = t.triangles.numpy()
+    sym = t.sym.numpy()
+    n = _normals(v, f)
+    w = _weights(v)
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    side = np.sign(x)
+    zero = np.zeros_like(v)
+    lm = {k: v[i] for k, i in t.landmarks.items()}
+    fields: dict[str, np.ndarray] = {}
+
+    def put(name: str, field: np.ndarray) -> None:
+        fields[name] = _peak(field, MODE_SD_MM[name])
+
+    c = w["cranium"]
+    put("vault_length", zero + np.stack([0 * x, 0 * x, z * c], 1))
+    put("vault_breadth", zero + np.stack([x * c, 0 * x, 0 * x], 1))
+    put("vault_height", zero + np.stack([0 * x, np.maximum(y, 0.0) * c, 0 * x], 1))
+    put("forehead_slope", n * _gauss(np.c_[np.abs(x), y, z], (0.0, 70.0, 80.0), 30.0)[:, None])
+    fa = w["face"]
+    put("face_height", np.stack([0 * x, (y - lm["nasion"][1]) * fa, 0 * x], 1))
+    put("face_width", np.stack([x * fa, 0 * x, 0 * x], 1))
+    eye = _gauss(np.c_[np.abs(x), y, z], (30.0, 15.0, 75.0), 14.0)
+    put("eye_spacing", np.stack([side * eye, 0 * x, 0 * x], 1))
+    no = w["nose"]
+    put("nose_size", (v - [0.0, 0.0, 80.0]) * no[:, None])
+    put("nose_projection", np.stack([0 * x, 0 * x, _gauss(v, lm["pronasale"], 12.0)], 1))
+    put("nose_dorsum", np.stack([0 * x, 0 * x, _gauss(v, (0.0, 5.0, 106.0), 7.0)], 1))
+    lips = _gauss(v, (0.0, -49.0, 95.0), 14.0) * _sigmoid((z - 75.0) / 5.0)
+    put("lips", np.stack([0 * x, 0 * x, lips], 1))
+    jaw = w["lower"] * _sigmoid((np.abs(x) - 25.0) / 10.0) * w["head"]
+    put("jaw_width", np.stack([x * jaw, 0 * x, 0 * x], 1))
+    put("chin_projection", np.stack([0 * x, 0 * x, _gauss(v, lm["pogonion"], 16.0)], 1))
+    cheek = _gauss(np.c_[np.abs(x), y, z], (48.0, -15.0, 60.0), 16.0)
+    put("cheeks", n * cheek[:, None])
+    e = w["ear"]
+    put("ear_height", np.stack([0 * x, e, 0 * x], 1))
+    put("ear_depth", np.stack([0 * x, 0 * x, e], 1))
+    back = np.clip(-(z + 5.0) / 25.0, 0.0, 1.5)
+    put("ear_protrusion", np.stack([side * e * back, 0 * x, 0 * x], 1))
+    pivot = (0.0, -110.0, -15.0)
+    put("head_pitch", _rotation_field(v, w["head"], (1.0, 0.0, 0.0), pivot))
+    # Smooth small-scale detail: fixed symmetric bumps (the same for every population).
+    rng = np.random.default_rng(20240611)
+    for k in range(6):
+        centre = v[rng.integers(len(v))]
+        centre = np.array([abs(centre[0]), centre[1], centre[2]])
+        bump = _gauss(np.c_[np.abs(x), y, z], centre, 25.0)
+        put(f"detail_{k}", n * bump[:, None])
+    # Asymmetric modes.
+    put("head_roll", _rotation_field(v, w["head"], (0.0, 0.0, 1.0), pivot))
+    put("head_yaw", _rotation_field(v, w["head"], (0.0, 1.0, 0.0), pivot))
+    span = lm["nasion"][1] - lm["pronasale"][1]
+    bend = w["nose"] * np.clip((lm["nasion"][1] - y) / span, 0.0, 1.3)
+    put("nose_bend", np.stack([bend, 0 * x, 0 * x], 1))
+    # Plagiocephaly: the back of the vault flattens on one side and bulges on the other; an
+    # antisymmetric field (its mirror image is its negative).
+    flat = -n * _gauss(v, (42.0, 35.0, -78.0), 28.0)[:, None]
+    put("plagiocephaly", flat - (flat * [-1.0, 1.0, 1.0])[sym])
+
+    names = list(MODE_SD_MM)
+    d = np.stack([fields[k] for k in names])
+    symmetric = np.array([k not in _ASYMMETRIC for k in names])
+    return names, d, symmetric
+
+
+def growth_factors(age, sex) -> np.ndarray:
+    """(n, 3) scale factors of the cranium, the upper/middle face and the lower face.
+
+    Args:
+        age: (n,) years. sex: (n,) 1 for male, 0 for female.
+
+    Growth curves (thesis §4.8.3): the cranium reaches adult size fastest (time constant 4 years,
+    newborn/adult length 1/1.19); the upper and middle face (time constant 7 years, 1/1.33) and the
+    lower face (7.5 years, 1/1.40) grow more and later. After puberty (about 13 years) men are
+    larger than women by ±2.4 % (cranium), ±4.3 % (face) and ±5 % (lower face).
+    """
+    a = np.asarray(age, float)[:, None]
+    s = np.asarray(sex, float)[:, None] * 2.0 - 1.0
+    base = 1.0 - np.array([0.16, 0.25, 0.29]) * np.exp(-a / np.array([4.0, 7.0, 7.5]))
+    puberty = _sigmoid((a - 13.0) / 1.5)
+    return base * (1.0 + s * np.array([0.024, 0.043, 0.05]) * puberty)
+
+
+def grow(vertices: np.ndarray, weights: dict[str, np.ndarray], factors: np.ndarray) -> np.ndarray:
+    """Apply growth: a smooth per-vertex scaling about the origin.
+
+    vertices: (n, V, 3); factors: (n, 3) from :func:`growth_factors`.
+    """
+    # A partition of unity: lower face (and neck), upper/middle face, cranium.
+    wl = weights["lower"]
+    wf = (1.0 - wl) * weights["face"]
+    wc = (1.0 - wl) * (1.0 - weights["face"])
+    s = factors[:, 0:1] * wc + factors[:, 1:2] * wf + factors[:, 2:3] * wl  # (n, V)
+    return vertices * s[:, :, None]
+
+
+@dataclass
+class Population:
+    """A synthetic population in correspondence with a template.
+
+    Attributes:
+        vertices: (n, V, 3) float tensor, millimetres, template frame.
+        triangles: (F, 3) int64, the template's triangles.
+        age: (n,) float tensor, years.
+        sex: (n,) int64 tensor, 1 male, 0 female.
+        coeffs: (n, K) float tensor, the generating coefficients (units of SD).
+        mode_names: K names, see :data:`MODE_SD_MM`.
+        directions: (K, V, 3) float tensor, millimetres per unit coefficient, template frame
+            (applied before growth).
+        symmetric: (K,) bool tensor, which modes commute with the mirror.
+        template: the :class:`HeadTemplate` used.
+    """
+
+    vertices: torch.Tensor
+    triangles: torch.Tensor
+    age: torch.Tensor
+    sex: torch.Tensor
+    coeffs: torch.Tensor
+    mode_names: list[str]
+    directions: torch.Tensor
+    symmetric: torch.Tensor
+    template: HeadTemplate
+
+    def __len__(self) -> int:
+        return int(self.vertices.shape[0])
+
+    @property
+    def asymmetric_directions(self) -> torch.Tensor:
+        """(A, V, 3) the asymmetric generating fields (head roll, yaw, nose bend, plagiocephaly)."""
+        return self.directions[~self.symmetric]
+
+    def mesh(self, i: int) -> Mesh:
+        """Member ``i`` as a :class:`torchcranio.Mesh` with the template's landmarks and regions."""
+        t = self.template
+        return Mesh(self.vertices[i], t.triangles, dict(t.landmarks), dict(t.regions), t.sym)
+
+
+def _check_range(value, name: str, lo: float, hi: float) -> tuple[float, float]:
+    try:
+        a, b = (float(x) for x in value)
+    except Exception as exc:
+        raise ParameterError(f"{name}: expected a (low, high) pair, got {value!r}") from exc
+    if not (lo <= a <= b <= hi):
+        raise ParameterError(f"{name}: expected {lo} <= low <= high <= {hi}, got {value!r}")
+    return a, b
+
+
+def population(
+    n: int,
+    seed: int = 0,
+    resolution: int = 30,
+    age_range: tuple[float, float] = (1.0, 90.0),
+    child_fraction: float = 0.3,
+    sex: int | None = None,
+    asymmetry: float = 1.0,
+    shape_scale: float = 1.0,
+    dtype: torch.dtype = torch.float64,
+) -> Population:
+    """Generate ``n`` heads in correspondence with :func:`head_template`.
+
+    Args:
+        n: number of heads (≥ 1).
+        seed: random seed (the same seed gives the same population).
+        resolution: template resolution (see :func:`head_template`).
+        age_range: (low, high) ages in years, within [0, 100]; ages are drawn uniformly over the
+            children's part (below 18) with probability ``child_fraction`` and over the adults'
+            part otherwise.
+        child_fraction: in [0, 1].
+        sex: None for a random 50/50 mix, or 1 (male) / 0 (female) for everybody.
+        asymmetry: multiplier of the asymmetric modes' standard deviations (0 gives exactly
+            symmetric heads).
+        shape_scale: multiplier of all modes' standard deviations.
+        dtype: floating dtype of the returned tensors.
+
+    Returns:
+        :class:`Population`.
+
+    Example:
+        >>> pop = population(4, seed=1, resolution=12)
+        >>> pop.vertices.shape[0], pop.coeffs.shape[1] == len(pop.mode_names)
+        (4, True)
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ParameterError(f"n: expected a positive integer, got {n!r}")
+    lo, hi = _check_range(age_range, "age_range", 0.0, 100.0)
+    if not 0.0 <= float(child_fraction) <= 1.0:
+        raise ParameterError(f"child_fraction: expected a value in [0, 1], got {child_fraction}")
+    if sex not in (None, 0, 1):
+        raise ParameterError(f"sex: expected None, 0 or 1, got {sex!r}")
+    for name, val in (("asymmetry", asymmetry), ("shape_scale", shape_scale)):
+        if not (math.isfinite(float(val)) and float(val) >= 0):
+            raise ParameterError(f"{name}: expected a finite value >= 0, got {val!r}")
+    t = head_template(resolution)
+    names, d, symmetric = _cached_fields(resolution)
+    rng = np.random.default_rng(seed)
+    # Ages: children and adults in the requested range.
+    child_hi, adult_lo = min(hi, 18.0), max(lo, 18.0)
+    is_child = rng.random(n) < child_fraction
+    if lo >= 18.0:
+        is_child[:] = False
+    if hi <= 18.0:
+        is_child[:] = True
+    age = np.where(
+        is_child, rng.uniform(lo, max(child_hi, lo), n), rng.uniform(adult_lo, max(hi, adult_lo), n)
+    )
+    sexes = rng.integers(0, 2, n) if sex is None else np.full(n, int(sex))
+    coeffs = rng.standard_normal((n, len(names)))
+    scale = np.where(symmetric, 1.0, float(asymmetry)) * float(shape_scale)
+    b = coeffs * scale
+    shapes = t.vertices.numpy()[None] + np.einsum("nk,kvd->nvd", b, d)
+    shapes = grow(shapes, _cached_weights(resolution), growth_factors(age, sexes))
+    return Population(
+        vertices=torch.from_numpy(shapes).to(dtype),
+        triangles=t.triangles.clone(),
+        age=torch.from_numpy(age).to(dtype),
+        sex=torch.from_numpy(sexes.astype(np.int64)),
+        coeffs=torch.from_numpy(coeffs).to(dtype),
+        mode_names=names,
+        directions=torch.from_numpy(d * scale[:, None, None]).to(dtype),
+        symmetric=torch.from_numpy(symmetric),
+        template=t,
+    )
+
+
+_FIELD_CACHE: dict[int, tuple[list[str], np.ndarray, np.ndarray]] = {}
+_WEIGHT_CACHE: dict[int, dict[str, np.ndarray]] = {}
+
+
+def _cached_fields(resolution: int):
+    if resolution not in _FIELD_CACHE:
+        _FIELD_CACHE[resolution] = mode_fields(head_template(resolution))
+    names, d, s = _FIELD_CACHE[resolution]
+    return list(names), d, s
+
+
+def _cached_weights(resolution: int) -> dict[str, np.ndarray]:
+    if resolution not in _WEIGHT_CACHE:
+        _WEIGHT_CACHE[resolution] = _weights(head_template(resolution).vertices.numpy())
+    return _WEIGHT_CACHE[resolution]
+
+
+def scaphocephaly_field(template: HeadTemplate) -> np.ndarray:
+    """(V, 3) displacement of full-severity scaphocephaly (sagittal synostosis), millimetres:
+    a long, narrow vault with a sagittal keel and frontal and occipital bossing."""
+    v = template.vertices.numpy()
+    n = _normals(v, template.triangles.numpy())
+    w = _weights(v)
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    c = w["cranium"]
+    up = _sigmoid((y + 10.0) / 15.0)  # the vault above the ears changes most
+    length = np.stack([0 * x, 0 * x, 0.13 * z * c * up], 1)
+    breadth = np.stack([-0.11 * x * c * up, 0 * x, 0 * x], 1)
+    keel = n * (5.0 * np.exp(-0.5 * (x / 14.0) ** 2) * c * _sigmoid((y - 60.0) / 10.0))[:, None]
+    frontal = n * (4.0 * _gauss(np.c_[np.abs(x), y, z], (25.0, 65.0, 80.0), 22.0))[:, None]
+    occipital = n * (4.0 * _gauss(v, (0.0, 30.0, -95.0), 25.0))[:, None]
+    return length + breadth + keel + frontal + occipital
+
+
+@dataclass
+class ClinicalPair:
+    """Pre- and post-correction heads of the same synthetic patients.
+
+    Attributes:
+        pre: :class:`Population` before correction (the condition at ``severity``).
+        post: :class:`Population` after correction (the same subjects, residual severity).
+        severity: (n,) pre-operative severity (1 = typical).
+        residual: (n,) post-operative severity.
+        field: (V, 3) the condition's displacement at severity 1, millimetres, template frame.
+    """
+
+    pre: Population
+    post: Population
+    severity: torch.Tensor
+    residual: torch.Tensor
+    field: torch.Tensor
+
+
+def scaphocephaly(
+    n: int,
+    seed: int = 0,
+    resolution: int = 30,
+    age_range: tuple[float, float] = (1.0, 4.0),
+    correction: tuple[float, float] = (0.15, 0.35),
+    dtype: torch.dtype = torch.float64,
+) -> ClinicalPair:
+    """Synthetic scaphocephaly patients (long, narrow vault) and their corrected counterparts.
+
+    Each patient is a population member (same covariates and shape coefficients before and after)
+    plus ``severity`` times :func:`scaphocephaly_field` (severity ~ U(0.7, 1.3)) before correction
+    and ``severity × U(correction)`` after it. The field is added before growth, like the modes.
+
+    Returns:
+        :class:`ClinicalPair`.
+    """
+    lo, hi = _check_range(correction, "correction", 0.0, 1.0)
+    base = population(n, seed=seed, resolution=resolution, age_range=age_range, dtype=dtype)
+    rng = np.random.default_rng([seed, 7])
+    severity = rng.uniform(0.7, 1.3, n)
+    residual = severity * rng.uniform(lo, hi, n)
+    t = base.template
+    field = scaphocephaly_field(t)
+    factors = growth_factors(base.age.double().numpy(), base.sex.numpy())
+    weights = _cached_weights(resolution)
+    # Regrow from the pre-growth shapes so that the condition is added in the template frame.
+    d = base.directions.double().numpy()
+    pre_growth = t.vertices.numpy()[None] + np.einsum(
+        "nk,kvd->nvd", base.coeffs.double().numpy(), d
+    )
+    pre = grow(pre_growth + severity[:, None, None] * field, weights, factors)
+    post = grow(pre_growth + residual[:, None, None] * field, weights, factors)
+
+    def _with(vertices: np.ndarray) -> Population:
+        return Population(
+            vertices=torch.from_numpy(vertices).to(dtype),
+            triangles=base.triangles,
+            age=base.age,
+            sex=base.sex,
+            coeffs=base.coeffs,
+            mode_names=base.mode_names,
+            directions=base.directions,
+            symmetric=base.symmetric,
+            template=t,
+        )
+
+    return ClinicalPair(
+        pre=_with(pre),
+        post=_with(post),
+        severity=torch.from_numpy(severity).to(dtype),
+        residual=torch.from_numpy(residual).to(dtype),
+        field=torch.from_numpy(field).to(dtype),
+    )
