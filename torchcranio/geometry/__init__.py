@@ -2,6 +2,7 @@
 normals, subdivision, mesh checks and the factorised sparse least-squares solver."""
 
 from torchcranio.geometry._common import from_scipy_sparse, to_scipy_sparse
+from torchcranio.geometry.cleaning import MeshReport, check_mesh
 from torchcranio.geometry.distance import (
     SurfaceProjection,
     closest_point_on_triangles,
@@ -58,4 +59,6 @@ __all__ = [
     "vertex_normals",
     "loop_subdivide",
     "loop_subdivision_matrix",
+    "check_mesh",
+    "MeshReport",
 ]
