@@ -14,6 +14,7 @@ from torchcranio.synthetic.population import (
     population,
     scaphocephaly,
 )
+from torchcranio.synthetic.scan import HOLE_NAMES, Scan, scan
 from torchcranio.synthetic.template import LANDMARK_NAMES, REGION_NAMES, HeadTemplate, head_template
 
 __all__ = [
@@ -28,4 +29,7 @@ __all__ = [
     "MODE_SD_MM",
     "ClinicalPair",
     "scaphocephaly",
+    "Scan",
+    "scan",
+    "HOLE_NAMES",
 ]

@@ -1,0 +1,92 @@
+"""Simulated scans: re-meshed, posed, and with ground truth that reproduces the source surface."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from scipy.spatial import cKDTree
+
+from torchcranio import ParameterError, ShapeError
+from torchcranio.synthetic import population
+from torchcranio.synthetic.scan import scan
+
+RES = 12
+
+
+@pytest.fixture(scope="module")
+def source():
+    pop = population(1, seed=11, resolution=RES)
+    return pop.vertices[0], pop.triangles
+
+
+def _from_truth(s, src, tri):
+    ok = ~s.is_outlier
+    pts = (src[tri[s.source_triangle[ok]]] * s.source_barycentric[ok, :, None]).sum(1)
+    return pts @ s.rotation.T + s.translation, ok
+
+
+def test_clean_scan_reproduces_source_surface(source):
+    src, tri = source
+    s = scan(src, seed=3)
+    assert s.n_vertices != src.shape[0] and s.n_triangles != tri.shape[0]
+    rec, ok = _from_truth(s, src, tri)
+    torch.testing.assert_close(rec, s.vertices[ok], atol=1e-9, rtol=0)
+    # A proper rotation.
+    r = s.rotation
+    torch.testing.assert_close(r @ r.T, torch.eye(3, dtype=r.dtype), atol=1e-12, rtol=0)
+    assert float(torch.det(r)) == pytest.approx(1.0)
+    # The scan covers the surface: every source vertex lies near the scan and vice versa, in the
+    # source frame (undoing the pose).
+    back = (s.vertices - s.translation) @ s.rotation
+    d1, _ = cKDTree(back.numpy()).query(src.numpy())
+    mesh = trimesh.Trimesh(src.numpy(), tri.numpy(), process=False)
+    _, d2, _ = trimesh.proximity.closest_point(mesh, back.numpy()[::7])
+    assert np.percentile(d1, 99) < 10.0 and d2.max() < 1e-6
+    # Valid triangulation.
+    m = trimesh.Trimesh(s.vertices.numpy(), s.triangles.numpy(), process=False)
+    assert m.is_winding_consistent and m.area_faces.min() > 0
+    # Landmarks are the source landmarks moved by the pose.
+    lm = population(1, seed=11, resolution=RES).template.landmarks
+    for name, i in lm.items():
+        torch.testing.assert_close(s.landmarks[name], src[i] @ s.rotation.T + s.translation)
+
+
+def test_noise_holes_outliers_partial(source):
+    src, tri = source
+    clean = scan(src, seed=5)
+    s = scan(src, seed=5, noise=0.4, holes=("top", "chin", "ears"), outliers=0.05, partial="left")
+    assert s.n_vertices < clean.n_vertices
+    n_out = int(s.is_outlier.sum())
+    n_surf = s.n_vertices - n_out
+    assert n_out == round(0.05 * n_surf)
+    assert bool(torch.isnan(s.source_barycentric[s.is_outlier]).all())
+    assert bool((s.source_triangle[s.is_outlier] == -1).all())
+    assert int(s.triangles.max()) < n_surf  # outliers are isolated points
+    noise = (s.vertices - s.true_vertices)[~s.is_outlier]
+    assert float(noise.std()) == pytest.approx(0.4, rel=0.1)
+    rec, ok = _from_truth(s, src, tri)
+    torch.testing.assert_close(rec, s.true_vertices[ok], atol=1e-9, rtol=0)
+    head = (s.true_vertices[~s.is_outlier] - s.translation) @ s.rotation
+    assert float(head[:, 0].min()) > -40.0  # the left half only (x towards the subject's left)
+    assert float(head[:, 1].max()) < float(src[:, 1].max()) - 20.0  # no top of the head
+
+
+def test_seed_changes_triangulation(source):
+    src, _ = source
+    a, b = scan(src, seed=1, max_rotation_deg=0.0, max_translation_mm=0.0), scan(src, seed=2)
+    assert not torch.equal(a.source_triangle[:100], b.source_triangle[:100])
+    torch.testing.assert_close(a.rotation, torch.eye(3, dtype=a.rotation.dtype))
+
+
+def test_bad_inputs(source):
+    src, _ = source
+    with pytest.raises(ShapeError):
+        scan(src[:-5], resolution=RES)
+    with pytest.raises(ParameterError, match="holes"):
+        scan(src, holes=("nose",))
+    with pytest.raises(ParameterError, match="partial"):
+        scan(src, partial="up")
+    with pytest.raises(ParameterError, match="noise"):
+        scan(src, noise=-1.0)
