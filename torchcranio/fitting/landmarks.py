@@ -1,0 +1,373 @@
+"""Fitting a linear model to 2D or 3D landmarks, batched and differentiable.
+
+2D (thesis §6.1.1, eq. 6.2-6.4): the model's landmark vertices, seen through a scaled
+orthographic camera, should land on the observed image landmarks. The fit starts linearly, the
+way eos does (Huber et al., VISAPP 2016): an affine camera by least squares on the current
+shape, made the nearest scaled orthographic camera, then the linear least-squares shape for
+that camera; the two alternate ``n_alternations`` times. A joint Levenberg-Marquardt
+refinement of rotation (axis-angle increments), scale, translation and shape then minimises
+eq. 6.4 plus the Gaussian prior exactly (the thesis uses Matlab's trust-region ``lsqnonlin``
+for the same problem).
+
+3D: the same with a similarity (Umeyama's Procrustes for the linear start) instead of the
+camera.
+
+Every step is a tensor operation on the whole batch, so thousands of fits run in one call, and
+gradients flow from the results back to the landmarks (and the model) through the unrolled
+iterations. The energy is
+
+    E = Σ_i w_i ||x_i − SOP(X_i(c); R, t, s)||² + prior · ||c||²,
+
+``prior`` being the variance of the landmark noise (image units² in 2D, model units² in 3D):
+the result is the MAP estimate under the model's N(0, I) prior on the coefficients. eos's
+``fit_shape_to_landmarks_linear(..., lambda=λ, detector_standard_deviation=σ)`` minimises the
+same energy with ``prior = λ σ²``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import torch
+
+from torchcranio._checks import as_tensor, check_indices
+from torchcranio.camera.estimation import _affine, _nearest_sop
+from torchcranio.errors import (
+    DegenerateInputError,
+    ModelError,
+    NonFiniteError,
+    ParameterError,
+    ShapeError,
+)
+from torchcranio.fitting import _solver
+from torchcranio.fitting._solver import Pose
+
+__all__ = ["LandmarkFit", "fit_landmarks_2d", "fit_landmarks_3d"]
+
+
+class LandmarkFit(NamedTuple):
+    """Result of :func:`fit_landmarks_2d` or :func:`fit_landmarks_3d`.
+
+    Attributes:
+        coeffs: (B, k) shape coefficients in standard deviations.
+        R: (B, 3, 3) rotation.
+        s: (B,) scale.
+        t: (B, 2) image translation (2D) or (B, 3) translation (3D); the fitted landmarks are
+            ``s · (vertices @ R.T)[:, :2] + t`` (2D) or ``s · vertices @ R.T + t`` (3D).
+        reprojection_error: (B,) root mean square over the observed landmarks (weighted by
+            ``weights``) of the distance between observed and fitted positions, in the
+            landmarks' units.
+        converged: (B,) bool, the refinement's relative energy decrease fell below ``ftol``.
+        energy: (B,) final value of the minimised energy.
+        points: (B, L, 2) or (B, L, 3) fitted landmark positions.
+        iterations: refinement iterations run.
+
+    Unbatched inputs give the same fields without the batch dimension.
+    """
+
+    coeffs: torch.Tensor
+    R: torch.Tensor
+    s: torch.Tensor
+    t: torch.Tensor
+    reprojection_error: torch.Tensor
+    converged: torch.Tensor
+    energy: torch.Tensor
+    points: torch.Tensor
+    iterations: int
+
+    @property
+    def rms_error(self) -> torch.Tensor:
+        """Alias of ``reprojection_error`` (the natural name for 3D fits)."""
+        return self.reprojection_error
+
+
+def _check_model(model: Any) -> None:
+    for attr in ("mean", "components", "stddev"):
+        if not isinstance(getattr(model, attr, None), torch.Tensor):
+            raise ModelError(
+                f"model: expected a LinearModel (mean, components, stddev), got "
+                f"{type(model).__name__} without .{attr}"
+            )
+    if model.mean.dim() != 2 or model.mean.shape[1] != 3:
+        raise ModelError(
+            f"model: expected a 3D shape model, mean of shape (N, 3), got {tuple(model.mean.shape)}"
+        )
+
+
+def _int_param(value: Any, name: str, low: int) -> int:
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, torch.Tensor))
+        and not (isinstance(value, float) and value.is_integer())
+    ):
+        raise ParameterError(f"{name}: expected an integer ≥ {low}, got {value!r}")
+    v = int(value)
+    if v < low:
+        raise ParameterError(f"{name}: expected an integer ≥ {low}, got {v}")
+    return v
+
+
+def _check_inputs(
+    model: Any,
+    points: Any,
+    vertex_ids: Any,
+    weights: Any,
+    n_components: Any,
+    prior: Any,
+    dim: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, int, float, bool]:
+    """Validate the public arguments; returns trusted (B, L, dim) points, ids, weights, k, λ."""
+    _check_model(model)
+    dtype, device = model.mean.dtype, model.mean.device
+    name = "landmarks" if dim == 2 else "points"
+    x = as_tensor(points, name)
+    if not x.is_floating_point():
+        x = x.to(dtype)
+    if x.dim() not in (2, 3) or x.shape[-1] != dim:
+        raise ShapeError(f"{name}: expected (L, {dim}) or (B, L, {dim}), got {tuple(x.shape)}")
+    batched = x.dim() == 3
+    x = (x if batched else x.unsqueeze(0)).to(dtype=dtype, device=device)
+    b, n_lm = x.shape[:2]
+    if b == 0 or n_lm == 0:
+        raise ShapeError(f"{name}: expected at least one landmark set, got {tuple(x.shape)}")
+    ids = check_indices(vertex_ids, model.mean.shape[0], "vertex_ids").to(device)
+    if ids.shape != (n_lm,):
+        raise ShapeError(
+            f"vertex_ids: expected one vertex index per landmark, shape ({n_lm},), got "
+            f"{tuple(ids.shape)}"
+        )
+    w = None
+    if weights is not None:
+        w = as_tensor(weights, "weights").to(dtype=dtype, device=device)
+        if not (w.shape == (n_lm,) or w.shape == (b, n_lm)):
+            raise ShapeError(
+                f"weights: expected shape ({n_lm},) or ({b}, {n_lm}), got {tuple(w.shape)}"
+            )
+        if not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
+            raise ParameterError("weights: expected finite, non-negative weights (0 = missing)")
+    # Missing landmarks may be NaN as long as their weight is 0.
+    bad = ~torch.isfinite(x).all(-1)  # (B, L)
+    if bool(bad.any()):
+        if w is None or bool((w.expand(b, n_lm)[bad] != 0).any()):
+            raise NonFiniteError(
+                f"{name}: {int(bad.sum())} landmarks hold NaN or Inf; mark missing landmarks with "
+                "weight 0 (weights=...)"
+            )
+        x = torch.where(bad[..., None], torch.zeros_like(x), x)
+    n_total = model.components.shape[0]
+    k = n_total if n_components is None else _int_param(n_components, "n_components", 1)
+    if k > n_total:
+        raise ParameterError(f"n_components: the model has {n_total} components, got {k}")
+    try:
+        lam = float(prior)
+    except (TypeError, ValueError) as exc:
+        raise ParameterError(f"prior: expected a number ≥ 0, got {prior!r}") from exc
+    if not math.isfinite(lam) or lam < 0:
+        raise ParameterError(f"prior: expected a finite number ≥ 0, got {prior!r}")
+    n_obs = (w > 0).sum(-1).expand(b) if w is not None else torch.full((b,), n_lm)
+    need = 4 if dim == 2 else 3
+    if bool((n_obs < need).any()):
+        raise DegenerateInputError(
+            f"{name}: a fit needs at least {need} observed landmarks, got {int(n_obs.min())} "
+            f"in batch element {int(n_obs.argmin())}"
+        )
+    n_pose = 6 if dim == 2 else 7
+    if lam == 0 and bool((dim * n_obs < k + n_pose).any()):
+        raise DegenerateInputError(
+            f"{name}: {int(n_obs.min())} observed landmarks give {dim * int(n_obs.min())} "
+            f"equations for {k} shape and {n_pose} pose unknowns; use prior > 0 or fewer "
+            "n_components"
+        )
+    return x, ids, w, k, lam, batched
+
+
+def _landmark_problem(
+    model: Any, ids: torch.Tensor, k: int, x: torch.Tensor, w: torch.Tensor | None, lam: float
+) -> _solver.Problem:
+    mean = model.mean[ids]  # (L, 3)
+    basis = (model.components[:k, ids] * model.stddev[:k, None, None]).permute(1, 2, 0)
+    return _solver.make_problem(mean, basis.contiguous(), x, w, lam)
+
+
+def _rms(p: _solver.Problem, r: torch.Tensor) -> torch.Tensor:
+    if p.weights is None:
+        return r.square().sum(-1).mean(-1).sqrt()
+    w = p.weights.expand(r.shape[:2])
+    return (_solver.data_energy(p, r) / w.sum(-1)).sqrt()
+
+
+def _finish(
+    p: _solver.Problem, pose: Pose, c: torch.Tensor, state: _solver.LMState | None, batched: bool
+) -> LandmarkFit:
+    X = _solver.shapes(p, c)
+    r = _solver.residuals(p, X, pose)
+    fitted = r + p.targets
+    e = _solver.energy(p, r, c)
+    if state is None:
+        conv, its = torch.zeros_like(e, dtype=torch.bool), 0
+    else:
+        conv, its = state.converged, state.iterations
+    res = LandmarkFit(c, pose.R, pose.s, pose.t, _rms(p, r), conv, e, fitted, its)
+    if batched:
+        return res
+    return LandmarkFit(*(v[0] for v in res[:-1]), its)
+
+
+def _camera_2d(p: _solver.Problem, X: torch.Tensor) -> Pose:
+    w = None if p.weights is None else p.weights.expand(X.shape[:2])
+    M, t, _ = _affine(p.targets, X, w)
+    cam = _nearest_sop(M, t)
+    return Pose(cam.R, cam.s, cam.t)
+
+
+def fit_landmarks_2d(
+    model: Any,
+    landmarks: Any,
+    vertex_ids: Any,
+    weights: Any = None,
+    n_components: int | None = None,
+    prior: float = 1.0,
+    n_iter: int = 5,
+    n_alternations: int = 2,
+    ftol: float = 1e-6,
+) -> LandmarkFit:
+    """Fit shape and a scaled orthographic camera to 2D landmarks (thesis §6.1.1, eq. 6.4).
+
+    Args:
+        model: a 3D :class:`~torchcranio.LinearModel` (N vertices, K components).
+        landmarks: (B, L, 2) or (L, 2) float tensor, image units (pixels). Missing landmarks
+            may be NaN if their weight is 0.
+        vertex_ids: (L,) int, the model vertex of each landmark.
+        weights: None, (L,) or (B, L) non-negative weights; 0 marks a missing landmark.
+        n_components: number k ≤ K of leading components fitted (default all).
+        prior: variance of the landmark noise in image units² (weight of ``||c||²``); 0 for
+            plain least squares.
+        n_iter: maximum Levenberg-Marquardt iterations (0: the linear start only).
+        n_alternations: camera / shape alternations of the linear start (≥ 1).
+        ftol: relative energy decrease below which an element counts as converged.
+
+    Returns:
+        :class:`LandmarkFit` with ``landmarks ≈ s · (model(coeffs)[:, vertex_ids] @ R.T)[..., :2]
+        + t``.
+
+    Raises:
+        ShapeError, ParameterError, NonFiniteError, ModelError: bad arguments.
+        DegenerateInputError: fewer than 4 observed landmarks, coplanar model landmarks, or
+            more unknowns than equations with ``prior=0``.
+
+    Example:
+        >>> fit = fit_landmarks_2d(model, landmarks_2d, model.landmark_indices(names))
+        >>> fit.coeffs.shape, fit.R.shape, fit.reprojection_error.shape
+        (torch.Size([B, K]), torch.Size([B, 3, 3]), torch.Size([B]))
+    """
+    x, ids, w, k, lam, batched = _check_inputs(
+        model, landmarks, vertex_ids, weights, n_components, prior, dim=2
+    )
+    n_iter = _int_param(n_iter, "n_iter", 0)
+    n_alternations = _int_param(n_alternations, "n_alternations", 1)
+    p = _landmark_problem(model, ids, k, x, w, lam)
+    b = x.shape[0]
+    X = p.mean[None].expand(b, -1, -1)
+    if _flat(p, X):
+        raise DegenerateInputError(
+            "vertex_ids: the model's landmarks lie on a plane or a line; the camera is undetermined"
+        )
+    c = x.new_zeros(b, k)
+    pose = _camera_2d(p, X)
+    for i in range(n_alternations):
+        c = _solver.shape_given_camera(p, pose)
+        if i + 1 < n_alternations:
+            pose = _camera_2d(p, _solver.shapes(p, c))
+    state = None
+    if n_iter > 0:
+        state = _solver.levenberg_marquardt(p, pose, c, n_iter, float(ftol))
+        pose, c = state.pose, state.coeffs
+    return _finish(p, pose, c, state, batched)
+
+
+def _flat(p: _solver.Problem, X: torch.Tensor) -> bool:
+    """True when the mean landmarks (with positive weight) are (nearly) coplanar."""
+    X0 = X[0].detach().double()
+    if p.weights is not None:
+        keep = (p.weights.expand(X.shape[:2]) > 0).all(0)
+        X0 = X0[keep] if int(keep.sum()) >= 4 else X0
+    sv = torch.linalg.svdvals(X0 - X0.mean(0))
+    return bool(sv[2] <= 1e-6 * sv[0])
+
+
+def fit_landmarks_3d(
+    model: Any,
+    points: Any,
+    vertex_ids: Any,
+    weights: Any = None,
+    n_components: int | None = None,
+    prior: float = 1.0,
+    n_iter: int = 5,
+    n_alternations: int = 2,
+    scale: bool = True,
+    ftol: float = 1e-6,
+) -> LandmarkFit:
+    """Fit shape and a similarity (or rigid motion) to 3D landmarks.
+
+    Minimises ``Σ_i w_i ||s · X_i(c) @ R.T + t − p_i||² + prior · ||c||²``: Procrustes
+    (Umeyama) on the current shape alternated with the linear shape solve, then a joint
+    Levenberg-Marquardt refinement, as in :func:`fit_landmarks_2d`.
+
+    Args:
+        model: a 3D :class:`~torchcranio.LinearModel`.
+        points: (B, L, 3) or (L, 3) float tensor, model units (millimetres); missing points may
+            be NaN if their weight is 0.
+        vertex_ids: (L,) model vertex of each point.
+        weights: None, (L,) or (B, L) non-negative weights (0 = missing).
+        n_components: number of leading components fitted (default all).
+        prior: variance of the point noise, model units²; 0 for plain least squares.
+        n_iter: maximum refinement iterations. n_alternations: linear-start alternations.
+        scale: fit a similarity (True) or a rigid motion (False, s = 1).
+        ftol: relative energy decrease that counts as converged.
+
+    Returns:
+        :class:`LandmarkFit` with ``points ≈ s · model(coeffs)[:, vertex_ids] @ R.T + t``;
+        ``reprojection_error`` (alias ``rms_error``) is the RMS 3D distance.
+    """
+    x, ids, w, k, lam, batched = _check_inputs(
+        model, points, vertex_ids, weights, n_components, prior, dim=3
+    )
+    n_iter = _int_param(n_iter, "n_iter", 0)
+    n_alternations = _int_param(n_alternations, "n_alternations", 1)
+    p = _landmark_problem(model, ids, k, x, w, lam)
+    return _fit_3d(p, n_iter, n_alternations, bool(scale), float(ftol), batched)
+
+
+def _similarity(p: _solver.Problem, X: torch.Tensor, scale: bool) -> Pose:
+    from torchcranio.geometry.procrustes import procrustes
+
+    w = None if p.weights is None else p.weights.expand(X.shape[:2])
+    R, s, t = procrustes(X, p.targets, scale=scale, weights=w)
+    return Pose(R, s, t)
+
+
+def _fit_3d(
+    p: _solver.Problem,
+    n_iter: int,
+    n_alternations: int,
+    scale: bool,
+    ftol: float,
+    batched: bool,
+    pose: Pose | None = None,
+    c: torch.Tensor | None = None,
+) -> LandmarkFit:
+    b, k = p.targets.shape[0], p.flat.shape[1]
+    if c is None:
+        c = p.targets.new_zeros(b, k)
+    if pose is None:
+        pose = _similarity(p, _solver.shapes(p, c), scale)
+    for i in range(n_alternations):
+        c = _solver.shape_given_camera(p, pose)
+        if i + 1 < n_alternations:
+            pose = _similarity(p, _solver.shapes(p, c), scale)
+    state = None
+    if n_iter > 0:
+        state = _solver.levenberg_marquardt(p, pose, c, n_iter, ftol, fix_scale=not scale)
+        pose, c = state.pose, state.coeffs
+    return _finish(p, pose, c, state, batched)
