@@ -78,9 +78,13 @@ def x_rotation_angle(
     Returns:
         (B,) angles in radians.
     """
-    if target.dim() == 2:
-        target = target.unsqueeze(0)
     y, z = source[..., 1], source[..., 2]
+    if target.dim() == 2:
+        # One target for the batch: two matrix-vector products per term, no (B, N) temporaries.
+        yb, zb = target[:, 1], target[:, 2]
+        if weights is not None:
+            yb, zb = yb * weights, zb * weights
+        return torch.atan2(y @ zb - z @ yb, y @ yb + z @ zb)
     yb, zb = target[..., 1], target[..., 2]
     f1 = y * zb - z * yb
     f2 = y * yb + z * zb
@@ -102,7 +106,7 @@ def sa_gpa(
     scale: bool = False,
     weights: Any = None,
     max_iter: int = 100,
-    tol: float = 1e-9,
+    tol: float | None = None,
     strict: bool = False,
 ) -> SAGPAResult:
     """Align meshes whose symmetry planes are at x = 0 with SA-GPA (thesis §5.4.4, eq. 5.29–5.30).
@@ -118,7 +122,8 @@ def sa_gpa(
         scale: also solve for a uniform scale per mesh.
         weights: optional (N,) non-negative per-vertex weights.
         max_iter: maximum number of mean updates.
-        tol: convergence threshold on the relative change of the mean (Frobenius norm).
+        tol: convergence threshold on the relative change of the mean (Frobenius norm);
+            default 1e-9 for float64 and 1e-6 for float32 input.
         strict: raise :class:`ConvergenceError` instead of returning ``converged=False``.
 
     Returns:
@@ -134,6 +139,8 @@ def sa_gpa(
         raise ShapeError(f"shapes: expected a batch (S, N, 3), got shape {tuple(x.shape[1:])}")
     if max_iter < 1:
         raise ParameterError(f"max_iter: expected a positive integer, got {max_iter}")
+    if tol is None:
+        tol = 1e-9 if x.dtype == torch.float64 else 1e-6
     if not tol > 0:
         raise ParameterError(f"tol: expected a positive tolerance, got {tol}")
     n_shapes, n = x.shape[0], x.shape[1]
@@ -164,7 +171,7 @@ def sa_gpa(
         aligned = rotated
         new_mean = aligned.mean(0)
         # Pin the gauge: rotate the new mean back onto the reference (and restore its size).
-        phi = x_rotation_angle(new_mean[None], reference, w)[0]
+        phi = x_rotation_angle(new_mean[None], reference[None], w)[0]
         new_mean = new_mean @ rotation_x(phi).T
         if scale:
             new_mean = new_mean * (ref_size / torch.sqrt((w[:, None] * new_mean**2).sum()))
