@@ -66,10 +66,8 @@ def _batch_param(v: torch.Tensor, name: str, b: int, width: int | None) -> torch
         return v.reshape(1, 1).expand(b, width)
     if v.shape == (width,):
         return v.reshape(1, width).expand(b, width)
-    if v.shape == (b, width) or v.shape == (1, width):
+    if v.dim() == 2 and v.shape[0] in (1, b) and v.shape[1] in (1, width):
         return v.expand(b, width)
-    if v.shape == (b,) and b > 1:  # one value per camera, same for every coordinate
-        return v[:, None].expand(b, width)
     raise ShapeError(f"{name}: expected shape ({width},) or ({b}, {width}), got {tuple(v.shape)}")
 
 
