@@ -1,0 +1,253 @@
+"""The M-steps of Coherent Point Drift, written on the posterior reductions of the E-step.
+
+Myronenko & Song, "Point Set Registration: Coherent Point Drift", IEEE TPAMI 2010: rigid and
+similarity (Fig. 2, Lemma 1), affine (Fig. 3) and non-rigid (Fig. 4, eq. 22-23; fast low-rank form
+§5.1). Every function works on one pair of point sets in the frame the caller chose (the public
+API uses a normalised frame) and uses the column convention ``x ≈ s R y + t`` / ``B y + t``.
+
+The non-rigid step never solves the dense M×M system of the paper every iteration: it runs a
+warm-started, Jacobi-preconditioned conjugate gradient on the symmetric form
+``(G + λσ² diag(P1)⁻¹) W = diag(P1)⁻¹ P X − Y`` (same solution), or, with a low-rank kernel
+G ≈ Q Λ Qᵀ, the Woodbury identity, which costs O(M k²).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+from torchcranio.registration._cpd_estep import Posterior
+from torchcranio.registration._cpd_kernel import LowRankKernel
+
+__all__ = [
+    "add_prior",
+    "residual_sum",
+    "update_rigid",
+    "update_affine",
+    "update_nonrigid",
+    "conjugate_gradient",
+    "low_rank_preconditioner",
+]
+
+# Posterior rows below this mass are treated as unmatched (their W row goes to zero).
+_P1_FLOOR = 1e-12
+
+
+def add_prior(
+    post: Posterior,
+    x: torch.Tensor,
+    source_ids: torch.Tensor,
+    target_ids: torch.Tensor,
+    weight: float,
+) -> Posterior:
+    """Posterior with known pairs added: ``P + weight · P̃`` (P̃ the pair indicator).
+
+    The constrained CPD of pycpd adds ``(1 / 2e_α) Σ ‖x_n − T(y_m)‖²`` over known pairs to the
+    objective; in the M-step that is the posterior plus ``σ² / e_α`` on each pair, so the caller
+    passes ``weight = prior_weight · σ²``.
+
+    Args:
+        post: posterior reductions. x: (N, D) targets. source_ids, target_ids: (K,) int64 pairs.
+        weight: mass added per pair.
+
+    Returns:
+        A new :class:`Posterior`.
+    """
+    w = torch.full((source_ids.shape[0],), weight, dtype=x.dtype)
+    p1 = post.p1.index_add(0, source_ids, w)
+    pt1 = post.pt1.index_add(0, target_ids, w)
+    px = post.px.index_add(0, source_ids, weight * x[target_ids])
+    return Posterior(p1=p1, pt1=pt1, px=px, np=post.np + weight * source_ids.shape[0])
+
+
+def residual_sum(x: torch.Tensor, ty: torch.Tensor, post: Posterior) -> torch.Tensor:
+    """``Σ_mn P_mn ‖x_n − ty_m‖²`` from the reductions, in O((M + N) D).
+
+    σ² of the next iteration is this divided by ``Np · D`` (CPD Fig. 2-4).
+    """
+    return post.pt1 @ (x * x).sum(1) - 2.0 * (ty * post.px).sum() + post.p1 @ (ty * ty).sum(1)
+
+
+def _weighted_means(x, y, post):
+    mu_x = (post.pt1 @ x) / post.np
+    mu_y = (post.p1 @ y) / post.np
+    yh = y - mu_y
+    # A = Σ_mn P_mn (x_n − μx)(y_m − μy)ᵀ, from P X and P 1 only.
+    a = post.px.T @ yh - torch.outer(mu_x, post.p1 @ yh)
+    return mu_x, mu_y, yh, a
+
+
+def update_rigid(
+    x: torch.Tensor, y: torch.Tensor, post: Posterior, scale: bool = True
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rigid or similarity M-step (CPD Fig. 2; Umeyama's reflection-free rotation).
+
+    Args:
+        x: (N, D) targets. y: (M, D) sources. post: posterior reductions.
+        scale: estimate the scale s (similarity); otherwise s = 1.
+
+    Returns:
+        ``(R (D, D), s scalar, t (D,))`` with ``x ≈ s R y + t``.
+    """
+    mu_x, mu_y, yh, a = _weighted_means(x, y, post)
+    u, sv, vh = torch.linalg.svd(a)
+    c = torch.ones_like(sv)
+    c[-1] = torch.sign(torch.linalg.det(u @ vh))
+    r = (u * c) @ vh
+    if scale:
+        s = (sv * c).sum() / (post.p1 @ (yh * yh).sum(1))
+    else:
+        s = torch.ones((), dtype=x.dtype)
+    t = mu_x - s * (r @ mu_y)
+    return r, s, t
+
+
+def update_affine(
+    x: torch.Tensor, y: torch.Tensor, post: Posterior
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Affine M-step (CPD Fig. 3): ``B = A (Ŷᵀ diag(P1) Ŷ)⁻¹``, ``t = μx − B μy``.
+
+    Returns:
+        ``(B (D, D), t (D,))`` with ``x ≈ B y + t``.
+    """
+    mu_x, mu_y, yh, a = _weighted_means(x, y, post)
+    ypy = (yh * post.p1[:, None]).T @ yh
+    b = torch.linalg.solve(ypy, a.T).T
+    return b, mu_x - b @ mu_y
+
+
+def conjugate_gradient(
+    matmul: Callable[[torch.Tensor], torch.Tensor],
+    diag: torch.Tensor,
+    rhs: torch.Tensor,
+    x0: torch.Tensor,
+    tol: float,
+    max_iter: int,
+    precond: Callable[[torch.Tensor], torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, int]:
+    """Solve ``(K + diag(d)) X = B`` column by column with preconditioned CG.
+
+    ``K`` is symmetric positive semi-definite with unit diagonal (a Gaussian kernel); without a
+    preconditioner Jacobi's ``1 / (1 + d)`` is used.
+
+    Args:
+        matmul: ``V ↦ K V`` for V (M, C). diag: (M,) non-negative d. rhs: (M, C).
+        x0: (M, C) warm start. tol: relative residual per column. max_iter: CG iterations.
+        precond: ``R ↦ approximately (K + diag(d))⁻¹ R``, symmetric positive definite.
+
+    Returns:
+        ``(X (M, C), iterations)``.
+    """
+    x = x0.clone()
+    r = rhs - matmul(x) - diag[:, None] * x
+    if precond is None:
+        minv = (1.0 + diag).reciprocal()[:, None]
+
+        def precond(v: torch.Tensor) -> torch.Tensor:
+            return minv * v
+
+    z = precond(r)
+    p = z.clone()
+    rz = (r * z).sum(0)
+    bound = tol * rhs.norm(dim=0)
+    it = 0
+    while it < max_iter and bool((r.norm(dim=0) > bound).any()):
+        ap = matmul(p) + diag[:, None] * p
+        pap = (p * ap).sum(0)
+        alpha = torch.where(pap > 0, rz / pap.clamp(min=torch.finfo(x.dtype).tiny), 0.0)
+        x.add_(alpha * p)
+        r.sub_(alpha * ap)
+        z = precond(r)
+        rz_new = (r * z).sum(0)
+        beta = torch.where(rz > 0, rz_new / rz.clamp(min=torch.finfo(x.dtype).tiny), 0.0)
+        p = z + beta * p
+        rz = rz_new
+        it += 1
+    return x, it
+
+
+def low_rank_preconditioner(
+    approx: LowRankKernel, diag: torch.Tensor
+) -> Callable[[torch.Tensor], torch.Tensor]:
+    """Inverse of ``Q Λ Qᵀ + diag(e)`` by Woodbury, a preconditioner for ``G + diag(d)``.
+
+    ``e = d + diag(G − Q Λ Qᵀ)`` (G has unit diagonal), so the preconditioner matches the
+    system's diagonal; with a Nyström ``Q Λ Qᵀ`` capturing the kernel's leading spectrum, CG
+    then needs a handful of products with G instead of tens.
+    """
+    q, lam = approx.q, approx.lam
+    e = diag + (1.0 - (q * q) @ lam).clamp(min=0.0)
+    e = e.clamp(min=torch.finfo(q.dtype).eps)
+    einv = e.reciprocal()[:, None]
+    inner = torch.diag(lam.reciprocal()) + q.T @ (einv * q)
+    chol, info = torch.linalg.cholesky_ex(inner)
+    if int(info) != 0:
+        return lambda v: einv * v
+
+    def apply(v: torch.Tensor) -> torch.Tensor:
+        u = einv * v
+        return u - einv * (q @ torch.cholesky_solve(q.T @ u, chol))
+
+    return apply
+
+
+def update_nonrigid(
+    y: torch.Tensor,
+    post: Posterior,
+    reg: float,
+    kernel: torch.Tensor | LowRankKernel | Callable[[torch.Tensor], torch.Tensor],
+    w0: torch.Tensor | None = None,
+    solver: str = "cg",
+    cg_tol: float = 1e-6,
+    cg_max_iter: int = 500,
+    precond_kernel: LowRankKernel | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Non-rigid M-step (CPD eq. 22): solve ``(diag(P1) G + λσ² I) W = P X − diag(P1) Y``.
+
+    Args:
+        y: (M, D) source points. post: posterior reductions.
+        reg: ``λ σ²`` (λ the regularisation weight, pycpd's alpha).
+        kernel: the dense (M, M) kernel G; a :class:`LowRankKernel` (Woodbury form); or a
+            function ``V ↦ G V`` (chunked products for large M).
+        w0: (M, D) warm start for CG (zeros when None).
+        solver: ``"cg"`` or ``"direct"`` (dense G only; the paper's solve).
+        cg_tol, cg_max_iter: CG relative residual and iteration cap.
+        precond_kernel: a low-rank approximation of G used to precondition CG (the answer is
+            still that of the full kernel).
+
+    Returns:
+        ``(W (M, D), G W (M, D))``: coefficients and the displacement of the sources.
+    """
+    p1 = post.p1
+    if isinstance(kernel, LowRankKernel):
+        # (λσ² I + dP Q Λ Qᵀ)⁻¹ = (1/λσ²) [I − dP Q (λσ² Λ⁻¹ + Qᵀ dP Q)⁻¹ Qᵀ]  (Woodbury).
+        f = post.px - p1[:, None] * y
+        q = kernel.q
+        inner = torch.diag(reg / kernel.lam) + (q.T * p1) @ q
+        chol, info = torch.linalg.cholesky_ex(inner)
+        qf = q.T @ f
+        sol = torch.cholesky_solve(qf, chol) if int(info) == 0 else torch.linalg.solve(inner, qf)
+        w = (f - p1[:, None] * (q @ sol)) / reg
+        return w, kernel.matmul(w)
+    if isinstance(kernel, torch.Tensor):
+        dense = kernel
+
+        def matmul(v: torch.Tensor) -> torch.Tensor:
+            return dense @ v
+
+        if solver == "direct":
+            f = post.px - p1[:, None] * y
+            a = p1[:, None] * dense
+            a.diagonal().add_(reg)
+            w = torch.linalg.solve(a, f)
+            return w, dense @ w
+    else:
+        matmul = kernel
+    p1c = p1.clamp(min=_P1_FLOOR)
+    rhs = post.px / p1c[:, None] - y
+    start = torch.zeros_like(y) if w0 is None else w0
+    diag = reg / p1c
+    pre = None if precond_kernel is None else low_rank_preconditioner(precond_kernel, diag)
+    w, _ = conjugate_gradient(matmul, diag, rhs, start, cg_tol, cg_max_iter, precond=pre)
+    return w, matmul(w)
