@@ -1,0 +1,268 @@
+"""A headless software renderer: orthographic z-buffer rasterisation with Lambert shading.
+
+Every triangle is rasterised at once: the pixels of all bounding boxes are enumerated in one flat
+array, tested with edge functions, and the nearest fragment of each pixel wins through a scatter
+``amin`` on the depth (torch). Per-vertex normals and colours are interpolated with the fragment's
+barycentric coordinates (Gouraud-style colours, per-pixel Lambert term). No OpenGL, no display.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+
+from torchcranio._checks import as_tensor, check_finite
+from torchcranio.errors import ParameterError, ShapeError
+
+__all__ = ["render", "view_rotation", "VIEWS", "save_png"]
+
+# Each view: (direction the camera looks along, the image's up direction), head frame.
+VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    "front": ((0.0, 0.0, -1.0), (0.0, 1.0, 0.0)),
+    "back": ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0)),
+    "left": ((-1.0, 0.0, 0.0), (0.0, 1.0, 0.0)),  # seen from the subject's left
+    "right": ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)),  # seen from the subject's right
+    "side": ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)),  # right profile: the face points image-right
+    "top": ((0.0, -1.0, 0.0), (0.0, 0.0, 1.0)),  # from above, nose towards the image top
+    "bottom": ((0.0, 1.0, 0.0), (0.0, 0.0, 1.0)),
+    "three_quarter": ((-0.6, -0.15, -0.78), (0.0, 1.0, 0.0)),
+}
+
+
+def view_rotation(view: Any) -> np.ndarray:
+    """(3, 3) camera rotation whose rows are the image's right, up and towards-viewer axes.
+
+    ``view`` is a name of :data:`VIEWS`, an (azimuth, elevation) pair in degrees (azimuth 0 looks
+    at the face, 90 at the subject's left side), or a (3, 3) rotation matrix.
+    """
+    if isinstance(view, str):
+        if view not in VIEWS:
+            raise ParameterError(f"view: expected one of {sorted(VIEWS)}, got {view!r}")
+        look, up = (np.asarray(a, float) for a in VIEWS[view])
+    else:
+        arr = np.asarray(view, dtype=float)
+        if arr.shape == (3, 3):
+            return arr
+        if arr.shape != (2,):
+            raise ParameterError(
+                f"view: expected a name, (azimuth, elevation) or a (3, 3) matrix, got {view!r}"
+            )
+        az, el = np.deg2rad(arr)
+        back = np.array([np.sin(az) * np.cos(el), np.sin(el), np.cos(az) * np.cos(el)])
+        look, up = -back, np.array([0.0, 1.0, 0.0])
+    back = -look / np.linalg.norm(look)
+    right = np.cross(up, back)
+    if np.linalg.norm(right) < 1e-9:
+        right = np.array([1.0, 0.0, 0.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(back, right)
+    return np.stack([right, up, back])
+
+
+def _vertex_normals(v: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+    fn = torch.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]], dim=1)
+    vn = torch.zeros_like(v).index_add_(0, f.reshape(-1), fn.repeat_interleave(3, 0))
+    return vn / vn.norm(dim=1, keepdim=True).clamp_min(1e-12)
+
+
+def _rasterise(xy: torch.Tensor, depth: torch.Tensor, f: torch.Tensor, h: int, w: int):
+    """Nearest visible triangle and barycentric coordinates per pixel.
+
+    xy: (V, 2) pixel coordinates (x right, y down), depth: (V,) larger = nearer.
+    Returns pixel ids (P,), triangle ids (P,), barycentrics (P, 3).
+    """
+    xy = xy.to(torch.float64)
+    a, b, c = xy[f[:, 0]], xy[f[:, 1]], xy[f[:, 2]]
+    # Signed doubled area in image coordinates (y down): front faces are negative here.
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    lo = torch.minimum(torch.minimum(a, b), c).ceil().clamp(min=0)
+    hi = torch.maximum(torch.maximum(a, b), c).floor()
+    hi = torch.stack([hi[:, 0].clamp(max=w - 1), hi[:, 1].clamp(max=h - 1)], 1)
+    keep = (area < -1e-12) & (hi[:, 0] >= lo[:, 0]) & (hi[:, 1] >= lo[:, 1])
+    tri = torch.nonzero(keep).squeeze(1)
+    a, b, c, area, lo, hi = a[tri], b[tri], c[tri], area[tri], lo[tri], hi[tri]
+
+    # Barycentric coordinates are affine in the pixel position: λ_i = α_i x + β_i y + γ_i, and
+    # so is the depth. One gather of 12 per-triangle numbers then serves every fragment.
+    def plane(p: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        # Edge function of the edge p → q, divided by the doubled area.
+        alpha = (q[:, 1] - p[:, 1]) / area
+        beta = (p[:, 0] - q[:, 0]) / area
+        gamma = (q[:, 0] * p[:, 1] - p[:, 0] * q[:, 1]) / area
+        return -alpha, -beta, -gamma
+
+    a0, b0, g0 = plane(b, c)
+    a1, b1, g1 = plane(c, a)
+    zt = depth.to(torch.float64)[f[tri]]
+    a2, b2, g2 = -a0 - a1, -b0 - b1, 1.0 - g0 - g1
+    za = a0 * zt[:, 0] + a1 * zt[:, 1] + a2 * zt[:, 2]
+    zb = b0 * zt[:, 0] + b1 * zt[:, 1] + b2 * zt[:, 2]
+    zg = g0 * zt[:, 0] + g1 * zt[:, 1] + g2 * zt[:, 2]
+    bw = hi[:, 0] - lo[:, 0] + 1
+    count = (bw * (hi[:, 1] - lo[:, 1] + 1)).long()
+    coef = torch.stack([a0, b0, g0, a1, b1, g1, za, zb, zg, lo[:, 0], lo[:, 1], bw], 1)
+    start_of = torch.cumsum(count, 0) - count
+    zbuf = torch.full((h * w,), -math.inf, dtype=torch.float64)
+    frags = []
+    # Chunk the triangles so that the candidate fragments never exceed a few million.
+    csum = torch.cumsum(count, 0)
+    budget, first = 4_000_000, 0
+    while first < tri.numel():
+        base = int(csum[first - 1]) if first else 0
+        stop = int(torch.searchsorted(csum, torch.tensor(base + budget), right=True))
+        stop = max(stop, first + 1)
+        sel = torch.arange(first, stop)
+        owner = torch.repeat_interleave(sel, count[sel])
+        k = coef[owner]
+        offs = (torch.arange(base, base + owner.numel()) - start_of[owner]).to(torch.float64)
+        dy = torch.div(offs, k[:, 11], rounding_mode="floor")
+        px = k[:, 9] + offs - dy * k[:, 11]
+        py = k[:, 10] + dy
+        l0 = k[:, 0] * px + k[:, 1] * py + k[:, 2]
+        l1 = k[:, 3] * px + k[:, 4] * py + k[:, 5]
+        l2 = 1.0 - l0 - l1
+        inside = (l0 >= 0) & (l1 >= 0) & (l2 >= 0)
+        owner, px, py = owner[inside], px[inside], py[inside]
+        bary = torch.stack([l0[inside], l1[inside], l2[inside]], 1)
+        k = k[inside]
+        z = k[:, 6] * px + k[:, 7] * py + k[:, 8]
+        pix = (py * w + px).long()
+        zbuf.scatter_reduce_(0, pix, z, reduce="amax")
+        frags.append((pix, owner, bary, z))
+        first = stop
+    if not frags:
+        empty = torch.zeros(0, dtype=torch.long)
+        return empty, empty, xy.new_zeros((0, 3))
+    pix = torch.cat([q[0] for q in frags])
+    owner = torch.cat([q[1] for q in frags])
+    bary = torch.cat([q[2] for q in frags])
+    z = torch.cat([q[3] for q in frags])
+    win = z >= zbuf[pix]
+    pix, owner, bary = pix[win], owner[win], bary[win]
+    # Ties: keep one fragment per pixel (the last written, consistently for all three arrays).
+    slot = torch.full((h * w,), -1, dtype=torch.long)
+    slot[pix] = torch.arange(pix.numel())
+    sel = slot[slot >= 0]
+    return pix[sel], tri[owner[sel]], bary[sel]
+
+
+def render(
+    vertices: Any,
+    triangles: Any,
+    path: str | None = None,
+    view: Any = "front",
+    colors: Any = None,
+    size: int | tuple[int, int] = 512,
+    background: tuple[float, float, float] = (1.0, 1.0, 1.0),
+    bounds: tuple[float, float, float, float] | None = None,
+    light: tuple[float, float, float] = (0.3, 0.4, 1.0),
+    ambient: float = 0.25,
+    margin: float = 0.05,
+) -> np.ndarray:
+    """Render a triangle mesh to an RGB image (orthographic camera, z-buffer, Lambert shading).
+
+    Args:
+        vertices: (V, 3) float tensor or array, millimetres, head frame.
+        triangles: (F, 3) int tensor or array, counter-clockwise seen from outside.
+        path: if given, the image is also written there as a PNG.
+        view: a name of :data:`VIEWS` ("front", "side", "top", "left", "right", "back",
+            "three_quarter"), an (azimuth, elevation) pair in degrees or a (3, 3) rotation.
+        colors: None (light grey), an (3,) RGB colour, or (V, 3) per-vertex colours in [0, 1].
+        size: image side in pixels, or (height, width).
+        background: RGB in [0, 1].
+        bounds: (left, right, bottom, top) of the visible area in camera millimetres; by default
+            the mesh's extent plus ``margin``. Pass the same bounds to frame several meshes alike.
+        light: direction towards the light in camera coordinates (x right, y up, z to viewer).
+        ambient: ambient fraction of the shading, in [0, 1].
+        margin: fractional margin around the mesh when ``bounds`` is None.
+
+    Returns:
+        (H, W, 3) uint8 image.
+
+    Example:
+        >>> from torchcranio.synthetic import head_template
+        >>> t = head_template(12)
+        >>> render(t.vertices, t.triangles, view="side", size=128).shape
+        (128, 128, 3)
+    """
+    v = as_tensor(vertices, "vertices")
+    v = v.double() if not v.is_floating_point() else v.to(torch.float64)
+    f = as_tensor(triangles, "triangles")
+    if v.dim() != 2 or v.shape[1] != 3:
+        raise ShapeError(f"vertices: expected shape (V, 3), got {tuple(v.shape)}")
+    if f.dim() != 2 or f.shape[1] != 3 or f.is_floating_point():
+        raise ShapeError(f"triangles: expected integer shape (F, 3), got {tuple(f.shape)}")
+    check_finite(v, "vertices")
+    f = f.long()
+    if f.numel() and (int(f.min()) < 0 or int(f.max()) >= v.shape[0]):
+        raise ParameterError(f"triangles: indices must lie in [0, {v.shape[0]})")
+    h, w = (int(size), int(size)) if np.isscalar(size) else (int(size[0]), int(size[1]))
+    if h < 2 or w < 2:
+        raise ParameterError(f"size: expected at least 2 pixels, got {size!r}")
+    if colors is None:
+        col = torch.full((v.shape[0], 3), 0.82, dtype=torch.float64)
+    else:
+        col = as_tensor(colors, "colors").to(torch.float64)
+        if col.shape == (3,):
+            col = col.expand(v.shape[0], 3)
+        if col.shape != (v.shape[0], 3):
+            raise ShapeError(f"colors: expected (3,) or ({v.shape[0]}, 3), got {tuple(col.shape)}")
+        check_finite(col, "colors")
+        col = col.clamp(0.0, 1.0)
+    rot = torch.as_tensor(view_rotation(view), dtype=torch.float64)
+    cam = v @ rot.T
+    if bounds is None:
+        seen = cam[torch.unique(f)] if f.numel() else cam
+        lo, hi = seen[:, :2].min(0).values, seen[:, :2].max(0).values
+        pad = margin * float((hi - lo).max())
+        x0, x1, y0, y1 = (
+            float(lo[0]) - pad,
+            float(hi[0]) + pad,
+            float(lo[1]) - pad,
+            float(hi[1]) + pad,
+        )
+    else:
+        x0, x1, y0, y1 = (float(b) for b in bounds)
+    # One isotropic scale (millimetres per pixel) so that shapes are not distorted.
+    scale = min(w / max(x1 - x0, 1e-9), h / max(y1 - y0, 1e-9))
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    xy = torch.stack(
+        [(cam[:, 0] - cx) * scale + 0.5 * w - 0.5, (cy - cam[:, 1]) * scale + 0.5 * h - 0.5], 1
+    )
+    image = torch.empty((h * w, 3), dtype=torch.float64)
+    image[:] = torch.as_tensor(background, dtype=torch.float64)
+    if f.numel():
+        pix, t, bary = _rasterise(xy, cam[:, 2], f, h, w)
+        normals = _vertex_normals(cam, f)
+        n = (bary[:, :, None] * normals[f[t]]).sum(1)
+        n = n / n.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        ld = torch.as_tensor(light, dtype=torch.float64)
+        ld = ld / ld.norm()
+        lambert = (n @ ld).clamp_min(0.0)
+        shade = ambient + (1.0 - ambient) * lambert
+        rgb = (bary[:, :, None] * col[f[t]]).sum(1) * shade[:, None]
+        image[pix] = rgb
+    out = (image.reshape(h, w, 3).clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).numpy()
+    if path is not None:
+        save_png(out, path)
+    return out
+
+
+def save_png(image: np.ndarray, path: str) -> str:
+    """Write an (H, W, 3) uint8 RGB image as a PNG; returns the path."""
+    import os
+
+    import cv2
+
+    arr = np.asarray(image)
+    if arr.dtype != np.uint8 or arr.ndim != 3 or arr.shape[2] != 3:
+        raise ShapeError(f"image: expected an (H, W, 3) uint8 array, got {arr.shape} {arr.dtype}")
+    directory = os.path.dirname(os.fspath(path))
+    if directory:
+        os.makedirs(directory, exist_ok=True)
+    if not cv2.imwrite(os.fspath(path), np.ascontiguousarray(arr[:, :, ::-1])):
+        raise ParameterError(f"path: could not write a PNG to {path!r}")
+    return os.fspath(path)
