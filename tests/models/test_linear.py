@@ -291,3 +291,23 @@ def test_shape_texture_model():
         ShapeTextureModel(shape, random_model(n=5))
     with pytest.raises(ShapeError, match="texture_coeffs"):
         st(torch.ones(2, 4), torch.ones(3, 2))
+
+
+def test_cached_packed_basis_follows_parameter_changes():
+    from torchcranio.models.linear import decode
+
+    model = random_model()
+    b = torch.randn(3, 4, dtype=torch.float64)
+    ref = decode(b, model.mean, model.components, model.stddev)
+    torch.testing.assert_close(model(b), ref, rtol=1e-12, atol=1e-12)
+    with torch.no_grad():
+        model.mean += 1.0
+        model.components[0] *= 2.0
+    expected = ref + 1.0 + b[:, :1, None] * model.stddev[0] * model.components[0] / 2.0
+    torch.testing.assert_close(model(b), expected, rtol=1e-12, atol=1e-12)
+    # Gradients reach coefficients through the cached path, and parameters once trainable.
+    c = b.clone().requires_grad_(True)
+    model(c).sum().backward()
+    torch.testing.assert_close(
+        c.grad, (model.components.sum((1, 2)) * model.stddev)[:4].expand(3, 4)
+    )

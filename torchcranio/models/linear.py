@@ -369,8 +369,36 @@ class LinearModel(nn.Module):
             (B, N, D) vertex sets, or (N, D) for unbatched input.
         """
         c, batched = self._check_coeffs(coeffs)
-        out = decode(c, self.mean, self.components, self.stddev)
+        if _tracing() or (
+            torch.is_grad_enabled() and (self.mean.requires_grad or self.components.requires_grad)
+        ):
+            # Training and export: the plain differentiable GEMM-with-bias.
+            out = decode(c, self.mean, self.components, self.stddev)
+        else:
+            # Frozen basis: the mean rides in the GEMM as one more basis row, which saves the
+            # separate pass that writes the bias into the (B, N·D) output (same arithmetic).
+            k = c.shape[-1]
+            scaled = torch.cat([c * self.stddev[:k], c.new_ones(c.shape[0], 1)], dim=1)
+            out = (scaled @ self._packed_basis(k)).reshape(-1, self.n_vertices, self.dim)
         return out if batched else out[0]
+
+    def _packed_basis(self, k: int) -> torch.Tensor:
+        """(k + 1, N·D) cached ``[components[:k]; mean]``, rebuilt when a parameter changes."""
+        mean, comps = self.mean, self.components
+        key = (
+            k,
+            mean.dtype,
+            mean.device,
+            mean.data_ptr(),
+            comps.data_ptr(),
+            mean._version,
+            comps._version,
+        )
+        if getattr(self, "_pack_key", None) != key:
+            flat = comps.detach()[:k].reshape(k, -1)
+            self._pack = torch.cat([flat, mean.detach().reshape(1, -1)])
+            self._pack_key = key
+        return self._pack
 
     def sample(
         self,
