@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 
 from torchcranio.errors import ParameterError
@@ -70,13 +71,40 @@ def edges(triangles: Any) -> torch.Tensor:
 
 def _unique_edges(f: torch.Tensor) -> torch.Tensor:
     e = torch.cat([f[:, [1, 2]], f[:, [2, 0]], f[:, [0, 1]]], dim=0)
-    e = torch.sort(e, dim=1).values
-    return torch.unique(e, dim=0)
+    e = torch.sort(e, dim=1).values.cpu().numpy()
+    # Unique integer keys sort much faster than unique rows.
+    n = int(e.max()) + 1 if e.size else 1
+    keys = np.unique(e[:, 0] * n + e[:, 1])
+    return torch.from_numpy(np.stack([keys // n, keys % n], axis=1)).to(f.device)
 
 
 def _sparse(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, n: int) -> torch.Tensor:
-    idx = torch.stack([rows, cols])
-    return torch.sparse_coo_tensor(idx, vals, (n, n), check_invariants=False).coalesce()
+    """Coalesced (n, n) COO tensor summing duplicate entries, differentiable in ``vals``.
+
+    One sort of the integer keys ``row · n + col`` gives the pattern and each entry's slot;
+    the values are then summed into it with ``index_add`` (faster than ``Tensor.coalesce``).
+    """
+    keys = rows.cpu().numpy() * n + cols.cpu().numpy()
+    order = np.argsort(keys)
+    sorted_keys = keys[order]
+    first = np.empty(len(keys), dtype=bool)
+    first[:1] = True
+    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=first[1:])
+    slot = np.empty(len(keys), dtype=np.int64)
+    slot[order] = np.cumsum(first) - 1
+    pattern = sorted_keys[first]
+    values = torch.zeros(len(pattern), dtype=vals.dtype, device=vals.device).index_add(
+        0, torch.from_numpy(slot).to(vals.device), vals
+    )
+    idx = torch.from_numpy(np.stack([pattern // n, pattern % n])).to(vals.device)
+    return torch.sparse_coo_tensor(idx, values, (n, n), is_coalesced=True, check_invariants=False)
+
+
+def _diagonal(index: torch.Tensor, vals: torch.Tensor, n: int) -> torch.Tensor:
+    """Coalesced diagonal (n, n) COO tensor with ``d[index[k]] += vals[k]``."""
+    d = torch.zeros(n, dtype=vals.dtype, device=vals.device).index_add(0, index, vals)
+    idx = torch.arange(n, device=vals.device).expand(2, n)
+    return torch.sparse_coo_tensor(idx, d, (n, n), is_coalesced=True, check_invariants=False)
 
 
 def cotangent_laplacian(vertices: Any, triangles: Any) -> torch.Tensor:
@@ -140,8 +168,7 @@ def mass_matrix(vertices: Any, triangles: Any, kind: str = "barycentric") -> tor
     area = dbl / 2.0
     flat = f.T.reshape(-1)  # corner-major: all corner-0 vertices, then corner 1, then corner 2
     if kind == "barycentric":
-        vals = (area / 3.0).repeat(3)
-        return _sparse(flat, flat, vals, n)
+        return _diagonal(flat, (area / 3.0).repeat(3), n)
     if kind == "full":
         i = torch.cat([f[:, 1], f[:, 2], f[:, 0]])
         j = torch.cat([f[:, 2], f[:, 0], f[:, 1]])
@@ -165,7 +192,7 @@ def mass_matrix(vertices: Any, triangles: Any, kind: str = "barycentric") -> tor
     any_obtuse = obtuse.any(-1, keepdim=True)
     mixed = torch.where(obtuse, area.unsqueeze(-1) / 2.0, area.unsqueeze(-1) / 4.0)
     corner_area = torch.where(any_obtuse, mixed, voronoi)
-    return _sparse(flat, flat, corner_area.T.reshape(-1), n)
+    return _diagonal(flat, corner_area.T.reshape(-1), n)
 
 
 def uniform_laplacian(
