@@ -290,7 +290,8 @@ def levenberg_marquardt(
         if p.prior > 0:
             diag[:, :k] += p.prior
         # Marquardt scaling: damp each parameter in proportion to its own curvature.
-        scale = diag.detach().clone().clamp_min(tiny * diag.detach().amax(-1, keepdim=True))
+        # (Not detached: the damped step is part of the unrolled computation autograd follows.)
+        scale = diag.clone().clamp_min(tiny * diag.detach().amax(-1, keepdim=True))
         diag += mu[:, None] * scale
         g = torch.cat([g_c, g_p], -1)
         if fix_scale:  # a rigid fit: the log-scale row and column become the identity
