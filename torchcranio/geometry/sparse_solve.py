@@ -17,7 +17,8 @@ columns and all batch elements of ``X0``/``C`` go through one solve.
 
 Back ends, chosen by measurement (``benchmarks/geometry.py``, ~10k-vertex mesh, 2 cores):
 cholespy (CHOLMOD's supernodal Cholesky) factorises and solves fastest and is used when
-installed; otherwise scipy's SuperLU in symmetric mode (``splu``), or ``factorized``.
+installed; otherwise scipy's SuperLU (``splu``, COLAMD ordering), or ``factorized`` (UMFPACK when
+scikit-umfpack is installed, else the same SuperLU).
 
 Gradients: ``X = A⁻¹ b`` with ``A`` symmetric, so the vector-Jacobian product is ``A⁻¹ g``, one
 more solve with the same factor; gradients reach ``X0`` and ``C`` (``L``, ``S`` and ``W`` are
@@ -144,14 +145,9 @@ class _Factor:
         else:
             try:
                 if backend == "splu":
-                    # A is SPD: a symmetric ordering without off-diagonal pivoting keeps the
-                    # factor small.
-                    self._lu = spla.splu(
-                        A,
-                        permc_spec="MMD_AT_PLUS_A",
-                        diag_pivot_thresh=0.0,
-                        options={"SymmetricMode": True},
-                    )
+                    # Default COLAMD ordering: measured faster to factorise and to solve here
+                    # than the symmetric MMD orderings, despite ~25 % more fill.
+                    self._lu = spla.splu(A)
                 else:
                     self._solve1 = spla.factorized(A)
             except RuntimeError as exc:  # SuperLU: "Factor is exactly singular"
