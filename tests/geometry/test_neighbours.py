@@ -103,3 +103,16 @@ def test_bad_inputs():
         nearest_neighbours(torch.zeros(4, 3), torch.zeros(5, 3), method="faiss")
     with pytest.raises(ParameterError, match="max_distance"):
         mutual_nearest_neighbours(torch.zeros(4, 3), torch.zeros(5, 3), max_distance=-1.0)
+
+
+def test_float32_far_from_origin():
+    # Coordinates ~1 m from the origin in float32: the brute-force pass centres first and still
+    # finds the exact neighbours.
+    g = torch.Generator().manual_seed(6)
+    p = (torch.randn(400, 3, generator=g) * 20 + 1000).float()
+    q = (torch.randn(300, 3, generator=g) * 20 + 1000).float()
+    d, i = nearest_neighbours(q, p, method="torch")
+    rd, ri = cKDTree(p.double().numpy()).query(q.double().numpy())
+    assert d.dtype == torch.float32
+    assert np.array_equal(i.numpy(), ri)
+    np.testing.assert_allclose(d.double().numpy(), rd, atol=1e-4)

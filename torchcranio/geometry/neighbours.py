@@ -87,9 +87,12 @@ def _brute_force(q: torch.Tensor, p: torch.Tensor, k: int) -> torch.Tensor:
     b, m, _ = q.shape
     n = p.shape[1]
     chunk = max(1, _BLOCK // max(n, 1))
-    p_sq = (p * p).sum(-1).unsqueeze(1)  # (B, 1, N)
     out = []
     with torch.no_grad():
+        # Centring first keeps |q|² and |p|² small, so the expansion loses little precision.
+        centre = p.mean(1, keepdim=True)
+        q, p = q - centre, p - centre
+        p_sq = (p * p).sum(-1).unsqueeze(1)  # (B, 1, N)
         for s in range(0, m, chunk):
             qc = q[:, s : s + chunk]
             d2 = torch.baddbmm(p_sq, qc, p.transpose(1, 2), alpha=-2.0)
