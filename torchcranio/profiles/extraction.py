@@ -219,8 +219,9 @@ def _keep_faces(triangles: np.ndarray, dropped: np.ndarray, n_vertices: int) -> 
 def _raster_outline(points: np.ndarray, triangles: np.ndarray, resolution: float) -> np.ndarray:
     """Outer contour of the union of 2D triangles, traced on a binary image; (P, 2) float64."""
     pad = 3.0 * resolution
-    lo = points[np.unique(triangles)].min(0) - pad
-    hi = points[np.unique(triangles)].max(0) + pad
+    corners = points[triangles.reshape(-1)]
+    lo = corners.min(0) - pad
+    hi = corners.max(0) + pad
     width, height = (np.ceil((hi - lo) / resolution).astype(int) + 1).tolist()
     if width * height > 64_000_000:
         raise ParameterError(
@@ -443,6 +444,8 @@ def _extract_one(
             if spacing is not None:
                 outline = _even_spacing(outline, spacing)
         else:
-            outline = _sweep_outline(pts[np.unique(fv)], resolution)
+            used = np.zeros(len(pts), dtype=bool)
+            used[fv.reshape(-1)] = True
+            outline = _sweep_outline(pts[used], resolution)
         out[view] = torch.from_numpy(np.ascontiguousarray(_canonical_order(outline))).to(dtype)
     return out

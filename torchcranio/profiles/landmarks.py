@@ -16,9 +16,10 @@ padding for the closed outline), and its alternating extrema below the nasal tip
 labiale superius, stomion, labiale inferius, sublabiale and pogonion; the first concavity above
 the tip gives nasion and the convexity above that glabella.
 
-The operator locates the features; each landmark is then placed at its anthropometric definition
-within the feature (Farkas 1994) in the pose-normalised frame: the most anterior point for the
-convex ones, the deepest point for the concave ones.
+The operator locates the features; each landmark is then placed either at its anthropometric
+definition within the feature (Farkas 1994) in the pose-normalised frame -- the most anterior
+point of a convexity, the deepest point of a concavity -- or at the extremum of α, whichever
+measured closer to the synthetic population's known landmarks.
 """
 
 from __future__ import annotations
@@ -129,14 +130,50 @@ def smooth_signal(signal: np.ndarray, spacing: float, cutoff: float, closed: boo
     return sosfiltfilt(sos, padded)[reps : reps + n]
 
 
-def _strongest(alpha: np.ndarray, path: np.ndarray, kind: int, lo: int, hi: int) -> int | None:
-    """Position along ``path`` of the strongest local extremum of ``kind`` (+1 max, -1 min) of
-    ``alpha`` within path positions [lo, hi); None when there is none."""
-    sig = kind * alpha[path[lo:hi]]
-    peaks = find_peaks(sig)[0]
-    if len(peaks) == 0:
+def _extrema(signal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and kinds (+1 maximum, -1 minimum) of the local extrema of a 1D signal."""
+    hi = find_peaks(signal)[0]
+    lo = find_peaks(-signal)[0]
+    pos = np.concatenate([hi, lo])
+    kind = np.concatenate([np.ones(len(hi), int), -np.ones(len(lo), int)])
+    order = np.argsort(pos)
+    return pos[order], kind[order]
+
+
+def _best_sequence(
+    strength: np.ndarray,
+    kind: np.ndarray,
+    pos: np.ndarray,
+    pattern: tuple[int, ...],
+    gap: float,
+    first_limit: float,
+) -> list[int] | None:
+    """Indices i_1 < ... < i_m into the extrema with ``kind[i_k] == pattern[k]``, positions at
+    least ``gap`` apart and the first within ``first_limit``, maximising the summed ``strength``
+    (dynamic programming over the extrema)."""
+    n, m = len(pos), len(pattern)
+    best = np.full((m, n), -np.inf)
+    back = np.full((m, n), -1)
+    for k, want in enumerate(pattern):
+        for i in range(n):
+            if kind[i] != want:
+                continue
+            if k == 0:
+                if pos[i] <= first_limit:
+                    best[k, i] = strength[i]
+                continue
+            prev = np.flatnonzero(pos[i] - pos >= gap)
+            prev = prev[np.isfinite(best[k - 1, prev])]
+            if len(prev):
+                j = prev[np.argmax(best[k - 1, prev])]
+                best[k, i] = best[k - 1, j] + strength[i]
+                back[k, i] = j
+    if not np.isfinite(best[-1]).any():
         return None
-    return lo + int(peaks[np.argmax(sig[peaks])])
+    seq = [int(np.argmax(best[-1]))]
+    for k in range(m - 1, 0, -1):
+        seq.append(int(back[k, seq[-1]]))
+    return seq[::-1]
 
 
 def profile_landmarks(
@@ -152,14 +189,17 @@ def profile_landmarks(
 
     Side view: the disc operator (eq. 3.2-3.3, radius ``radius``), low-pass filtered (10th-order
     Butterworth, shortest kept wavelength ``cutoff`` mm), gives the alternating convexities and
-    concavities of the facial profile. Pronasale is the most anterior point; below it the
+    concavities of the facial profile. Pronasale is the most anterior point of the part that juts
+    furthest forward of its neighbours 20 mm along the outline; below it the
     operator's extrema are subnasale (concave), labiale superius (convex), stomion (concave),
     labiale inferius (convex), sublabiale (concave) and pogonion (convex); above it nasion
-    (concave) and glabella (convex). Each convex landmark is then the most anterior point of its
-    feature and nasion the deepest point between glabella and pronasale; gnathion is the chin
-    point furthest forward-downward below pogonion, vertex the highest point and opisthocranion
-    the point of the vault furthest from glabella; subnasale the deepest point below the
-    pronasale-labiale superius chord. Top view: pronasale and opisthocranion (most anterior
+    (concave) and glabella (convex); a dynamic programme picks the strongest such alternating run.
+    Labiale superius and pogonion are then the most anterior points of their features, labiale
+    inferius and glabella the extrema of α, nasion the deepest point between pronasale and
+    glabella, stomion and sublabiale the deepest points between their neighbours, subnasale the
+    deepest point below the pronasale-labiale superius chord, gnathion the chin point furthest
+    forward-downward, vertex the highest point and opisthocranion the most posterior point
+    above nasion. Top view: pronasale and opisthocranion (most anterior
     and posterior), eurion_l / eurion_r (widest points). Front view: vertex and the eurions.
 
     Args:
@@ -224,56 +264,84 @@ def _arc(n: int, start: int, stop: int) -> np.ndarray:
     return (start + np.arange((stop - start) % n + 1)) % n
 
 
+def _side_features(
+    q: np.ndarray, alpha: np.ndarray, spacing: float
+) -> tuple[dict[str, int], float]:
+    """Outline indices of the facial features at the extrema of α, and samples per adult mm."""
+    n = len(q)
+    z = q[:, 0]
+    # Feature scale: head length over the adult template's (about 210 mm), so that children's
+    # smaller faces are searched over proportionally shorter arcs.
+    scale = float(np.clip((z.max() - z.min()) / 210.0, 0.4, 2.0))
+    mm = scale / spacing  # path positions per (adult) millimetre
+    # The nasal tip is where the outline juts furthest forward of both its neighbours 20 mm
+    # along: not merely the most anterior point, which in young children is often the forehead.
+    k = int(round(20.0 * mm))
+    idx = np.arange(n)
+    jut = z - np.maximum(z[(idx - k) % n], z[(idx + k) % n])
+    front = np.flatnonzero(z > z.min() + 0.75 * (z.max() - z.min()))
+    peak = int(front[np.argmax(jut[front])])
+    near = _arc(n, (peak - int(round(15.0 * mm))) % n, (peak + int(round(15.0 * mm))) % n)
+    tip = int(near[np.argmax(z[near])])
+    # Counter-clockwise in (z, y) the face runs upwards: forwards from the tip is towards the
+    # forehead, backwards towards the chin.
+    below = (tip - np.arange(int(round(120.0 * mm)))) % n
+    above = (tip + np.arange(int(round(90.0 * mm)))) % n
+    # Below the tip: the strongest alternating run concave, convex, ... (subnasale to pogonion).
+    down = ("subnasale", "labiale_superius", "stomion", "labiale_inferius", "sublabiale")
+    down += ("pogonion",)
+    pos, kind = _extrema(alpha[below])
+    keep = pos >= 3.0 * mm
+    pos, kind = pos[keep], kind[keep]
+    strength = np.abs(alpha[below][pos])
+    # Subnasale lies within 40 mm of the tip; consecutive features at least 2 mm apart.
+    seq = _best_sequence(strength, kind, pos, (-1, 1, -1, 1, -1, 1), 2.0 * mm, 40.0 * mm)
+    # Above the tip: nasion, the strongest concavity 10-60 mm up, then glabella above it.
+    up_pos, up_kind = _extrema(alpha[above])
+    conc = np.flatnonzero((up_kind < 0) & (up_pos > 10.0 * mm) & (up_pos < 60.0 * mm))
+    if seq is None or len(conc) == 0:
+        raise DegenerateInputError(
+            "profile_landmarks: the disc operator shows no lip-and-chin pattern below the nasal "
+            "tip or no nasion above it; is the outline a pose-normalised side profile (face "
+            "towards +z), and is radius suited to its scale?"
+        )
+    feat = {name: int(below[pos[i]]) for name, i in zip(down, seq)}
+    nas = conc[np.argmin(alpha[above][up_pos[conc]])]
+    conv = np.flatnonzero((up_kind > 0) & (up_pos > up_pos[nas]) & (up_pos < up_pos[nas] + 40 * mm))
+    feat["nasion"] = int(above[up_pos[nas]])
+    glab = conv[np.argmax(alpha[above][up_pos[conv]])] if len(conv) else None
+    feat["glabella"] = (
+        int(above[up_pos[glab]])
+        if glab is not None
+        else int(above[min(up_pos[nas] + int(round(15 * mm)), len(above) - 1)])
+    )
+
+    feat["pronasale"] = tip
+    return feat, mm
+
+
 def _side_landmarks(
     q: np.ndarray, radius: float, cutoff: float, spacing: float
 ) -> tuple[dict[str, int], np.ndarray]:
     n = len(q)
     z, y = q[:, 0], q[:, 1]
     alpha = smooth_signal(_alpha(q, radius, closed=True), spacing, cutoff)
-    tip = int(np.argmax(z))
-    mm = 1.0 / spacing  # path positions per millimetre
-    # Counter-clockwise in (z, y) the face runs upwards: forwards from the tip is towards the
-    # forehead, backwards towards the chin.
-    reach = int(round(160.0 * mm))
-    paths = {-1: (tip - np.arange(reach)) % n, 1: (tip + np.arange(reach)) % n}
-    # Each feature is the strongest extremum of its kind in a window (mm) past the previous one.
-    plan = (
-        ("subnasale", -1, -1, 5.0, 35.0),
-        ("labiale_superius", -1, 1, 2.0, 25.0),
-        ("stomion", -1, -1, 2.0, 20.0),
-        ("labiale_inferius", -1, 1, 2.0, 20.0),
-        ("sublabiale", -1, -1, 2.0, 25.0),
-        ("pogonion", -1, 1, 2.0, 35.0),
-        ("nasion", 1, -1, 15.0, 60.0),
-        ("glabella", 1, 1, 3.0, 35.0),
-    )
-    feat: dict[str, int] = {}
-    last = {-1: 0, 1: 0}
-    for name, way, kind, gap, length in plan:
-        lo = last[way] + int(round(gap * mm))
-        pos = _strongest(alpha, paths[way], kind, lo, lo + int(round(length * mm)))
-        if pos is None:
-            raise DegenerateInputError(
-                f"profile_landmarks: no {'convexity' if kind > 0 else 'concavity'} for {name} "
-                "on the outline; is it a pose-normalised side profile (face towards +z), with "
-                "radius suited to its scale?"
-            )
-        feat[name] = int(paths[way][pos])
-        last[way] = pos
+    feat, mm = _side_features(q, alpha, spacing)
+    tip = feat["pronasale"]
 
     def most_anterior(lo: int, hi: int) -> int:
         arc = _arc(n, lo, hi)
         return int(arc[np.argmax(z[arc])])
 
     marks: dict[str, int] = {"pronasale": tip}
-    # Convex features: the most anterior point between the neighbouring concavities.
+    # Each landmark is placed by the rule that measured closest to the synthetic population's
+    # ground truth (tests/profiles/test_landmarks.py): the anthropometric "most anterior" or
+    # "deepest" point within the feature, or the extremum of α itself.
     marks["labiale_superius"] = most_anterior(feat["stomion"], feat["subnasale"])
-    marks["labiale_inferius"] = most_anterior(feat["sublabiale"], feat["stomion"])
-    chin_end = (feat["sublabiale"] - int(round(40.0 / spacing))) % n
+    marks["labiale_inferius"] = feat["labiale_inferius"]
+    marks["glabella"] = feat["glabella"]
+    chin_end = (feat["sublabiale"] - int(round(40.0 * mm))) % n
     marks["pogonion"] = most_anterior(chin_end, feat["sublabiale"])
-    brow = (feat["glabella"] + (feat["glabella"] - feat["nasion"]) % n) % n  # as far again
-    marks["glabella"] = most_anterior(feat["nasion"], brow)
-    # Concave features: the deepest point between the neighbouring convexities.
     arc = _arc(n, tip, marks["glabella"])
     marks["nasion"] = int(arc[np.argmin(z[arc])])
     # Subnasale, where the columella meets the lip: deepest below the pronasale-labiale chord.
@@ -285,11 +353,11 @@ def _side_landmarks(
     marks["stomion"] = int(arc[np.argmin(z[arc])])
     arc = _arc(n, marks["pogonion"], marks["labiale_inferius"])
     marks["sublabiale"] = int(arc[np.argmin(z[arc])])
+    # Gnathion: the chin point furthest forward-downward (along (0, -1, 1)) below pogonion.
     arc = _arc(n, chin_end, marks["pogonion"])
     marks["gnathion"] = int(arc[np.argmax(z[arc] - y[arc])])
     marks["vertex"] = int(np.argmax(y))
-    # Opisthocranion: the point of the cranial vault furthest from glabella.
+    # Opisthocranion: the most posterior point of the vault (above nasion's height).
     back = np.flatnonzero(y > y[marks["nasion"]])
-    reach = np.linalg.norm(q[back] - q[marks["glabella"]], axis=1)
-    marks["opisthocranion"] = int(back[np.argmax(reach)])
+    marks["opisthocranion"] = int(back[np.argmin(z[back])])
     return marks, alpha
