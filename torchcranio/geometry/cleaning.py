@@ -14,7 +14,7 @@ repaired without guessing which triangles are wrong, so they are reported and, w
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import scipy.sparse as sp
@@ -67,14 +67,14 @@ class MeshReport:
     triangle_map: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.long))
     fixed: bool = False
 
-    _FIXABLE = (
+    _FIXABLE: ClassVar[tuple[str, ...]] = (
         "duplicate_vertices",
         "unreferenced_vertices",
         "degenerate_triangles",
         "duplicate_triangles",
         "flipped_triangles",
     )
-    _UNFIXABLE = ("non_manifold_edges", "non_orientable_edges")
+    _UNFIXABLE: ClassVar[tuple[str, ...]] = ("non_manifold_edges", "non_orientable_edges")
 
     def problems(self) -> list[str]:
         """Readable lines, one per kind of problem found in the input."""
