@@ -4,15 +4,17 @@ Exact, not approximate. Per query point a KD-tree gives candidate triangles (the
 centroids are nearest); the answer is certified when even the nearest centroid left out could not
 hold a closer point (``d_k − r_max > best`` with ``r_max`` the largest centroid-to-corner radius),
 and the few uncertified points (outliers far from the surface, very uneven triangles) search a ball
-of radius ``best + r_max`` instead. Point-triangle distances are computed in torch with the
-Voronoi-region classification of Ericson, *Real-Time Collision Detection* (2005) §5.1.5, so the
-distance and closest point are differentiable in both the points and the vertices.
+of radius ``best + r_max`` instead, in chunks of bounded memory. Such far points cost the most
+(about 1 ms each for a 20k-triangle head-sized mesh 1 m away, on one core). Point-triangle
+distances are computed in torch with the Voronoi-region classification of Ericson, *Real-Time
+Collision Detection* (2005) §5.1.5, so the distance and closest point are differentiable in both
+the points and the vertices.
 
 When libigl is installed (the ``test`` extra; ``pip install libigl``), ``method="auto"`` lets its
 C++ AABB tree (``igl.point_mesh_squared_distance``) pick the triangles instead: it agrees with
-the torch search to ~1e-13 mm and is one to two orders of magnitude faster on the CPU
-(``benchmarks/geometry.py``). Barycentrics, points and distances are then computed in torch as
-above, so the result and its gradients are the same.
+the KD-tree search to ~1e-13 mm and is several times faster on the CPU (``benchmarks/geometry.py``).
+Barycentrics, points and distances are then computed in torch as above, so the result and its
+gradients are the same.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ __all__ = ["SurfaceProjection", "point_to_surface", "closest_point_on_triangles"
 # Candidate triangles per point tried first; most points are certified with these.
 _K_CANDIDATES = 8
 # Point-triangle pairs evaluated at once.
-_PAIR_BLOCK = 1 << 20
+_PAIR_BLOCK = 1 << 18
 
 
 class SurfaceProjection(NamedTuple):
@@ -134,7 +136,8 @@ def _closest_triangles(q: np.ndarray, v: np.ndarray, f: np.ndarray) -> np.ndarra
     """Index of the closest triangle (P,) for each query point; float64 numpy inputs."""
     tri_xyz = v[f]  # (F, 3, 3)
     centroid = tri_xyz.mean(1)
-    r_max = float(np.sqrt(((tri_xyz - centroid[:, None]) ** 2).sum(-1)).max())
+    radius = np.sqrt(((tri_xyz - centroid[:, None]) ** 2).sum(-1)).max(1)
+    r_max = float(radius.max())
     tree = cKDTree(centroid)
     k = min(_K_CANDIDATES, len(f))
     dk, tk = tree.query(q, k=k, workers=-1)
@@ -145,14 +148,25 @@ def _closest_triangles(q: np.ndarray, v: np.ndarray, f: np.ndarray) -> np.ndarra
     best = np.sqrt(best_d2)
     # Triangles outside the k nearest centroids lie at least d_k − r_max away.
     todo = np.flatnonzero((dk[:, -1] - r_max < best) & (k < len(f)))
-    if len(todo):
-        balls = tree.query_ball_point(q[todo], best[todo] + r_max + 1e-12, workers=-1)
-        counts = np.fromiter((len(x) for x in balls), dtype=np.int64, count=len(todo))
-        qi2 = np.repeat(todo, counts)
-        ti2 = np.fromiter((t for x in balls for t in x), dtype=np.int64, count=int(counts.sum()))
+    if not len(todo):
+        return best_t
+    reach = best[todo] + r_max + 1e-12
+    counts = tree.query_ball_point(q[todo], reach, workers=-1, return_length=True)
+    # Points far from the surface see many triangles: take them in chunks of bounded size.
+    chunk_id = np.cumsum(counts) // (4 * _PAIR_BLOCK)
+    for c in np.unique(chunk_id):
+        sel = todo[chunk_id == c]
+        balls = tree.query_ball_point(q[sel], reach[chunk_id == c], workers=-1)
+        n_in = np.fromiter((len(x) for x in balls), dtype=np.int64, count=len(sel))
+        qi2 = np.repeat(sel, n_in)
+        ti2 = np.fromiter((t for x in balls for t in x), dtype=np.int64, count=int(n_in.sum()))
+        # Keep only triangles whose own bounding sphere could beat the current best.
+        gap = np.linalg.norm(q[qi2] - centroid[ti2], axis=1) - radius[ti2]
+        near = gap <= best[qi2] + 1e-12
+        qi2, ti2 = qi2[near], ti2[near]
         t2, d22 = _best_per_query(qi2, ti2, _pair_distances(q, tri_xyz, qi2, ti2), len(q))
-        better = d22[todo] < best_d2[todo]
-        best_t[todo[better]] = t2[todo[better]]
+        better = d22[sel] < best_d2[sel]
+        best_t[sel[better]] = t2[sel[better]]
     return best_t
 
 
