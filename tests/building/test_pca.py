@@ -81,6 +81,10 @@ def test_gram_and_covariance_routes_agree(monkeypatch):
 
 def test_dtype_and_errors():
     x = torch.randn(6, 10, 3)
+    x64 = x.double()
+    keep = x64.clone()
+    pca(x64, weights=torch.rand(10) + 0.5)
+    torch.testing.assert_close(x64, keep, rtol=0, atol=0)  # the input is never modified
     res = pca(x)
     assert res.components.dtype == torch.float32 and res.stddev.dtype == torch.float32
     with pytest.raises(DegenerateInputError):

@@ -81,6 +81,7 @@ def generalisation(
     """
     from torchcranio.building.build import vertex_mass
     from torchcranio.building.gpa import generalized_procrustes
+    from torchcranio.building.pca import eigh_descending
 
     x = _check_meshes(meshes)
     s, n, d = x.shape
@@ -117,8 +118,8 @@ def generalisation(
         idx = torch.cat([torch.arange(i), torch.arange(i + 1, s)])
         g_sub = gram[idx][:, idx]
         # The fold's centred Gram matrix Y M Yᵀ = H G_sub H (Y = H X_fold).
-        evals, evecs = torch.linalg.eigh(centre @ g_sub @ centre)
-        evals, evecs = evals.flip(0)[:k], evecs.flip(1)[:, :k]
+        evals, evecs = eigh_descending(centre @ g_sub @ centre)
+        evals, evecs = evals[:k], evecs[:, :k]
         # Directions without variance (duplicate shapes, k above the rank) contribute nothing.
         valid = evals > 1e-10 * evals[0]
         evals = torch.where(valid, evals, torch.ones_like(evals))
