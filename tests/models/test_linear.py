@@ -311,3 +311,32 @@ def test_cached_packed_basis_follows_parameter_changes():
     torch.testing.assert_close(
         c.grad, (model.components.sum((1, 2)) * model.stddev)[:4].expand(3, 4)
     )
+
+
+def test_surrey_face_model_round_trips(shared_dir, tmp_path):
+    """A real PCA face model (SFM, 3448 vertices, 63 components) from ../shared."""
+    from torchcranio import load, save
+    from torchcranio.export import OnnxModel, to_onnx
+
+    data = np.load(shared_dir / "data" / "sfm" / "sfm_shape_3448.npz")
+    model = LinearModel(
+        data["mean"], data["components"], np.sqrt(data["eigenvalues"]), triangles=data["triangles"]
+    )
+    assert orthonormality_error(model.components) < 1e-5
+    gen = torch.Generator().manual_seed(1)
+    b = torch.randn(4, 63, generator=gen)
+    faces = model(b)
+    ref = data["mean"] + np.einsum(
+        "bk,knd->bnd", b.numpy() * np.sqrt(data["eigenvalues"]), data["components"]
+    )
+    np.testing.assert_allclose(faces.numpy(), ref, atol=2e-3)  # float32, coordinates ~100 mm
+    torch.testing.assert_close(model.project(faces), b, atol=2e-3, rtol=0)
+    # Whole face from its first 845 vertices: a model sample is recovered (the mean is ~5 mm off).
+    part = torch.arange(845)
+    recon = model.reconstruct_partial(faces[:, :845], part, noise=1e-2)
+    assert float((recon - faces).norm(dim=-1).mean()) < 0.01
+    back = load(save(model, tmp_path / "sfm.safetensors"))
+    torch.testing.assert_close(back.components, model.components, rtol=0, atol=0)
+    runner = OnnxModel(to_onnx(model, tmp_path / "sfm.onnx"))
+    out = runner(b)
+    assert float((out - faces).abs().max() / faces.abs().max()) <= 1e-5
