@@ -5,6 +5,17 @@ Frame: millimetres, x towards the subject's left, y up, z forward, origin midway
 canals; the template is mirror-symmetric about x = 0.
 """
 
+from torchcranio.synthetic.ears import (
+    EAR_LANDMARK_NAMES,
+    EAR_PARAMETERS,
+    EarLandmarks2D,
+    EarPopulation,
+    EarTemplate,
+    ear_landmarks_2d,
+    ear_population,
+    ear_template,
+    scaled_orthographic,
+)
 from torchcranio.synthetic.population import (
     MODE_SD_MM,
     ClinicalPair,
@@ -32,4 +43,13 @@ __all__ = [
     "Scan",
     "scan",
     "HOLE_NAMES",
+    "EarTemplate",
+    "ear_template",
+    "EarPopulation",
+    "ear_population",
+    "EarLandmarks2D",
+    "ear_landmarks_2d",
+    "scaled_orthographic",
+    "EAR_LANDMARK_NAMES",
+    "EAR_PARAMETERS",
 ]
