@@ -337,3 +337,63 @@ def test_degenerate_and_bad_input_errors() -> None:
         cpd.rigid(y, y, source_mask=torch.ones(29, dtype=torch.bool))
     with pytest.raises(ShapeError, match="prior"):
         cpd.rigid(y, y, prior=([0, 1], [0]))
+
+
+# --------------------------------------------------------------------------------------------
+# Building blocks against dense references
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_chunked_e_step_matches_dense_posterior(dtype: torch.dtype) -> None:
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(70, 3, generator=g, dtype=torch.float64)
+    y = torch.randn(50, 3, generator=g, dtype=torch.float64)
+    s2, w = 0.4, 0.15
+    k = torch.exp(-((x[None] - y[:, None]) ** 2).sum(-1) / (2 * s2))
+    c = (2 * math.pi * s2) ** 1.5 * w / (1 - w) * 50 / 70
+    p = k / (k.sum(0) + c)
+    post = cpd.e_step(x.to(dtype), y.to(dtype), s2, w, block=50 * 8)  # 8 columns per block
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    assert torch.allclose(post.p1.double(), p.sum(1), atol=tol)
+    assert torch.allclose(post.pt1.double(), p.sum(0), atol=tol)
+    assert torch.allclose(post.px.double(), p @ x, atol=tol)
+    assert float(post.np) == pytest.approx(float(p.sum()), rel=1e-5)
+    assert float(cpd.initial_sigma2(x, y)) == pytest.approx(
+        float(((x[None] - y[:, None]) ** 2).sum() / (3 * 50 * 70)), rel=1e-12
+    )
+
+
+def test_kernel_products_and_m_steps_against_dense_solves() -> None:
+    g = torch.Generator().manual_seed(4)
+    y = torch.randn(120, 3, generator=g, dtype=torch.float64)
+    x = torch.randn(150, 3, generator=g, dtype=torch.float64)
+    dense = cpd.gaussian_kernel(y, y, 0.8)
+    v = torch.randn(120, 3, generator=g, dtype=torch.float64)
+    assert torch.allclose(cpd.kernel_matmul(y, y, v, 0.8, block=120 * 7), dense @ v, atol=1e-12)
+    post = cpd.e_step(x, y, 0.5, 0.0)
+    f = post.px - post.p1[:, None] * y
+    reg = 2.0 * 0.05
+    a = post.p1[:, None] * dense + reg * torch.eye(120, dtype=torch.float64)
+    w_ref = torch.linalg.solve(a, f)
+    w_cg, disp = cpd.update_nonrigid(y, post, reg, dense, solver="cg", cg_tol=1e-12)
+    assert torch.allclose(w_cg, w_ref, atol=1e-8 * float(w_ref.abs().max()))
+    assert torch.allclose(disp, dense @ w_ref, atol=1e-9)
+    # Woodbury with a low-rank kernel equals the dense solve with that same kernel.
+    lr = cpd.low_rank_kernel(y, 0.8, 20, method="lanczos")
+    g_low = lr.q @ torch.diag(lr.lam) @ lr.q.T
+    a_low = post.p1[:, None] * g_low + reg * torch.eye(120, dtype=torch.float64)
+    w_low, _ = cpd.update_nonrigid(y, post, reg, lr)
+    assert torch.allclose(w_low, torch.linalg.solve(a_low, f), atol=1e-8)
+    # The similarity M-step on an exact posterior is Umeyama's closed form.
+    r_true = _rotation(3, 1).double()
+    target = 0.7 * y @ r_true.T + 1.0
+    exact = cpd.Posterior(
+        p1=torch.ones(120, dtype=torch.float64),
+        pt1=torch.ones(120, dtype=torch.float64),
+        px=target,
+        np=torch.tensor(120.0, dtype=torch.float64),
+    )
+    r, s, t = cpd.update_rigid(target, y, exact)
+    assert torch.allclose(r, r_true, atol=1e-12) and float(s) == pytest.approx(0.7)
+    b, t = cpd.update_affine(target, y, exact)
+    assert torch.allclose(b, 0.7 * r_true, atol=1e-12)

@@ -33,6 +33,9 @@ __all__ = [
 # A dense M×M kernel is formed only up to this size (M = 8 000 in float64); above it every product
 # with G is a chunked pass that recomputes the kernel block by block.
 DENSE_KERNEL_BYTES = 512 * 1024 * 1024
+# "auto" uses Lanczos up to this many points: ARPACK needs ~100 products with G for k = 50
+# (7.6 s at M = 6 000 on one core, against 0.1 s for Nyström with the same leading spectrum).
+LANCZOS_AUTO_LIMIT = 2000
 
 
 def _exponent_factors(a: torch.Tensor, b: torch.Tensor, beta: float):
@@ -172,7 +175,7 @@ def low_rank_kernel(
         y: (M, D) points (normalised frame). beta: kernel width, same units.
         k: number of eigenpairs, 1 ≤ k < M.
         method: ``"lanczos"`` (ARPACK on exact kernel products), ``"nystrom"`` (random
-            landmarks) or ``"auto"`` (Lanczos while the kernel fits in memory, else Nyström).
+            landmarks) or ``"auto"`` (Lanczos up to 2 000 points, else Nyström).
         landmarks: Nyström landmark count (default max(4k, k + 50)).
         seed: Nyström landmark sampling seed.
 
@@ -180,7 +183,7 @@ def low_rank_kernel(
         :class:`LowRankKernel`.
     """
     if method == "auto":
-        method = "lanczos" if y.shape[0] ** 2 * 8 <= DENSE_KERNEL_BYTES else "nystrom"
+        method = "lanczos" if y.shape[0] <= LANCZOS_AUTO_LIMIT else "nystrom"
     if method == "lanczos":
         return _lanczos(y, beta, k)
     return _nystrom(y, beta, k, landmarks, seed)

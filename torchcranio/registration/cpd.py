@@ -668,7 +668,8 @@ def nonrigid(
         state = {"w": w_n}
         ty0 = yn + gw
         s2, floor = _start_sigma2(opts, xn, ty0, sx)
-        eff_tol = max(cg_tol, 10.0 * torch.finfo(dtype).eps)
+        # CG cannot resolve residuals much below the working precision (float32: ~1e-5).
+        eff_tol = max(cg_tol, 100.0 * torch.finfo(dtype).eps)
 
         def step(post: Posterior, s2_now: float, yn=yn, kernel=kernel, state=state, use=use,
                  precond=precond, eff_tol=eff_tol):  # fmt: skip
