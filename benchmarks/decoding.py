@@ -28,12 +28,17 @@ from torchcranio.export import OnnxModel, to_onnx
 def interleaved(ours: Callable[[], object], peer: Callable[[], object], repeats: int):
     ours(), peer()  # warm-up (allocations, caches, lazy packing)
     t_ours, t_peer = [], []
-    for _ in range(repeats):
-        for fn, out in ((ours, t_ours), (peer, t_peer)):
+    for i in range(repeats):
+        pair = ((ours, t_ours), (peer, t_peer))
+        for fn, out in pair if i % 2 == 0 else pair[::-1]:  # alternate who goes first
             t0 = time.perf_counter()
             fn()
             out.append(time.perf_counter() - t0)
+    MINIMA.append((min(t_ours), min(t_peer)))
     return float(np.median(t_ours)), float(np.median(t_peer))
+
+
+MINIMA: list[tuple[float, float]] = []  # best-of-repeats, printed as a load-robust cross-check
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -44,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     b, k, n = (256 if args.quick else 1024), 100, 11510
-    repeats = 5 if args.quick else 15
+    repeats = 5 if args.quick else 25
     gen = torch.Generator().manual_seed(0)
     q, _ = torch.linalg.qr(torch.randn(3 * n, k, generator=gen, dtype=torch.float64))
     model = LinearModel(
@@ -79,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
         ratio = ours / peer
         verdict = "" if target is None else f"≤ {target}  {'ok' if ratio <= target else 'MISSED'}"
         print(f"{case:<58} | {ours * 1e3:8.2f}ms | {peer * 1e3:8.2f}ms | {ratio:6.2f} | {verdict}")
+    mins = ", ".join(f"{o / p:.2f}" for o, p in MINIMA)
+    print(f"ratios of the best-of-{repeats} times (same rows): {mins}")
     print(f"onnxruntime max |difference| from torch: {err:.2e} (mm)")
     return 0
 
