@@ -41,11 +41,12 @@ def grid_face(n: int = 21, half: float = 40.0):
     for r in range(n - 1):
         for c in range(n - 1):
             a, b, cc, d = idx[r, c], idx[r, c + 1], idx[r + 1, c], idx[r + 1, c + 1]
-            # Mirror-symmetric triangulation: diagonals flip at the midline.
+            # Mirror-symmetric triangulation (diagonals flip at the midline), counter-clockwise
+            # seen from +z (the front).
             if c < (n - 1) // 2:
-                tri += [[a, d, b], [a, cc, d]]
+                tri += [[a, b, d], [a, d, cc]]
             else:
-                tri += [[a, cc, b], [b, cc, d]]
+                tri += [[a, b, cc], [b, d, cc]]
     sym = idx[:, ::-1].reshape(-1)
     return torch.tensor(v), torch.tensor(tri), torch.tensor(sym.copy())
 

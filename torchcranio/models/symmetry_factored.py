@@ -17,11 +17,12 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
 from torchcranio._checks import as_tensor, check_finite, check_indices, check_points
-from torchcranio.errors import DependencyError, ModelError, ParameterError, ShapeError
+from torchcranio.errors import ModelError, ParameterError, ShapeError
 from torchcranio.models.linear import LinearModel, _solve_coefficients
 from torchcranio.symmetry.topology import SymmetricTopology, check_symmetry, symmetric_topology
 
@@ -368,35 +369,23 @@ class SymmetryFactoredModel(nn.Module):
         vmax: float | None = None,
         colormap: str = "viridis",
         **render_kwargs: Any,
-    ) -> torch.Tensor:
+    ) -> np.ndarray:
         """Render one subject coloured by its per-vertex asymmetry (mm) → (H, W, 3) uint8.
 
-        Colours come from the matplotlib ``colormap`` over [0, ``vmax``] (default: the
-        subject's maximum); drawing uses :func:`torchcranio.render`.
+        Colours span [0, ``vmax``] mm (default: the subject's maximum) through the matplotlib
+        ``colormap``; drawing and the optional PNG at ``path`` use :func:`torchcranio.render`.
         """
         if self.triangles is None:
             raise ModelError("render_asymmetry: the model has no triangles")
-        try:
-            from matplotlib import colormaps
+        from torchcranio.rendering import render, scalar_colors
 
-            from torchcranio.rendering import render
-        except ImportError as exc:  # pragma: no cover - both are core dependencies
-            raise DependencyError(
-                f"render_asymmetry needs matplotlib and rendering: {exc}"
-            ) from exc
-        pts, _, batched = self._points(points, None)
+        pts, _, _ = self._points(points, None)
         if pts.shape[0] != 1:
             raise ShapeError(f"points: expected one subject, got a batch of {pts.shape[0]}")
-        mag = self.asymmetry(pts)[0].detach().double()
+        mag = self.asymmetry(pts)[0].detach()
         top = float(mag.max()) if vmax is None else float(vmax)
-        rgb = colormaps[colormap]((mag / max(top, 1e-12)).clamp(0, 1).numpy())[:, :3]
-        return render(
-            pts[0].detach(),
-            self.triangles,
-            path=path,
-            colors=torch.from_numpy(rgb),
-            **render_kwargs,
-        )
+        colors = scalar_colors(mag, vmin=0.0, vmax=max(top, 1e-9), cmap=colormap)
+        return render(pts[0].detach(), self.triangles, path=path, colors=colors, **render_kwargs)
 
     # -- native file format ------------------------------------------------------------------
     def to_native(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:

@@ -17,10 +17,12 @@ Linear differential coordinates are not rotation invariant: a nose bent sideways
 rotated, and matching them literally drags the symmetric result towards the bend. With
 ``rotation_invariant=True`` (the default) each δ_i is first rotated into the frame of the
 linearly averaged mesh: by the smallest rotation taking the subject's vertex normal onto the
-average's (δ is mostly the mean-curvature normal). This is one local step in the spirit of
-as-rigid-as-possible editing (Sorkine & Alexa 2007); on the bent-nose case of the tests it does
-nearly as well as a full one-ring Procrustes rotation per vertex (mean symmetric-pair distance
-change 0.257 vs 0.244 mm; averaging 0.323 mm) at a small fraction of the cost. The system solved
+symmetrised normal (its average with the mirrored partner's normal), δ being mostly the
+mean-curvature normal. This is one local step in the spirit of as-rigid-as-possible editing
+(Sorkine & Alexa 2007). On the bent-nose case of the tests (tests/symmetry/test_symmetrise.py)
+the mean change of symmetric-pair distances is 0.27 mm Euclidean and 0.29 mm geodesic against
+0.32 and 0.51 mm for linear averaging; a full one-ring Procrustes rotation per vertex gained only
+a little more (0.24 / 0.26 mm) at several times the cost. The system solved
 is the same. The linear average of each vertex with its reflected partner (λ = 0) is the
 baseline: it narrows a bent nose bridge, which the Laplacian term counteracts.
 """
@@ -94,9 +96,32 @@ def rotate_between_normals(
 
 
 class _Factor:
-    """A symmetric positive definite sparse matrix factorised once, solved for many columns."""
+    """A symmetric positive definite sparse matrix factorised once, solved for many columns.
+
+    CHOLMOD's supernodal Cholesky through cholespy (optional ``solvers`` extra) when installed:
+    its multi-column solves are an order of magnitude faster than SuperLU's here; otherwise
+    scipy's SuperLU in symmetric mode.
+    """
 
     def __init__(self, a: sp.spmatrix) -> None:
+        self._chol = None
+        try:
+            from cholespy import CholeskySolverD, MatrixType
+        except ImportError:
+            CholeskySolverD = None  # noqa: N806
+        if CholeskySolverD is not None:
+            coo = a.tocoo()
+            try:
+                self._chol = CholeskySolverD(
+                    a.shape[0],
+                    coo.row.astype(np.int32),
+                    coo.col.astype(np.int32),
+                    coo.data.astype(np.float64),
+                    MatrixType.COO,
+                )
+                return
+            except ValueError as exc:
+                raise NumericalError(f"symmetrise: the normal matrix is not SPD ({exc})") from exc
         try:
             self._lu = spla.splu(
                 a.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True}
@@ -105,6 +130,11 @@ class _Factor:
             raise NumericalError(f"symmetrise: the normal matrix is singular ({exc})") from exc
 
     def solve(self, b: np.ndarray) -> np.ndarray:
+        if self._chol is not None:
+            b = np.ascontiguousarray(b, dtype=np.float64)
+            x = np.zeros_like(b)
+            self._chol.solve(b, x)
+            return x
         return self._lu.solve(b)
 
 
@@ -175,30 +205,33 @@ def symmetrise(
         raise ParameterError(f"smoothness: expected λ >= 0, got {smoothness}")
     if laplacian not in ("subject", "mean"):
         raise ParameterError(f"laplacian: expected 'subject' or 'mean', got {laplacian!r}")
-    vd = v.detach().to(torch.float64)
-    average = symmetrise_average(vd, topo)
     if smoothness == 0:
-        out = average.to(v.dtype)
+        out = symmetrise_average(v, topo)
         return out if batched else out[0]
 
     tx, tyz = reduced_coordinate_operators(topo)
     tri = as_tensor(triangles, "triangles").long()
-    out = torch.empty_like(vd)
+    mirror = torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)
+    partner = topo.sym
+    out = torch.empty(v.shape, dtype=torch.float64)
     system = None
     if laplacian == "mean":
-        lap_t = cotangent_laplacian(vd.mean(0), triangles)
+        lap_t = cotangent_laplacian(v.detach().double().mean(0), triangles)
         system = _System(to_scipy_sparse(lap_t).tocsr(), tx, tyz, float(smoothness))
     step = 1 if laplacian == "subject" else _CHUNK
-    for lo in range(0, vd.shape[0], step):
-        sub = vd[lo : lo + step]
+    for lo in range(0, v.shape[0], step):
+        sub = v[lo : lo + step].detach().to(torch.float64)
         if laplacian == "subject":
             lap_t = cotangent_laplacian(sub[0], triangles)
             system = _System(to_scipy_sparse(lap_t).tocsr(), tx, tyz, float(smoothness))
         delta = _apply(system.lap, sub)
         if rotation_invariant:
-            delta = rotate_between_normals(
-                delta, _vertex_normals(sub, tri), _vertex_normals(average[lo : lo + step], tri)
-            )
+            # The averaged mesh's frame, approximated by the symmetrised normal field (the
+            # normal averaged with its mirrored partner's): one normal computation, not two.
+            normals = _vertex_normals(sub, tri)
+            target = normals + normals[:, partner] * mirror
+            target = target / target.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+            delta = rotate_between_normals(delta, normals, target)
         res = system.solve(sub.permute(1, 2, 0).numpy(), delta.permute(1, 2, 0).numpy())
         out[lo : lo + step] = torch.from_numpy(res).permute(2, 0, 1)
     out = out.to(v.dtype)
