@@ -57,6 +57,7 @@ PROFILE_LANDMARKS: dict[str, tuple[str, ...]] = {
 }
 
 _DEGREE = 4  # the quartic of eq. 3.2
+_MIN_ALPHA = 0.02  # weakest |α| that counts as a facial feature
 _NODES, _WEIGHTS = np.polynomial.legendre.leggauss(64)
 
 
@@ -291,14 +292,20 @@ def _side_features(
     down = ("subnasale", "labiale_superius", "stomion", "labiale_inferius", "sublabiale")
     down += ("pogonion",)
     pos, kind = _extrema(alpha[below])
-    keep = pos >= 3.0 * mm
+    # Features are true convexities (α > 0) and concavities (α < 0), past the tip's shoulder.
+    keep = (pos >= 3.0 * mm) & (kind * alpha[below][pos] > _MIN_ALPHA)
     pos, kind = pos[keep], kind[keep]
     strength = np.abs(alpha[below][pos])
     # Subnasale lies within 40 mm of the tip; consecutive features at least 2 mm apart.
     seq = _best_sequence(strength, kind, pos, (-1, 1, -1, 1, -1, 1), 2.0 * mm, 40.0 * mm)
     # Above the tip: nasion, the strongest concavity 10-60 mm up, then glabella above it.
     up_pos, up_kind = _extrema(alpha[above])
-    conc = np.flatnonzero((up_kind < 0) & (up_pos > 10.0 * mm) & (up_pos < 60.0 * mm))
+    conc = np.flatnonzero(
+        (up_kind < 0)
+        & (up_pos > 10.0 * mm)
+        & (up_pos < 60.0 * mm)
+        & (alpha[above][up_pos] < -_MIN_ALPHA)
+    )
     if seq is None or len(conc) == 0:
         raise DegenerateInputError(
             "profile_landmarks: the disc operator shows no lip-and-chin pattern below the nasal "
