@@ -8,6 +8,7 @@ barycentric coordinates (Gouraud-style colours, per-pixel Lambert term). No Open
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Any
 
@@ -149,6 +150,21 @@ def _rasterise(xy: torch.Tensor, depth: torch.Tensor, f: torch.Tensor, h: int, w
     return pix[sel], tri[owner[sel]], bary[sel]
 
 
+@contextlib.contextmanager
+def _single_thread():
+    """Run the rasteriser's many small, memory-bound tensor operations on one intra-op thread:
+    on a busy machine, thread hand-offs cost far more than they save (measured 6x)."""
+    previous = torch.get_num_threads()
+    if previous > 1:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        if previous > 1:
+            torch.set_num_threads(previous)
+
+
+@_single_thread()
 def render(
     vertices: Any,
     triangles: Any,
