@@ -3,6 +3,7 @@
 from torchcranio.building.build import build_model, vertex_mass
 from torchcranio.building.gpa import GPAResult, generalized_procrustes
 from torchcranio.building.pca import PCAResult
+from torchcranio.building.profile import build_joint_profile_model, build_profile_model
 from torchcranio.building.symmetry_factored import build_symmetry_factored_model
 
 # ``pca`` stays the module (torchcranio.building.pca.pca is the function), so it is not re-bound.
@@ -14,4 +15,6 @@ __all__ = [
     "GPAResult",
     "PCAResult",
     "build_symmetry_factored_model",
+    "build_profile_model",
+    "build_joint_profile_model",
 ]

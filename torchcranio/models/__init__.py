@@ -1,6 +1,8 @@
 """Statistical models as PyTorch layers."""
 
 from torchcranio.models.linear import FlexibilityModes, LinearModel, ShapeTextureModel
+from torchcranio.models.profile import JointProfileModel, ProfileModel
 from torchcranio.models.symmetry_factored import SymmetryFactoredModel
 
 __all__ = ["LinearModel", "ShapeTextureModel", "FlexibilityModes", "SymmetryFactoredModel"]
+__all__ += ["ProfileModel", "JointProfileModel"]
