@@ -101,9 +101,20 @@ def main(argv: list[str] | None = None) -> int:
     del y, basis
     sd_err = float(np.abs(sd_ours - sd_peer).max() / sd_peer[0])
 
+    # The first 100 components only: randomized range finder against the exact Gram route.
+    gen = torch.Generator().manual_seed(0)
+    t0 = time.perf_counter()
+    fast = pca(data, n_components=100, method="randomized", generator=gen)
+    t_rand = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    exact = pca(data, n_components=100)
+    t_exact = time.perf_counter() - t0
+    rand_err = float((fast.stddev.double() - exact.stddev.double()).abs().max() / exact.stddev[0])
+    del fast, exact
+
     mib = size / 2**20
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; data {s} x {n} x 3")
-    print(f"float32 = {mib:.0f} MiB; {k} components")
+    print(f"float32 = {mib:.0f} MiB; {k} components (rows 1-2)")
     print(f"{'case':<44} | {'ours':>10} | {'peer':>10} | {'ratio':>6} | target")
     print("-" * 92)
     ok_t = "ok" if t_ours < 60 else "MISSED"
@@ -113,6 +124,11 @@ def main(argv: list[str] | None = None) -> int:
     m_ours, m_peer = peak_ours / size, peak_peer / size
     label = "peak memory / data size"
     print(f"{label:<44} | {m_ours:10.2f} | {m_peer:10.2f} | {r_m:6.2f} | < 3x {ok_m}")
+    label = "PCA, 100 components: randomized vs Gram (s)"
+    r_r = t_rand / t_exact
+    print(
+        f"{label:<44} | {t_rand:10.2f} | {t_exact:10.2f} | {r_r:6.2f} | stddev err {rand_err:.0e}"
+    )
     print(f"max |ΨᵀΨ - I| = {ortho_err:.1e}; stddevs vs the peer: {sd_err:.1e} (relative)")
     return 0
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchcranio import DegenerateInputError, ShapeError
+from torchcranio import DegenerateInputError, ParameterError, ShapeError
 from torchcranio.building.pca import pca
 
 pca_module = importlib.import_module("torchcranio.building.pca")
@@ -66,7 +66,7 @@ def test_gram_and_covariance_routes_agree(monkeypatch):
     x = torch.from_numpy(rng.normal(size=(30, 4, 3)))  # S = 30 > P = 12: covariance route
     mass = torch.from_numpy(rng.uniform(0.5, 2, size=4))
     cov_res = pca(x, weights=mass)
-    evals, build = pca_module._gram_route(
+    evals, _, _ = pca_module._gram_route(
         x.reshape(30, -1), x.reshape(30, -1).mean(0), mass.repeat_interleave(3) / mass.mean(), 5
     )
     np.testing.assert_allclose(cov_res.stddev.numpy() ** 2, evals[:12].numpy() / 29, rtol=1e-9)
@@ -93,3 +93,34 @@ def test_dtype_and_errors():
         pca(torch.randn(1, 10, 3))
     with pytest.raises(ShapeError, match="weights"):
         pca(x, weights=torch.ones(3))
+
+
+def test_randomized_matches_exact_leading_components():
+    rng = np.random.default_rng(4)
+    s, n = 60, 40
+    modes = rng.normal(size=(12, n * 3)) * np.logspace(1, -1, 12)[:, None]
+    x = torch.from_numpy(
+        (rng.normal(size=(s, 12)) @ modes + 0.01 * rng.normal(size=(s, n * 3))).reshape(s, n, 3)
+    )
+    mass = torch.from_numpy(rng.uniform(0.5, 2.0, size=n))
+    exact = pca(x, weights=mass, n_components=5)
+    fast = pca(
+        x,
+        weights=mass,
+        n_components=5,
+        method="randomized",
+        generator=torch.Generator().manual_seed(0),
+    )
+    np.testing.assert_allclose(fast.stddev.numpy(), exact.stddev.numpy(), rtol=1e-8)
+    torch.testing.assert_close(fast.components, exact.components, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(fast.total_variance, exact.total_variance, rtol=1e-12)
+    m = np.repeat((mass / mass.mean()).numpy(), 3)
+    c = fast.components.numpy().reshape(5, -1)
+    np.testing.assert_allclose((c * m) @ c.T, np.eye(5), atol=1e-10)
+    with pytest.raises(ParameterError, match="n_components"):
+        pca(x, method="randomized")
+    with pytest.raises(ParameterError, match="method"):
+        pca(x, method="svd")
+    cov = pca(x[:, :3], method="covariance")
+    gram = pca(x[:, :3], method="gram")
+    torch.testing.assert_close(cov.stddev, gram.stddev)

@@ -72,6 +72,9 @@ def pca(
     weights: Any = None,
     n_components: int | None = None,
     rtol: float = 1e-10,
+    method: str = "auto",
+    n_iter: int = 4,
+    generator: torch.Generator | None = None,
 ) -> PCAResult:
     """Principal component analysis of S vertex sets (S, N, D), weighted by a per-vertex mass.
 
@@ -82,6 +85,12 @@ def pca(
         n_components: keep at most this many components (default: all with variance above
             ``rtol`` times the largest, at most S - 1).
         rtol: relative threshold under which variances count as zero.
+        method: ``"gram"`` (S x S eigenproblem), ``"covariance"`` (N·D x N·D), ``"randomized"``
+            (Halko, Martinsson & Tropp 2011: a randomized range finder with ``n_iter`` power
+            iterations over the data, for ``n_components`` ≪ S; needs ``n_components``), or
+            ``"auto"``: Gram when S ≤ N·D, else covariance.
+        n_iter: power iterations of the randomized method (each is one pass over the data).
+        generator: random generator of the randomized method (reproducible results).
 
     Returns:
         :class:`PCAResult` in the input's floating dtype (float32 input → float32 basis);
@@ -113,6 +122,12 @@ def pca(
         w = normalise_mass(w)
     if n_components is not None and int(n_components) < 1:
         raise ParameterError(f"n_components: expected ≥ 1, got {n_components}")
+    if method not in ("auto", "gram", "covariance", "randomized"):
+        raise ParameterError(
+            f"method: expected 'auto', 'gram', 'covariance' or 'randomized', got {method!r}"
+        )
+    if method == "randomized" and n_components is None:
+        raise ParameterError("n_components: the randomized method needs the number to keep")
 
     flat = x.reshape(s, p)
     wc = None if w is None else w.repeat_interleave(d)  # (P,) coordinate weights
@@ -123,11 +138,15 @@ def pca(
     for j in range(0, p, block):
         mean[j : j + block] = flat[:, j : j + block].double().mean(0)
 
-    if s <= p:
-        evals, basis = _gram_route(flat, mean, wc, block)
+    if method == "randomized":
+        evals, basis, sum_sq = _randomized_route(
+            flat, mean, wc, block, int(n_components), int(n_iter), generator
+        )
+    elif method == "gram" or (method == "auto" and s <= p):
+        evals, basis, sum_sq = _gram_route(flat, mean, wc, block)
     else:
-        evals, basis = _covariance_route(flat, mean, wc)
-    total = float(evals.clamp_min(0).sum()) / (s - 1)
+        evals, basis, sum_sq = _covariance_route(flat, mean, wc)
+    total = sum_sq / (s - 1)
     if total <= 0:
         raise DegenerateInputError("data: all samples are identical; there is no variation")
     keep = int((evals > rtol * evals[0]).sum())
@@ -163,7 +182,7 @@ def _gram_route(flat: torch.Tensor, mean: torch.Tensor, wc: torch.Tensor | None,
             out[:, j : j + block] = scaled.T @ yb
         return out
 
-    return evals, basis
+    return evals, basis, float(torch.diagonal(gram).sum())
 
 
 def _covariance_route(flat: torch.Tensor, mean: torch.Tensor, wc: torch.Tensor | None):
@@ -181,6 +200,52 @@ def _covariance_route(flat: torch.Tensor, mean: torch.Tensor, wc: torch.Tensor |
 
     def basis(k: int) -> torch.Tensor:
         u = evecs[:, :k].T
-        return u / root if root is not None else u
+        return (u / root if root is not None else u).to(flat.dtype)
 
-    return evals, basis
+    return evals, basis, float(torch.diagonal(cov).sum())
+
+
+def _randomized_route(
+    flat: torch.Tensor,
+    mean: torch.Tensor,
+    wc: torch.Tensor | None,
+    block: int,
+    k: int,
+    n_iter: int,
+    generator: torch.Generator | None,
+):
+    """Leading eigenpairs of ``Y M Yᵀ`` by a randomized range finder (Halko et al. 2011, alg.
+    4.4), each product ``Y M Yᵀ Q`` one blockwise float64 pass over the data."""
+    s, p = flat.shape
+    width = min(s, k + 10)  # oversampling
+    sum_sq = 0.0
+
+    def gram_times(q: torch.Tensor) -> torch.Tensor:
+        nonlocal sum_sq
+        out = torch.zeros(s, q.shape[1], dtype=torch.float64, device=flat.device)
+        sq = 0.0
+        for j in range(0, p, block):
+            yb = flat[:, j : j + block].to(torch.float64, copy=True).sub_(mean[j : j + block])
+            yw = yb * wc[j : j + block] if wc is not None else yb
+            out.addmm_(yb, yw.T @ q)
+            sq += float((yw * yb).sum())
+        sum_sq = sq
+        return out
+
+    q = torch.randn(s, width, generator=generator, dtype=torch.float64).to(flat.device)
+    q = torch.linalg.qr(gram_times(q)).Q
+    for _ in range(max(0, n_iter)):
+        q = torch.linalg.qr(gram_times(q)).Q
+    small = q.T @ gram_times(q)  # (l, l) projection of the Gram matrix onto the range
+    evals, vecs = eigh_descending(0.5 * (small + small.T))
+    evecs = q @ vecs  # approximate eigenvectors of the S x S Gram matrix
+
+    def basis(kk: int) -> torch.Tensor:
+        out = torch.empty(kk, p, dtype=flat.dtype, device=flat.device)
+        scaled = evecs[:, :kk] / evals[:kk].clamp_min(1e-300).sqrt()
+        for j in range(0, p, block):
+            yb = flat[:, j : j + block].to(torch.float64, copy=True).sub_(mean[j : j + block])
+            out[:, j : j + block] = scaled.T @ yb
+        return out
+
+    return evals, basis, sum_sq
