@@ -1,14 +1,19 @@
 """Model-building speed and memory: PCA of 1 212 meshes x 11 510 vertices (the LYHM's size).
 
 Targets: under 60 s, with peak memory under 3x the data's size. Ours is the blockwise float64
-Gram-matrix PCA of ``torchcranio.building.pca.pca`` (all 1 211 components); the peer is the
-obvious baseline, a thin SVD of the centred data with numpy (LAPACK gesdd), timed in the same run.
+Gram-matrix PCA of ``torchcranio.building.pca.pca`` (all 1 211 components); the peer is the direct
+way to write the same float64 computation in torch (centre a float64 copy of the data, Gram
+matrix, eigh, basis), timed in the same run. (A thin LAPACK SVD of the data, the other obvious
+baseline, takes minutes at this size on two cores.) A third row times the randomized method
+(first 100 components, 4 power iterations) against the exact Gram route cut to 100 components:
+at S = 1 212 the Gram route wins, since the passes of the range finder cost about as much as
+the S x S Gram matrix itself.
 
     python benchmarks/building.py [--quick]
 
-Peak memory is the process's peak resident set (``resource.getrusage``) above what it held
-before the call, plus the data itself; the peer runs after ours, so its peak is taken from a
-sampling thread reading /proc/self/statm.
+Peak memory is the process's peak resident set during the call (sampled every 2 ms from
+/proc/self/statm; for ours also ``resource.getrusage``, as ours runs first) above what it held
+before, plus the data itself.
 """
 
 from __future__ import annotations
