@@ -230,8 +230,21 @@ def _raster_outline(points: np.ndarray, triangles: np.ndarray, resolution: float
     image = np.zeros((height, width), dtype=np.uint8)
     # Pixel centres sit at integer coordinates; shift=4 keeps 1/16-pixel vertex positions.
     pix = np.round((points - lo) / resolution * 16.0).astype(np.int32)
-    for tri in pix[triangles]:
-        cv2.fillConvexPoly(image, tri, 255, cv2.LINE_8, 4)
+    tri = pix[triangles]  # (F, 3, 2)
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    cross = e1[:, 0].astype(np.int64) * e2[:, 1] - e1[:, 1].astype(np.int64) * e2[:, 0]
+    # First the triangles of one facing: on a closed surface they alone cover the silhouette.
+    # Then only those of the other facing that reach outside it (a corner within a pixel of its
+    # edge or beyond), which keeps holes and open boundaries covered at about half the cost.
+    first = cross > 0
+    for t in tri[first]:
+        cv2.fillConvexPoly(image, t, 255, cv2.LINE_8, 4)
+    rest = tri[~first]
+    inner = cv2.erode(image, np.ones((3, 3), np.uint8))
+    corner = (rest + 8) >> 4  # nearest pixel of each corner
+    inside = inner[corner[..., 1], corner[..., 0]].all(axis=1)
+    for t in rest[~inside]:
+        cv2.fillConvexPoly(image, t, 255, cv2.LINE_8, 4)
     contours, _ = cv2.findContours(image, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         raise DegenerateInputError("the projected mesh covers no pixel; is it empty or flat?")
