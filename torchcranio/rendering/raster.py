@@ -86,14 +86,14 @@ def _rasterise(xy: torch.Tensor, depth: torch.Tensor, f: torch.Tensor, h: int, w
     tri = torch.nonzero(keep).squeeze(1)
     a, b, c, area, lo, hi = a[tri], b[tri], c[tri], area[tri], lo[tri], hi[tri]
 
-    # Barycentric coordinates are affine in the pixel position: λ_i = α_i x + β_i y + γ_i, and
-    # so is the depth. One gather of 12 per-triangle numbers then serves every fragment.
+    # Barycentric coordinates are affine in the pixel position, λ_i = α_i x + β_i y + γ_i, and
+    # so is the depth; written relative to the box corner (small numbers), they are accurate in
+    # float32. One gather of 9 per-triangle numbers then serves every fragment of a triangle.
     def plane(p: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        # Edge function of the edge p → q, divided by the doubled area.
-        alpha = (q[:, 1] - p[:, 1]) / area
-        beta = (p[:, 0] - q[:, 0]) / area
-        gamma = (q[:, 0] * p[:, 1] - p[:, 0] * q[:, 1]) / area
-        return -alpha, -beta, -gamma
+        # Edge function of the edge p → q at (lo + (x, y)), divided by the doubled area.
+        px, py = p[:, 0] - lo[:, 0], p[:, 1] - lo[:, 1]
+        qx, qy = q[:, 0] - lo[:, 0], q[:, 1] - lo[:, 1]
+        return (py - qy) / area, (qx - px) / area, (px * qy - qx * py) / area
 
     a0, b0, g0 = plane(b, c)
     a1, b1, g1 = plane(c, a)
@@ -104,9 +104,11 @@ def _rasterise(xy: torch.Tensor, depth: torch.Tensor, f: torch.Tensor, h: int, w
     zg = g0 * zt[:, 0] + g1 * zt[:, 1] + g2 * zt[:, 2]
     bw = hi[:, 0] - lo[:, 0] + 1
     count = (bw * (hi[:, 1] - lo[:, 1] + 1)).long()
-    coef = torch.stack([a0, b0, g0, a1, b1, g1, za, zb, zg, lo[:, 0], lo[:, 1], bw], 1)
-    start_of = torch.cumsum(count, 0) - count
-    zbuf = torch.full((h * w,), -math.inf, dtype=torch.float64)
+    origin = lo[:, 1] * w + lo[:, 0]  # pixel id of each box's corner (exact in float32)
+    # Rows: α0 β0 γ0 α1 β1 γ1 αz βz γz box-width corner; gathered as rows, every later
+    # operation runs on contiguous memory.
+    coef = torch.stack([a0, b0, g0, a1, b1, g1, za, zb, zg, bw, origin]).to(torch.float32)
+    zbuf = torch.full((h * w,), -math.inf, dtype=torch.float32)
     frags = []
     # Chunk the triangles so that the candidate fragments never exceed a few million.
     csum = torch.cumsum(count, 0)
@@ -115,39 +117,39 @@ def _rasterise(xy: torch.Tensor, depth: torch.Tensor, f: torch.Tensor, h: int, w
         base = int(csum[first - 1]) if first else 0
         stop = int(torch.searchsorted(csum, torch.tensor(base + budget), right=True))
         stop = max(stop, first + 1)
-        sel = torch.arange(first, stop)
-        owner = torch.repeat_interleave(sel, count[sel])
-        k = coef[owner]
-        offs = (torch.arange(base, base + owner.numel()) - start_of[owner]).to(torch.float64)
-        dy = torch.div(offs, k[:, 11], rounding_mode="floor")
-        px = k[:, 9] + offs - dy * k[:, 11]
-        py = k[:, 10] + dy
-        l0 = k[:, 0] * px + k[:, 1] * py + k[:, 2]
-        l1 = k[:, 3] * px + k[:, 4] * py + k[:, 5]
-        l2 = 1.0 - l0 - l1
-        inside = (l0 >= 0) & (l1 >= 0) & (l2 >= 0)
-        owner, px, py = owner[inside], px[inside], py[inside]
-        bary = torch.stack([l0[inside], l1[inside], l2[inside]], 1)
-        k = k[inside]
-        z = k[:, 6] * px + k[:, 7] * py + k[:, 8]
-        pix = (py * w + px).long()
+        cnt = count[first:stop]
+        owner = torch.repeat_interleave(torch.arange(first, stop), cnt)
+        k = torch.index_select(coef, 1, owner)
+        local_start = torch.cumsum(cnt, 0) - cnt
+        offs = (torch.arange(owner.numel()) - torch.repeat_interleave(local_start, cnt)).to(
+            torch.float32
+        )
+        dy = torch.floor(offs / k[9])
+        dx = offs - dy * k[9]
+        l0 = k[0] * dx + k[1] * dy + k[2]
+        l1 = k[3] * dx + k[4] * dy + k[5]
+        inside = (l0 >= 0) & (l1 >= 0) & (l0 + l1 <= 1.0)
+        z = torch.where(inside, k[6] * dx + k[7] * dy + k[8], -math.inf)
+        pix = (k[10] + dy * w + dx).long()
         zbuf.scatter_reduce_(0, pix, z, reduce="amax")
-        frags.append((pix, owner, bary, z))
+        frags.append((pix, owner, z, l0, l1, inside))
         first = stop
-    if not frags:
+    pix_all, tri_all, bary_all = [], [], []
+    for pix, owner, z, l0, l1, inside in frags:
+        win = torch.nonzero(inside & (z >= zbuf[pix])).squeeze(1)
+        u, v = l0[win], l1[win]
+        pix_all.append(pix[win])
+        tri_all.append(owner[win])
+        bary_all.append(torch.stack([u, v, 1.0 - u - v], 1))
+    if not pix_all:
         empty = torch.zeros(0, dtype=torch.long)
         return empty, empty, xy.new_zeros((0, 3))
-    pix = torch.cat([q[0] for q in frags])
-    owner = torch.cat([q[1] for q in frags])
-    bary = torch.cat([q[2] for q in frags])
-    z = torch.cat([q[3] for q in frags])
-    win = z >= zbuf[pix]
-    pix, owner, bary = pix[win], owner[win], bary[win]
+    pix, owner, bary = torch.cat(pix_all), torch.cat(tri_all), torch.cat(bary_all)
     # Ties: keep one fragment per pixel (the last written, consistently for all three arrays).
     slot = torch.full((h * w,), -1, dtype=torch.long)
     slot[pix] = torch.arange(pix.numel())
     sel = slot[slot >= 0]
-    return pix[sel], tri[owner[sel]], bary[sel]
+    return pix[sel], tri[owner[sel]], bary[sel].to(xy.dtype)
 
 
 @contextlib.contextmanager
@@ -248,19 +250,22 @@ def render(
     xy = torch.stack(
         [(cam[:, 0] - cx) * scale + 0.5 * w - 0.5, (cy - cam[:, 1]) * scale + 0.5 * h - 0.5], 1
     )
-    image = torch.empty((h * w, 3), dtype=torch.float64)
-    image[:] = torch.as_tensor(background, dtype=torch.float64)
+    # Shading in float32: colours need no more.
+    image = torch.empty((h * w, 3), dtype=torch.float32)
+    image[:] = torch.as_tensor(background, dtype=torch.float32)
     if f.numel():
         pix, t, bary = _rasterise(xy, cam[:, 2], f, h, w)
-        normals = _vertex_normals(cam, f)
-        n = (bary[:, :, None] * normals[f[t]]).sum(1)
-        n = n / n.norm(dim=1, keepdim=True).clamp_min(1e-12)
-        ld = torch.as_tensor(light, dtype=torch.float64)
+        bary = bary.to(torch.float32)
+        corners = f[t]
+        normals = _vertex_normals(cam, f).to(torch.float32)
+        ld = torch.as_tensor(light, dtype=torch.float32)
         ld = ld / ld.norm()
-        lambert = (n @ ld).clamp_min(0.0)
+        # Interpolated normal, then its Lambert term: n·l / |n|.
+        n = torch.einsum("pk,pkd->pd", bary, normals[corners])
+        lambert = ((n @ ld) / n.norm(dim=1).clamp_min(1e-12)).clamp_min(0.0)
         shade = ambient + (1.0 - ambient) * lambert
-        rgb = (bary[:, :, None] * col[f[t]]).sum(1) * shade[:, None]
-        image[pix] = rgb
+        rgb = torch.einsum("pk,pkd->pd", bary, col.to(torch.float32)[corners])
+        image[pix] = rgb * shade[:, None]
     out = (image.reshape(h, w, 3).clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).numpy()
     if path is not None:
         save_png(out, path)
