@@ -286,7 +286,8 @@ def describe(path: str | os.PathLike) -> str:
         total = float(sub.metadata.get("total_variance", 0.0)) if hasattr(sub, "metadata") else 0
         total = total if total > 0 else float(var.sum())
         frac = (var.cumsum(0) / total).tolist()
-        marks = ", ".join(f"{m}: {frac[m - 1]:.1%}" for m in (1, 5, 10, 50) if m <= len(frac))
+        counts = sorted(m for m in {1, 5, 10, 50, len(frac)} if m <= len(frac))
+        marks = ", ".join(f"{m}: {frac[m - 1]:.1%}" for m in counts)
         lines.append(
             f"  {label}: {sub.n_vertices} vertices x {sub.dim}, {sub.n_components} components, "
             f"dtype {str(sub.dtype).replace('torch.', '')}"
