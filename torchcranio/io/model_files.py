@@ -220,8 +220,8 @@ def load(
             :class:`~torchcranio.models.linear.ShapeTextureModel` when the file has colours.
         reorthonormalise: re-diagonalise a basis that is not orthonormal instead of raising
             :class:`~torchcranio.errors.NotOrthonormalError` (LYHM / statismo files).
-        dtype: parameter dtype for LYHM / statismo files (default float32); native files keep
-            their stored dtype.
+        dtype: parameter dtype (default: float32 for LYHM / statismo files, the stored dtype
+            for native files).
 
     Returns:
         The model (``LinearModel``, ``ShapeTextureModel`` or a registered class).
@@ -231,7 +231,10 @@ def load(
     if fmt == "native":
         if part is not None:
             raise FileFormatError(f"{p}: part={part!r} applies to LYHM / statismo files only")
-        return _load_native(p)
+        model = _load_native(p)
+        if dtype is not None and isinstance(model, torch.nn.Module):
+            model = model.to(dtype)
+        return model
     loader: Callable[..., Any]
     if fmt in ("mat5", "mat73"):
         from torchcranio.io.lyhm import load_lyhm as loader
