@@ -21,10 +21,16 @@ Two solvers:
   (B, 9) x (9, k²) product.
 * ``levenberg_marquardt``: joint Gauss-Newton steps on pose (a left axis-angle increment
   ``R ← exp([δω]×) R``), log-scale, translation and shape, damped by Marquardt's diagonal
-  scaling; every step is one batched Cholesky factorisation of the (k + 4 + q)-square normal
-  matrix, bordered by the gradient so that the forward substitution comes out of the same
-  factorisation. Steps that raise the energy are rejected per batch element (``torch.where``),
-  so the whole batch advances with tensor operations only, and autograd sees every iteration.
+  scaling. A full step factorises the (k + 4 + q)-square normal matrix once (batched
+  Cholesky), bordered by the gradient so that the forward substitution comes out of the same
+  factorisation. In between, chord steps (Shamanskii's lagged-Jacobian idea applied to the
+  shape block) reuse the last Cholesky factor of the shape block, which changes slowly with
+  the pose, and eliminate the pose through its small Schur complement: two triangular solves
+  instead of a factorisation, with the exact gradient, so the fixed point is still the exact
+  minimiser. The linear start hands its factor over, so a typical 2D fit costs one
+  factorisation. Steps that raise the energy are rejected per batch element (``torch.where``)
+  and trigger a full step; the whole batch advances with tensor operations only, and autograd
+  sees every iteration.
 """
 
 from __future__ import annotations
@@ -45,6 +51,9 @@ class Problem(NamedTuple):
     standard deviations. flat: (3L, k), the same basis with rows ordered (vertex, coordinate).
     targets: (B, L, q) observations. weights: None, (L,) shared or (B, L) per element.
     gram: (9, k, k) the matrices ``H_ab`` for shared weights, else None. prior: λ ≥ 0.
+    padded: for shared weights, ``H_ab`` embedded in the top-left corner of zero
+    (k + 1)-square and (k + 5 + q)-square matrices, flattened to (9, size²): one GEMM then
+    yields the whole bordered normal matrix of a batch, with nothing copied into it.
     """
 
     mean: torch.Tensor
@@ -54,6 +63,7 @@ class Problem(NamedTuple):
     weights: torch.Tensor | None
     gram: torch.Tensor | None
     prior: float
+    padded: dict[int, torch.Tensor] | None = None
 
     @property
     def rows(self) -> int:
@@ -85,7 +95,28 @@ def make_problem(
         left = wb.permute(1, 2, 0).reshape(3 * k, n)
         right = basis.permute(0, 1, 2).reshape(n, 3 * k)
         gram = (left @ right).reshape(3, k, 3, k).permute(0, 2, 1, 3).reshape(9, k, k)
-    return Problem(mean, basis, flat, targets, weights, gram, float(prior))
+    padded = None
+    if gram is not None:
+        padded = {}
+        for size in (k + 1, k + 5 + targets.shape[-1]):
+            pad = gram.new_zeros(9, size, size)
+            pad[:, :k, :k] = gram
+            padded[size] = pad.reshape(9, size * size)
+    return Problem(mean, basis, flat, targets, weights, gram, float(prior), padded)
+
+
+def _bordered(p: Problem, pose: Pose, size: int) -> torch.Tensor:
+    """(B, size, size): the Gauss-Newton shape block top-left, zeros elsewhere."""
+    k = p.flat.shape[1]
+    b = pose.R.shape[0]
+    if p.padded is not None:
+        q = p.rows
+        P = pose.R[:, :q].transpose(1, 2) @ pose.R[:, :q]
+        coef = (pose.s.square()[:, None, None] * P).reshape(b, 9)
+        return (coef @ p.padded[size]).reshape(b, size, size)
+    M = pose.R.new_zeros(b, size, size)
+    M[:, :k, :k] = _shape_block(p, pose)
+    return M
 
 
 def shapes(p: Problem, c: torch.Tensor) -> torch.Tensor:
@@ -124,21 +155,17 @@ def _weighted(p: Problem, x: torch.Tensor) -> torch.Tensor:
 
 
 def _shape_block(p: Problem, pose: Pose) -> torch.Tensor:
-    """``s² Σ_i w_i B_iᵀ R[:q]ᵀ R[:q] B_i``: (B, k, k) Gauss-Newton block of the shape."""
+    """``s² Σ_i w_i B_iᵀ R[:q]ᵀ R[:q] B_i`` for per-element weights (B, L): (B, k, k)."""
     q = p.rows
     b = pose.R.shape[0]
     k = p.flat.shape[1]
-    s2 = pose.s.square()[:, None, None]
-    if p.gram is not None:
-        P = pose.R[:, :q].transpose(1, 2) @ pose.R[:, :q]  # (B, 3, 3) projector onto the image
-        return s2 * (P.reshape(b, 9) @ p.gram.reshape(9, k * k)).reshape(b, k, k)
-    w = p.weights.sqrt()  # (B, L), per-element weights
+    w = p.weights.sqrt()
     if q == 3:  # R is orthonormal: the block does not depend on the rotation
         jw = (p.basis[None] * w[..., None, None]).reshape(b, -1, k)
     else:
         jw = torch.einsum("bqa,lak->blqk", pose.R[:, :q], p.basis) * w[..., None, None]
         jw = jw.reshape(b, -1, k)
-    return s2 * (jw.transpose(1, 2) @ jw)
+    return pose.s.square()[:, None, None] * (jw.transpose(1, 2) @ jw)
 
 
 def _basis_transpose_times(p: Problem, pose: Pose, v: torch.Tensor) -> torch.Tensor:
@@ -148,41 +175,32 @@ def _basis_transpose_times(p: Problem, pose: Pose, v: torch.Tensor) -> torch.Ten
     """
     q = p.rows
     b, n, _, m = v.shape
-    lifted = torch.einsum("bqa,blqm->blam", pose.R[:, :q], v)  # (B, L, 3, m)
+    # Σ_q R[q, a] v[q, m], written out: batched matmuls of 2 x 3 matrices are slow.
+    Rq = pose.R[:, :q]
+    lifted = Rq[:, 0, None, :, None] * v[:, :, 0, None, :]
+    for j in range(1, q):
+        lifted = lifted + Rq[:, j, None, :, None] * v[:, :, j, None, :]  # (B, L, 3, m)
     flat = lifted.reshape(b, 3 * n, m).transpose(1, 2).reshape(b * m, 3 * n)
     out = (flat @ p.flat).reshape(b, m, -1).transpose(1, 2)
     return pose.s[:, None, None] * out
 
 
-def _solve_bordered(
-    N: torch.Tensor, g: torch.Tensor, bound: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Solve SPD systems ``N x = g`` (N (B, n, n), g (B, n)) with one Cholesky factorisation.
+def _solve_assembled(M: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Solve SPD systems ``N x = g`` given bordered as ``M = [[N, g], [gᵀ, γ]]`` (B, n + 1, n + 1).
 
-    The matrix is bordered by the right-hand side, ``[[N, g], [gᵀ, γ]]``: the last row of its
-    Cholesky factor L is ``y = L_N⁻¹ g``, and ``Lᵀ [x; 0] = [y; 0]`` finishes the solve with the
-    whole (contiguous) factor, so no block is copied out. ``γ`` must exceed ``gᵀ N⁻¹ g``, which
-    ``bound`` (B,) guarantees: callers pass an energy that bounds it (the minimum of a
-    non-negative quadratic model). Returns ``(x (B, n), ok (B,) bool)``; failed
-    factorisations give x = 0 and ok False.
+    The last row of the Cholesky factor L of M is ``y = L_N⁻¹ g``, and ``Lᵀ [x; 0] = [y; 0]``
+    finishes the solve with the whole (contiguous) factor: one factorisation and one back
+    substitution, no block copied out. ``γ`` must exceed ``gᵀ N⁻¹ g``; callers use twice an
+    energy that bounds it (the minimum of a non-negative quadratic model) plus one. Returns
+    ``(x (B, n), ok (B,) bool, L (B, n + 1, n + 1))``; failed factorisations give x = 0 and
+    ok False.
     """
-    b, n, _ = N.shape
-    M = N.new_empty(b, n + 1, n + 1)
-    M[:, :n, :n] = N
-    M[:, n, :n] = g
-    M[:, :n, n] = g
-    M[:, n, n] = 2.0 * bound + 1.0
-    return _solve_assembled(M, n)
-
-
-def _solve_assembled(M: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The solve of :func:`_solve_bordered` for an already bordered matrix M (B, n + 1, n + 1)."""
     L, info = torch.linalg.cholesky_ex(M)
     ok = (info == 0) | (info > n)
     rhs = torch.cat([L[:, n, :n], torch.zeros_like(L[:, n, :1])], -1)[..., None]
     x = torch.linalg.solve_triangular(L.transpose(1, 2), rhs, upper=True)[:, :n, 0]
     x = torch.where(ok[:, None] & torch.isfinite(x).all(-1, keepdim=True), x, torch.zeros_like(x))
-    return x, ok
+    return x, ok, L
 
 
 def _ridge(N: torch.Tensor) -> torch.Tensor:
@@ -191,19 +209,27 @@ def _ridge(N: torch.Tensor) -> torch.Tensor:
     return 10 * eps * torch.diagonal(N, dim1=-2, dim2=-1).mean(-1).detach()
 
 
-def shape_given_camera(p: Problem, pose: Pose) -> torch.Tensor:
-    """Least-squares shape coefficients (B, k) for fixed cameras (eos's linear shape fit)."""
+def shape_given_camera(p: Problem, pose: Pose) -> tuple[torch.Tensor, torch.Tensor]:
+    """Least-squares shape coefficients (B, k) for fixed cameras (eos's linear shape fit).
+
+    Also returns the (B, k, k) Cholesky factor of the shape normal matrix, which the
+    refinement reuses for its first steps.
+    """
     # Residual of the mean shape, then the normal equations (s² BᵀPB + λI) c = s Bᵀ R[:q]ᵀ e.
     e = -residuals(p, p.mean[None].expand(pose.R.shape[0], -1, -1), pose)
     h = _basis_transpose_times(p, pose, _weighted(p, e)[..., None])[..., 0]
-    A = _shape_block(p, pose)
-    diag = torch.diagonal(A, dim1=-2, dim2=-1)
+    k = p.flat.shape[1]
+    M = _bordered(p, pose, k + 1)
+    diag = torch.diagonal(M, dim1=-2, dim2=-1)[:, :k]
     if p.prior > 0:
         diag += p.prior
     else:
-        diag += _ridge(A)[:, None]
-    c, _ = _solve_bordered(A, h, data_energy(p, e).detach())
-    return c
+        diag += _ridge(M[:, :k, :k])[:, None]
+    M[:, k, :k] = h
+    M[:, :k, k] = h
+    M[:, k, k] = 2.0 * data_energy(p, e).detach() + 1.0
+    c, _, L = _solve_assembled(M, k)
+    return c, L[:, :k, :k].contiguous()
 
 
 def _pose_jacobian(p: Problem, X: torch.Tensor, pose: Pose) -> torch.Tensor:
@@ -250,8 +276,17 @@ def levenberg_marquardt(
     ftol: float,
     damping: float = 1e-4,
     fix_scale: bool = False,
+    factor: torch.Tensor | None = None,
+    refresh: int = 6,
 ) -> LMState:
     """Joint damped Gauss-Newton refinement of pose and shape; see the module docstring.
+
+    ``factor`` (B, k, k) is a Cholesky factor of the shape block at (or near) the starting
+    pose, typically from :func:`shape_given_camera`. While it is fresh, steps reuse it (a chord
+    step: the exact gradient and pose blocks, the lagged shape block, the pose eliminated by
+    its 6 x 6 or 7 x 7 Schur complement), which costs two triangular solves instead of a
+    factorisation; the fixed point is the same exact minimiser. Every ``refresh``-th
+    iteration, and after any rejected step, the full damped system is factorised again.
 
     Converged elements are those whose last accepted step lowered the energy by less than
     ``ftol`` relative (or left it at rounding level); iteration stops when all have converged.
@@ -267,8 +302,12 @@ def levenberg_marquardt(
     mu = torch.full((b,), damping, dtype=dtype, device=c.device)
     converged = torch.zeros(b, dtype=torch.bool, device=c.device)
     tiny = torch.finfo(dtype).eps
-    # Rounding level of the energy: 64 ulps of the largest coordinate at every point.
-    floor = (64 * tiny * p.targets.detach().abs().amax((1, 2))).square() * p.targets.shape[1]
+    # Rounding level of the energy: 64 ulps of the largest coordinate at every point. And the
+    # gain below which a step is negligible whatever the energy (noise-free data): moving
+    # every point by less than 1e-9 of the coordinates' magnitude.
+    extent = p.targets.detach().abs().amax((1, 2))
+    floor = (64 * tiny * extent).square() * p.targets.shape[1]
+    negligible = (1e-9 * extent).square() * p.targets.shape[1]
     it = 0
     for it in range(1, n_iter + 1):  # noqa: B007 - the count is returned
         jp = _pose_jacobian(p, X, pose)  # (B, L, q, n_pose)
@@ -277,29 +316,37 @@ def levenberg_marquardt(
         # Shape rows: s Bᵀ R[:q]ᵀ [w Jp | w r] in one GEMM.
         mixed = _basis_transpose_times(p, pose, torch.cat([wjp, wr[..., None]], -1))
         A_cp, g_c = mixed[..., :n_pose], mixed[..., n_pose]
-        A_pp = torch.einsum("blqi,blqj->bij", wjp, jp)
-        g_p = torch.einsum("blqi,blq->bi", wjp, r)
+        wjp_flat = wjp.reshape(b, -1, n_pose)
+        A_pp = (wjp_flat[..., :, None] * jp.reshape(b, -1, n_pose)[..., None, :]).sum(1)
+        g_p = (wjp_flat * r.reshape(b, -1, 1)).sum(1)
         if p.prior > 0:
             g_c = g_c + p.prior * c
-        N = c.new_empty(b, n, n)
-        N[:, :k, :k] = _shape_block(p, pose)
-        N[:, :k, k:] = A_cp
-        N[:, k:, :k] = A_cp.transpose(1, 2)
-        N[:, k:, k:] = A_pp
-        diag = torch.diagonal(N, dim1=-2, dim2=-1)
-        if p.prior > 0:
-            diag[:, :k] += p.prior
-        # Marquardt scaling: damp each parameter in proportion to its own curvature.
-        # (Not detached: the damped step is part of the unrolled computation autograd follows.)
-        scale = diag.clone().clamp_min(tiny * diag.detach().amax(-1, keepdim=True))
-        diag += mu[:, None] * scale
         g = torch.cat([g_c, g_p], -1)
-        if fix_scale:  # a rigid fit: the log-scale row and column become the identity
-            N[:, k + 3, :] = 0.0
-            N[:, :, k + 3] = 0.0
-            N[:, k + 3, k + 3] = 1.0
-            g = torch.cat([g[:, : k + 3], torch.zeros_like(g[:, :1]), g[:, k + 4 :]], -1)
-        step, ok = _solve_bordered(N, -g, E.detach())
+        full = factor is None or it % refresh == 0
+        if full:
+            M = _bordered(p, pose, n + 1)
+            M[:, :k, k:n] = A_cp
+            M[:, k:n, :k] = A_cp.transpose(1, 2)
+            M[:, k:n, k:n] = A_pp
+            diag = torch.diagonal(M, dim1=-2, dim2=-1)[:, :n]
+            if p.prior > 0:
+                diag[:, :k] += p.prior
+            # Marquardt scaling: damp each parameter in proportion to its own curvature.
+            # (Not detached: the damped step is part of the unrolled computation.)
+            scale = diag.clone().clamp_min(tiny * diag.detach().amax(-1, keepdim=True))
+            diag += mu[:, None] * scale
+            if fix_scale:  # a rigid fit: the log-scale row and column become the identity
+                M[:, k + 3, :n] = 0.0
+                M[:, :n, k + 3] = 0.0
+                M[:, k + 3, k + 3] = 1.0
+                g = torch.cat([g[:, : k + 3], torch.zeros_like(g[:, :1]), g[:, k + 4 :]], -1)
+            M[:, n, :n] = -g
+            M[:, :n, n] = -g
+            M[:, n, n] = 2.0 * E.detach() + 1.0
+            step, ok, L = _solve_assembled(M, n)
+            factor = L[:, :k, :k].contiguous()
+        else:
+            step, ok = _chord_step(factor, A_cp, A_pp, g_c, g_p, mu, fix_scale)
         pose_new, c_new = _apply_step(pose, c, step, q)
         X_new = shapes(p, c_new)
         r_new = residuals(p, X_new, pose_new)
@@ -307,7 +354,11 @@ def levenberg_marquardt(
         accept = ok & (E_new <= E)
         a1, a2 = accept[:, None], accept[:, None, None]
         decrease = (E - E_new).detach()
-        small = accept & (decrease <= ftol * E.detach())
+        # Converged: an accepted step gained little, or the damped Gauss-Newton model predicts
+        # little to gain (that test survives float32 rounding, which can reject tiny steps).
+        predicted = -(step * g).sum(-1).detach()
+        tol = max(ftol, 32 * tiny) * E.detach()
+        small = (accept & (decrease <= tol)) | (ok & (predicted <= torch.maximum(tol, negligible)))
         converged = converged | small | (torch.where(accept, E_new, E).detach() <= floor)
         pose = Pose(
             torch.where(a2, pose_new.R, pose.R),
@@ -321,4 +372,46 @@ def levenberg_marquardt(
         mu = torch.where(accept, (mu * 0.3).clamp_min(1e-9), mu * 10.0)
         if bool(converged.all()):
             break
+        # A step that raised the energy beyond rounding means the lagged shape block is stale
+        # (or the damping too weak): factorise the full damped system next time.
+        worse = ~accept & ~converged & ((E_new - E).detach() > tol)
+        if bool(worse.any()):
+            factor = None
     return LMState(pose, c, E, converged, it)
+
+
+def _chord_step(
+    F: torch.Tensor,
+    A_cp: torch.Tensor,
+    A_pp: torch.Tensor,
+    g_c: torch.Tensor,
+    g_p: torch.Tensor,
+    mu: torch.Tensor,
+    fix_scale: bool,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Step of ``[[F Fᵀ, C], [Cᵀ, P + μD]] δ = −g`` by the Schur complement of the pose block.
+
+    With ``Y = F⁻¹ [C | g_c]``: ``(P + μD − Y_Cᵀ Y_C) δ_p = −g_p + Y_Cᵀ y_g`` and
+    ``δ_c = −F⁻ᵀ (y_g + Y_C δ_p)``. Returns ``(δ (B, k + n_pose), ok (B,))``.
+    """
+    tiny = torch.finfo(A_pp.dtype).eps
+    P = A_pp.clone()
+    dp = torch.diagonal(P, dim1=-2, dim2=-1)
+    dp += mu[:, None] * dp.clone().clamp_min(tiny * dp.detach().amax(-1, keepdim=True))
+    if fix_scale:
+        A_cp = torch.cat([A_cp[..., :3], torch.zeros_like(A_cp[..., :1]), A_cp[..., 4:]], -1)
+        P[:, 3, :] = 0.0
+        P[:, :, 3] = 0.0
+        P[:, 3, 3] = 1.0
+        g_p = torch.cat([g_p[:, :3], torch.zeros_like(g_p[:, :1]), g_p[:, 4:]], -1)
+    n_pose = A_pp.shape[-1]
+    Y = torch.linalg.solve_triangular(F, torch.cat([A_cp, g_c[..., None]], -1), upper=False)
+    Yc, yg = Y[..., :n_pose], Y[..., n_pose:]
+    S = P - Yc.transpose(1, 2) @ Yc
+    Ls, info = torch.linalg.cholesky_ex(S)
+    ok = info == 0
+    d_pose = torch.cholesky_solve(Yc.transpose(1, 2) @ yg - g_p[..., None], Ls)
+    d_shape = -torch.linalg.solve_triangular(F.transpose(1, 2), yg + Yc @ d_pose, upper=True)
+    step = torch.cat([d_shape[..., 0], d_pose[..., 0]], -1)
+    step = torch.where(ok[:, None] & torch.isfinite(step).all(-1, keepdim=True), step, 0.0)
+    return step, ok

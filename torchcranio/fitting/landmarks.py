@@ -7,7 +7,9 @@ shape, made the nearest scaled orthographic camera, then the linear least-square
 that camera; the two alternate ``n_alternations`` times. A joint Levenberg-Marquardt
 refinement of rotation (axis-angle increments), scale, translation and shape then minimises
 eq. 6.4 plus the Gaussian prior exactly (the thesis uses Matlab's trust-region ``lsqnonlin``
-for the same problem).
+for the same problem); it reuses the linear start's factorisation of the shape block for
+cheap chord steps (see ``torchcranio/fitting/_solver.py``) and stops when every fit of the
+batch has converged.
 
 3D: the same with a similarity (Umeyama's Procrustes for the linear start) instead of the
 camera.
@@ -27,6 +29,7 @@ same energy with ``prior = λ σ²``.
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
 import torch
@@ -58,7 +61,8 @@ class LandmarkFit(NamedTuple):
         reprojection_error: (B,) root mean square over the observed landmarks (weighted by
             ``weights``) of the distance between observed and fitted positions, in the
             landmarks' units.
-        converged: (B,) bool, the refinement's relative energy decrease fell below ``ftol``.
+        converged: (B,) bool, the refinement's (actual or predicted) relative energy decrease
+            fell below ``ftol``, or the next step would move the points by a negligible amount.
         energy: (B,) final value of the minimised energy.
         points: (B, L, 2) or (B, L, 3) fitted landmark positions.
         iterations: refinement iterations run.
@@ -229,7 +233,7 @@ def fit_landmarks_2d(
     n_components: int | None = None,
     prior: float = 1.0,
     n_iter: int = 5,
-    n_alternations: int = 2,
+    n_alternations: int = 1,
     ftol: float = 1e-6,
 ) -> LandmarkFit:
     """Fit shape and a scaled orthographic camera to 2D landmarks (thesis §6.1.1, eq. 6.4).
@@ -243,8 +247,11 @@ def fit_landmarks_2d(
         n_components: number k ≤ K of leading components fitted (default all).
         prior: variance of the landmark noise in image units² (weight of ``||c||²``); 0 for
             plain least squares.
-        n_iter: maximum Levenberg-Marquardt iterations (0: the linear start only).
-        n_alternations: camera / shape alternations of the linear start (≥ 1).
+        n_iter: maximum Levenberg-Marquardt iterations (0: the linear start only); fits
+            usually converge in 2-4.
+        n_alternations: camera / shape alternations of the linear start (≥ 1). One is enough
+            to start the refinement; more reproduce eos's alternation (and its result, with
+            ``n_iter=0``).
         ftol: relative energy decrease below which an element counts as converged.
 
     Returns:
@@ -267,30 +274,76 @@ def fit_landmarks_2d(
     n_iter = _int_param(n_iter, "n_iter", 0)
     n_alternations = _int_param(n_alternations, "n_alternations", 1)
     p = _landmark_problem(model, ids, k, x, w, lam)
-    b = x.shape[0]
-    X = p.mean[None].expand(b, -1, -1)
-    if _flat(p, X):
+    if _flat(p, p.mean[None]):
         raise DegenerateInputError(
             "vertex_ids: the model's landmarks lie on a plane or a line; the camera is undetermined"
         )
-    c = x.new_zeros(b, k)
-    pose = _camera_2d(p, X)
+    return _chunked(p, batched, lambda q: _fit_2d(q, n_iter, n_alternations, float(ftol)))
+
+
+def _fit_2d(p: _solver.Problem, n_iter: int, n_alternations: int, ftol: float) -> LandmarkFit:
+    b, k = p.targets.shape[0], p.flat.shape[1]
+    c = p.targets.new_zeros(b, k)
+    pose = _camera_2d(p, p.mean[None].expand(b, -1, -1))
     for i in range(n_alternations):
-        c = _solver.shape_given_camera(p, pose)
+        c, factor = _solver.shape_given_camera(p, pose)
         if i + 1 < n_alternations:
             pose = _camera_2d(p, _solver.shapes(p, c))
     state = None
     if n_iter > 0:
-        state = _solver.levenberg_marquardt(p, pose, c, n_iter, float(ftol))
+        state = _solver.levenberg_marquardt(p, pose, c, n_iter, ftol, factor=factor)
         pose, c = state.pose, state.coeffs
-    return _finish(p, pose, c, state, batched)
+    return _finish(p, pose, c, state, True)
+
+
+# Batch elements are independent: solving them in chunks keeps the (chunk, k, k) normal
+# matrices in cache, and the chunks run on a small thread pool because torch factorises a batch
+# of matrices one after the other on a single core (the LAPACK calls release the GIL).
+_CHUNK = 256
+
+
+def _chunked(p: _solver.Problem, batched: bool, fit) -> LandmarkFit:
+    b = p.targets.shape[0]
+    if b <= _CHUNK:
+        res = fit(p)
+    else:
+        chunks = []
+        for i in range(0, b, _CHUNK):
+            w = p.weights
+            if w is not None and w.dim() == 2:
+                w = w[i : i + _CHUNK]
+            chunks.append(p._replace(targets=p.targets[i : i + _CHUNK], weights=w))
+        threads = torch.get_num_threads()
+        workers = min(threads, len(chunks))
+        if workers > 1:
+            grad = torch.is_grad_enabled()
+
+            def run(q: _solver.Problem) -> LandmarkFit:
+                with torch.set_grad_enabled(grad):  # grad mode is thread-local
+                    return fit(q)
+
+            # One intra-op thread per worker: the chunks are the parallelism, and nested
+            # OpenMP teams would oversubscribe the cores.
+            torch.set_num_threads(1)
+            try:
+                with ThreadPoolExecutor(workers) as pool:
+                    parts = list(pool.map(run, chunks))
+            finally:
+                torch.set_num_threads(threads)
+        else:
+            parts = [fit(q) for q in chunks]
+        fields = [torch.cat([getattr(r, f) for r in parts]) for f in LandmarkFit._fields[:-1]]
+        res = LandmarkFit(*fields, max(r.iterations for r in parts))
+    if batched:
+        return res
+    return LandmarkFit(*(v[0] for v in res[:-1]), res.iterations)
 
 
 def _flat(p: _solver.Problem, X: torch.Tensor) -> bool:
     """True when the mean landmarks (with positive weight) are (nearly) coplanar."""
     X0 = X[0].detach().double()
     if p.weights is not None:
-        keep = (p.weights.expand(X.shape[:2]) > 0).all(0)
+        keep = p.weights > 0 if p.weights.dim() == 1 else (p.weights > 0).all(0)
         X0 = X0[keep] if int(keep.sum()) >= 4 else X0
     sv = torch.linalg.svdvals(X0 - X0.mean(0))
     return bool(sv[2] <= 1e-6 * sv[0])
@@ -336,7 +389,9 @@ def fit_landmarks_3d(
     n_iter = _int_param(n_iter, "n_iter", 0)
     n_alternations = _int_param(n_alternations, "n_alternations", 1)
     p = _landmark_problem(model, ids, k, x, w, lam)
-    return _fit_3d(p, n_iter, n_alternations, bool(scale), float(ftol), batched)
+    return _chunked(
+        p, batched, lambda q: _fit_3d(q, n_iter, n_alternations, bool(scale), float(ftol))
+    )
 
 
 def _similarity(p: _solver.Problem, X: torch.Tensor, scale: bool) -> Pose:
@@ -353,7 +408,6 @@ def _fit_3d(
     n_alternations: int,
     scale: bool,
     ftol: float,
-    batched: bool,
     pose: Pose | None = None,
     c: torch.Tensor | None = None,
 ) -> LandmarkFit:
@@ -363,11 +417,13 @@ def _fit_3d(
     if pose is None:
         pose = _similarity(p, _solver.shapes(p, c), scale)
     for i in range(n_alternations):
-        c = _solver.shape_given_camera(p, pose)
+        c, factor = _solver.shape_given_camera(p, pose)
         if i + 1 < n_alternations:
             pose = _similarity(p, _solver.shapes(p, c), scale)
     state = None
     if n_iter > 0:
-        state = _solver.levenberg_marquardt(p, pose, c, n_iter, ftol, fix_scale=not scale)
+        state = _solver.levenberg_marquardt(
+            p, pose, c, n_iter, ftol, fix_scale=not scale, factor=factor
+        )
         pose, c = state.pose, state.coeffs
-    return _finish(p, pose, c, state, batched)
+    return _finish(p, pose, c, state, True)
