@@ -54,13 +54,19 @@ def surface_pair(n: int, seed: int = 0, move: bool = True) -> tuple[np.ndarray, 
     return y, x
 
 
-def median_time(fn, repeats: int) -> tuple[float, object]:
-    times, out = [], None
+def median_time(fn, repeats: int) -> tuple[float, float, object]:
+    """Median wall-clock and process CPU seconds of ``fn()`` over ``repeats`` calls.
+
+    On a shared machine the CPU time is the steadier measure of the work done (with one thread
+    it is the wall time an idle machine would show).
+    """
+    walls, cpus, out = [], [], None
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times), out
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    return statistics.median(walls), statistics.median(cpus), out
 
 
 def pycpd_run(kind: str, y: np.ndarray, x: np.ndarray, iters: int, beta: float, lam: float):
@@ -99,9 +105,9 @@ def large_child(n: int, iters: int, rank: int) -> None:
     xs = torch.tensor(x, dtype=torch.float32)
     with open("/proc/self/statm") as fh:
         start = int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     res = cpd.nonrigid(ys, xs, low_rank=rank, max_iter=iters, tol=0.0, sigma2=100.0)
-    elapsed = time.perf_counter() - t
+    elapsed, cpu = time.perf_counter() - t, time.process_time() - c
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     # The two samplings share no points: the residual is to the nearest target point.
     err = float(np.median(cKDTree(x).query(res.points.double().numpy())[0]))
@@ -110,6 +116,7 @@ def large_child(n: int, iters: int, rank: int) -> None:
         json.dumps(
             {
                 "time": elapsed,
+                "cpu": cpu,
                 "peak_growth": max(peak - start, 0),
                 "iters": int(res.iterations),
                 "median_residual_mm": err,
@@ -138,19 +145,23 @@ def main() -> None:
     rows = []
     for kind in ("rigid", "affine", "nonrigid"):
         it = iters[kind]
-        t_ours, res = median_time(lambda kind=kind, it=it: ours_run(kind, y, x, it, beta, lam),
-                                  repeats)  # fmt: skip
-        t32, _ = median_time(
+        t_ours, c_ours, res = median_time(
+            lambda kind=kind, it=it: ours_run(kind, y, x, it, beta, lam), repeats
+        )
+        t32, c32, _ = median_time(
             lambda kind=kind, it=it: ours_run(
                 kind, y.astype(np.float32), x.astype(np.float32), it, beta, lam
             ),
             repeats,
         )
-        t_peer, ty = median_time(lambda kind=kind, it=it: pycpd_run(kind, y, x, it, beta, lam), 1)
+        t_peer, c_peer, ty = median_time(
+            lambda kind=kind, it=it: pycpd_run(kind, y, x, it, beta, lam), 1
+        )
         diff = float(np.abs(res.points.numpy() - ty).max())
         label = f"{kind} {n}x{n} 3D, {it} iters"
-        rows.append((label + " (float64)", t_ours, "pycpd", t_peer, diff))
-        rows.append((label + " (float32)", t32, "pycpd", t_peer, float("nan")))
+        rows.append((label + " (float64)", t_ours, c_ours, "pycpd", t_peer, c_peer, diff))
+        rows.append((label + " (float32)", t32, c32, "pycpd", t_peer, c_peer, float("nan")))
+        print(f"  done: {label}", flush=True)
     try:
         import probreg  # noqa: F401  (its open3d needs system libraries that may be absent)
 
@@ -163,27 +174,33 @@ def main() -> None:
 
         for kind, ours_kind in (("rigid", "rigid"), ("affine", "affine")):
             it = iters[kind]
-            t_ours, _ = median_time(lambda k=ours_kind, it=it: ours_run(k, y, x, it, beta, lam), 3)
-            t_peer, _ = median_time(
+            t_ours, c_ours, _ = median_time(
+                lambda k=ours_kind, it=it: ours_run(k, y, x, it, beta, lam), 3
+            )
+            t_peer, c_peer, _ = median_time(
                 lambda kind=kind, it=it: pcpd.registration_cpd(
                     y, x, tf_type_name=kind, maxiter=it, tol=0.0
                 ),
                 1,
             )
-            rows.append((f"{kind} {n}x{n} 3D, {it} iters", t_ours, "probreg", t_peer, float("nan")))
+            label = f"{kind} {n}x{n} 3D, {it} iters"
+            rows.append((label, t_ours, c_ours, "probreg", t_peer, c_peer, float("nan")))
 
     cmd = [sys.executable, __file__, "--large-child", str(big_n), str(big_iters), str(rank)]
     info = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout)
 
     print()
-    print("| case | ours (s) | peer | peer (s) | ratio | diff |")
+    print("| case | ours s (cpu s) | peer | peer s (cpu s) | ratio wall (cpu) | diff |")
     print("|---|---|---|---|---|---|")
-    for label, t_o, peer, t_p, diff in rows:
+    for label, t_o, c_o, peer, t_p, c_p, diff in rows:
         d = "" if diff != diff else f"{diff:.1e}"
-        print(f"| {label} | {t_o:.3f} | {peer} | {t_p:.2f} | {t_p / t_o:.1f}x | {d} |")
+        print(
+            f"| {label} | {t_o:.3f} ({c_o:.3f}) | {peer} | {t_p:.2f} ({c_p:.2f}) | "
+            f"{t_p / t_o:.1f}x ({c_p / c_o:.1f}x) | {d} |"
+        )
     print(
         f"| nonrigid low-rank k={rank} {big_n}x{big_n} 3D float32, {info['iters']} iters | "
-        f"{info['time']:.1f} ({info['time'] / info['iters']:.1f}/iter) | — | — | "
+        f"{info['time']:.1f} ({info['cpu']:.1f}) | — | — | "
         f"peak RSS +{info['peak_growth'] / 2**30:.2f} GiB | "
         f"median distance to target {info['median_before_mm']:.1f} → "
         f"{info['median_residual_mm']:.2f} mm |"

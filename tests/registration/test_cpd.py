@@ -240,6 +240,17 @@ def test_low_rank_close_to_full(method: str) -> None:
     assert float((low.transform(by) - low.points).abs().max()) < 1e-6 * scale
 
 
+def test_low_rank_float32_stays_stable_at_small_sigma2() -> None:
+    # Once σ² is small the Woodbury solve divides by λσ²; the displacement must not inherit it.
+    bx, by = _load("bunny_target") * 100.0, _load("bunny_source") * 100.0
+    by = by + 2.0 * np.sin(by / 5.0)
+    kw = {"low_rank": 40, "low_rank_method": "nystrom", "max_iter": 60, "tol": 0.0}
+    r64 = cpd.nonrigid(by, bx, **kw)
+    r32 = cpd.nonrigid(by.astype(np.float32), bx.astype(np.float32), **kw)
+    assert float(r64.sigma2) < 1e-4 * float(((bx - bx.mean(0)) ** 2).sum(1).mean())
+    assert float((r32.points.double() - r64.points).abs().max()) < 0.05  # mm, head-sized set
+
+
 def test_low_rank_kernel_eigenpairs() -> None:
     y = torch.tensor(_normalised(_load("bunny_source")))
     g = cpd.gaussian_kernel(y, y, 1.0)

@@ -108,9 +108,13 @@ class LowRankKernel:
         """``Q Λ Qᵀ v`` for v (M, C)."""
         return self.q @ (self.lam[:, None] * (self.q.T @ v))
 
-    def field_coefficients(self, w: torch.Tensor) -> torch.Tensor:
-        """Coefficients c (S, D) on ``support`` with ``g(z, support) c`` = the field of W at z."""
-        return self.extension @ (self.lam[:, None] * (self.q.T @ w))
+    def field_coefficients(self, displacement: torch.Tensor) -> torch.Tensor:
+        """Coefficients c (S, D) on ``support`` whose field ``g(z, support) c`` is the low-rank
+        field with the given (M, D) displacement ``Q Λ Qᵀ W`` of the source points.
+
+        Taking the displacement rather than W avoids multiplying W's rounding by Λ.
+        """
+        return self.extension @ (self.q.T @ displacement)
 
 
 def _lanczos(y: torch.Tensor, beta: float, k: int) -> LowRankKernel:

@@ -221,7 +221,9 @@ def update_nonrigid(
     """
     p1 = post.p1
     if isinstance(kernel, LowRankKernel):
-        # (λσ² I + dP Q Λ Qᵀ)⁻¹ = (1/λσ²) [I − dP Q (λσ² Λ⁻¹ + Qᵀ dP Q)⁻¹ Qᵀ]  (Woodbury).
+        # Woodbury: (λσ² I + dP Q Λ Qᵀ)⁻¹ = (1/λσ²) [I − dP Q S⁻¹ Qᵀ], S = λσ² Λ⁻¹ + Qᵀ dP Q.
+        # The displacement simplifies to G W = Q Λ Qᵀ W = Q S⁻¹ Qᵀ F, free of the 1/λσ² that
+        # would amplify rounding (float32) once σ² is small.
         f = post.px - p1[:, None] * y
         q = kernel.q
         inner = torch.diag(reg / kernel.lam) + (q.T * p1) @ q
@@ -229,7 +231,7 @@ def update_nonrigid(
         qf = q.T @ f
         sol = torch.cholesky_solve(qf, chol) if int(info) == 0 else torch.linalg.solve(inner, qf)
         w = (f - p1[:, None] * (q @ sol)) / reg
-        return w, kernel.matmul(w)
+        return w, q @ sol
     if isinstance(kernel, torch.Tensor):
         dense = kernel
 

@@ -665,7 +665,7 @@ def nonrigid(
                 if isinstance(kernel, LowRankKernel)
                 else (kernel @ w_n if isinstance(kernel, torch.Tensor) else kernel(w_n))
             )
-        state = {"w": w_n}
+        state = {"w": w_n, "disp": gw}
         ty0 = yn + gw
         s2, floor = _start_sigma2(opts, xn, ty0, sx)
         # CG cannot resolve residuals much below the working precision (float32: ~1e-5).
@@ -683,12 +683,12 @@ def nonrigid(
                 cg_tol=eff_tol,
                 precond_kernel=precond,
             )
-            state["w"] = w_new
+            state["w"], state["disp"] = w_new, disp
             return yn + disp
 
         _, s2, it, conv = _em(xn, ty0, opts, s2, floor, step, pair.prior, objective=False)
         if isinstance(kernel, LowRankKernel):
-            coef, sup = kernel.field_coefficients(state["w"]), kernel.support
+            coef, sup = kernel.field_coefficients(state["disp"]), kernel.support
             out["support"].append(sup * sy + mu_y)
         else:
             # Full kernel: one coefficient row per source row (zero on padding), so that ``.W``
