@@ -91,12 +91,15 @@ def test_batched_equals_unbatched_with_padding() -> None:
     tmask = torch.zeros(2, 80, dtype=torch.bool)
     smask[0], tmask[0] = True, True
     smask[1, 16:], tmask[1, 10:74] = True, True
-    for fn in (cpd.rigid, cpd.affine):
+    for fn in (cpd.rigid, cpd.affine, cpd.nonrigid):
         res_b = fn(src, tgt, source_mask=smask, target_mask=tmask)
         for i in range(2):
             res_u = fn(ys[i], xs[i])
             assert torch.allclose(res_b.points[i][smask[i]], res_u.points, atol=1e-8)
             assert int(res_b.iterations[i]) == int(res_u.iterations)
+            # The padded rows are moved by the same map (and carry no kernel weight).
+            moved_pad = res_b.points[i][~smask[i]]
+            assert torch.allclose(moved_pad, res_u.transform(src[i][~smask[i]]), atol=1e-8)
     fish_y, fish_x = _normalised(_load("fish_source")), _normalised(_load("fish_target"))
     y2 = torch.tensor(fish_y)
     x2 = torch.tensor(fish_x)

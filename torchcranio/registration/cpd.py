@@ -91,7 +91,7 @@ def _unbatch(x: torch.Tensor, batched: bool) -> torch.Tensor:
 
 
 def _points_for(result_batched: bool, points: Any, dtype: torch.dtype, dim: int):
-    pts, pb = check_points(points, "points", dims=(dim,), dtype=dtype)
+    pts, pb = check_points(points, "points", dims=(dim,), dtype=dtype, min_points=0)
     return pts, (result_batched or pb)
 
 
