@@ -49,18 +49,15 @@ def median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def bench_build(n_subjects: int, grid: int, repeats: int, laplacian: bool = True) -> None:
+def bench_build(n_subjects: int, grid: int, repeats: int) -> None:
     pop = faces.make_faces(n_subjects, n=grid, seed=0)
     x = pop.vertices.float()
     n = x.shape[1]
     t_peer = median_time(lambda: build_model(x, n_components=200), repeats)
-    if laplacian:
-        t_ours = median_time(
-            lambda: build_symmetry_factored_model(x, pop.sym, pop.triangles, 100, 100), repeats
-        )
-        row(
-            f"build {n_subjects} x {n} (s), factored vs build_model", t_ours, t_peer, " s", "{:.2f}"
-        )
+    t_ours = median_time(
+        lambda: build_symmetry_factored_model(x, pop.sym, pop.triangles, 100, 100), repeats
+    )
+    row(f"build {n_subjects} x {n} (s), factored vs build_model", t_ours, t_peer, " s", "{:.2f}")
     t_avg = median_time(
         lambda: build_symmetry_factored_model(
             x, pop.sym, pop.triangles, 100, 100, symmetrisation="average"
@@ -137,6 +134,7 @@ def bench_compactness(n_subjects: int, ks: list[int]) -> None:
 
 
 def bench_completion(n_subjects: int, k: int) -> None:
+    """Train on half, complete the other half from its x > 0 side and midline (§5.5.5)."""
     pop = faces.make_faces(n_subjects, seed=3, noise=0.1)
     half_n = n_subjects // 2
     train, test = pop.vertices[:half_n], pop.vertices[half_n:]
@@ -144,21 +142,35 @@ def bench_completion(n_subjects: int, k: int) -> None:
     pm = build_model(train, n_components=k)
     topo = symmetric_topology(pop.sym, pop.mean)
     half = torch.cat([topo.left, topo.self_])
-    ef, ep = [], []
+    flip = torch.tensor([-1.0, 1.0, 1.0], dtype=pop.vertices.dtype)
+
+    def mirror(observed: torch.Tensor) -> torch.Tensor:
+        out = fm.mean.clone()
+        out[half] = observed
+        out[topo.right] = observed[: topo.n_pairs] * flip
+        out[topo.self_, 0] = 0.0
+        return out
+
+    methods = {
+        "factored": (lambda o: fm.complete(o, half), fm.mean),
+        "pca": (lambda o: pm.reconstruct_partial(o, half), pm.mean),
+        "mirror": (mirror, fm.mean),
+    }
+    errors: dict[str, list[float]] = {name: [] for name in methods}
     for subj in test:
-        for model, out in ((fm, ef), (pm, ep)):
-            r, _, t = procrustes(subj[half], model.mean[half], scale=False)
-            whole = subj @ r.T + t
-            rec = (
-                model.complete(whole[half], half)
-                if model is fm
-                else model.reconstruct_partial(whole[half], half)
-            )
-            out.append(float((rec - whole).norm(dim=-1).mean()))
+        for name, (fn, current) in methods.items():
+            # The pose is unknown: alternate a rigid fit of the half with the completion.
+            for _ in range(4):
+                r, _, t = procrustes(subj[half], current[half], scale=False)
+                whole = subj @ r.T + t
+                current = fn(whole[half])
+            errors[name].append(float((current - whole).norm(dim=-1).mean()))
+    e = {name: float(np.mean(v)) for name, v in errors.items()}
+    row(f"half-head completion (mm), {k // 2}+{k // 2} vs PCA {k}", e["factored"], e["pca"], " mm")
     row(
-        f"half-head completion, {k // 2}+{k // 2} vs PCA {k} (mm, held-out)",
-        np.mean(ef),
-        np.mean(ep),
+        "half-head completion (mm), factored vs mirroring the half",
+        e["factored"],
+        e["mirror"],
         " mm",
     )
 
@@ -220,16 +232,13 @@ def main() -> None:
         bench_build(200, 45, repeats=1)
         bench_generalisation(30, 5, [4, 8])
         bench_compactness(40, [4, 8])
-        bench_completion(40, 8)
+        bench_completion(40, 10)
         bench_age(200)
     else:
-        # The Laplacian symmetrisation costs ~0.1 s per 2k-vertex subject on a loaded 2-core
-        # machine, so the full size times the averaging variant and a smaller Laplacian case.
-        bench_build(1212, 107, repeats=1, laplacian=False)
-        bench_build(1212, 45, repeats=1)
+        bench_build(1212, 107, repeats=1)
         bench_generalisation(50, 10, [2, 4, 8, 10])
         bench_compactness(50, [2, 4, 8, 10])
-        bench_completion(80, 8)
+        bench_completion(80, 10)
         bench_age(400)
     print("\n| case | ours | peer | ratio |\n|---|---|---|---|")
     for r in ROWS:

@@ -192,7 +192,8 @@ def symmetrise(
             factorisation for the batch, much faster for large populations).
 
     Returns:
-        Tensor of the input's shape and dtype, exactly symmetric under ``sym``.
+        Tensor of the input's shape, dtype and device, exactly symmetric under ``sym`` (the
+        sparse solves run on the CPU, in float64).
 
     Example:
         >>> sym_mesh = symmetrise(aligned, template.sym, template.triangles)
@@ -216,11 +217,11 @@ def symmetrise(
     out = torch.empty(v.shape, dtype=torch.float64)
     system = None
     if laplacian == "mean":
-        lap_t = cotangent_laplacian(v.detach().double().mean(0), triangles)
+        lap_t = cotangent_laplacian(v.detach().cpu().double().mean(0), triangles)
         system = _System(to_scipy_sparse(lap_t).tocsr(), tx, tyz, float(smoothness))
     step = 1 if laplacian == "subject" else _CHUNK
     for lo in range(0, v.shape[0], step):
-        sub = v[lo : lo + step].detach().to(torch.float64)
+        sub = v[lo : lo + step].detach().to(device="cpu", dtype=torch.float64)
         if laplacian == "subject":
             lap_t = cotangent_laplacian(sub[0], triangles)
             system = _System(to_scipy_sparse(lap_t).tocsr(), tx, tyz, float(smoothness))
@@ -234,7 +235,7 @@ def symmetrise(
             delta = rotate_between_normals(delta, normals, target)
         res = system.solve(sub.permute(1, 2, 0).numpy(), delta.permute(1, 2, 0).numpy())
         out[lo : lo + step] = torch.from_numpy(res).permute(2, 0, 1)
-    out = out.to(v.dtype)
+    out = out.to(device=v.device, dtype=v.dtype)
     return out if batched else out[0]
 
 
