@@ -50,3 +50,26 @@ def test_demo_cli_reports_bad_arguments(tmp_path, capsys):
     assert "n: expected an integer >= 10" in capsys.readouterr().err
     with pytest.raises(ParameterError):
         run_demo(out=tmp_path / "y", n=5, progress=False)
+
+
+def test_demo_fails_loudly_when_onnx_parity_breaks(tmp_path, monkeypatch):
+    from torchcranio import NumericalError
+    from torchcranio.export import onnx as onnx_export
+
+    original = onnx_export.OnnxModel.__call__
+
+    def corrupted(self, *args, **kwargs):
+        return original(self, *args, **kwargs) + 1.0  # one millimetre off everywhere
+
+    monkeypatch.setattr(onnx_export.OnnxModel, "__call__", corrupted)
+    with pytest.raises(NumericalError, match="onnx"):
+        run_demo(
+            out=tmp_path / "bad",
+            n=12,
+            seed=0,
+            progress=False,
+            resolution=8,
+            n_components=4,
+            metric_components=3,
+            verbose=False,
+        )

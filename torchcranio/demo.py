@@ -164,19 +164,23 @@ def run_demo(
             metadata={"source": "torchcranio.synthetic.population", "n": int(n), "seed": seed},
             dtype=torch.float32,
         )
-        # With all retained components, a training head must be reproduced closely.
+        # Projecting a training head must explain part of its deviation from the mean, and all
+        # of it when the model keeps every component.
         coeffs = model.project(aligned[:1])
-        recon = model(coeffs)
-        comp = compactness(model)
-        residual = float((recon - aligned[:1]).norm(dim=-1).mean())
-        if not residual < 1.0:
-            raise ModelError(f"pca: a training head reconstructs with {residual:.3f} mm error")
+        residual = float((model(coeffs) - aligned[:1]).norm(dim=-1).mean())
+        from_mean = float((model.mean - aligned[0]).norm(dim=-1).mean())
+        bound = 0.05 if k >= int(n) - 1 else 0.9 * from_mean
+        if not residual < bound:
+            raise ModelError(
+                f"pca: a training head reconstructs with {residual:.3f} mm error (its distance "
+                f"to the mean is {from_mean:.3f} mm, bound {bound:.3f} mm)"
+            )
         steps.done()
 
         # 4. Quality curves (thesis §4.7.3).
         steps.start("metrics")
         km = min(int(metric_components), k, min(int(n), 80) - 2)
-        comp = comp[:km]
+        comp = compactness(model)[:km]
         # Leave-one-out costs grow quickly with the set size: 80 heads give a stable curve.
         subset = aligned[: min(int(n), 80)]
         gen = generalisation(subset, max_components=km, align=None)
