@@ -144,3 +144,20 @@ def test_scaphocephaly_and_correction():
 def test_bad_arguments(kwargs):
     with pytest.raises(ParameterError):
         population(resolution=RES, **kwargs)
+
+
+def test_antisymmetric_part_is_exactly_the_asymmetric_modes():
+    # For one age and sex the growth is a fixed symmetric scaling, so the antisymmetric half of
+    # every head, (x - F x[sym]) / 2, is the grown sum of its asymmetric modes alone.
+    from torchcranio.synthetic.population import _cached_weights, grow
+
+    pop = population(6, seed=9, resolution=RES, age_range=(35.0, 35.0), sex=0)
+    sym = pop.template.sym
+    anti = 0.5 * (pop.vertices - pop.vertices[:, sym] * FLIP)
+    asym = ~pop.symmetric
+    disp = torch.einsum("nk,kvd->nvd", pop.coeffs[:, asym], pop.directions[asym]).numpy()
+    factors = growth_factors(pop.age.numpy(), pop.sex.numpy())
+    expected = grow(disp, _cached_weights(RES), factors)
+    np.testing.assert_allclose(anti.numpy(), expected, atol=1e-9)
+    # Their size: millimetres, as stated by MODE_SD_MM.
+    assert 0.5 < float(np.abs(expected).max()) < 40.0

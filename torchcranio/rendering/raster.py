@@ -4,6 +4,11 @@ Every triangle is rasterised at once: the pixels of all bounding boxes are enume
 array, tested with edge functions, and the nearest fragment of each pixel wins through a scatter
 ``amin`` on the depth (torch). Per-vertex normals and colours are interpolated with the fragment's
 barycentric coordinates (Gouraud-style colours, per-pixel Lambert term). No OpenGL, no display.
+
+References: the depth buffer of Catmull (1974, "A subdivision algorithm for computer display of
+curved surfaces"); edge-function rasterisation of Pineda (1988, "A parallel algorithm for
+polygon rasterization"), with the top-left rule replaced by inclusive edges (shared-edge
+pixels are resolved by the depth test).
 """
 
 from __future__ import annotations
