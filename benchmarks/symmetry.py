@@ -190,17 +190,15 @@ def bench_age(n_subjects: int) -> None:
     group = rng.integers(0, 4, n_subjects)
     # Age shifts both symmetric shape and asymmetry (thesis §5.5.6: older heads less symmetric).
     x = pop.vertices + torch.tensor(group, dtype=torch.float64)[:, None, None] * (
-        6.0 * pop.sym_dirs[3] + 2.5 * pop.asym_dirs[1]
+        20.0 * pop.sym_dirs[3] + 4.0 * pop.asym_dirs[1]
     )
     fm = build_symmetry_factored_model(x, pop.sym, pop.triangles, 10, 10)
     pm = build_model(x, n_components=10)
-    aligned = fm  # projections of the training subjects in each model's frame
-    feats = {}
     bs, ba = [], []
     from torchcranio.symmetry.plane import align_symmetry_plane
 
     for subj in x:
-        s = procrustes_align(align_symmetry_plane(subj, fm.sym)[0], aligned.mean, scale=False)
+        s = procrustes_align(align_symmetry_plane(subj, fm.sym)[0], fm.mean, scale=False)
         b1, b2 = fm.project(s)
         bs.append(b1.numpy())
         ba.append(b2.numpy())
