@@ -25,7 +25,7 @@ def _blobs(n: int, points: int, seed: int, sx: float = 75.0, sy: float = 95.0) -
         r = 1 + 0.04 * c[0] * torch.cos(2 * t) + 0.03 * c[1] * torch.sin(3 * t)
         a, b = sx * (1 + 0.05 * c[2]), sy * (1 + 0.05 * c[3])
         outline = torch.stack([a * r * t.cos() + c[4], b * r * t.sin() + c[5]], 1)
-        out.append(resample_profile(outline, None, n_points=points, view="top"))
+        out.append(resample_profile(outline, None, n_points=points, view="top", density=1024))
     return torch.stack(out)
 
 
@@ -95,7 +95,8 @@ def test_native_round_trip_and_onnx(top_model, tmp_path):
     )
 
 
-def _joint_data():
+@pytest.fixture(scope="module")
+def joint_data():
     side = _blobs(25, 48, 4, sx=100.0, sy=90.0)
     top = _blobs(25, 40, 5)
     # Make the views correlate: the top outline's width follows the side outline's height.
@@ -104,8 +105,8 @@ def _joint_data():
     return side, top
 
 
-def test_place_in_planes():
-    side, top = _joint_data()
+def test_place_in_planes(joint_data):
+    side, top = joint_data
     placed, slices = place_in_planes({"top": top, "side": side})
     assert placed.shape == (25, 88, 3)
     assert slices == {"side": slice(0, 48), "top": slice(48, 88)}
@@ -118,8 +119,8 @@ def test_place_in_planes():
         place_in_planes({"back": top})
 
 
-def test_joint_model_marginals(tmp_path):
-    side, top = _joint_data()
+def test_joint_model_marginals(joint_data, tmp_path):
+    side, top = joint_data
     joint = build_joint_profile_model({"side": side, "top": top}, scale=False)
     assert isinstance(joint, JointProfileModel)
     assert joint.views == ("side", "top") and joint.dim == 3 and joint.n_vertices == 88

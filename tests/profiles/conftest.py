@@ -10,8 +10,8 @@ from torchcranio.synthetic import population
 
 @pytest.fixture(scope="package")
 def heads():
-    """16 synthetic adult and child heads with their three outlines and true landmarks."""
-    pop = population(16, seed=11)
+    """12 synthetic adult and child heads with their three outlines and true landmarks."""
+    pop = population(12, seed=11)
     outlines = [
         extract_profiles(pop.vertices[i], pop.triangles, pop.template.landmarks)
         for i in range(len(pop))

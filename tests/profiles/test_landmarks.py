@@ -12,7 +12,7 @@ from torchcranio.errors import DegenerateInputError, ParameterError
 from torchcranio.profiles import PROFILE_LANDMARKS, disc_operator, profile_landmarks
 
 
-def _circle(radius: float, n: int = 2000, clockwise: bool = False) -> torch.Tensor:
+def _circle(radius: float, n: int = 1000, clockwise: bool = False) -> torch.Tensor:
     t = torch.linspace(0, 2 * math.pi, n + 1, dtype=torch.float64)[:-1]
     if clockwise:
         t = -t

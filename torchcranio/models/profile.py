@@ -345,7 +345,6 @@ class JointProfileModel(LinearModel):
         self.layouts = lays
         self.slices = slices
         self.scale = bool(scale)
-        self._marginals: dict[str, ProfileModel] = {}
 
     @property
     def views(self) -> tuple[str, ...]:
@@ -373,23 +372,19 @@ class JointProfileModel(LinearModel):
         """
         if name not in self.slices:
             raise ParameterError(f"name: expected one of {self.views}, got {name!r}")
-        if name not in self._marginals:
-            sl, cols = self.slices[name], list(VIEWS[name])
-            comps, sd = orthonormalise(
-                self.components.detach()[:, sl][..., cols], self.stddev.detach()
-            )
-            self._marginals[name] = ProfileModel(
-                self.mean.detach()[sl][:, cols].clone(),
-                comps,
-                sd,
-                view=name,
-                layout=self.layouts[name],
-                align="gpa",
-                scale=self.scale,
-                metadata={"marginal_of": "JointProfileModel", **self.metadata},
-                dtype=self.dtype,
-            ).to(self.device)
-        return self._marginals[name]
+        sl, cols = self.slices[name], list(VIEWS[name])
+        comps, sd = orthonormalise(self.components.detach()[:, sl][..., cols], self.stddev.detach())
+        return ProfileModel(
+            self.mean.detach()[sl][:, cols].clone(),
+            comps,
+            sd,
+            view=name,
+            layout=self.layouts[name],
+            align="gpa",
+            scale=self.scale,
+            metadata={"marginal_of": "JointProfileModel", **self.metadata},
+            dtype=self.dtype,
+        ).to(self.device)
 
     def align_profiles(self, profiles: Mapping[str, Any]) -> torch.Tensor:
         """Place resampled outlines (view → (B, P_v, 2) or (P_v, 2)) in 3D and fit them to the
