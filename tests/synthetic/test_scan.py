@@ -90,3 +90,23 @@ def test_bad_inputs(source):
         scan(src, partial="up")
     with pytest.raises(ParameterError, match="noise"):
         scan(src, noise=-1.0)
+
+
+@pytest.mark.parametrize("hole", ["top", "chin", "ears"])
+def test_each_hole_removes_its_region(source, hole):
+    src, _ = source
+    full = scan(src, seed=8, max_rotation_deg=0.0, max_translation_mm=0.0)
+    cut = scan(src, seed=8, max_rotation_deg=0.0, max_translation_mm=0.0, holes=(hole,))
+    assert 0 < cut.n_vertices < full.n_vertices
+    x, y, z = cut.vertices.T
+    if hole == "top":
+        assert float(y.max()) < float(src[:, 1].max()) - 25.0
+    elif hole == "chin":
+        box = (y < -85) & (y > -120) & (z > 0) & (x.abs() < 40)
+        under = box & (z < 60)  # under the chin, behind the face
+        assert int(under.sum()) == 0
+    else:
+        behind = (x.abs() > 62) & (z < -20) & (z > -50) & ((y + 2).abs() < 25)
+        assert int(behind.sum()) < int(
+            ((full.vertices[:, 0].abs() > 62) & (full.vertices[:, 2] < -20)).sum()
+        )
