@@ -316,9 +316,10 @@ def levenberg_marquardt(
         # Shape rows: s Bᵀ R[:q]ᵀ [w Jp | w r] in one GEMM.
         mixed = _basis_transpose_times(p, pose, torch.cat([wjp, wr[..., None]], -1))
         A_cp, g_c = mixed[..., :n_pose], mixed[..., n_pose]
-        wjp_flat = wjp.reshape(b, -1, n_pose)
-        A_pp = (wjp_flat[..., :, None] * jp.reshape(b, -1, n_pose)[..., None, :]).sum(1)
-        g_p = (wjp_flat * r.reshape(b, -1, 1)).sum(1)
+        both = wjp.reshape(b, -1, n_pose).transpose(1, 2) @ torch.cat(
+            [jp.reshape(b, -1, n_pose), r.reshape(b, -1, 1)], -1
+        )
+        A_pp, g_p = both[..., :n_pose], both[..., n_pose]
         if p.prior > 0:
             g_c = g_c + p.prior * c
         g = torch.cat([g_c, g_p], -1)
@@ -405,7 +406,9 @@ def _chord_step(
         P[:, 3, 3] = 1.0
         g_p = torch.cat([g_p[:, :3], torch.zeros_like(g_p[:, :1]), g_p[:, 4:]], -1)
     n_pose = A_pp.shape[-1]
-    Y = torch.linalg.solve_triangular(F, torch.cat([A_cp, g_c[..., None]], -1), upper=False)
+    # The right-hand sides in column-major layout, which LAPACK takes without a slow copy.
+    rhs = torch.cat([A_cp.transpose(1, 2), g_c[:, None, :]], 1).transpose(1, 2)
+    Y = torch.linalg.solve_triangular(F, rhs, upper=False)
     Yc, yg = Y[..., :n_pose], Y[..., n_pose:]
     S = P - Yc.transpose(1, 2) @ Yc
     Ls, info = torch.linalg.cholesky_ex(S)
