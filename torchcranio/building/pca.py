@@ -108,8 +108,9 @@ def pca(
         x = x.to(torch.get_default_dtype())
     s, n, d = x.shape
     # Blockwise finiteness check: a whole-array isfinite mask would cost a quarter of the data.
-    for i in range(0, s, max(1, _BLOCK_VALUES // max(1, n * d))):
-        check_finite(x[i : i + max(1, _BLOCK_VALUES // max(1, n * d))], "data")
+    rows = max(1, _BLOCK_VALUES // (n * d))
+    for i in range(0, s, rows):
+        check_finite(x[i : i + rows], "data")
     p = n * d
     w = None
     if weights is not None:
