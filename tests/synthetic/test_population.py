@@ -33,6 +33,13 @@ def test_shapes_and_determinism():
     assert torch.equal(a.vertices, b.vertices) and not torch.equal(a.vertices, c.vertices)
     assert bool(((a.age >= 1) & (a.age <= 90)).all()) and set(a.sex.tolist()) <= {0, 1}
     assert torch.isfinite(a.vertices).all()
+    pos = a.landmark_positions(["nasion", "pogonion"])
+    assert pos.shape == (5, 2, 3)
+    torch.testing.assert_close(pos[:, 0], a.vertices[:, a.landmarks["nasion"]])
+    m = a.mesh(2)
+    assert torch.equal(m.vertices, a.vertices[2]) and torch.equal(m.sym, a.sym)
+    with pytest.raises(ParameterError):
+        a.landmark_positions(["inion"])
 
 
 def test_mode_symmetry_and_magnitude():

@@ -265,6 +265,30 @@ class Population:
         return int(self.vertices.shape[0])
 
     @property
+    def landmarks(self) -> dict[str, int]:
+        """The template's landmarks: name → vertex index (shared by every member)."""
+        return dict(self.template.landmarks)
+
+    @property
+    def regions(self) -> dict[str, torch.Tensor]:
+        """The template's regions: name → vertex indices."""
+        return dict(self.template.regions)
+
+    @property
+    def sym(self) -> torch.Tensor:
+        """(V,) the template's mirror permutation."""
+        return self.template.sym
+
+    def landmark_positions(self, names: list[str] | None = None) -> torch.Tensor:
+        """(n, L, 3) positions of the named landmarks on every member (all when None)."""
+        names = list(self.template.landmarks) if names is None else list(names)
+        missing = [k for k in names if k not in self.template.landmarks]
+        if missing:
+            raise ParameterError(f"names: unknown landmarks {missing}")
+        idx = torch.tensor([self.template.landmarks[k] for k in names], dtype=torch.long)
+        return self.vertices[:, idx]
+
+    @property
     def asymmetric_directions(self) -> torch.Tensor:
         """(A, V, 3) the asymmetric generating fields (head roll, yaw, nose bend, plagiocephaly)."""
         return self.directions[~self.symmetric]
