@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import pytest
-from _geometry_meshes import MESHES
+
+from tests.geometry._geometry_meshes import MESHES
 
 
 @pytest.fixture(params=sorted(MESHES))

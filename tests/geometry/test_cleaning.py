@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from _geometry_meshes import MESHES
 
+from tests.geometry._geometry_meshes import MESHES
 from torchcranio import Mesh
 from torchcranio.errors import MeshError, ParameterError
 from torchcranio.geometry import check_mesh, face_normals

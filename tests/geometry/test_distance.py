@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from _geometry_meshes import MESHES
 
+from tests.geometry._geometry_meshes import MESHES
 from torchcranio.errors import MeshError, ParameterError, ShapeError
 from torchcranio.geometry import closest_point_on_triangles, point_to_surface
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from _geometry_meshes import MESHES
 
+from tests.geometry._geometry_meshes import MESHES
 from torchcranio.errors import MeshError, ParameterError, ShapeError
 from torchcranio.geometry import (
     cotangent_laplacian,

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from _geometry_meshes import MESHES
 
+from tests.geometry._geometry_meshes import MESHES
 from torchcranio.errors import MeshError, ParameterError
 from torchcranio.geometry import face_normals, loop_subdivide, loop_subdivision_matrix
 

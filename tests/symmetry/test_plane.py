@@ -6,8 +6,8 @@ import math
 
 import pytest
 import torch
-from faces import grid_face
 
+from tests.symmetry.faces import grid_face
 from torchcranio.errors import DegenerateInputError
 from torchcranio.symmetry.plane import align_symmetry_plane, plane_alignment, symmetry_plane
 from torchcranio.symmetry.sagpa import rotation_x

@@ -6,8 +6,8 @@ import math
 
 import pytest
 import torch
-from faces import grid_face
 
+from tests.symmetry.faces import grid_face
 from torchcranio.errors import ShapeError
 from torchcranio.symmetry.sagpa import rotation_x, sa_gpa, x_rotation_angle
 from torchcranio.symmetry.topology import reflect

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from faces import grid_face
 
+from tests.symmetry.faces import grid_face
 from torchcranio.errors import ParameterError
 from torchcranio.geometry import cotangent_laplacian, to_scipy_sparse
 from torchcranio.symmetry.symmetrise import symmetrise
