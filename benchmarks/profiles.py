@@ -16,8 +16,9 @@ Prints four tables:
    10-fold cross-validation, per view and for the joint model.
 
 Every number comes from a synthetic population (torchcranio.synthetic), so no data is needed.
-The machine is shared: timings are medians, and torch runs on one thread (several OpenMP
-threads on two busy cores make small solves hundreds of times slower).
+The machine is shared: timings are wall-clock medians with the process's CPU time beside them
+(close to what an idle core would take), and torch runs on one thread (several OpenMP threads on
+two busy cores make small solves hundreds of times slower).
 """
 
 from __future__ import annotations
@@ -49,19 +50,26 @@ from torchcranio.synthetic import population
 torch.set_num_threads(1)
 
 
-def median_time(fn, repeats: int) -> float:
-    times = []
+def median_time(fn, repeats: int) -> tuple[float, float]:
+    """Median wall-clock and median CPU time (this process) of ``fn``, seconds."""
+    wall, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return float(np.median(wall)), float(np.median(cpu))
 
 
-def row(case: str, ours: float, peer: float | None, unit: str = "s") -> None:
-    peer_s = "—" if peer is None else f"{peer:.4g} {unit}"
-    ratio = "—" if peer is None else f"{peer / ours:.2f}x"
-    print(f"| {case} | {ours:.4g} {unit} | {peer_s} | {ratio} |")
+def row(case: str, ours: tuple[float, float], peer: tuple[float, float] | None) -> None:
+    """One table row: wall-clock medians, with CPU time (what an idle core would take)."""
+
+    def cell(t: tuple[float, float]) -> str:
+        return f"{t[0]:.3g} s (CPU {t[1]:.3g} s)"
+
+    peer_s = "—" if peer is None else cell(peer)
+    ratio = "—" if peer is None else f"{peer[0] / ours[0]:.2f}x"
+    print(f"| {case} | {cell(ours)} | {peer_s} | {ratio} |")
 
 
 def ellipse_error(points: np.ndarray, a: float, b: float) -> np.ndarray:
@@ -87,7 +95,7 @@ def pycpd_once(source: np.ndarray, target: np.ndarray, beta: float, lam: float) 
 
 def speed_and_accuracy(args, data) -> None:
     reps = 3 if args.quick else 5
-    print("\n## Speed (medians; shared 2-core machine, torch on one thread)\n")
+    print(f"\n## Speed (medians; load average {os.getloadavg()[0]:.1f}; torch on one thread)\n")
     print("| case | ours | peer / baseline | ratio |\n|---|---|---|---|")
     head = population(1, seed=5, resolution=34)
     v, f, lm = head.vertices[0], head.triangles, head.template.landmarks
@@ -256,11 +264,12 @@ def plot(curves: dict, path: str) -> None:
 
     fig, axs = plt.subplots(1, 3, figsize=(15, 4.5))
     titles = ("compactness (higher is better)", "generalisation, mm", "specificity, mm")
+    colours = {"sub": "tab:blue", "tps": "tab:green", "cpd": "tab:red"}
     for (corr, align), values in curves.items():
         style = "-" if align == "gpa" else "--"
         for ax, v in zip(axs, values):
             k = np.arange(1, len(v) + 1)
-            ax.plot(k, v.numpy(), style, label=f"{corr} / {align.upper()}")
+            ax.plot(k, v.numpy(), style, color=colours[corr], label=f"{corr} / {align.upper()}")
     for ax, t in zip(axs, titles):
         ax.set_title(t)
         ax.set_xlabel("number of components")
@@ -321,11 +330,11 @@ def prepare(args) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="40 heads, fewer repeats")
-    parser.add_argument("--n", type=int, default=None, help="number of synthetic heads (150)")
+    parser.add_argument("--n", type=int, default=None, help="number of synthetic heads (100)")
     parser.add_argument("--plot", default=None, help="write the model-quality plot (PNG) here")
     args = parser.parse_args()
     if args.n is None:
-        args.n = 40 if args.quick else 150
+        args.n = 40 if args.quick else 100
     data = prepare(args)
     speed_and_accuracy(args, data)
     curves = model_quality(args, data)
