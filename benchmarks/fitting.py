@@ -83,7 +83,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="smaller batch, fewer repeats")
     args = parser.parse_args()
-    batch, repeats, n_eos = (1024, 3, 30) if args.quick else (8192, 5, 150)
+    batch, repeats, n_eos = (1024, 3, 30) if args.quick else (4096, 3, 100)
 
     model = make_model()
     ids = torch.randperm(N_VERTICES, generator=torch.Generator().manual_seed(2))[:L]

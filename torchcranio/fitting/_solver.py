@@ -308,6 +308,9 @@ def levenberg_marquardt(
     extent = p.targets.detach().abs().amax((1, 2))
     floor = (64 * tiny * extent).square() * p.targets.shape[1]
     negligible = (1e-9 * extent).square() * p.targets.shape[1]
+    # Smallest damping: keeps the full system factorisable in float32 near degenerate couplings.
+    mu_min = 100 * tiny
+    stale = False
     it = 0
     for it in range(1, n_iter + 1):  # noqa: B007 - the count is returned
         jp = _pose_jacobian(p, X, pose)  # (B, L, q, n_pose)
@@ -323,7 +326,8 @@ def levenberg_marquardt(
         if p.prior > 0:
             g_c = g_c + p.prior * c
         g = torch.cat([g_c, g_p], -1)
-        full = factor is None or it % refresh == 0
+        full = stale or factor is None or it % refresh == 0
+        stale = False
         if full:
             M = _bordered(p, pose, n + 1)
             M[:, :k, k:n] = A_cp
@@ -345,7 +349,13 @@ def levenberg_marquardt(
             M[:, :n, n] = -g
             M[:, n, n] = 2.0 * E.detach() + 1.0
             step, ok, L = _solve_assembled(M, n)
-            factor = L[:, :k, :k].contiguous()
+            fresh = L[:, :k, :k].contiguous()
+            # Keep the previous factor where this factorisation failed.
+            if factor is not None:
+                factor = torch.where(ok[:, None, None], fresh, factor)
+            elif bool(ok.all()):
+                factor = fresh
+            stale = not bool(ok.all())
         else:
             step, ok = _chord_step(factor, A_cp, A_pp, g_c, g_p, mu, fix_scale)
         pose_new, c_new = _apply_step(pose, c, step, q)
@@ -370,14 +380,13 @@ def levenberg_marquardt(
         X = torch.where(a2, X_new, X)
         r = torch.where(a2, r_new, r)
         E = torch.where(accept, E_new, E)
-        mu = torch.where(accept, (mu * 0.3).clamp_min(1e-9), mu * 10.0)
+        mu = torch.where(accept, (mu * 0.3).clamp_min(mu_min), mu * 10.0)
         if bool(converged.all()):
             break
-        # A step that raised the energy beyond rounding means the lagged shape block is stale
-        # (or the damping too weak): factorise the full damped system next time.
-        worse = ~accept & ~converged & ((E_new - E).detach() > tol)
-        if bool(worse.any()):
-            factor = None
+        # A rejected step of an unconverged element means the lagged shape block is stale (or
+        # the damping too weak): factorise the full damped system next time.
+        worse = ~accept & ~converged
+        stale = stale or bool(worse.any())
     return LMState(pose, c, E, converged, it)
 
 
