@@ -10,7 +10,7 @@ registration of ours alone, with its time and peak memory.
 Each "ours" time is the median of repeats; pycpd is run once per case (seconds per call). The
 "diff" column is the largest distance between the two libraries' transformed sources, in units of
 the target's scale, showing both reach the same transformation. The large case runs in a fresh
-child process whose peak resident set above its start (``ru_maxrss``) is the memory reported.
+child process whose peak resident set (VmHWM) above its start is the memory reported.
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import statistics
 import subprocess
 import sys
@@ -108,7 +107,9 @@ def large_child(n: int, iters: int, rank: int) -> None:
     t, c = time.perf_counter(), time.process_time()
     res = cpd.nonrigid(ys, xs, low_rank=rank, max_iter=iters, tol=0.0, sigma2=100.0)
     elapsed, cpu = time.perf_counter() - t, time.process_time() - c
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    # VmHWM, not ru_maxrss: the latter keeps the parent's peak across fork + exec.
+    with open("/proc/self/status") as fh:
+        peak = next(int(ln.split()[1]) * 1024 for ln in fh if ln.startswith("VmHWM:"))
     # The two samplings share no points: the residual is to the nearest target point.
     err = float(np.median(cKDTree(x).query(res.points.double().numpy())[0]))
     before = float(np.median(cKDTree(x).query(y)[0]))
