@@ -596,9 +596,12 @@ def nonrigid(
         tol: change of σ² (normalised frame) that stops EM.
         init: (M, D) starting kernel coefficients W (the ``.W`` of an earlier full-rank run on
             the same source, caller's units), e.g. to alternate with other steps.
-        low_rank_method: ``"lanczos"``, ``"nystrom"`` or ``"auto"``.
-        solver: full-kernel M-step, ``"cg"`` (warm-started conjugate gradient), ``"direct"``
-            (dense solve, as the paper) or ``"auto"`` (direct for small M).
+        low_rank_method: ``"lanczos"`` (ARPACK on exact kernel products), ``"nystrom"``
+            (max(4k, k + 50) random landmarks, seed 0) or ``"auto"`` (Lanczos up to 2 000
+            points, else Nyström).
+        solver: full-kernel M-step, ``"cg"`` (warm-started conjugate gradient preconditioned
+            by a rank-100 Nyström approximation of G; same solution as the dense solve),
+            ``"direct"`` (dense solve, as the paper) or ``"auto"`` (direct up to 600 points).
         cg_tol: CG relative residual.
 
     Returns:
