@@ -130,8 +130,10 @@ def test_synthetic_head_crop_and_ears(heads):
         assert float(o[view][:, 0].abs().max()) < skull_width + 0.5
     np.testing.assert_allclose(with_ears["side"].numpy(), o["side"].numpy())
     flat, moved = flatten_ears(v.numpy(), marks)
-    assert len(np.intersect1d(moved, ear)) > 0.6 * len(ear)
-    assert len(np.setdiff1d(moved, ear)) < 0.05 * len(moved)
+    proud = ear[np.abs(v.numpy()[ear, 0]) > skull_width]  # ear parts beyond the skull's width
+    assert len(proud) > 50 and np.isin(proud, moved).all()
+    assert np.abs(flat[:, 0]).max() < skull_width + 0.5
+    assert len(np.setdiff1d(moved, ear)) < 0.05 * len(moved)  # the rest of the head stays
 
 
 def test_view_coordinates_and_landmark_inputs():
