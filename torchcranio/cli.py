@@ -1,4 +1,5 @@
-"""The ``torchcranio`` command line: ``demo``, ``info MODEL``, ``export MODEL OUT.onnx``."""
+"""The ``torchcranio`` command line: ``demo``, ``info MODEL``, ``export MODEL OUT.onnx``,
+``build CONFIG.yaml``."""
 
 from __future__ import annotations
 
@@ -38,7 +39,45 @@ def _build_parser() -> argparse.ArgumentParser:
     export.add_argument("path", help="model file")
     export.add_argument("out", help="output .onnx path")
     export.add_argument("--components", type=int, default=None, help="keep the first K components")
+
+    build = sub.add_parser(
+        "build",
+        help="build a model from scans with landmarks (registration, GPA, PCA, report)",
+    )
+    build.add_argument("config", help="YAML configuration (see configs/build_model.yaml)")
+    build.add_argument("--output", default=None, help="output folder (overrides the config)")
+    build.add_argument(
+        "--executor", choices=("serial", "processes", "dask"), default=None, help="run items here"
+    )
+    build.add_argument("--workers", type=int, default=None, help="parallel workers")
+    build.add_argument("--no-resume", action="store_true", help="recompute finished scans")
+    build.add_argument("--progress", action="store_true", help="show a progress bar")
     return parser
+
+
+def _run_build(args: argparse.Namespace) -> None:
+    from torchcranio.pipeline import build_from_scans
+
+    overrides: dict = {}
+    if args.output is not None:
+        overrides["output"] = args.output
+    execution = {
+        k: v for k, v in (("executor", args.executor), ("workers", args.workers)) if v is not None
+    }
+    if execution:
+        overrides["execution"] = execution
+    if args.no_resume:
+        overrides["resume"] = False
+    if args.progress:
+        overrides["progress"] = True
+    res = build_from_scans(args.config, **overrides)
+    s = res.report["summary"]
+    print(
+        f"scans {s['n_scans']}: done {s['done']}, resumed {s['resumed']}, failed {s['failed']}, "
+        f"rejected {s['rejected']}"
+    )
+    print(f"wrote {res.model_path} ({res.model.n_components} components)")
+    print(f"wrote {res.report_path}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -58,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
 
             path = export_model_file(args.path, args.out, n_components=args.components)
             print(f"wrote {path}")
+        elif args.command == "build":
+            _run_build(args)
         else:
             parser.print_help()
         return 0

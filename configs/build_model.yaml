@@ -1,0 +1,57 @@
+# Configuration of `torchcranio build` / torchcranio.pipeline.build_from_scans.
+# Relative paths are read from this file's folder. Every key but `scans` and `output` is optional;
+# the values below are the defaults.
+
+# The scans: a folder (every .obj/.ply/.stl/.off/.glb/.gltf file in it, each with a landmark file
+# <stem>.json, <stem>.pp or <stem>_landmarks.json next to it), or a list of paths, or a list of
+# {mesh: PATH, landmarks: PATH, name: ID} entries. Landmarks: name → [x, y, z] (mm) or
+# name → scan vertex index (JSON), or MeshLab .pp; names must match the template's.
+scans: scans/
+
+# The output folder: registered/<scan>.safetensors (+ .ply) per finished scan, the model file,
+# report.json and report.md.
+output: build/
+
+# The template: the synthetic head at a geodesic resolution (synthetic: 30), or a mesh file with a
+# landmark file (name → template vertex index, or positions that snap to the nearest vertex):
+#   template: {mesh: template.ply, landmarks: template_landmarks.json}
+template:
+  synthetic: 30
+
+# Scans without a landmark file fail (true) or are placed by CPD-rigid (false).
+require_landmarks: true
+
+registration:
+  # icpd | cpd_lb | sacpd_lb (torchcranio.registration.register).
+  method: cpd_lb
+  # Keyword options of register(): beta, lam, w, lb_stiffness, adapt, adapt_stiffness, max_loops,
+  # trim, max_distance, max_points, low_rank, seed.
+  options: {}
+
+# Scans whose QC exceeds a limit (mm) are kept on disk but left out of the model (null: no limit).
+qc:
+  max_nearest_point_error: null
+  max_landmark_error: null
+
+model:
+  file: model.safetensors     # native safetensors + JSON (torchcranio.load reads it)
+  weighted: true              # weighted PCA with the triangle-area mass (thesis eq. 4.5)
+  scale: false                # GPA with scale (size removed); head size carries age, so kept
+  n_components: null          # keep at most this many (null: all, at most scans - 1)
+
+metrics:
+  enabled: true               # compactness, generalisation, specificity in the report
+  max_components: null        # curves up to this many components (null: all)
+  n_samples: 200              # specificity samples
+  seed: 0
+
+execution:
+  executor: serial            # serial | processes (a local process pool) | dask
+  workers: 1                  # processes, or LocalCluster workers for dask
+  threads: 1                  # torch intra-op threads per registration (null: leave torch's)
+  address: null               # dask scheduler address (tcp://host:8786); null: a LocalCluster
+  dask_processes: true        # LocalCluster workers as processes (false: threads)
+
+resume: true                  # skip scans whose result is on disk with the same fingerprint
+save_meshes: true             # also write registered/<scan>.ply for viewing
+progress: false               # a progress bar

@@ -1,0 +1,385 @@
+"""Configuration of the model-building job (:func:`torchcranio.pipeline.build_from_scans`).
+
+A configuration is a YAML file (``configs/build_model.yaml`` documents every key) or the same
+structure as a dict. :func:`load_config` reads it, fills the defaults and checks every key once,
+raising :class:`~torchcranio.errors.ParameterError` that names the key and the value received;
+the job itself then trusts the checked :class:`BuildConfig`.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from torchcranio.errors import FileFormatError, ParameterError
+
+__all__ = ["BuildConfig", "DEFAULTS", "EXECUTORS", "load_config"]
+
+EXECUTORS = ("serial", "processes", "dask")
+
+# Every key with its default; nested sections mirror configs/build_model.yaml.
+DEFAULTS: dict[str, Any] = {
+    "scans": None,
+    "output": None,
+    "template": {"synthetic": 30, "mesh": None, "landmarks": None},
+    "require_landmarks": True,
+    "registration": {"method": "cpd_lb", "options": {}},
+    "qc": {"max_nearest_point_error": None, "max_landmark_error": None},
+    "model": {
+        "file": "model.safetensors",
+        "weighted": True,
+        "scale": False,
+        "n_components": None,
+    },
+    "metrics": {"enabled": True, "max_components": None, "n_samples": 200, "seed": 0},
+    "execution": {
+        "executor": "serial",
+        "workers": 1,
+        "threads": 1,
+        "address": None,
+        "dask_processes": True,
+    },
+    "resume": True,
+    "save_meshes": True,
+    "progress": False,
+}
+
+_SECTIONS = {k for k, v in DEFAULTS.items() if isinstance(v, dict)}
+
+
+@dataclass
+class BuildConfig:
+    """A checked configuration (see ``configs/build_model.yaml`` for the meaning of each key).
+
+    Attributes:
+        scans: the items: ``(name, mesh, landmarks)`` triples where ``mesh`` is a path or an
+            in-memory mesh and ``landmarks`` a path, a name → position mapping or None.
+        output: the output folder.
+        template, registration, qc, model, metrics, execution: the checked sections (dicts).
+        require_landmarks, resume, save_meshes, progress: flags.
+        source: the YAML file the configuration came from, if any.
+    """
+
+    scans: list[tuple[str, Any, Any]]
+    output: Path
+    template: dict[str, Any]
+    registration: dict[str, Any]
+    qc: dict[str, Any]
+    model: dict[str, Any]
+    metrics: dict[str, Any]
+    execution: dict[str, Any]
+    require_landmarks: bool = True
+    resume: bool = True
+    save_meshes: bool = True
+    progress: bool = False
+    source: Path | None = None
+    raw: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        """The JSON-serialisable part of the configuration (for the report)."""
+        return {
+            "output": str(self.output),
+            "n_scans": len(self.scans),
+            "template": {
+                k: (str(v) if isinstance(v, Path) else v) for k, v in self.template.items()
+            },
+            "registration": self.registration,
+            "qc": self.qc,
+            "model": self.model,
+            "metrics": self.metrics,
+            "execution": self.execution,
+            "require_landmarks": self.require_landmarks,
+            "resume": self.resume,
+            "source": None if self.source is None else str(self.source),
+        }
+
+
+def _merge(defaults: dict[str, Any], given: Mapping[str, Any]) -> dict[str, Any]:
+    unknown = sorted(set(given) - set(defaults))
+    if unknown:
+        raise ParameterError(f"config: unknown key(s) {unknown}; known keys: {sorted(defaults)}")
+    out = copy.deepcopy(defaults)
+    for key, value in given.items():
+        if key in _SECTIONS and key != "template" and value is not None:
+            if not isinstance(value, Mapping):
+                raise ParameterError(
+                    f"config.{key}: expected a mapping, got {type(value).__name__}"
+                )
+            extra = sorted(set(value) - set(defaults[key]))
+            if extra:
+                raise ParameterError(
+                    f"config.{key}: unknown key(s) {extra}; known keys: {sorted(defaults[key])}"
+                )
+            out[key].update(value)
+        elif value is not None or key in ("scans", "output"):
+            out[key] = value
+    return out
+
+
+def _flag(value: Any, name: str) -> bool:
+    if not isinstance(value, bool):
+        raise ParameterError(f"config.{name}: expected true or false, got {value!r}")
+    return value
+
+
+def _int(value: Any, name: str, low: int, allow_none: bool = False) -> int | None:
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        what = f"an integer >= {low}" + (" or null" if allow_none else "")
+        raise ParameterError(f"config.{name}: expected {what}, got {value!r}")
+    return value
+
+
+def _positive(value: Any, name: str) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+        raise ParameterError(f"config.{name}: expected a positive number or null, got {value!r}")
+    return float(value)
+
+
+def _path(value: Any, name: str, base: Path | None) -> Path:
+    if not isinstance(value, (str, os.PathLike)):
+        raise ParameterError(f"config.{name}: expected a path, got {type(value).__name__}")
+    p = Path(value).expanduser()
+    return p if p.is_absolute() or base is None else base / p
+
+
+def _landmark_file_for(mesh_path: Path) -> Path | None:
+    """The landmark file that goes with a scan: ``<stem>.json``, ``<stem>.pp`` or
+    ``<stem>_landmarks.json`` next to it."""
+    for candidate in (
+        mesh_path.with_suffix(".json"),
+        mesh_path.with_suffix(".pp"),
+        mesh_path.with_name(mesh_path.stem + "_landmarks.json"),
+    ):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _scan_items(value: Any, base: Path | None) -> list[tuple[str, Any, Any]]:
+    """Items from a folder, a list of paths / entries / meshes, or a name → mesh mapping."""
+    from torchcranio.io.meshes import MESH_SUFFIXES
+
+    if value is None:
+        raise ParameterError("config.scans: required (a folder, a list of scans or of meshes)")
+    if isinstance(value, (str, os.PathLike)):
+        folder = _path(value, "scans", base)
+        if not folder.is_dir():
+            raise ParameterError(f"config.scans: {folder} is not a folder")
+        files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+        if not files:
+            raise ParameterError(
+                f"config.scans: no mesh files ({', '.join(MESH_SUFFIXES)}) in {folder}"
+            )
+        return [(p.stem, p, _landmark_file_for(p)) for p in files]
+    if isinstance(value, Mapping):
+        value = [{"name": str(k), "mesh": v} for k, v in value.items()]
+    if not isinstance(value, (list, tuple)) or not value:
+        raise ParameterError(
+            f"config.scans: expected a folder, a non-empty list or a mapping, got {value!r}"
+        )
+    items: list[tuple[str, Any, Any]] = []
+    for i, entry in enumerate(value):
+        where = f"scans[{i}]"
+        if isinstance(entry, (str, os.PathLike)):
+            p = _path(entry, where, base)
+            items.append((p.stem, p, _landmark_file_for(p)))
+        elif isinstance(entry, Mapping) and "mesh" in entry:
+            extra = sorted(set(entry) - {"name", "mesh", "landmarks"})
+            if extra:
+                raise ParameterError(
+                    f"config.{where}: unknown key(s) {extra}; known: mesh, landmarks, name"
+                )
+            mesh = entry["mesh"]
+            lms = entry.get("landmarks")
+            if isinstance(mesh, (str, os.PathLike)):
+                mesh = _path(mesh, f"{where}.mesh", base)
+                if lms is None:
+                    lms = _landmark_file_for(mesh)
+            elif not hasattr(mesh, "vertices"):
+                raise ParameterError(
+                    f"config.{where}.mesh: expected a path or a mesh, got {type(mesh).__name__}"
+                )
+            if isinstance(lms, (str, os.PathLike)):
+                lms = _path(lms, f"{where}.landmarks", base)
+            default = mesh.stem if isinstance(mesh, Path) else f"scan_{i:04d}"
+            items.append((str(entry.get("name") or default), mesh, lms))
+        elif hasattr(entry, "vertices"):
+            items.append((f"scan_{i:04d}", entry, None))
+        else:
+            raise ParameterError(
+                f"config.{where}: expected a path, a {{mesh, landmarks, name}} mapping or a mesh, "
+                f"got {type(entry).__name__}"
+            )
+    names = [n for n, _, _ in items]
+    bad = [n for n in names if not n or any(c in n for c in '/\\:*?"<>|') or n.startswith(".")]
+    if bad:
+        raise ParameterError(f"config.scans: names must be plain file names, got {bad}")
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ParameterError(f"config.scans: each scan needs a unique name, repeated: {dup}")
+    return items
+
+
+def _template(value: Any, base: Path | None) -> dict[str, Any]:
+    if isinstance(value, int) and not isinstance(value, bool):
+        value = {"synthetic": value}
+    elif isinstance(value, (str, os.PathLike)):
+        value = {"mesh": value}
+    if not isinstance(value, Mapping):
+        raise ParameterError(
+            f"config.template: expected a mapping (synthetic: RES, or mesh: + landmarks:), got "
+            f"{value!r}"
+        )
+    extra = sorted(set(value) - {"synthetic", "mesh", "landmarks"})
+    if extra:
+        raise ParameterError(
+            f"config.template: unknown key(s) {extra}; known: synthetic, mesh, landmarks"
+        )
+    if value.get("mesh") is not None:
+        out: dict[str, Any] = {
+            "synthetic": None,
+            "mesh": _path(value["mesh"], "template.mesh", base),
+        }
+        lms = value.get("landmarks")
+        out["landmarks"] = None if lms is None else _path(lms, "template.landmarks", base)
+        for key in ("mesh", "landmarks"):
+            if out[key] is not None and not out[key].is_file():
+                raise ParameterError(f"config.template.{key}: no such file {out[key]}")
+        return out
+    res = value.get("synthetic", DEFAULTS["template"]["synthetic"])
+    return {"synthetic": _int(res, "template.synthetic", 4), "mesh": None, "landmarks": None}
+
+
+def load_config(config: str | os.PathLike | Mapping[str, Any], **overrides: Any) -> BuildConfig:
+    """Read, complete and check a build configuration.
+
+    Args:
+        config: a YAML file path, or a dict with the same keys (relative paths in a YAML file
+            are read from the file's folder; in a dict, from the working folder).
+        overrides: top-level keys replacing the configuration's (e.g. ``output=...``); a
+            section given here (``execution={"workers": 4}``) updates that section.
+
+    Returns:
+        :class:`BuildConfig`.
+
+    Example:
+        >>> cfg = load_config({"scans": "scans/", "output": "out/"})   # doctest: +SKIP
+        >>> cfg.registration["method"]
+        'cpd_lb'
+    """
+    source = None
+    base: Path | None = None
+    if isinstance(config, (str, os.PathLike)):
+        import yaml
+
+        source = Path(config)
+        if not source.is_file():
+            raise FileFormatError(f"{source}: no such configuration file")
+        try:
+            data = yaml.safe_load(source.read_text(encoding="utf-8"))
+        except yaml.YAMLError as exc:
+            raise FileFormatError(f"{source}: not valid YAML ({exc})") from exc
+        if not isinstance(data, Mapping):
+            raise FileFormatError(f"{source}: expected a mapping of keys at the top level")
+        base = source.resolve().parent
+    elif isinstance(config, Mapping):
+        data = config
+    else:
+        raise ParameterError(f"config: expected a YAML path or a dict, got {type(config).__name__}")
+    data = dict(data)
+    for key, value in overrides.items():
+        if key in _SECTIONS and key != "template" and isinstance(data.get(key), Mapping):
+            data[key] = {**data[key], **value}
+        else:
+            data[key] = value
+    merged = _merge(DEFAULTS, data)
+
+    if merged["output"] is None:
+        raise ParameterError("config.output: required (the folder the job writes to)")
+    output = _path(merged["output"], "output", base)
+    if output.exists() and not output.is_dir():
+        raise ParameterError(f"config.output: {output} exists and is not a folder")
+
+    from torchcranio.registration.register import METHODS
+
+    reg = merged["registration"]
+    if reg["method"] not in METHODS:
+        raise ParameterError(
+            f"config.registration.method: expected one of {METHODS}, got {reg['method']!r}"
+        )
+    if not isinstance(reg["options"], Mapping):
+        raise ParameterError(
+            f"config.registration.options: expected a mapping, got {reg['options']!r}"
+        )
+    import inspect
+
+    from torchcranio.registration.register import register
+
+    allowed = {
+        n
+        for n, p in inspect.signature(register).parameters.items()
+        if p.kind is inspect.Parameter.KEYWORD_ONLY
+    }
+    extra = sorted(set(reg["options"]) - allowed)
+    if extra:
+        raise ParameterError(
+            f"config.registration.options: unknown option(s) {extra}; register() takes "
+            f"{sorted(allowed)}"
+        )
+    reg = {"method": reg["method"], "options": dict(reg["options"])}
+
+    qc = {k: _positive(v, f"qc.{k}") for k, v in merged["qc"].items()}
+
+    model = dict(merged["model"])
+    if not isinstance(model["file"], str) or not model["file"].endswith(".safetensors"):
+        raise ParameterError(
+            f"config.model.file: expected a file name ending in .safetensors, got {model['file']!r}"
+        )
+    model["weighted"] = _flag(model["weighted"], "model.weighted")
+    model["scale"] = _flag(model["scale"], "model.scale")
+    model["n_components"] = _int(model["n_components"], "model.n_components", 1, True)
+
+    metrics = dict(merged["metrics"])
+    metrics["enabled"] = _flag(metrics["enabled"], "metrics.enabled")
+    metrics["max_components"] = _int(metrics["max_components"], "metrics.max_components", 1, True)
+    metrics["n_samples"] = _int(metrics["n_samples"], "metrics.n_samples", 1)
+    metrics["seed"] = _int(metrics["seed"], "metrics.seed", 0)
+
+    ex = dict(merged["execution"])
+    if ex["executor"] not in EXECUTORS:
+        raise ParameterError(
+            f"config.execution.executor: expected one of {EXECUTORS}, got {ex['executor']!r}"
+        )
+    ex["workers"] = _int(ex["workers"], "execution.workers", 1)
+    ex["threads"] = _int(ex["threads"], "execution.threads", 1, True)
+    ex["dask_processes"] = _flag(ex["dask_processes"], "execution.dask_processes")
+    if ex["address"] is not None and not isinstance(ex["address"], str):
+        raise ParameterError(
+            f"config.execution.address: expected a scheduler address string or null, got "
+            f"{ex['address']!r}"
+        )
+
+    return BuildConfig(
+        scans=_scan_items(merged["scans"], base),
+        output=output,
+        template=_template(merged["template"], base),
+        registration=reg,
+        qc=qc,
+        model=model,
+        metrics=metrics,
+        execution=ex,
+        require_landmarks=_flag(merged["require_landmarks"], "require_landmarks"),
+        resume=_flag(merged["resume"], "resume"),
+        save_meshes=_flag(merged["save_meshes"], "save_meshes"),
+        progress=_flag(merged["progress"], "progress"),
+        source=source,
+        raw=merged,
+    )

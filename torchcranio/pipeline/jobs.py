@@ -1,0 +1,271 @@
+"""One item of the model-building job: register the template to one scan and write the result.
+
+:func:`register_item` is what every executor runs (a loop, a process pool, a Dask worker). It
+takes and returns plain data (paths, arrays, JSON-like dicts), reads its scan and the template
+itself, writes the registered vertices to ``<output>/registered/<name>.safetensors`` the moment
+they exist (through a temporary file and an atomic rename, so a killed job never leaves a
+half-written result that a rerun would trust) and never raises: a failure comes back as a record
+with the error, so one bad scan cannot stop the batch.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import time
+import traceback
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from torchcranio.errors import DegenerateInputError, FileFormatError, ParameterError
+from torchcranio.structures import Mesh
+
+__all__ = [
+    "REGISTERED_FOLDER",
+    "fingerprint",
+    "load_template",
+    "read_registered",
+    "register_item",
+    "registered_path",
+]
+
+REGISTERED_FOLDER = "registered"
+_META_KEY = "torchcranio_registration"
+_TEMPLATES: dict[str, Mesh] = {}
+
+
+def registered_path(output: str | os.PathLike, name: str) -> Path:
+    """Where the registered vertices of item ``name`` are written."""
+    return Path(output) / REGISTERED_FOLDER / f"{name}.safetensors"
+
+
+def load_template(spec: Mapping[str, Any]) -> Mesh:
+    """The template mesh of a template section (``synthetic: RES`` or ``mesh:`` + ``landmarks:``),
+    with ``.landmarks`` as name → vertex index; cached per process."""
+    key = json.dumps(dict(spec), sort_keys=True, default=str)
+    if key in _TEMPLATES:
+        return _TEMPLATES[key]
+    if spec.get("mesh") is None:
+        from torchcranio.synthetic import head_template
+
+        tpl: Mesh = head_template(int(spec["synthetic"]))
+    else:
+        from torchcranio.io import load_landmarks, load_mesh
+
+        tpl = load_mesh(spec["mesh"], dtype=torch.float64)
+        if spec.get("landmarks") is not None:
+            tpl.landmarks = _as_indices(load_landmarks(spec["landmarks"]), tpl, spec["landmarks"])
+    _TEMPLATES[key] = tpl
+    return tpl
+
+
+def _as_indices(landmarks: Mapping[str, Any], mesh: Mesh, where: Any) -> dict[str, int]:
+    """Template landmarks as vertex indices (positions snap to the nearest vertex)."""
+    out: dict[str, int] = {}
+    for name, value in landmarks.items():
+        if isinstance(value, int):
+            if value >= mesh.n_vertices:
+                raise FileFormatError(
+                    f"{where}: landmark {name!r} index {value} is out of range for a template "
+                    f"of {mesh.n_vertices} vertices"
+                )
+            out[name] = value
+        else:
+            d = (mesh.vertices - torch.as_tensor(value, dtype=mesh.vertices.dtype)).norm(dim=1)
+            out[name] = int(d.argmin())
+    return out
+
+
+def _as_positions(landmarks: Mapping[str, Any], vertices: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Scan landmarks as (3,) positions (vertex indices look up the scan's vertices)."""
+    out: dict[str, torch.Tensor] = {}
+    for name, value in landmarks.items():
+        if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+            if not 0 <= int(value) < vertices.shape[0]:
+                raise FileFormatError(
+                    f"landmark {name!r}: vertex index {value} is out of range for a scan of "
+                    f"{vertices.shape[0]} vertices"
+                )
+            out[name] = vertices[int(value)]
+        else:
+            out[name] = torch.as_tensor(np.asarray(value, dtype=np.float64)).reshape(3)
+    return out
+
+
+def _hash_update(h: Any, obj: Any) -> None:
+    if obj is None:
+        h.update(b"none")
+    elif isinstance(obj, (str, Path)) and Path(obj).is_file():
+        h.update(Path(obj).read_bytes())
+    elif isinstance(obj, np.ndarray):
+        h.update(np.ascontiguousarray(obj).tobytes())
+    elif isinstance(obj, Mapping):
+        for k in sorted(obj):
+            h.update(str(k).encode())
+            _hash_update(h, obj[k])
+    elif isinstance(obj, (list, tuple)):
+        for v in obj:
+            _hash_update(h, v)
+    else:
+        h.update(repr(obj).encode())
+
+
+def fingerprint(task: Mapping[str, Any]) -> str:
+    """A hash of what an item's result depends on: the scan and landmark data (file contents, not
+    names or dates), the template and the registration settings. A rerun reuses a result only
+    when its fingerprint matches."""
+    h = hashlib.sha256()
+    for key in ("mesh", "landmarks", "template", "method", "options", "require_landmarks"):
+        h.update(key.encode())
+        _hash_update(h, task.get(key))
+    return h.hexdigest()[:32]
+
+
+def read_registered(path: str | os.PathLike) -> tuple[torch.Tensor, dict[str, Any]]:
+    """The (V, 3) float64 vertices and the record stored in a registered-item file."""
+    from safetensors import SafetensorError, safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as fh:
+            meta = fh.metadata() or {}
+            vertices = fh.get_tensor("vertices")
+        record = json.loads(meta[_META_KEY])
+    except (SafetensorError, OSError, KeyError, ValueError) as exc:
+        raise FileFormatError(f"{path}: not a readable registered-item file ({exc})") from exc
+    return vertices, record
+
+
+def _write_registered(path: Path, vertices: torch.Tensor, record: dict[str, Any]) -> None:
+    from safetensors.torch import save_file
+
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp")
+    save_file(
+        {"vertices": vertices.detach().double().cpu().contiguous()},
+        str(tmp),
+        metadata={_META_KEY: json.dumps(record)},
+    )
+    os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int | None) -> Iterator[None]:
+    # One registration per worker: more intra-op threads than cores only adds hand-off cost.
+    if n is None:
+        yield
+        return
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def _read_scan(task: Mapping[str, Any]) -> tuple[Mesh, dict[str, torch.Tensor] | None]:
+    from torchcranio.io import load_landmarks, load_mesh
+    from torchcranio.structures import as_mesh
+
+    mesh_src = task["mesh"]
+    if isinstance(mesh_src, (str, Path)):
+        scan = load_mesh(mesh_src, dtype=torch.float64)
+    else:
+        scan = as_mesh((mesh_src["vertices"], mesh_src["triangles"]), "scan", dtype=torch.float64)
+    lms = task.get("landmarks")
+    if isinstance(lms, (str, Path)):
+        lms = load_landmarks(lms)
+    if lms is None:
+        return scan, None
+    return scan, _as_positions(lms, scan.vertices)
+
+
+def register_item(task: Mapping[str, Any]) -> dict[str, Any]:
+    """Register the template to one scan and write the result (never raises).
+
+    Args:
+        task: plain data: ``name``; ``mesh`` (a path, or ``{"vertices", "triangles"}`` arrays);
+            ``landmarks`` (a path, a name → position mapping or None); ``template`` (the
+            template section); ``method`` and ``options`` (for
+            :func:`torchcranio.registration.register`); ``output`` (the job folder);
+            ``fingerprint``; ``require_landmarks``; ``save_meshes``; ``threads``.
+
+    Returns:
+        A record: ``name``, ``status`` ("done" or "failed"), ``error`` (None or
+        ``"Type: message"``), ``traceback``, ``qc`` and ``timings`` (from the registration),
+        ``file`` (the registered-item file), ``seconds``.
+    """
+    start = time.perf_counter()
+    name = str(task["name"])
+    record: dict[str, Any] = {
+        "name": name,
+        "status": "failed",
+        "error": None,
+        "traceback": None,
+        "qc": {},
+        "timings": {},
+        "file": None,
+        "seconds": 0.0,
+        "fingerprint": task.get("fingerprint"),
+    }
+    try:
+        from torchcranio.registration.register import register
+
+        with _torch_threads(task.get("threads")):
+            tpl = load_template(task["template"])
+            scan, lms = _read_scan(task)
+            if lms is None and task.get("require_landmarks", True):
+                raise ParameterError(
+                    f"scan {name!r}: no landmark file found (expected <name>.json, <name>.pp or "
+                    "<name>_landmarks.json next to the mesh; or set require_landmarks: false)"
+                )
+            tpl_lms = None
+            if lms is not None:
+                shared = [n for n in tpl.landmarks if n in lms]
+                if len(shared) < 3:
+                    raise DegenerateInputError(
+                        f"scan {name!r}: {len(shared)} landmark name(s) shared with the template "
+                        f"(need 3 for the similarity alignment); scan has {sorted(lms)[:8]}"
+                    )
+                tpl_lms = {n: int(tpl.landmarks[n]) for n in shared}
+                lms = {n: lms[n] for n in shared}
+            result = register(
+                tpl,
+                scan,
+                template_landmarks=tpl_lms,
+                scan_landmarks=lms,
+                method=task["method"],
+                **dict(task.get("options") or {}),
+            )
+        vertices = result.vertices.detach().double()
+        if not bool(torch.isfinite(vertices).all()):
+            raise DegenerateInputError(f"scan {name!r}: the registration produced NaN vertices")
+        record.update(
+            status="done",
+            qc={k: float(v) for k, v in result.qc.items()},
+            timings={k: float(v) for k, v in result.timings.items()},
+        )
+        out = registered_path(task["output"], name)
+        record["file"] = str(out)
+        record["seconds"] = time.perf_counter() - start
+        if task.get("save_meshes", True):
+            from torchcranio.io import save_mesh
+
+            mesh_path = out.with_suffix(".ply")
+            tmp = mesh_path.with_name(f".{mesh_path.stem}.{os.getpid()}.tmp.ply")
+            save_mesh((vertices, tpl.triangles), tmp)
+            os.replace(tmp, mesh_path)
+        _write_registered(out, vertices, record)  # last: its presence means "finished"
+    except Exception as exc:  # a bad scan is reported, never allowed to stop the batch
+        record.update(
+            status="failed",
+            error=f"{type(exc).__name__}: {exc}",
+            traceback=traceback.format_exc(limit=6),
+            file=None,
+        )
+    record["seconds"] = time.perf_counter() - start
+    return record
