@@ -161,3 +161,23 @@ def test_bad_inputs(ellipsoid):
         extract_profiles(v, f, method="marching")
     with pytest.raises(ParameterError, match="resolution"):
         extract_profiles(v, f, resolution=0.0)
+
+
+def test_simulated_scan_gives_the_same_outlines(heads):
+    """A re-triangulated, noisy scan with holes behind the ears and landmark positions (not
+    indices), brought back into the head frame, has the outlines of the head it scans."""
+    from scipy.spatial import cKDTree
+
+    from torchcranio.synthetic import scan
+
+    pop, outlines, _ = heads
+    s = scan(pop.vertices[2], seed=4, noise=0.2, holes=("ears",))
+    r, t = s.rotation.double(), s.translation.double()
+    v = (s.vertices.double() - t) @ r  # undo scanner = source @ R.T + t
+    marks = {n: (p.double() - t) @ r for n, p in s.landmarks.items()}
+    got = extract_profiles(v, s.triangles, marks)
+    for view in ("side", "top", "front"):
+        ref = outlines[2][view].numpy()
+        d = cKDTree(ref).query(got[view].numpy())[0]
+        assert np.median(d) < 0.5, (view, np.median(d))
+        assert np.percentile(d, 99) < 2.0, (view, np.percentile(d, 99))
