@@ -10,7 +10,8 @@ shapes seen by random scaled orthographic cameras (yaw/pitch/roll up to ±35°).
   ``fit_shape_to_landmarks_linear``, alternated 5 times (the iteration count of eos's own
   ``fit_shape_and_pose``), with the same prior (``lambda = prior``, detector SD 1).
 
-Both fit the same landmarks with the same model; the table also reports each method's mean RMS
+Both fit the same landmarks with the same model; the table also reports throughput per CPU-second
+(process time, which a loaded machine distorts less than wall time) and each method's mean RMS
 reprojection error (ours minimises the energy exactly, so it is at most eos's).
 
     python benchmarks/fitting.py [--quick]
@@ -90,19 +91,21 @@ def main() -> None:
     x = make_landmarks(model, ids, batch)
 
     fit_landmarks_2d(model, x[:512], ids, prior=PRIOR)  # warm-up
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fit = fit_landmarks_2d(model, x, ids, prior=PRIOR)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     ours = batch / statistics.median(times)
+    ours_cpu = batch / statistics.median(cpu)
     ours_rms = float(fit.reprojection_error[:n_eos].mean())
 
     try:
         import eos
     except ImportError:  # pragma: no cover - eos-py is a test extra
         eos = None
-    peer, peer_rms = float("nan"), float("nan")
+    peer, peer_rms, peer_cpu = float("nan"), float("nan"), float("nan")
     if eos is not None:
         comps = model.components.detach()
         pca = eos.morphablemodel.PcaModel(
@@ -114,12 +117,14 @@ def main() -> None:
         mean = model.mean.detach()[ids].numpy()
         basis = (comps[:, ids] * model.stddev.detach()[:, None, None]).numpy()  # (K, L, 3)
         xs, idl = x[:n_eos].numpy(), [int(i) for i in ids]
-        eos_times, errs = [], []
+        eos_times, eos_cpu, errs = [], [], []
         for _ in range(max(1, repeats // 2)):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             errs = [eos_fit(eos, pca, mean, basis, xi, idl) for xi in xs]
             eos_times.append(time.perf_counter() - t0)
+            eos_cpu.append(time.process_time() - c0)
         peer = n_eos / statistics.median(eos_times)
+        peer_cpu = n_eos / statistics.median(eos_cpu)
         peer_rms = float(np.mean(errs))
 
     print(f"threads: {torch.get_num_threads()}, batch {batch}, eos images {n_eos}")
@@ -127,6 +132,8 @@ def main() -> None:
     print("-" * 92)
     name = f"2D fit, {L} landmarks, K={K}: fits/s (eos-py loop)"
     print(f"{name:58s} | {ours:9.0f} | {peer:9.0f} | {ours / peer:6.1f}")
+    name = "same, fits per CPU-second (less sensitive to machine load)"
+    print(f"{name:58s} | {ours_cpu:9.0f} | {peer_cpu:9.0f} | {ours_cpu / peer_cpu:6.1f}")
     name = "mean RMS reprojection error, px (lower is better)"
     print(f"{name:58s} | {ours_rms:9.4f} | {peer_rms:9.4f} | {ours_rms / peer_rms:6.3f}")
     print(

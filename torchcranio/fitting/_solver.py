@@ -29,7 +29,7 @@ Two solvers:
   instead of a factorisation, with the exact gradient, so the fixed point is still the exact
   minimiser. The linear start hands its factor over, so a typical 2D fit costs one
   factorisation. Steps that raise the energy are rejected per batch element (``torch.where``)
-  and trigger a full step; the whole batch advances with tensor operations only, and autograd
+  and retried shorter; the whole batch advances with tensor operations only, and autograd
   sees every iteration.
 """
 
@@ -285,8 +285,9 @@ def levenberg_marquardt(
     pose, typically from :func:`shape_given_camera`. While it is fresh, steps reuse it (a chord
     step: the exact gradient and pose blocks, the lagged shape block, the pose eliminated by
     its 6 x 6 or 7 x 7 Schur complement), which costs two triangular solves instead of a
-    factorisation; the fixed point is the same exact minimiser. Every ``refresh``-th
-    iteration, and after any rejected step, the full damped system is factorised again.
+    factorisation; the fixed point is the same exact minimiser. A rejected chord step is
+    retried shorter (the chord direction is a descent direction); every ``refresh``-th
+    iteration, and after a failed factorisation, the full damped system is factorised again.
 
     Converged elements are those whose last accepted step lowered the energy by less than
     ``ftol`` relative (or left it at rounding level); iteration stops when all have converged.
@@ -310,6 +311,7 @@ def levenberg_marquardt(
     negligible = (1e-9 * extent).square() * p.targets.shape[1]
     # Smallest damping: keeps the full system factorisable in float32 near degenerate couplings.
     mu_min = 100 * tiny
+    alpha = torch.ones(b, dtype=dtype, device=c.device)  # chord step length
     stale = False
     it = 0
     for it in range(1, n_iter + 1):  # noqa: B007 - the count is returned
@@ -358,6 +360,9 @@ def levenberg_marquardt(
             stale = not bool(ok.all())
         else:
             step, ok = _chord_step(factor, A_cp, A_pp, g_c, g_p, mu, fix_scale)
+            # The chord direction descends (its matrix is positive definite), so shortening it
+            # after a rejection always succeeds eventually, without a new factorisation.
+            step = step * alpha[:, None]
         pose_new, c_new = _apply_step(pose, c, step, q)
         X_new = shapes(p, c_new)
         r_new = residuals(p, X_new, pose_new)
@@ -383,10 +388,7 @@ def levenberg_marquardt(
         mu = torch.where(accept, (mu * 0.3).clamp_min(mu_min), mu * 10.0)
         if bool(converged.all()):
             break
-        # A rejected step of an unconverged element means the lagged shape block is stale (or
-        # the damping too weak): factorise the full damped system next time.
-        worse = ~accept & ~converged
-        stale = stale or bool(worse.any())
+        alpha = torch.where(accept, (alpha * 2).clamp_max(1.0), alpha * 0.25)
     return LMState(pose, c, E, converged, it)
 
 
