@@ -74,6 +74,13 @@ def test_distance_of_the_mean_is_zero_and_keys(clinic):
     assert out["side"].coefficients.shape == (joint.view("side").n_components,)
     with pytest.raises(ParameterError, match="mapping"):
         profile_distance(joint, pre[0]["side"])
+    # Fewer modes: a shorter coefficient vector and a distance no larger than with all of them.
+    full = profile_distance(side, pre[0]["side"])
+    few = profile_distance(side, pre[0]["side"], n_components=3)
+    assert few.coefficients.shape == (3,) and few.sd <= full.sd + 1e-6
+    assert profile_distance(joint, pre[0], n_components=2)["joint"].coefficients.shape == (2,)
+    with pytest.raises(ParameterError, match="n_components"):
+        profile_distance(side, pre[0]["side"], n_components=0)
 
 
 def test_overlay_png(clinic, tmp_path):

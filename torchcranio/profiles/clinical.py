@@ -75,7 +75,9 @@ def _prepare(model: ProfileModel, profile: Any, landmarks: Any, resampled: bool 
     return p[0].to(model.dtype)
 
 
-def _distance(model: Any, aligned: torch.Tensor) -> ProfileDistance:
+def _distance(model: Any, aligned: torch.Tensor, k: int | None) -> ProfileDistance:
+    if k is not None:
+        model = model.truncate(min(int(k), model.n_components))
     coeffs = model.project(aligned)
     recon = model(coeffs)
     residual = float((recon - aligned).square().sum(-1).mean().sqrt())
@@ -88,6 +90,7 @@ def profile_distance(
     *,
     landmarks: Any = None,
     resampled: bool | None = None,
+    n_components: int | None = None,
 ) -> ProfileDistance | dict[str, ProfileDistance]:
     """Mahalanobis distance of a profile from a profile model's mean, in standard deviations.
 
@@ -104,6 +107,8 @@ def profile_distance(
         landmarks: side view: name → (2,) landmark points for the resampling (None: found
             automatically). For a joint model, view → such a mapping.
         resampled: force (True) or forbid (False) treating the input as already resampled.
+        n_components: use only the model's first k components (default all): the distance then
+            ignores the small-variance modes, which mostly hold noise for unseen shapes.
 
     Returns:
         A :class:`ProfileDistance`; for a joint model a dict view → ProfileDistance (each view's
@@ -115,6 +120,8 @@ def profile_distance(
     """
     from torchcranio.models.profile import JointProfileModel, ProfileModel
 
+    if n_components is not None and int(n_components) < 1:
+        raise ParameterError(f"n_components: expected >= 1, got {n_components}")
     if isinstance(model, JointProfileModel):
         if not isinstance(profile, Mapping):
             raise ParameterError("profile: a joint model needs a mapping view → outline")
@@ -126,15 +133,15 @@ def profile_distance(
                 raise ParameterError(f"profile: the joint model needs the {v!r} outline too")
             marginal = model.view(v)
             prepared[v] = _prepare(marginal, profile[v], marks.get(v), resampled)
-            out[v] = _distance(marginal, marginal.align_profile(prepared[v]))
-        out["joint"] = _distance(model, model.align_profiles(prepared))
+            out[v] = _distance(marginal, marginal.align_profile(prepared[v]), n_components)
+        out["joint"] = _distance(model, model.align_profiles(prepared), n_components)
         return out
     if not isinstance(model, ProfileModel):
         raise ParameterError(
             f"model: expected a ProfileModel or JointProfileModel, got {type(model).__name__}"
         )
     p = _prepare(model, profile, landmarks, resampled)
-    return _distance(model, model.align_profile(p))
+    return _distance(model, model.align_profile(p), n_components)
 
 
 def plot_profile_overlay(
