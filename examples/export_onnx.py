@@ -1,0 +1,48 @@
+"""Export a head model to ONNX and check onnxruntime against PyTorch.
+
+The model (coefficients in SD units → vertices) is exported with a dynamic batch axis by
+``torchcranio.export.to_onnx`` and run by ``torchcranio.export.OnnxModel`` (onnxruntime).
+
+    python examples/export_onnx.py --quick [--out model.onnx]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+
+import torchcranio
+from torchcranio.export import OnnxModel, to_onnx
+from torchcranio.synthetic import population
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="a small model")
+    parser.add_argument("--out", default=None, help="where to write the .onnx file")
+    args = parser.parse_args()
+    res, n = (10, 20) if args.quick else (30, 100)
+
+    pop = population(n, seed=0, resolution=res, dtype=torch.float32)
+    model = torchcranio.build_model(pop.vertices, pop.triangles, n_components=10)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(args.out) if args.out else Path(tmp) / "head.onnx"
+        to_onnx(model, path)
+        runner = OnnxModel(path)
+        coeffs = torch.randn(7, model.n_components, generator=torch.Generator().manual_seed(0))
+        ours = model(coeffs)
+        theirs = torch.as_tensor(runner(coeffs))
+        diff = float((ours - theirs).abs().max())
+        print(f"wrote {path.name}: {path.stat().st_size / 1e3:.0f} kB, inputs {runner.input_names}")
+    print(f"batch of 7: {tuple(theirs.shape)}, max |torch - onnxruntime| = {diff:.2e} mm")
+    ok = theirs.shape == ours.shape and diff < 1e-3
+    print(f"check: export_onnx {'ok' if ok else 'FAILED'}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
