@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
 import time
 
@@ -99,6 +100,16 @@ def main() -> None:
         cpu.append(time.process_time() - c0)
     ours = batch / statistics.median(times)
     ours_cpu = batch / statistics.median(cpu)
+    # The same with one thread: on a loaded machine the second core may not be there.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    one = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fit_landmarks_2d(model, x, ids, prior=PRIOR)
+        one.append(time.perf_counter() - t0)
+    torch.set_num_threads(threads)
+    ours_one = batch / statistics.median(one)
     ours_rms = float(fit.reprojection_error[:n_eos].mean())
 
     try:
@@ -127,11 +138,13 @@ def main() -> None:
         peer_cpu = n_eos / statistics.median(eos_cpu)
         peer_rms = float(np.mean(errs))
 
-    print(f"threads: {torch.get_num_threads()}, batch {batch}, eos images {n_eos}")
+    print(f"threads: {threads}, batch {batch}, eos images {n_eos}, load {os.getloadavg()[0]:.1f}")
     print(f"{'case':58s} | {'ours':>9s} | {'peer':>9s} | {'ratio':>6s}")
     print("-" * 92)
     name = f"2D fit, {L} landmarks, K={K}: fits/s (eos-py loop)"
     print(f"{name:58s} | {ours:9.0f} | {peer:9.0f} | {ours / peer:6.1f}")
+    name = "same, ours on 1 thread"
+    print(f"{name:58s} | {ours_one:9.0f} | {peer:9.0f} | {ours_one / peer:6.1f}")
     name = "same, fits per CPU-second (less sensitive to machine load)"
     print(f"{name:58s} | {ours_cpu:9.0f} | {peer_cpu:9.0f} | {ours_cpu / peer_cpu:6.1f}")
     name = "mean RMS reprojection error, px (lower is better)"
