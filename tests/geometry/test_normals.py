@@ -20,7 +20,7 @@ def test_vertex_normals_match_libigl(test_mesh):
 
 
 def test_face_normals_and_batching():
-    from _geometry_meshes import MESHES
+    from tests.geometry._geometry_meshes import MESHES
 
     v, f = MESHES["icosphere_perturbed"]
     fn = face_normals(torch.from_numpy(v), torch.from_numpy(f))
