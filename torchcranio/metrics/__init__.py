@@ -1,5 +1,24 @@
 """Metrics: model quality (compactness, generalisation, specificity) and correspondence."""
 
+from torchcranio.metrics.correspondence import (
+    landmark_error,
+    nearest_point_error,
+    symmetry_contour,
+    symmetry_contour_error,
+    tangential_error,
+    true_correspondence_error,
+)
 from torchcranio.metrics.model import compactness, generalisation, plot_model_metrics, specificity
 
-__all__ = ["compactness", "generalisation", "specificity", "plot_model_metrics"]
+__all__ = [
+    "compactness",
+    "generalisation",
+    "specificity",
+    "plot_model_metrics",
+    "nearest_point_error",
+    "landmark_error",
+    "symmetry_contour",
+    "symmetry_contour_error",
+    "true_correspondence_error",
+    "tangential_error",
+]

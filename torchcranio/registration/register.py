@@ -1,0 +1,497 @@
+"""One entry point for dense correspondence: place a template's vertices on one or more scans.
+
+Three methods of the thesis, each followed by LB-regularised projection (§4.3.3):
+
+- ``"icpd"`` (§4.3, Algorithm 1, the thesis' best): similarity from landmarks, adaptive template
+  by LB mesh editing (§4.3.1), ICPD loops (§4.3.2), LB projection.
+- ``"cpd_lb"`` (Appendix B, the two-stage core of the parts-based CPD-LB): similarity from
+  landmarks (or CPD-rigid without them), CPD-affine, CPD-nonrigid, LB projection.
+- ``"sacpd_lb"`` (§5.2, Fig. 5.5): the scan moved into the template's frame by the landmark
+  similarity, symmetry-aware CPD, LB projection. Needs a template with symmetric topology.
+
+Every result carries its vertices in the scan's frame, the time of each stage and quality
+numbers (nearest-point and landmark errors), so that a batch can be screened without looking at
+each mesh.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from torchcranio._checks import as_tensor, check_finite, check_indices
+from torchcranio.errors import MeshError, ParameterError, ShapeError
+from torchcranio.registration._fit import random_subset
+from torchcranio.structures import Mesh, as_mesh
+
+__all__ = ["METHODS", "RegistrationResult", "RegistrationBatch", "register"]
+
+METHODS = ("icpd", "cpd_lb", "sacpd_lb")
+
+# Defaults measured on the synthetic population (tests/registration/test_register.py); CPD's
+# beta and lam are in its normalised units (data scaled to unit size).
+_DEFAULTS: dict[str, dict[str, Any]] = {
+    "icpd": {"beta": 2.0, "lam": 3.0},
+    "cpd_lb": {"beta": 2.0, "lam": 3.0},
+    "sacpd_lb": {"beta": 2.0, "lam": 3.0},
+}
+
+
+@dataclass
+class RegistrationResult:
+    """One template registered to one scan.
+
+    Attributes:
+        vertices: (V, 3) float tensor, millimetres: the template's vertices on the scan, in the
+            scan's frame (same topology as the template).
+        triangles: (F, 3) int64, the template's triangles.
+        method: the method that produced it.
+        timings: stage name → seconds, in the order the stages ran.
+        qc: quality numbers: ``nearest_point_error`` (mean, millimetres; to the scan's surface
+            when the scan has triangles), ``nearest_point_error_median``,
+            ``nearest_point_error_p95``, ``landmark_error`` (mean over the landmarks, when
+            given), ``constrained_fraction`` (vertices with a mutual nearest neighbour in the LB
+            projection) and, per method, ``loops`` / ``iterations``.
+        per_vertex_error: (V,) nearest-point distance of each vertex (for an error colour map).
+        stages: stage name → (V, 3) intermediate vertices in the scan's frame ("aligned",
+            "adapted", "deformed").
+    """
+
+    vertices: torch.Tensor
+    triangles: torch.Tensor
+    method: str
+    timings: dict[str, float] = field(default_factory=dict)
+    qc: dict[str, float] = field(default_factory=dict)
+    per_vertex_error: torch.Tensor | None = None
+    stages: dict[str, torch.Tensor] = field(default_factory=dict)
+
+    @property
+    def total_time(self) -> float:
+        """Seconds over all stages."""
+        return float(sum(self.timings.values()))
+
+    def summary(self) -> str:
+        """A few lines of text: stage times and QC numbers."""
+        times = ", ".join(f"{k} {v:.2f} s" for k, v in self.timings.items())
+        qc = ", ".join(f"{k} {v:.3g}" for k, v in self.qc.items())
+        return f"{self.method}: {times} (total {self.total_time:.2f} s)\n  {qc}"
+
+
+class RegistrationBatch(list):
+    """The results of registering several scans to one template (a list of
+    :class:`RegistrationResult`), with the vertices stacked as ``.vertices`` (B, V, 3)."""
+
+    @property
+    def vertices(self) -> torch.Tensor:
+        return torch.stack([r.vertices for r in self])
+
+    @property
+    def timings(self) -> dict[str, float]:
+        """Stage name → seconds summed over the batch."""
+        out: dict[str, float] = {}
+        for r in self:
+            for k, v in r.timings.items():
+                out[k] = out.get(k, 0.0) + v
+        return out
+
+
+@dataclass
+class _Scan:
+    points: torch.Tensor
+    triangles: torch.Tensor | None
+    landmarks: dict[str, Any]
+
+
+def _read_scan(obj: Any, name: str) -> _Scan:
+    """A scan given as a mesh-like object or a bare (N, 3) point cloud."""
+    if isinstance(obj, (torch.Tensor, np.ndarray)):
+        p = as_tensor(obj, name)
+        p = p if p.is_floating_point() else p.double()
+        if p.dim() != 2 or p.shape[1] != 3:
+            raise ShapeError(f"{name}: expected an (N, 3) point cloud, got {tuple(p.shape)}")
+        check_finite(p, name)
+        return _Scan(p, None, {})
+    if hasattr(obj, "vertices") and not (hasattr(obj, "triangles") or hasattr(obj, "faces")):
+        p = as_tensor(obj.vertices, f"{name}.vertices")
+        p = p if p.is_floating_point() else p.double()
+        if p.dim() != 2 or p.shape[1] != 3:
+            raise ShapeError(f"{name}.vertices: expected (N, 3), got {tuple(p.shape)}")
+        check_finite(p, f"{name}.vertices")
+        return _Scan(p, None, dict(getattr(obj, "landmarks", None) or {}))
+    mesh = as_mesh(obj, name)
+    tri = mesh.triangles if mesh.triangles.numel() else None
+    return _Scan(mesh.vertices, tri, dict(mesh.landmarks))
+
+
+def _is_single_scan(obj: Any) -> bool:
+    if isinstance(obj, (torch.Tensor, np.ndarray)):
+        return obj.ndim == 2
+    if isinstance(obj, tuple) and len(obj) == 2:
+        first = obj[0]
+        return isinstance(first, (torch.Tensor, np.ndarray)) and first.ndim == 2
+    return not isinstance(obj, (list, tuple))
+
+
+def _template_landmarks(
+    template: Mesh, scan: _Scan, template_landmarks: Any, scan_landmarks: Any
+) -> tuple[torch.Tensor | None, torch.Tensor | None, list[str] | None]:
+    """Matched (L,) template vertex ids, (L, 3) scan positions and their names (when known)."""
+    dtype = template.vertices.dtype
+    if template_landmarks is None and scan_landmarks is None:
+        names = [n for n in template.landmarks if n in scan.landmarks]
+        if not names:
+            return None, None, None
+        ids = torch.tensor([int(template.landmarks[n]) for n in names])
+        pos = torch.stack(
+            [as_tensor(scan.landmarks[n], f"scan.landmarks[{n!r}]", dtype=dtype) for n in names]
+        )
+        return ids, pos, names
+    if template_landmarks is None or scan_landmarks is None:
+        raise ParameterError(
+            "template_landmarks and scan_landmarks: give both (matched by order) or neither"
+        )
+    if isinstance(scan_landmarks, Mapping):
+        if not isinstance(template_landmarks, Mapping):
+            raise ParameterError(
+                "scan_landmarks: a name → position mapping needs template_landmarks as a "
+                "name → vertex index mapping"
+            )
+        names = [n for n in template_landmarks if n in scan_landmarks]
+        ids = torch.tensor([int(template_landmarks[n]) for n in names])
+        pos = torch.stack(
+            [as_tensor(scan_landmarks[n], "scan_landmarks", dtype=dtype) for n in names]
+        )
+        return check_indices(ids, template.n_vertices, "template_landmarks"), pos, names
+    ids = check_indices(template_landmarks, template.n_vertices, "template_landmarks")
+    pos = as_tensor(scan_landmarks, "scan_landmarks", dtype=dtype)
+    if pos.shape != (ids.numel(), 3):
+        raise ShapeError(f"scan_landmarks: expected ({ids.numel()}, 3), got {tuple(pos.shape)}")
+    check_finite(pos, "scan_landmarks")
+    inv = {int(i): n for n, i in template.landmarks.items()}
+    names = [inv.get(int(i)) for i in ids]
+    return ids, pos, (names if all(n is not None for n in names) else None)
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.timings: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.timings[stage] = self.timings.get(stage, 0.0) + now - self._t
+        self._t = now
+
+
+def _similarity(
+    template: torch.Tensor, ids: torch.Tensor, pos: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    from torchcranio.geometry.procrustes import procrustes
+
+    if ids.numel() < 3:
+        raise ParameterError(
+            f"landmarks: a similarity alignment needs at least 3 landmarks, got {ids.numel()}"
+        )
+    R, s, t = procrustes(template[ids], pos, scale=True)
+    return R.to(template.dtype), torch.as_tensor(s, dtype=template.dtype), t.to(template.dtype)
+
+
+def _rigid_without_landmarks(
+    template: torch.Tensor, points: torch.Tensor, max_points: int | None, seed: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """CPD-rigid (with scale) from the template to the scan, for scans with no landmarks."""
+    from torchcranio.registration import cpd
+
+    g = torch.Generator().manual_seed(seed)
+    a = random_subset(template.shape[0], max_points, g)
+    b = random_subset(points.shape[0], max_points, g)
+    res = cpd.rigid(
+        template if a is None else template[a], points if b is None else points[b], scale=True
+    )
+    return (
+        res.R.to(template.dtype),
+        torch.as_tensor(res.s, dtype=template.dtype),
+        res.t.to(template.dtype),
+    )
+
+
+def _register_one(
+    template: Mesh,
+    scan: _Scan,
+    lm_ids: torch.Tensor | None,
+    lm_pos: torch.Tensor | None,
+    lm_names: list[str] | None,
+    method: str,
+    opts: dict[str, Any],
+    clock: _Clock,
+) -> RegistrationResult:
+    from torchcranio.registration.lb_projection import lb_projection
+
+    v0 = template.vertices
+    x = scan.points.to(v0.dtype)
+    stages: dict[str, torch.Tensor] = {}
+    qc: dict[str, float] = {}
+
+    # Global similarity from the landmarks (Algorithm 1, steps 1-2; §5.2.1).
+    if lm_ids is not None:
+        R, s, t = _similarity(v0, lm_ids, lm_pos)
+    else:
+        R, s, t = _rigid_without_landmarks(v0, x, opts["max_points"], opts["seed"])
+    aligned = s * v0 @ R.T + t
+    stages["aligned"] = aligned
+    clock.lap("align")
+
+    if method == "icpd":
+        from torchcranio.registration.adaptive_template import adaptive_template, part_landmarks
+        from torchcranio.registration.icpd import icpd
+
+        start = aligned
+        if opts["adapt"] and lm_ids is not None and template.regions:
+            if lm_names is not None:
+                parts = part_landmarks(lm_names, opts["parts"])
+            else:  # names unknown: a part is placed by the landmarks lying in its region
+                parts = {}
+                for part in opts["parts"] or ():
+                    if part in template.regions:
+                        inside = torch.isin(lm_ids, template.regions[part])
+                        parts[part] = inside.nonzero()[:, 0].tolist()
+            start = adaptive_template(
+                aligned,
+                template.triangles,
+                template.regions,
+                lm_ids,
+                lm_pos,
+                parts,
+                stiffness=opts["adapt_stiffness"],
+            ).vertices
+            stages["adapted"] = start
+            clock.lap("adapt")
+        res = icpd(
+            start,
+            x,
+            max_loops=opts["max_loops"],
+            tol=opts["icpd_tol"],
+            beta=opts["beta"],
+            lam=opts["lam"],
+            w=opts["w"],
+            trim=opts["trim"],
+            low_rank=opts["low_rank"],
+            max_points=opts["max_points"],
+            seed=opts["seed"],
+        )
+        deformed = res.points
+        qc["loops"] = float(res.loops)
+        qc["changed_fraction"] = res.changed[-1] / v0.shape[0]
+        clock.lap("icpd")
+    elif method == "cpd_lb":
+        from torchcranio.registration import cpd
+
+        g = torch.Generator().manual_seed(opts["seed"])
+        a = random_subset(v0.shape[0], opts["max_points"], g)
+        b = random_subset(x.shape[0], opts["max_points"], g)
+        res = cpd.affine(
+            aligned if a is None else aligned[a], x if b is None else x[b], w=opts["w"]
+        )
+        deformed = (res.points if a is None else res.transform(aligned)).to(v0.dtype)
+        qc["iterations"] = float(res.iterations)
+        clock.lap("cpd_affine")
+        if opts["cpd_nonrigid"]:
+            # Appendix B, step 5: CPD-nonrigid refines the affine fit before the projection.
+            src = deformed if a is None else deformed[a]
+            low_rank = opts["low_rank"]
+            res = cpd.nonrigid(
+                src,
+                x if b is None else x[b],
+                beta=opts["beta"],
+                lam=opts["lam"],
+                w=opts["w"],
+                low_rank=None if low_rank is None else min(low_rank, src.shape[0] - 1),
+            )
+            deformed = (res.points if a is None else res.transform(deformed)).to(v0.dtype)
+            clock.lap("cpd_nonrigid")
+    else:
+        from torchcranio.registration.sacpd import sacpd
+
+        if template.sym is None:
+            raise MeshError("method='sacpd_lb': the template has no .sym (mirror permutation)")
+        # The data go to the template's frame (symmetry plane x = 0); the template keeps it.
+        x_t = ((x - t) @ R) / s
+        res = sacpd(
+            v0,
+            x_t,
+            template.sym,
+            w=opts["w"],
+            beta=opts["beta"],
+            lam=opts["lam"],
+            max_points=opts["max_points"],
+            trim=opts["trim"],
+            low_rank=opts["low_rank"],
+            seed=opts["seed"],
+        )
+        stages["symmetric"] = res.points
+        deformed = s * res.on_target() @ R.T + t
+        qc["iterations"] = float(res.iterations[0])
+        clock.lap("sacpd")
+    stages["deformed"] = deformed
+
+    proj = lb_projection(
+        deformed,
+        template.triangles,
+        x,
+        stiffness=opts["lb_stiffness"],
+        max_distance=opts["max_distance"],
+        target_triangles=scan.triangles if opts["project_onto"] == "surface" else None,
+    )
+    clock.lap("lb_projection")
+
+    from torchcranio.metrics.correspondence import landmark_error, nearest_point_error
+
+    per_vertex = nearest_point_error(proj.vertices, x, scan.triangles, reduction="none")
+    qc["nearest_point_error"] = float(per_vertex.mean())
+    qc["nearest_point_error_median"] = float(per_vertex.median())
+    qc["nearest_point_error_p95"] = float(torch.quantile(per_vertex.double(), 0.95))
+    if lm_ids is not None:
+        qc["landmark_error"] = float(landmark_error(proj.vertices, lm_ids, lm_pos, "mean"))
+    qc["constrained_fraction"] = float(proj.constrained.double().mean())
+    clock.lap("qc")
+    return RegistrationResult(
+        proj.vertices, template.triangles, method, clock.timings, qc, per_vertex, stages
+    )
+
+
+def register(
+    template: Any,
+    scan: Any,
+    template_landmarks: Any = None,
+    scan_landmarks: Any = None,
+    method: str = "icpd",
+    *,
+    adapt: bool = True,
+    parts: Mapping[str, Sequence[str]] | None = None,
+    beta: float | None = None,
+    lam: float | None = None,
+    w: float = 0.0,
+    lb_stiffness: float = 1.0,
+    adapt_stiffness: float = 1.0,
+    cpd_nonrigid: bool = True,
+    max_loops: int = 20,
+    icpd_tol: float = 1e-3,
+    trim: float | None = 3.0,
+    max_distance: float | None = None,
+    project_onto: str = "surface",
+    max_points: int | None = 3000,
+    low_rank: int | None = 100,
+    seed: int = 0,
+) -> RegistrationResult | RegistrationBatch:
+    """Register a template to one scan or several (thesis §4.3, §5.2, Appendix B).
+
+    Args:
+        template: the template mesh: a :class:`torchcranio.Mesh` (e.g. the synthetic template,
+            whose ``.landmarks``, ``.regions`` and ``.sym`` are used), a ``trimesh.Trimesh`` or a
+            ``(vertices (V, 3), triangles (F, 3))`` tuple, millimetres.
+        scan: one scan (a mesh as above, an object with ``.vertices`` only, or a bare (N, 3)
+            point cloud) or several (a list of those, or a (B, N, 3) tensor).
+        template_landmarks: (L,) int64 template vertex ids (or name → id), matched by order (or
+            name) with ``scan_landmarks``; None uses the template's and the scan's
+            ``.landmarks`` with the names they share.
+        scan_landmarks: (L, 3) float tensor, millimetres (or name → (3,)); for a batch, (B, L, 3)
+            or a list.
+        method: "icpd", "cpd_lb" or "sacpd_lb".
+        adapt: use the adaptive template (method "icpd"; needs landmarks and ``.regions``).
+        parts: part name → landmark names for the adaptive template (default
+            :data:`torchcranio.registration.adaptive_template.DEFAULT_PARTS`).
+        beta, lam: CPD-nonrigid kernel width and regularisation (CPD's normalised units;
+            defaults per method).
+        w: CPD's uniform outlier weight in [0, 1) (raise it for scans with many outliers).
+        lb_stiffness: λ of the LB-regularised projection (eq. 4.4).
+        adapt_stiffness: λ of the adaptive template's LB editing (eq. 4.1).
+        cpd_nonrigid: method "cpd_lb" runs CPD-nonrigid after CPD-affine (Appendix B, steps 1,
+            5 and 6 without the parts split); False stops at CPD-affine.
+        max_loops: cap on ICPD loops.
+        icpd_tol: ICPD stops when fewer than this fraction of the template's nearest-neighbour
+            selections change in a loop (the thesis' 0.1 %).
+        trim: ICPD leaves out nearest-neighbour pairs longer than ``trim`` × their median (holes,
+            outliers); None keeps every pair as in the thesis.
+        max_distance: optional cut-off, millimetres, on the LB projection's constraints.
+        project_onto: "surface" pulls the constrained vertices onto the closest point of the
+            scan's surface (scans with triangles; bare point clouds fall back to their points),
+            "vertices" onto the scan's points as in eq. 4.4.
+        max_points: CPD runs on at most this many template and scan points and its
+            transformation is then applied to every vertex (speed); None uses all points.
+        low_rank: rank of CPD-nonrigid's kernel approximation (its leading eigenpairs; the
+            kernel is smooth at these widths, so a hundred pairs lose nothing visible and make
+            each M-step cheap); None uses the full kernel.
+        seed: seed of that subsampling.
+
+    Returns:
+        A :class:`RegistrationResult` for one scan, a :class:`RegistrationBatch` for several.
+
+    Example:
+        >>> tpl = torchcranio.synthetic.head_template(resolution=16)
+        >>> res = register(tpl, scan)                 # landmarks from tpl / scan .landmarks
+        >>> res.vertices.shape, res.timings, res.qc["nearest_point_error"]
+    """
+    if method not in METHODS:
+        raise ParameterError(f"method: expected one of {METHODS}, got {method!r}")
+    if not 0 <= w < 1:
+        raise ParameterError(f"w: expected a weight in [0, 1), got {w}")
+    for name, value in (("lb_stiffness", lb_stiffness), ("adapt_stiffness", adapt_stiffness)):
+        if not value > 0:
+            raise ParameterError(f"{name}: expected a positive number, got {value}")
+    if project_onto not in ("surface", "vertices"):
+        raise ParameterError(
+            f"project_onto: expected 'surface' or 'vertices', got {project_onto!r}"
+        )
+    if max_points is not None and max_points < 10:
+        raise ParameterError(f"max_points: expected None or at least 10, got {max_points}")
+    tpl = as_mesh(template, "template")
+    defaults = _DEFAULTS[method]
+    opts = {
+        "adapt": adapt,
+        "parts": parts,
+        "beta": defaults["beta"] if beta is None else beta,
+        "lam": defaults["lam"] if lam is None else lam,
+        "w": w,
+        "lb_stiffness": lb_stiffness,
+        "adapt_stiffness": adapt_stiffness,
+        "cpd_nonrigid": cpd_nonrigid,
+        "max_loops": max_loops,
+        "icpd_tol": icpd_tol,
+        "trim": trim,
+        "max_distance": max_distance,
+        "project_onto": project_onto,
+        "max_points": max_points,
+        "low_rank": low_rank,
+        "seed": seed,
+    }
+    if opts["parts"] is None:
+        from torchcranio.registration.adaptive_template import DEFAULT_PARTS
+
+        opts["parts"] = DEFAULT_PARTS
+
+    single = _is_single_scan(scan)
+    scans = [scan] if single else list(scan)
+    if single:
+        lm_list = [scan_landmarks]
+    elif scan_landmarks is None:
+        lm_list = [None] * len(scans)
+    else:
+        lm_list = list(scan_landmarks)
+        if len(lm_list) != len(scans):
+            raise ShapeError(
+                f"scan_landmarks: expected one entry per scan ({len(scans)}), got {len(lm_list)}"
+            )
+    out = RegistrationBatch()
+    for k, (obj, lm) in enumerate(zip(scans, lm_list)):
+        clock = _Clock()
+        name = "scan" if single else f"scan[{k}]"
+        sc = _read_scan(obj, name)
+        ids, pos, names = _template_landmarks(tpl, sc, template_landmarks, lm)
+        clock.lap("input")
+        out.append(_register_one(tpl, sc, ids, pos, names, method, opts, clock))
+    return out[0] if single else out
