@@ -40,6 +40,10 @@ _LAZY: dict[str, str] = {
     "build_profile_model": "torchcranio.building.profile",
     "build_joint_profile_model": "torchcranio.building.profile",
     "render": "torchcranio.rendering",
+    "fit_landmarks_2d": "torchcranio.fitting.landmarks",
+    "fit_landmarks_3d": "torchcranio.fitting.landmarks",
+    "fit_dense": "torchcranio.fitting.dense",
+    "register": "torchcranio.registration.register",
 }
 _SUBMODULES = {
     "building",

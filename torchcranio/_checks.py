@@ -42,7 +42,8 @@ def as_tensor(
             np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_
         ):
             raise ShapeError(f"{name}: expected numbers, got an array of dtype {arr.dtype}")
-        t = torch.from_numpy(np.ascontiguousarray(arr))
+        # np.ascontiguousarray would promote 0-d arrays to 1-d; keep scalars scalar.
+        t = torch.from_numpy(np.array(arr, order="C", copy=True))
     if dtype is not None or device is not None:
         t = t.to(dtype=dtype if dtype is not None else t.dtype, device=device)
     return t
