@@ -21,9 +21,9 @@ from torchcranio._checks import as_tensor, check_finite
 from torchcranio.building.pca import pca
 from torchcranio.errors import DegenerateInputError, ParameterError, ShapeError
 from torchcranio.models.symmetry_factored import SymmetryFactoredModel
-from torchcranio.symmetry.plane import align_symmetry_plane
-from torchcranio.symmetry.sagpa import rotation_x, sa_gpa
-from torchcranio.symmetry.symmetrise import symmetrise
+from torchcranio.symmetry.plane import _align_symmetry_plane
+from torchcranio.symmetry.sagpa import _sa_gpa, rotation_x
+from torchcranio.symmetry.symmetrise import _symmetrise
 from torchcranio.symmetry.topology import (
     SymmetricTopology,
     from_reduced,
@@ -99,17 +99,22 @@ def prepare_symmetry_factored(
         )
     if symmetrisation == "laplacian" and triangles is None:
         raise ParameterError("triangles: needed for symmetrisation='laplacian'")
+    if not smoothness >= 0:
+        raise ParameterError(f"smoothness: expected λ >= 0, got {smoothness}")
+    if laplacian not in ("subject", "mean"):
+        raise ParameterError(f"laplacian: expected 'subject' or 'mean', got {laplacian!r}")
+    # The input was validated once above; the steps below skip their own validation passes.
     if align_plane:
-        x = align_symmetry_plane(x, topo)[0]
+        x = _align_symmetry_plane(x, topo)[0]
     if symmetrisation == "laplacian":
-        symm = symmetrise(x, topo, triangles, smoothness=smoothness, laplacian=laplacian)
+        symm = _symmetrise(x, topo, triangles, smoothness, True, laplacian)
     else:
         symm = symmetrise_average(x, topo)
-    res = sa_gpa(symm, scale=scale)
+    res = _sa_gpa(symm, scale, None)
     # Apply the symmetric meshes' motion to the originals too, so that x − T x_sym is the
     # asymmetry in the common frame.
-    rot = rotation_x(res.theta).to(x.dtype)
-    aligned = res.scale[:, None, None] * (x @ rot.transpose(1, 2)) + res.translation[:, None]
+    rot = rotation_x(res.theta).to(x.dtype) * res.scale[:, None, None].to(x.dtype)
+    aligned = torch.baddbmm(res.translation[:, None].expand_as(x), x, rot.transpose(1, 2))
     return SymmetryFactoredData(aligned, res.aligned)
 
 
@@ -173,8 +178,11 @@ def fit_symmetry_factored(
     comps_sym = res.components[..., 0] / root
     resid = aligned - from_reduced(x_sym, topo)
     comps_asym, sd_asym, asym_total = _uncentred_pca(resid, n_asymmetric)
-    centred = aligned - aligned.mean(0)
-    total = float((centred.double() ** 2).sum()) / (aligned.shape[0] - 1)
+    # Σ‖x − x̄‖² = Σ‖x‖² − S‖x̄‖², accumulated in float64 without a centred copy.
+    n_samples = aligned.shape[0]
+    sum_sq = float(torch.linalg.vector_norm(aligned, dtype=torch.float64) ** 2)
+    mean_sq = float(torch.linalg.vector_norm(aligned.sum(0, dtype=torch.float64)) ** 2)
+    total = (sum_sq - mean_sq / n_samples) / (n_samples - 1)
     meta = {
         "builder": "build_symmetry_factored_model",
         "n_samples": int(aligned.shape[0]),

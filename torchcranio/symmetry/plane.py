@@ -22,7 +22,7 @@ import torch
 
 from torchcranio._checks import as_tensor, check_points
 from torchcranio.errors import DegenerateInputError, ShapeError
-from torchcranio.symmetry.topology import symmetric_topology
+from torchcranio.symmetry.topology import SymmetricTopology, symmetric_topology
 
 __all__ = ["symmetry_plane", "plane_alignment", "align_symmetry_plane"]
 
@@ -66,19 +66,31 @@ def symmetry_plane(
     if topo.n_vertices != v.shape[1]:
         raise ShapeError(f"sym: has {topo.n_vertices} entries but the mesh has {v.shape[1]}")
     w = _check_weights(weights, v.shape[1], v)
-    partner = v[:, topo.sym.to(v.device)]
-    mid = 0.5 * (v + partner)
-    diff = v - partner
+    normal, centre = _symmetry_plane(v, topo, w, midpoints_only)
+    return (normal, centre) if batched else (normal[0], centre[0])
+
+
+def _symmetry_plane(
+    v: torch.Tensor, topo: SymmetricTopology, w: torch.Tensor | None, midpoints_only: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`symmetry_plane` on validated (B, N, 3) input → (B, 3), (B, 3)."""
+    sym = topo.sym.to(v.device)
     if w is None:
         w = v.new_ones(v.shape[1])
     # A pair's weight is shared by its two (identical) midpoints; average the pair's weights.
-    w = 0.5 * (w + w[topo.sym.to(v.device)])
+    w = 0.5 * (w + w[sym])
     w = w / w.sum()
-    centre = torch.einsum("n,bnd->bd", w, mid)
-    d = mid - centre[:, None]
-    cov = 4.0 * torch.einsum("n,bni,bnj->bij", w, d, d)
-    if not midpoints_only:
-        cov = cov - torch.einsum("n,bni,bnj->bij", w, diff, diff)
+    # With pair-symmetric weights the midpoints' centre is the vertices' centre c, and with
+    # a = v − c, b = partner − c the matrix of eq. 5.25 is Σ w [(a+b)(a+b)ᵀ − (a−b)(a−b)ᵀ]
+    # = 2 (K + Kᵀ), K = Σ w a bᵀ = Σ w v partnerᵀ − c cᵀ: one gather and two small products.
+    centre = torch.einsum("n,bnd->bd", w, v)
+    weighted = v[:, sym].mul_(w[:, None])
+    k = v.transpose(1, 2) @ weighted - centre[:, :, None] * centre[:, None, :]
+    cov = 2.0 * (k + k.transpose(1, 2))
+    if midpoints_only:
+        # 4 Σ w (mid − c)(mid − c)ᵀ = 2 Σ w a aᵀ + K + Kᵀ.
+        second = v.transpose(1, 2) @ (v * w[:, None]) - centre[:, :, None] * centre[:, None, :]
+        cov = 2.0 * second + 0.5 * cov
     evals, evecs = torch.linalg.eigh(cov)  # ascending
     scale = (evals[:, 2] - evals[:, 0]).clamp_min(torch.finfo(v.dtype).tiny)
     if bool((evals[:, 1] - evals[:, 0] <= 1e-10 * scale).any()):
@@ -87,8 +99,7 @@ def symmetry_plane(
             "not determined"
         )
     normal = evecs[:, :, 0]
-    normal = torch.where(normal[:, :1] < 0, -normal, normal)
-    return (normal, centre) if batched else (normal[0], centre[0])
+    return torch.where(normal[:, :1] < 0, -normal, normal), centre
 
 
 def plane_alignment(normal: Any, centre: Any) -> tuple[torch.Tensor, torch.Tensor]:
@@ -144,7 +155,18 @@ def align_symmetry_plane(
         >>> aligned, R, t = align_symmetry_plane(meshes, template.sym)
     """
     v, batched = check_points(vertices, "vertices", dims=(3,))
-    normal, centre = symmetry_plane(v, sym, weights)
-    r, t = plane_alignment(normal, centre)
-    aligned = v @ r.transpose(1, 2) + t[:, None]
+    topo = symmetric_topology(sym)
+    if topo.n_vertices != v.shape[1]:
+        raise ShapeError(f"sym: has {topo.n_vertices} entries but the mesh has {v.shape[1]}")
+    w = _check_weights(weights, v.shape[1], v)
+    aligned, r, t = _align_symmetry_plane(v, topo, w)
     return (aligned, r, t) if batched else (aligned[0], r[0], t[0])
+
+
+def _align_symmetry_plane(
+    v: torch.Tensor, topo: SymmetricTopology, w: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`align_symmetry_plane` on validated (B, N, 3) input (no re-validation pass)."""
+    normal, centre = _symmetry_plane(v, topo, w, False)
+    r, t = plane_alignment(normal, centre)
+    return torch.baddbmm(t[:, None].expand(-1, v.shape[1], -1), v, r.transpose(1, 2)), r, t

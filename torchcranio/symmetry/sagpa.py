@@ -101,6 +101,28 @@ def _yz_centre(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     return c
 
 
+def _fit_to_mean(
+    xs: torch.Tensor,
+    ys: torch.Tensor,
+    zs: torch.Tensor,
+    size2: torch.Tensor,
+    mean: torch.Tensor,
+    w: torch.Tensor,
+    scale: bool,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Closed-form θ (and scale) of each centred mesh (coordinate planes (S, N)) to ``mean``."""
+    yb, zb = mean[:, 1] * w, mean[:, 2] * w
+    pair = torch.stack([yb, zb], 1)
+    yy, yz = (ys @ pair).unbind(1)
+    zy, zz = (zs @ pair).unbind(1)
+    theta = torch.atan2(yz - zy, yy + zz)  # F1 = Σ w (y z̄ − z ȳ), F2 = Σ w (y ȳ + z z̄)
+    if not scale:
+        return theta, torch.ones_like(theta)
+    c, sn = torch.cos(theta), torch.sin(theta)
+    num = xs @ (mean[:, 0] * w) + c * (yy + zz) + sn * (yz - zy)
+    return theta, num / size2
+
+
 def sa_gpa(
     shapes: Any,
     scale: bool = False,
@@ -143,8 +165,22 @@ def sa_gpa(
         tol = 1e-9 if x.dtype == torch.float64 else 1e-6
     if not tol > 0:
         raise ParameterError(f"tol: expected a positive tolerance, got {tol}")
+    w = _check_weights(weights, x.shape[1], x)
+    return _sa_gpa(x, scale, w, max_iter, tol, strict)
+
+
+def _sa_gpa(
+    x: torch.Tensor,
+    scale: bool,
+    w: torch.Tensor | None,
+    max_iter: int = 100,
+    tol: float | None = None,
+    strict: bool = False,
+) -> SAGPAResult:
+    """:func:`sa_gpa` on validated (S, N, 3) input (no re-validation pass over the data)."""
+    if tol is None:
+        tol = 1e-9 if x.dtype == torch.float64 else 1e-6
     n_shapes, n = x.shape[0], x.shape[1]
-    w = _check_weights(weights, n, x)
     w = x.new_ones(n) if w is None else w
 
     # eq. 5.29–5.30: factor out translation in y and z.
@@ -155,21 +191,19 @@ def sa_gpa(
     reference = mean.clone()
     ref_size = torch.sqrt((w[:, None] * reference**2).sum())
 
+    # The loop works on contiguous coordinate planes and matrix–vector products only: rotations
+    # about x mix y and z, so every quantity it needs (the angles, the scales and the new mean)
+    # is a small product of X, Y, Z with a few vectors; no rotated copy of the data per step.
+    xs, ys, zs = (centred[..., c].contiguous() for c in range(3))
+    size2 = xs.square() @ w + ys.square() @ w + zs.square() @ w  # Σ w |p|², rotation invariant
     theta = x.new_zeros(n_shapes)
     s = x.new_ones(n_shapes)
-    aligned = centred
     converged = False
     iterations = 0
     for iterations in range(1, max_iter + 1):  # noqa: B007 (reported after the loop)
-        theta = x_rotation_angle(centred, mean, w)
-        rotated = centred @ rotation_x(theta).transpose(1, 2)
-        if scale:
-            num = torch.einsum("n,bnd,nd->b", w, rotated, mean)
-            den = torch.einsum("n,bnd,bnd->b", w, rotated, rotated)
-            s = num / den
-            rotated = rotated * s[:, None, None]
-        aligned = rotated
-        new_mean = aligned.mean(0)
+        theta, s = _fit_to_mean(xs, ys, zs, size2, mean, w, scale)
+        sc, ss = s * torch.cos(theta) / n_shapes, s * torch.sin(theta) / n_shapes
+        new_mean = torch.stack([s @ xs / n_shapes, sc @ ys - ss @ zs, ss @ ys + sc @ zs], -1)
         # Pin the gauge: rotate the new mean back onto the reference (and restore its size).
         phi = x_rotation_angle(new_mean[None], reference[None], w)[0]
         new_mean = new_mean @ rotation_x(phi).T
@@ -184,13 +218,8 @@ def sa_gpa(
         raise ConvergenceError(f"sa_gpa: mean still changing after {max_iter} iterations")
 
     # Align once more to the final mean so the outputs are consistent with it.
-    theta = x_rotation_angle(centred, mean, w)
+    theta, s = _fit_to_mean(xs, ys, zs, size2, mean, w, scale)
     rot = rotation_x(theta)
-    aligned = centred @ rot.transpose(1, 2)
-    if scale:
-        num = torch.einsum("n,bnd,nd->b", w, aligned, mean)
-        den = torch.einsum("n,bnd,bnd->b", w, aligned, aligned)
-        s = num / den
-        aligned = aligned * s[:, None, None]
+    aligned = torch.bmm(centred, rot.transpose(1, 2) * s[:, None, None])
     translation = s[:, None] * (shift[:, None] @ rot.transpose(1, 2))[:, 0]
     return SAGPAResult(aligned, aligned.mean(0), theta, s, translation, iterations, converged)

@@ -47,8 +47,8 @@ from torchcranio.symmetry.topology import (
 
 __all__ = ["symmetrise", "reduced_coordinate_operators", "rotate_between_normals"]
 
-# Meshes per block when one Laplacian serves the whole batch: bounds the (K, N, 3, 3) rotations.
-_CHUNK = 32
+# Meshes per block when one Laplacian serves the whole batch: bounds the (F, 3, K) face work.
+_CHUNK = 128
 
 
 def reduced_coordinate_operators(topo: SymmetricTopology) -> tuple[sp.csr_matrix, sp.csr_matrix]:
@@ -71,14 +71,40 @@ def reduced_coordinate_operators(topo: SymmetricTopology) -> tuple[sp.csr_matrix
     return tx, tyz
 
 
-def _vertex_normals(vertices: torch.Tensor, triangles: torch.Tensor) -> torch.Tensor:
-    """Area-weighted unit vertex normals of a batch (B, N, 3) sharing ``triangles``."""
-    p0, p1, p2 = (vertices[:, triangles[:, k]] for k in range(3))
-    face = torch.linalg.cross(p1 - p0, p2 - p0, dim=-1)
-    acc = torch.zeros_like(vertices)
-    for k in range(3):
-        acc.index_add_(1, triangles[:, k], face)
-    return acc / acc.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+def _incidence(triangles: np.ndarray, n: int) -> sp.csr_matrix:
+    """(N, F) vertex–face incidence: summing face vectors onto their corners is one product."""
+    f = triangles.shape[0]
+    cols = np.repeat(np.arange(f), 3)
+    return sp.csr_matrix((np.ones(3 * f), (triangles.reshape(-1), cols)), shape=(n, f))
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product along axis 1 of (..., 3, K) arrays, component by component (contiguous)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def _unit(a: np.ndarray) -> np.ndarray:
+    return a / np.maximum(np.sqrt((a * a).sum(1, keepdims=True)), 1e-30)
+
+
+def _vertex_normals(points: np.ndarray, triangles: np.ndarray, incidence: sp.csr_matrix):
+    """Area-weighted unit vertex normals, (N, 3, K) float64 points → (N, 3, K)."""
+    p0 = points[triangles[:, 0]]
+    face = _cross(points[triangles[:, 1]] - p0, points[triangles[:, 2]] - p0)
+    acc = incidence @ face.reshape(face.shape[0], -1)
+    return _unit(acc.reshape(points.shape))
+
+
+def _rotate(vectors: np.ndarray, source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """:func:`rotate_between_normals` in the (N, 3, K) layout."""
+    k = _cross(source, target)
+    c = (source * target).sum(1, keepdims=True)
+    kv = (k * vectors).sum(1, keepdims=True)
+    return c * vectors + _cross(k, vectors) + (kv / np.maximum(1.0 + c, 1e-6)) * k
 
 
 def rotate_between_normals(
@@ -206,14 +232,29 @@ def symmetrise(
         raise ParameterError(f"smoothness: expected λ >= 0, got {smoothness}")
     if laplacian not in ("subject", "mean"):
         raise ParameterError(f"laplacian: expected 'subject' or 'mean', got {laplacian!r}")
+    out = _symmetrise(v, topo, triangles, smoothness, rotation_invariant, laplacian)
+    return out if batched else out[0]
+
+
+def _symmetrise(
+    v: torch.Tensor,
+    topo: SymmetricTopology,
+    triangles: Any,
+    smoothness: float,
+    rotation_invariant: bool = True,
+    laplacian: str = "mean",
+) -> torch.Tensor:
+    """:func:`symmetrise` on validated (B, N, 3) input → (B, N, 3) (no re-validation pass)."""
     if smoothness == 0:
-        out = symmetrise_average(v, topo)
-        return out if batched else out[0]
+        return symmetrise_average(v, topo)
 
     tx, tyz = reduced_coordinate_operators(topo)
-    tri = as_tensor(triangles, "triangles").long()
-    mirror = torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)
-    partner = topo.sym
+    tri = as_tensor(triangles, "triangles").long().cpu().numpy()
+    incidence = _incidence(tri, topo.n_vertices)
+    # Mirror of the partner's normal: x flips sign. Layout (N, 3, K): one column per mesh, so the
+    # Laplacian, the normals and the solves act on all K meshes of a block at once.
+    mirror = np.array([-1.0, 1.0, 1.0])[None, :, None]
+    partner = topo.sym.cpu().numpy()
     out = torch.empty(v.shape, dtype=torch.float64)
     system = None
     if laplacian == "mean":
@@ -225,23 +266,14 @@ def symmetrise(
         if laplacian == "subject":
             lap_t = cotangent_laplacian(sub[0], triangles)
             system = _System(to_scipy_sparse(lap_t).tocsr(), tx, tyz, float(smoothness))
-        delta = _apply(system.lap, sub)
+        pts = np.ascontiguousarray(sub.permute(1, 2, 0).numpy())
+        k = pts.shape[2]
+        delta = (system.lap @ pts.reshape(pts.shape[0], -1)).reshape(pts.shape)
         if rotation_invariant:
             # The averaged mesh's frame, approximated by the symmetrised normal field (the
             # normal averaged with its mirrored partner's): one normal computation, not two.
-            normals = _vertex_normals(sub, tri)
-            target = normals + normals[:, partner] * mirror
-            target = target / target.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-            delta = rotate_between_normals(delta, normals, target)
-        res = system.solve(sub.permute(1, 2, 0).numpy(), delta.permute(1, 2, 0).numpy())
-        out[lo : lo + step] = torch.from_numpy(res).permute(2, 0, 1)
-    out = out.to(device=v.device, dtype=v.dtype)
-    return out if batched else out[0]
-
-
-def _apply(lap: sp.csr_matrix, points: torch.Tensor) -> torch.Tensor:
-    """``L @ points`` for a batch (K, N, 3) of float64 points."""
-    k, n, _ = points.shape
-    flat = points.permute(1, 0, 2).reshape(n, 3 * k).numpy()
-    res = lap @ flat
-    return torch.from_numpy(np.ascontiguousarray(res)).reshape(n, k, 3).permute(1, 0, 2)
+            normals = _vertex_normals(pts, tri, incidence)
+            delta = _rotate(delta, normals, _unit(normals + normals[partner] * mirror))
+        res = system.solve(pts, delta)
+        out[lo : lo + k] = torch.from_numpy(res).permute(2, 0, 1)
+    return out.to(device=v.device, dtype=v.dtype)
