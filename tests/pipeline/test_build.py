@@ -250,3 +250,52 @@ def test_yaml_config_and_cli(first_run, scans, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "model.safetensors" in text and "failed 1" in text
     assert os.path.getsize(out / "report.md") > 0
+
+
+def test_process_pool_executor(scans, first_run, tmp_path):
+    folder, _ = scans
+    res, _ = first_run
+    items = [str(folder / "head_0.ply"), str(folder / "head_1.ply"), str(folder / "broken.ply")]
+    cfg = _config(
+        folder,
+        tmp_path / "pool",
+        scans=items,
+        metrics={"enabled": False},
+        execution={"executor": "processes", "workers": 2, "threads": 1},
+    )
+    got = build_from_scans(cfg)
+    statuses = [r["status"] for r in got.items]
+    assert statuses == ["done", "done", "failed"], [(r["name"], r["error"]) for r in got.items]
+    # Same registrations as the serial run (same code, same seeds, one thread).
+    for name in ("head_0", "head_1"):
+        a, _ = read_registered(tmp_path / "pool" / "registered" / f"{name}.safetensors")
+        b, _ = read_registered(res.report_path.parent / "registered" / f"{name}.safetensors")
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+
+
+def test_qc_limits_reject_scans_from_the_model(first_run, scans):
+    res, out = first_run
+    folder, _ = scans
+    npe = {r["name"]: r["qc"]["nearest_point_error"] for r in res.items if r["qc"]}
+    limit = sorted(npe.values())[-2]  # the worst scan is over the limit
+    again = build_from_scans(_config(folder, out, qc={"max_nearest_point_error": limit}))
+    rejected = [r["name"] for r in again.items if r["status"] == "rejected"]
+    assert rejected == [max(npe, key=npe.get)]
+    assert again.model.metadata["scans"] == sorted(set(npe) - set(rejected))
+    assert again.report["summary"]["rejected"] == 1
+
+
+def test_shipped_config_documents_the_defaults():
+    import yaml
+
+    from torchcranio.pipeline.config import DEFAULTS
+
+    path = Path(__file__).resolve().parents[2] / "configs" / "build_model.yaml"
+    shipped = yaml.safe_load(path.read_text())
+    for key, default in DEFAULTS.items():
+        if key in ("scans", "output"):
+            assert shipped[key], key  # example values
+        elif key == "template":
+            assert shipped[key] == {"synthetic": default["synthetic"]}
+        else:
+            assert shipped[key] == default, key
