@@ -299,3 +299,33 @@ def test_shipped_config_documents_the_defaults():
             assert shipped[key] == {"synthetic": default["synthetic"]}
         else:
             assert shipped[key] == default, key
+
+
+def test_truncated_result_and_bad_in_memory_mesh(first_run, scans, tmp_path, monkeypatch):
+    import shutil
+
+    res, out = first_run
+    folder, _ = scans
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    target = copy / "registered" / "head_0.safetensors"
+    target.write_bytes(target.read_bytes()[:100])  # a result cut short: computed again
+    calls = []
+    original = build_module.register_item
+    monkeypatch.setattr(
+        build_module, "register_item", lambda t: calls.append(t["name"]) or original(t)
+    )
+    again = build_from_scans(_config(folder, copy, metrics={"enabled": False}))
+    assert sorted(calls) == ["broken", "head_0"]
+    torch.testing.assert_close(again.model.mean, res.model.mean, rtol=0, atol=1e-9)
+
+    from types import SimpleNamespace
+
+    bad = SimpleNamespace(vertices=torch.zeros(4, 3), triangles=torch.tensor([[0, 1, 9]]))
+    pop = population(2, seed=5, resolution=RES)
+    meshes = [scan(pop.vertices[i], seed=i, density=12) for i in range(2)] + [bad]
+    got = build_from_scans(
+        _config(tmp_path, tmp_path / "mem", scans=meshes, metrics={"enabled": False})
+    )
+    assert [r["status"] for r in got.items] == ["done", "done", "failed"]
+    assert got.items[2]["error"].startswith("MeshError")

@@ -25,7 +25,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchcranio.errors import DegenerateInputError, DependencyError, FileFormatError
+from torchcranio.errors import (
+    DegenerateInputError,
+    DependencyError,
+    FileFormatError,
+    TorchcranioError,
+)
 from torchcranio.pipeline.config import BuildConfig, load_config
 from torchcranio.pipeline.jobs import (
     REGISTERED_FOLDER,
@@ -87,15 +92,20 @@ def _tasks(cfg: BuildConfig) -> list[dict[str, Any]]:
     }
     tasks = []
     for name, mesh, lms in cfg.scans:
+        invalid = None
         if isinstance(mesh, Path):
             mesh_src: Any = str(mesh)
         else:
             from torchcranio.structures import as_mesh
 
-            m = as_mesh(mesh, f"scans[{name!r}]", dtype=torch.float64)
-            mesh_src = {"vertices": m.vertices.numpy(), "triangles": m.triangles.numpy()}
-            if lms is None and getattr(mesh, "landmarks", None):
-                lms = mesh.landmarks
+            try:
+                m = as_mesh(mesh, f"scans[{name!r}]", dtype=torch.float64)
+                mesh_src = {"vertices": m.vertices.numpy(), "triangles": m.triangles.numpy()}
+                if lms is None and getattr(mesh, "landmarks", None):
+                    lms = mesh.landmarks
+                lms = _plain_landmarks(lms)
+            except TorchcranioError as exc:  # a bad in-memory mesh fails its item only
+                mesh_src, lms, invalid = None, None, exc
         task = {
             "name": name,
             "mesh": mesh_src,
@@ -109,6 +119,8 @@ def _tasks(cfg: BuildConfig) -> list[dict[str, Any]]:
             "threads": cfg.execution["threads"],
         }
         task["fingerprint"] = fingerprint(task)
+        if invalid is not None:
+            task["invalid"] = invalid
         tasks.append(task)
     return tasks
 
@@ -361,7 +373,9 @@ def build_from_scans(
     pending = []
     for task in tasks:
         done = _finished(task) if cfg.resume else None
-        if done is not None:
+        if "invalid" in task:
+            records[task["name"]] = _failed(task, task.pop("invalid"))
+        elif done is not None:
             records[task["name"]] = done
         else:
             pending.append(task)
@@ -429,7 +443,7 @@ def build_from_scans(
         "items": items,
     }
     report_path = cfg.output / REPORT_JSON
-    _write_text(report_path, json.dumps(report, indent=1))
+    _write_text(report_path, json.dumps(report, indent=1, default=str))
     _write_text(cfg.output / REPORT_MD, _markdown(report))
     if model is None:
         n = 0 if x is None else int(x.shape[0])
