@@ -13,7 +13,14 @@ import torch
 
 from torchcranio.errors import DegenerateInputError
 
-__all__ = ["fit_affine", "random_subset", "area_subset", "vertex_areas", "as_float"]
+__all__ = [
+    "fit_affine",
+    "random_subset",
+    "area_subset",
+    "facing_subset",
+    "vertex_areas",
+    "as_float",
+]
 
 
 def as_float(x: torch.Tensor) -> torch.Tensor:
@@ -93,3 +100,16 @@ def area_subset(
         return random_subset(n, k, generator)
     w = areas.double().clamp_min(0) + 1e-12 * float(areas.max())
     return torch.multinomial(w, k, replacement=False, generator=generator).sort().values
+
+
+def facing_subset(query: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Sorted distinct indices of the points nearest to each query point.
+
+    CPD needs its two point sets at similar densities: a sparse subset of the template against
+    an equally sparse but *independent* subset of a scan leaves the mixture at a large variance
+    whose bias shrinks the fit. The scan points facing the template subset have the template
+    subset's density and cover the same part of the surface.
+    """
+    from torchcranio.geometry import nearest_neighbours
+
+    return torch.unique(nearest_neighbours(query, points).index)

@@ -26,7 +26,7 @@ import torch
 
 from torchcranio._checks import as_tensor, check_finite, check_indices
 from torchcranio.errors import MeshError, ParameterError, ShapeError
-from torchcranio.registration._fit import random_subset
+from torchcranio.registration._fit import facing_subset, random_subset
 from torchcranio.structures import Mesh, as_mesh
 
 __all__ = ["METHODS", "RegistrationResult", "RegistrationBatch", "register"]
@@ -123,9 +123,17 @@ def _read_scan(obj: Any, name: str) -> _Scan:
             raise ShapeError(f"{name}.vertices: expected (N, 3), got {tuple(p.shape)}")
         check_finite(p, f"{name}.vertices")
         return _Scan(p, None, dict(getattr(obj, "landmarks", None) or {}))
-    mesh = as_mesh(obj, name)
+    mesh = as_mesh(_faces_first(obj), name)
     tri = mesh.triangles if mesh.triangles.numel() else None
     return _Scan(mesh.vertices, tri, dict(mesh.landmarks))
+
+
+def _faces_first(obj: Any) -> Any:
+    """A ``trimesh.Trimesh`` as a (vertices, faces) tuple: its ``.triangles`` are (F, 3, 3)
+    corner coordinates, not indices."""
+    if not isinstance(obj, Mesh) and hasattr(obj, "faces") and hasattr(obj, "vertices"):
+        return (obj.vertices, obj.faces)
+    return obj
 
 
 def _is_single_scan(obj: Any) -> bool:
@@ -293,7 +301,7 @@ def _register_one(
 
         g = torch.Generator().manual_seed(opts["seed"])
         a = random_subset(v0.shape[0], opts["max_points"], g)
-        b = random_subset(x.shape[0], opts["max_points"], g)
+        b = None if a is None else facing_subset(aligned[a], x)
         res = cpd.affine(
             aligned if a is None else aligned[a], x if b is None else x[b], w=opts["w"]
         )
@@ -421,8 +429,9 @@ def register(
         project_onto: "surface" pulls the constrained vertices onto the closest point of the
             scan's surface (scans with triangles; bare point clouds fall back to their points),
             "vertices" onto the scan's points as in eq. 4.4.
-        max_points: CPD runs on at most this many template and scan points and its
-            transformation is then applied to every vertex (speed); None uses all points.
+        max_points: CPD runs on at most this many template vertices (and the scan points
+            nearest to them) and its transformation is then applied to every vertex (speed);
+            None uses all points.
         low_rank: rank of CPD-nonrigid's kernel approximation (its leading eigenpairs; the
             kernel is smooth at these widths, so a hundred pairs lose nothing visible and make
             each M-step cheap); None uses the full kernel.
@@ -449,7 +458,7 @@ def register(
         )
     if max_points is not None and max_points < 10:
         raise ParameterError(f"max_points: expected None or at least 10, got {max_points}")
-    tpl = as_mesh(template, "template")
+    tpl = as_mesh(_faces_first(template), "template")
     defaults = _DEFAULTS[method]
     opts = {
         "adapt": adapt,

@@ -28,7 +28,7 @@ import torch
 
 from torchcranio._checks import as_tensor, check_finite, check_points
 from torchcranio.errors import NumericalError, ParameterError, ShapeError
-from torchcranio.registration._fit import area_subset, fit_affine
+from torchcranio.registration._fit import area_subset, facing_subset, fit_affine
 from torchcranio.symmetry.topology import (
     SymmetricTopology,
     reflect,
@@ -219,6 +219,9 @@ def _sacpd_single(
     xc = x.clone()
     tpl_ids = _symmetric_subset(topo, max_points, template_areas, generator)
     dat_ids = area_subset(x.shape[0], max_points, target_areas, generator)
+    if tpl_ids is not None and target_areas is None:
+        # Without areas, the data points facing the template subset keep the densities equal.
+        dat_ids = facing_subset(y[tpl_ids], x)
     sigma2: float | None = None
     converged = False
     it = 0
@@ -320,8 +323,9 @@ def sacpd(
             between symmetrisations act as a regulariser (§5.2).
         cpd_tol: EM tolerance of each CPD call.
         low_rank: optional rank of CPD-nonrigid's kernel approximation.
-        max_points: run CPD on at most this many template points (whole mirror pairs) and target
-            points, then carry the transformation to every vertex; None uses all.
+        max_points: run CPD on at most this many template points (whole mirror pairs) and the
+            target points nearest to them, then carry the transformation to every vertex; None
+            uses all.
         trim: when given, template and target points whose nearest neighbour on the other set
             is further than ``trim`` times the median are left out of each CPD call (outliers,
             holes); None uses every point, as the thesis.
