@@ -329,3 +329,15 @@ def test_truncated_result_and_bad_in_memory_mesh(first_run, scans, tmp_path, mon
     )
     assert [r["status"] for r in got.items] == ["done", "done", "failed"]
     assert got.items[2]["error"].startswith("MeshError")
+
+
+def test_dask_missing_is_a_dependency_error(scans, tmp_path, monkeypatch):
+    import sys
+
+    from torchcranio.errors import DependencyError
+
+    folder, _ = scans
+    monkeypatch.setitem(sys.modules, "dask.distributed", None)  # import fails
+    cfg = _config(folder, tmp_path / "o", execution={"executor": "dask"})
+    with pytest.raises(DependencyError, match="torchcranio\\[cluster\\]"):
+        build_from_scans(cfg)
