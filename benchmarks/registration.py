@@ -88,7 +88,10 @@ def main() -> None:
         peer_err = _errors(peer_v.to(tpl.vertices.dtype), tpl.triangles, sc)
 
     print()
-    print("| case | ours (s) | peer: trimesh NICP (s) | ratio | ours TCE / NPE (mm) | peer TCE / NPE |")
+    print(
+        "| case | ours (s) | peer: trimesh NICP (s) | ratio | ours TCE / NPE (mm) "
+        "| peer TCE / NPE |"
+    )
     print("|---|---|---|---|---|---|")
     for method, t_ours, tce, npe in rows:
         ratio = peer_time / t_ours if peer_time == peer_time else float("nan")
