@@ -3,18 +3,18 @@
     python benchmarks/symmetry.py            # 1 212 subjects x ~11 500 vertices (a few minutes)
     python benchmarks/symmetry.py --quick    # small sizes
 
-Data: the seeded synthetic face population of tests/symmetry/faces.py (known symmetric and
-asymmetric modes). Prints one table: case | ours | peer | ratio.
+Data: the seeded synthetic head population (torchcranio.synthetic.population: known symmetric
+and asymmetric generating fields, ages 1–90). Build timing at template resolution 34 (11 404
+vertices); the evaluations at resolution 10 (990 vertices). Prints one table: case | ours | peer |
+ratio, and the age-classification table of thesis Table 5.3.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import os
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -23,14 +23,12 @@ from torchcranio.building.build import build_model
 from torchcranio.building.symmetry_factored import build_symmetry_factored_model
 from torchcranio.geometry.procrustes import procrustes, procrustes_align
 from torchcranio.models.linear import LinearModel
+from torchcranio.symmetry.plane import align_symmetry_plane
+from torchcranio.symmetry.sagpa import sa_gpa
 from torchcranio.symmetry.topology import symmetric_topology
+from torchcranio.synthetic import population
 
-_spec = importlib.util.spec_from_file_location(
-    "symmetry_faces", Path(__file__).resolve().parents[1] / "tests" / "symmetry" / "faces.py"
-)
-faces = importlib.util.module_from_spec(_spec)
-sys.modules["symmetry_faces"] = faces
-_spec.loader.exec_module(faces)
+EVAL_RES = 10  # template resolution of the evaluations (990 vertices)
 
 ROWS: list[tuple[str, str, str, str]] = []
 
@@ -40,37 +38,37 @@ def row(case: str, ours: float, peer: float, unit: str = "", fmt: str = "{:.3f}"
     ROWS.append((case, fmt.format(ours) + unit, fmt.format(peer) + unit, f"{ratio:.2f}"))
 
 
-def median_time(fn, repeats: int) -> float:
+def times_of(fn, repeats: int) -> list[float]:
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return times
 
 
-def bench_build(n_subjects: int, grid: int, repeats: int) -> None:
-    pop = faces.make_faces(n_subjects, n=grid, seed=0)
-    x = pop.vertices.float()
+def bench_build(n_subjects: int, resolution: int, repeats: int) -> None:
+    pop = population(n_subjects, seed=0, resolution=resolution, dtype=torch.float32)
+    x, sym, tri = pop.vertices, pop.sym, pop.triangles
     n = x.shape[1]
-    t_peer = median_time(lambda: build_model(x, n_components=200), repeats)
-    t_ours = median_time(
-        lambda: build_symmetry_factored_model(x, pop.sym, pop.triangles, 100, 100), repeats
-    )
-    row(f"build {n_subjects} x {n} (s), factored vs build_model", t_ours, t_peer, " s", "{:.2f}")
-    t_avg = median_time(
-        lambda: build_symmetry_factored_model(
-            x, pop.sym, pop.triangles, 100, 100, symmetrisation="average"
-        ),
-        repeats,
-    )
+    print(f"load average before the build timings: {os.getloadavg()}")
+    peer, ours, avg = [], [], []
+    # Interleaved, so that a change of machine load hits both sides alike.
+    for _ in range(repeats):
+        peer += times_of(lambda: build_model(x, n_components=200), 1)
+        ours += times_of(lambda: build_symmetry_factored_model(x, sym, tri, 100, 100), 1)
+        avg += times_of(
+            lambda: build_symmetry_factored_model(x, sym, tri, 100, 100, symmetrisation="average"),
+            1,
+        )
+    print(f"load average after: {os.getloadavg()}")
+    med = statistics.median
+    case = f"build {n_subjects} x {n} (s)"
+    row(f"{case}, factored vs build_model (median)", med(ours), med(peer), " s", "{:.2f}")
     row(
-        f"build {n_subjects} x {n} (s), averaging variant vs build_model",
-        t_avg,
-        t_peer,
-        " s",
-        "{:.2f}",
+        f"{case}, factored vs build_model (best of {repeats})", min(ours), min(peer), " s", "{:.2f}"
     )
+    row(f"{case}, averaging variant vs build_model (median)", med(avg), med(peer), " s", "{:.2f}")
 
 
 def _fit_error(model: LinearModel, subject: torch.Tensor) -> float:
@@ -87,26 +85,31 @@ def _factored_linear(fm, k: int) -> LinearModel:
     return _sub(lin, list(range(k // 2)) + list(range(fm.n_symmetric, fm.n_symmetric + k // 2)))
 
 
-def _sagpa_pca(train: torch.Tensor, sym, k: int) -> LinearModel:
-    from torchcranio.symmetry.plane import align_symmetry_plane
-    from torchcranio.symmetry.sagpa import sa_gpa
-
+def _sagpa_pca(train: torch.Tensor, sym, k: int | None) -> LinearModel:
     aligned = sa_gpa(align_symmetry_plane(train, sym)[0]).aligned
     return build_model(aligned, align=None, n_components=k)
 
 
+def _heads(n: int, seed: int):
+    return population(n, seed=seed, resolution=EVAL_RES)
+
+
 def bench_generalisation(n_subjects: int, folds: int, ks: list[int]) -> None:
-    pop = faces.make_faces(n_subjects, seed=1, noise=0.3)
+    """Leave-one-out generalisation (thesis Fig. 5.15): mean vertex error of the best fit of
+    a left-out head, at equal totals of components (k/2 + k/2 vs k)."""
+    pop = _heads(n_subjects, seed=1)
     x = pop.vertices
+    topo = symmetric_topology(pop.sym, pop.template.vertices)
     errs = {k: [[], [], []] for k in ks}
     for i in np.linspace(0, n_subjects - 1, folds).astype(int):
         train, test = torch.cat([x[:i], x[i + 1 :]]), x[i]
-        fm = build_symmetry_factored_model(train, pop.sym, pop.triangles)
+        fm = build_symmetry_factored_model(train, topo, pop.triangles)
         pm = build_model(train)
+        sm = _sagpa_pca(train, topo, None)
         for k in ks:
             errs[k][0].append(_fit_error(_factored_linear(fm, k), test))
             errs[k][1].append(_fit_error(pm.truncate(k), test))
-            errs[k][2].append(_fit_error(_sagpa_pca(train, pop.sym, k), test))
+            errs[k][2].append(_fit_error(sm.truncate(k), test))
     for k in ks:
         f, p, s = (float(np.mean(e)) for e in errs[k])
         row(f"LOO generalisation k={k} (mm), {k // 2}+{k // 2} vs GPA+PCA", f, p, " mm")
@@ -114,18 +117,19 @@ def bench_generalisation(n_subjects: int, folds: int, ks: list[int]) -> None:
 
 
 def bench_compactness(n_subjects: int, ks: list[int]) -> None:
-    pop = faces.make_faces(n_subjects, seed=1, noise=0.3)
-    fm = build_symmetry_factored_model(pop.vertices, pop.sym, pop.triangles)
+    """Fraction of the total variance explained by k/2 + k/2 factored modes vs k PCA modes."""
+    pop = _heads(n_subjects, seed=1)
+    topo = symmetric_topology(pop.sym, pop.template.vertices)
+    fm = build_symmetry_factored_model(pop.vertices, topo, pop.triangles)
     pm = build_model(pop.vertices)
-    tot_f, tot_p = fm.metadata["total_variance"], float(pm.metadata["total_variance"])
+    sm = _sagpa_pca(pop.vertices, topo, None)
+    tot_f = fm.metadata["total_variance"]
+    tot_p, tot_s = (float(m.metadata["total_variance"]) for m in (pm, sm))
     for k in ks:
         var_f = float((fm.stddev_sym[: k // 2] ** 2).sum() + (fm.stddev_asym[: k // 2] ** 2).sum())
-        var_p = float((pm.stddev[:k] ** 2).sum())
-        row(
-            f"compactness k={k} (fraction), {k // 2}+{k // 2} vs GPA+PCA",
-            var_f / tot_f,
-            var_p / tot_p,
-        )
+        case = f"compactness k={k} (fraction), {k // 2}+{k // 2}"
+        row(f"{case} vs GPA+PCA", var_f / tot_f, float((pm.stddev[:k] ** 2).sum()) / tot_p)
+        row(f"{case} vs SA-GPA+PCA", var_f / tot_f, float((sm.stddev[:k] ** 2).sum()) / tot_s)
     row(
         "variance split: symmetric / asymmetric fraction (ours | peer)",
         fm.metadata["symmetric_variance"] / tot_f,
@@ -135,20 +139,20 @@ def bench_compactness(n_subjects: int, ks: list[int]) -> None:
 
 def bench_completion(n_subjects: int, k: int) -> None:
     """Train on half, complete the other half from its x > 0 side and midline (§5.5.5)."""
-    pop = faces.make_faces(n_subjects, seed=3, noise=0.1)
+    pop = _heads(n_subjects, seed=3)
     half_n = n_subjects // 2
     train, test = pop.vertices[:half_n], pop.vertices[half_n:]
-    fm = build_symmetry_factored_model(train, pop.sym, pop.triangles, k // 2, k // 2)
+    topo = symmetric_topology(pop.sym, pop.template.vertices)
+    fm = build_symmetry_factored_model(train, topo, pop.triangles, k // 2, k // 2)
     pm = build_model(train, n_components=k)
-    topo = symmetric_topology(pop.sym, pop.mean)
     half = torch.cat([topo.left, topo.self_])
     flip = torch.tensor([-1.0, 1.0, 1.0], dtype=pop.vertices.dtype)
 
     def mirror(observed: torch.Tensor) -> torch.Tensor:
-        out = fm.mean.clone()
-        out[half] = observed
-        out[topo.right] = observed[: topo.n_pairs] * flip
-        out[topo.self_, 0] = 0.0
+        out = fm.mean.expand(observed.shape[0], -1, -1).clone()
+        out[:, half] = observed
+        out[:, topo.right] = observed[:, : topo.n_pairs] * flip
+        out[:, topo.self_, 0] = 0.0
         return out
 
     methods = {
@@ -156,16 +160,15 @@ def bench_completion(n_subjects: int, k: int) -> None:
         "pca": (lambda o: pm.reconstruct_partial(o, half), pm.mean),
         "mirror": (mirror, fm.mean),
     }
-    errors: dict[str, list[float]] = {name: [] for name in methods}
-    for subj in test:
-        for name, (fn, current) in methods.items():
-            # The pose is unknown: alternate a rigid fit of the half with the completion.
-            for _ in range(4):
-                r, _, t = procrustes(subj[half], current[half], scale=False)
-                whole = subj @ r.T + t
-                current = fn(whole[half])
-            errors[name].append(float((current - whole).norm(dim=-1).mean()))
-    e = {name: float(np.mean(v)) for name, v in errors.items()}
+    e = {}
+    for name, (fn, start) in methods.items():
+        # The pose is unknown: alternate a rigid fit of the half with the completion.
+        current = start.expand(test.shape[0], -1, -1)
+        for _ in range(4):
+            r, _, t = procrustes(test[:, half], current[:, half], scale=False)
+            whole = test @ r.transpose(1, 2) + t[:, None]
+            current = fn(whole[:, half])
+        e[name] = float((current - whole).norm(dim=-1).mean())
     row(f"half-head completion (mm), {k // 2}+{k // 2} vs PCA {k}", e["factored"], e["pca"], " mm")
     row(
         "half-head completion (mm), factored vs mirroring the half",
@@ -176,45 +179,42 @@ def bench_completion(n_subjects: int, k: int) -> None:
 
 
 def bench_age(n_subjects: int) -> None:
+    """Thesis §5.5.6 / Table 5.3: linear SVM, 10-fold CV, age groups 0–11, 12–21, 22–60, > 60."""
     try:
         from sklearn.metrics import precision_recall_fscore_support
-        from sklearn.model_selection import cross_val_predict
+        from sklearn.model_selection import StratifiedKFold, cross_val_predict
         from sklearn.pipeline import make_pipeline
         from sklearn.preprocessing import StandardScaler
         from sklearn.svm import LinearSVC
     except ImportError:
         print("scikit-learn not installed: age classification skipped")
         return
-    pop = faces.make_faces(n_subjects, seed=5, noise=0.1)
-    rng = np.random.default_rng(5)
-    group = rng.integers(0, 4, n_subjects)
-    # Age shifts both symmetric shape and asymmetry (thesis §5.5.6: older heads less symmetric).
-    x = pop.vertices + torch.tensor(group, dtype=torch.float64)[:, None, None] * (
-        20.0 * pop.sym_dirs[3] + 4.0 * pop.asym_dirs[1]
-    )
-    fm = build_symmetry_factored_model(x, pop.sym, pop.triangles, 10, 10)
+    pop = population(n_subjects, seed=5, resolution=EVAL_RES, child_fraction=0.5)
+    x = pop.vertices
+    group = np.digitize(pop.age.numpy(), [12.0, 22.0, 61.0])
+    topo = symmetric_topology(pop.sym, pop.template.vertices)
+    fm = build_symmetry_factored_model(x, topo, pop.triangles, 10, 10)
     pm = build_model(x, n_components=10)
-    bs, ba = [], []
-    from torchcranio.symmetry.plane import align_symmetry_plane
-
-    for subj in x:
-        s = procrustes_align(align_symmetry_plane(subj, fm.sym)[0], fm.mean, scale=False)
-        b1, b2 = fm.project(s)
-        bs.append(b1.numpy())
-        ba.append(b2.numpy())
-    bs, ba = np.array(bs), np.array(ba)
-    bp = np.array([pm.project(procrustes_align(s, pm.mean, scale=False)).numpy() for s in x])
+    planed = align_symmetry_plane(x, topo)[0]
+    b_sym, b_asym = fm.project(procrustes_align(planed, fm.mean.expand_as(planed), scale=False))
+    bs, ba = b_sym.numpy(), b_asym.numpy()
+    bp = pm.project(procrustes_align(x, pm.mean.expand_as(x), scale=False)).numpy()
     feats = {
         "PCA 10": bp,
         "Sym 10": bs,
         "Asym 10": ba,
         "Sym 5 + Asym 5": np.c_[bs[:, :5], ba[:, :5]],
     }
-    print("\nAge classification (linear SVM, 10-fold CV, 4 groups)")
+    counts = np.bincount(group, minlength=4)
+    print(
+        "\nAge classification (linear SVM, 10-fold CV; groups 0-11, 12-21, 22-60, >60 with "
+        f"{counts.tolist()} heads)"
+    )
     print("| features | precision | recall | F-score |\n|---|---|---|---|")
+    cv = StratifiedKFold(10, shuffle=True, random_state=0)
     for name, f in feats.items():
         clf = make_pipeline(StandardScaler(), LinearSVC(C=1.0, max_iter=20000))
-        pred = cross_val_predict(clf, f, group, cv=10)
+        pred = cross_val_predict(clf, f, group, cv=cv)
         p, r, fs, _ = precision_recall_fscore_support(
             group, pred, average="weighted", zero_division=0
         )
@@ -227,16 +227,16 @@ def main() -> None:
     args = ap.parse_args()
     torch.manual_seed(0)
     if args.quick:
-        bench_build(200, 45, repeats=1)
+        bench_build(200, 20, repeats=1)
         bench_generalisation(30, 5, [4, 8])
         bench_compactness(40, [4, 8])
         bench_completion(40, 10)
         bench_age(200)
     else:
-        bench_build(1212, 107, repeats=1)
+        bench_build(1212, 34, repeats=2)
         bench_generalisation(50, 10, [2, 4, 8, 10])
-        bench_compactness(50, [2, 4, 8, 10])
-        bench_completion(80, 10)
+        bench_compactness(100, [2, 4, 8, 10])
+        bench_completion(100, 10)
         bench_age(400)
     print("\n| case | ours | peer | ratio |\n|---|---|---|---|")
     for r in ROWS:

@@ -22,9 +22,13 @@ mean-curvature normal. This is one local step in the spirit of as-rigid-as-possi
 (Sorkine & Alexa 2007). On the bent-nose case of the tests (tests/symmetry/test_symmetrise.py)
 the mean change of symmetric-pair distances is 0.27 mm Euclidean and 0.29 mm geodesic against
 0.32 and 0.51 mm for linear averaging; a full one-ring Procrustes rotation per vertex gained only
-a little more (0.24 / 0.26 mm) at several times the cost. The system solved
-is the same. The linear average of each vertex with its reflected partner (λ = 0) is the
-baseline: it narrows a bent nose bridge, which the Laplacian term counteracts.
+a little more (0.24 / 0.26 mm) at several times the cost. The system solved is the same.
+On the smooth synthetic head (tests/symmetry/test_synthetic_heads.py) the picture
+differs: a nose turned by 0.2 rad changes the nose's pair distances by 0.14 mm with averaging,
+0.29 mm with this method and 0.56 mm without the rotation; and the population's own nose-bend
+mode, a lateral shear, is removed exactly by averaging while this method keeps 0.2 mm of it.
+The linear average of each vertex with its reflected partner (λ = 0) is the baseline: on a
+rotated nose in correspondence it narrows the bridge, which the Laplacian term counteracts.
 """
 
 from __future__ import annotations
