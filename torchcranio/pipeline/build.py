@@ -29,6 +29,7 @@ from torchcranio.errors import (
     DegenerateInputError,
     DependencyError,
     FileFormatError,
+    ParameterError,
     TorchcranioError,
 )
 from torchcranio.pipeline.config import BuildConfig, load_config
@@ -361,7 +362,15 @@ def build_from_scans(
         >>> res = build_from_scans({"scans": "scans/", "output": "out/"})   # doctest: +SKIP
         >>> res.model.n_components, res.report["summary"]["failed"]
     """
-    cfg = config if isinstance(config, BuildConfig) else load_config(config, **overrides)
+    if isinstance(config, BuildConfig):
+        if overrides:
+            raise ParameterError(
+                f"overrides: a checked BuildConfig takes none, got {sorted(overrides)}; "
+                "pass the dict or YAML path instead"
+            )
+        cfg = config
+    else:
+        cfg = load_config(config, **overrides)
     start = time.perf_counter()
     (cfg.output / REGISTERED_FOLDER).mkdir(parents=True, exist_ok=True)
     template = load_template(
@@ -430,7 +439,10 @@ def build_from_scans(
             "scale": cfg.model["scale"],
         }
         if cfg.metrics["enabled"]:
-            metrics = _metrics(model, x, cfg, template.triangles)
+            try:
+                metrics = _metrics(model, x, cfg, template.triangles)
+            except TorchcranioError as exc:  # the model is saved; the report says what failed
+                metrics = {"error": f"{type(exc).__name__}: {exc}"}
 
     counts = {
         k: sum(r["status"] == k for r in items) for k in ("done", "resumed", "failed", "rejected")
