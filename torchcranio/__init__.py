@@ -44,6 +44,7 @@ _LAZY: dict[str, str] = {
     "fit_landmarks_3d": "torchcranio.fitting.landmarks",
     "fit_dense": "torchcranio.fitting.dense",
     "register": "torchcranio.registration.register",
+    "build_from_scans": "torchcranio.pipeline.build",
 }
 _SUBMODULES = {
     "building",
