@@ -58,7 +58,7 @@ def main() -> None:
     parser.add_argument("--no-peer", action="store_true", help="skip trimesh's NICP")
     args = parser.parse_args()
     torch.set_num_threads(2)
-    resolution, density = (16, 25) if args.quick else (34, 55)
+    resolution, density = (16, 25) if args.quick else (32, 55)
     repeats = args.repeats or (3 if args.quick else 1)
 
     pop = population(1, seed=7, resolution=resolution)

@@ -16,9 +16,8 @@ from torchcranio.metrics.correspondence import (
 )
 from torchcranio.registration import RegistrationBatch, register
 
-# ICPD settings of the acceptance runs: CPD on 400 template vertices, a rank-30 kernel, at most
-# ten loops stopping at 1 % changed selections (the small template makes 0.1 % a single vertex).
-FAST = {"max_points": 400, "low_rank": 30, "icpd_tol": 0.01, "max_loops": 10}
+# The acceptance runs use register()'s defaults.
+FAST: dict = {}
 
 
 @pytest.fixture(scope="module")
@@ -170,8 +169,8 @@ def test_sacpd_lb_keeps_the_contour_and_symmetry(subject):
 
     pop, tpl, _, _ = subject
     sc = _scan(subject)
-    sym = register(tpl, sc, method="sacpd_lb", max_points=400, low_rank=30)
-    cpd_lb = register(tpl, sc, method="cpd_lb", max_points=400, low_rank=30)
+    sym = register(tpl, sc, method="sacpd_lb")
+    cpd_lb = register(tpl, sc, method="cpd_lb")
     self_ids = (tpl.sym == torch.arange(tpl.n_vertices)).nonzero()[:, 0]
     truth = pop.vertices[0] @ sc.rotation.T + sc.translation
     contour = symmetry_contour(truth, tpl.triangles, reference=tpl.vertices)

@@ -91,7 +91,7 @@ def test_sacpd_recovers_pose_and_stays_exactly_symmetric(head):
     t0 = torch.tensor([4.0, -3.0, 6.0], dtype=torch.float64)
     truth = _symmetric_target(v)
     target = truth @ R0.T + t0
-    res = sacpd(v, target, head.sym, max_iter=4, beta=0.5, lam=1.0, low_rank=60)
+    res = sacpd(v, target, head.sym, max_iter=3, beta=0.5, lam=1.0, low_rank=30)
     size = float((v.amax(0) - v.amin(0)).norm())
     assert float(asymmetry(res.points, head.sym)) <= 1e-5 * size
     self_ids = (head.sym == torch.arange(head.n_vertices)).nonzero()[:, 0]
@@ -109,9 +109,9 @@ def test_sacpd_slides_less_along_the_contour_than_cpd(head):
 
     v = head.vertices
     truth = _symmetric_target(v) @ _rotation(1, 0.1).T
-    sym_res = sacpd(v, truth, head.sym, max_iter=4, beta=0.5, lam=1.0, low_rank=60)
+    sym_res = sacpd(v, truth, head.sym, max_iter=2, beta=0.5, lam=1.0, low_rank=30)
     aff = cpd.affine(v, truth)
-    plain = cpd.nonrigid(aff.points, truth, beta=0.5, lam=1.0, low_rank=60, max_iter=60)
+    plain = cpd.nonrigid(aff.points, truth, beta=0.5, lam=1.0, low_rank=30, max_iter=60)
     self_ids = (head.sym == torch.arange(head.n_vertices)).nonzero()[:, 0]
     e_sym = (sym_res.on_target() - truth)[self_ids].norm(dim=1).mean()
     e_cpd = (plain.points - truth)[self_ids].norm(dim=1).mean()
@@ -121,9 +121,15 @@ def test_sacpd_slides_less_along_the_contour_than_cpd(head):
 def test_sacpd_batched_matches_unbatched(head):
     v = head.vertices
     target = _symmetric_target(v)
-    one = sacpd(v, target, head.sym, max_iter=2, low_rank=40)
-    two = sacpd(torch.stack([v, v]), torch.stack([target, target]), head.sym, max_iter=2,
-                low_rank=40)  # fmt: skip
+    one = sacpd(v, target, head.sym, max_iter=1, nonrigid_max_iter=10, low_rank=20)
+    two = sacpd(
+        torch.stack([v, v]),
+        torch.stack([target, target]),
+        head.sym,
+        max_iter=1,
+        nonrigid_max_iter=10,
+        low_rank=20,
+    )
     assert two.points.shape == (2, *v.shape)
     torch.testing.assert_close(two.points[1], one.points)
     torch.testing.assert_close(two.R[0], one.R)

@@ -387,13 +387,13 @@ def register(
     lb_stiffness: float = 1.0,
     adapt_stiffness: float = 1.0,
     cpd_nonrigid: bool = True,
-    max_loops: int = 20,
-    icpd_tol: float = 1e-3,
+    max_loops: int = 10,
+    icpd_tol: float = 1e-2,
     trim: float | None = 3.0,
     max_distance: float | None = None,
     project_onto: str = "surface",
-    max_points: int | None = 3000,
-    low_rank: int | None = 100,
+    max_points: int | None = 1000,
+    low_rank: int | None = 30,
     seed: int = 0,
 ) -> RegistrationResult | RegistrationBatch:
     """Register a template to one scan or several (thesis §4.3, §5.2, Appendix B).
@@ -422,7 +422,9 @@ def register(
             5 and 6 without the parts split); False stops at CPD-affine.
         max_loops: cap on ICPD loops.
         icpd_tol: ICPD stops when fewer than this fraction of the template's nearest-neighbour
-            selections change in a loop (the thesis' 0.1 %).
+            selections change in a loop. The thesis uses 0.1 %; on the synthetic scans the count
+            levels off at 0.5-1 % (noise-level flips between neighbouring scan points), so the
+            default is 1 %.
         trim: ICPD leaves out nearest-neighbour pairs longer than ``trim`` × their median (holes,
             outliers); None keeps every pair as in the thesis.
         max_distance: optional cut-off, millimetres, on the LB projection's constraints.
@@ -433,8 +435,8 @@ def register(
             nearest to them) and its transformation is then applied to every vertex (speed);
             None uses all points.
         low_rank: rank of CPD-nonrigid's kernel approximation (its leading eigenpairs; the
-            kernel is smooth at these widths, so a hundred pairs lose nothing visible and make
-            each M-step cheap); None uses the full kernel.
+            kernel is smooth at these widths, so a few tens of pairs lose nothing visible and
+            make each M-step cheap); None uses the full kernel.
         seed: seed of that subsampling.
 
     Returns:
