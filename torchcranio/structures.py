@@ -91,7 +91,11 @@ def as_mesh(obj: Any, name: str = "mesh", dtype: torch.dtype | None = None) -> M
         extra = {}
     elif hasattr(obj, "vertices") and (hasattr(obj, "triangles") or hasattr(obj, "faces")):
         src_v = obj.vertices
-        src_f = obj.triangles if hasattr(obj, "triangles") else obj.faces
+        # trimesh's ``.triangles`` holds corner coordinates (F, 3, 3); its indices are ``.faces``.
+        use_faces = hasattr(obj, "faces") and (
+            not hasattr(obj, "triangles") or type(obj).__module__.startswith("trimesh")
+        )
+        src_f = obj.faces if use_faces else obj.triangles
         extra = {k: getattr(obj, k) for k in ("landmarks", "regions", "sym") if hasattr(obj, k)}
     else:
         raise MeshError(
