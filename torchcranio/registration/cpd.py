@@ -404,6 +404,41 @@ def _stack(values: list[torch.Tensor], batched: bool) -> torch.Tensor:
     return _unbatch(torch.stack(values), batched)
 
 
+def _run_em(
+    opts: _Options,
+    xn: torch.Tensor,
+    ty0: torch.Tensor,
+    sx: torch.Tensor,
+    step: Callable[[Posterior, float], torch.Tensor],
+    pair: _Pair,
+    objective: bool,
+    out: dict[str, list[torch.Tensor]],
+) -> None:
+    """Run EM on one normalised pair and record σ² (caller's units), iterations, convergence."""
+    s2, floor = _start_sigma2(opts, xn, ty0, sx)
+    _, s2, it, conv = _em(xn, ty0, opts, s2, floor, step, pair.prior, objective=objective)
+    out["sigma2"].append(torch.tensor(s2 * float(sx) ** 2, dtype=xn.dtype))
+    out["it"].append(torch.tensor(it))
+    out["conv"].append(torch.tensor(conv))
+
+
+def _new_record(*keys: str) -> dict[str, list[torch.Tensor]]:
+    return {k: [] for k in (*keys, "sigma2", "it", "conv")}
+
+
+def _finish(cls, out: dict[str, list[torch.Tensor]], ys: torch.Tensor, batched: bool, *keys: str):
+    """Stack the per-element records into ``cls`` and move the source with the fitted map."""
+    res = cls(
+        points=ys,
+        sigma2=_stack(out["sigma2"], batched),
+        iterations=_stack(out["it"], batched),
+        converged=_stack(out["conv"], batched),
+        **{k: _stack(out[k], batched) for k in keys},
+    )
+    res.points = res.transform(ys if batched else ys[0])
+    return res
+
+
 # --------------------------------------------------------------------------------------------
 # Public entry points
 
@@ -449,7 +484,7 @@ def rigid(
     opts = _options(w, max_iter, tol, sigma2, sigma2_min, prior_weight)
     pairs, batched, ys = _prepare(source, target, source_mask, target_mask, prior, 0)
     dtype = ys.dtype
-    out: dict[str, list[torch.Tensor]] = {k: [] for k in ("R", "s", "t", "sigma2", "it", "conv")}
+    out = _new_record("R", "s", "t")
     for pair in pairs:
         xn, mu_x, sx, yn, mu_y, sy = _frames(pair, common_scale=not scale)
         d = xn.shape[1]
@@ -465,32 +500,18 @@ def rigid(
             params = [r0, torch.tensor(s0 * float(sy / sx), dtype=dtype),
                       (t0 + s0 * (r0 @ mu_y) - mu_x) / sx]  # fmt: skip
         ty0 = params[1] * yn @ params[0].T + params[2]
-        s2, floor = _start_sigma2(opts, xn, ty0, sx)
 
         def step(post: Posterior, _s2: float, xn=xn, yn=yn, params=params) -> torch.Tensor:
             params[:] = update_rigid(xn, yn, post, scale=scale)
             return params[1] * yn @ params[0].T + params[2]
 
-        _, s2, it, conv = _em(xn, ty0, opts, s2, floor, step, pair.prior, objective=True)
+        _run_em(opts, xn, ty0, sx, step, pair, True, out)
         r, s_n, t_n = params
         s_c = s_n * sx / sy
         out["R"].append(r)
         out["s"].append(s_c)
         out["t"].append(sx * t_n + mu_x - s_c * (r @ mu_y))
-        out["sigma2"].append(torch.tensor(s2 * float(sx) ** 2, dtype=dtype))
-        out["it"].append(torch.tensor(it))
-        out["conv"].append(torch.tensor(conv))
-    res = RigidResult(
-        points=ys,
-        R=_stack(out["R"], batched),
-        s=_stack(out["s"], batched),
-        t=_stack(out["t"], batched),
-        sigma2=_stack(out["sigma2"], batched),
-        iterations=_stack(out["it"], batched),
-        converged=_stack(out["conv"], batched),
-    )
-    res.points = res.transform(ys if batched else ys[0])
-    return res
+    return _finish(RigidResult, out, ys, batched, "R", "s", "t")
 
 
 def affine(
@@ -520,7 +541,7 @@ def affine(
     opts = _options(w, max_iter, tol, sigma2, sigma2_min, prior_weight)
     pairs, batched, ys = _prepare(source, target, source_mask, target_mask, prior, 1)
     dtype = ys.dtype
-    out: dict[str, list[torch.Tensor]] = {k: [] for k in ("B", "t", "sigma2", "it", "conv")}
+    out = _new_record("B", "t")
     for pair in pairs:
         xn, mu_x, sx, yn, mu_y, sy = _frames(pair, common_scale=False)
         d = xn.shape[1]
@@ -536,30 +557,17 @@ def affine(
             t0 = as_tensor(init[1], "init[1] (t)", dtype=dtype).reshape(d)
             params = [b0 * (sy / sx), (t0 + b0 @ mu_y - mu_x) / sx]
         ty0 = yn @ params[0].T + params[1]
-        s2, floor = _start_sigma2(opts, xn, ty0, sx)
 
         def step(post: Posterior, _s2: float, xn=xn, yn=yn, params=params) -> torch.Tensor:
             params[:] = update_affine(xn, yn, post)
             return yn @ params[0].T + params[1]
 
-        _, s2, it, conv = _em(xn, ty0, opts, s2, floor, step, pair.prior, objective=True)
+        _run_em(opts, xn, ty0, sx, step, pair, True, out)
         b_n, t_n = params
         b_c = b_n * (sx / sy)
         out["B"].append(b_c)
         out["t"].append(sx * t_n + mu_x - b_c @ mu_y)
-        out["sigma2"].append(torch.tensor(s2 * float(sx) ** 2, dtype=dtype))
-        out["it"].append(torch.tensor(it))
-        out["conv"].append(torch.tensor(conv))
-    res = AffineResult(
-        points=ys,
-        B=_stack(out["B"], batched),
-        t=_stack(out["t"], batched),
-        sigma2=_stack(out["sigma2"], batched),
-        iterations=_stack(out["it"], batched),
-        converged=_stack(out["conv"], batched),
-    )
-    res.points = res.transform(ys if batched else ys[0])
-    return res
+    return _finish(AffineResult, out, ys, batched, "B", "t")
 
 
 def nonrigid(
@@ -619,8 +627,7 @@ def nonrigid(
         raise ParameterError(f"solver: expected 'auto', 'cg' or 'direct', got {solver!r}")
     pairs, batched, ys = _prepare(source, target, source_mask, target_mask, prior, 0)
     dtype = ys.dtype
-    keys = ("W", "support", "width", "s", "t", "sigma2", "it", "conv")
-    out: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
+    out = _new_record("W", "support", "width", "s", "t")
     for b, pair in enumerate(pairs):
         xn, mu_x, sx, yn, mu_y, sy = _frames(pair, common_scale=False)
         m, d = yn.shape
@@ -670,7 +677,6 @@ def nonrigid(
             )
         state = {"w": w_n, "disp": gw}
         ty0 = yn + gw
-        s2, floor = _start_sigma2(opts, xn, ty0, sx)
         # CG cannot resolve residuals much below the working precision (float32: ~1e-5).
         eff_tol = max(cg_tol, 100.0 * torch.finfo(dtype).eps)
 
@@ -689,7 +695,7 @@ def nonrigid(
             state["w"], state["disp"] = w_new, disp
             return yn + disp
 
-        _, s2, it, conv = _em(xn, ty0, opts, s2, floor, step, pair.prior, objective=False)
+        _run_em(opts, xn, ty0, sx, step, pair, False, out)
         if isinstance(kernel, LowRankKernel):
             coef, sup = kernel.field_coefficients(state["disp"]), kernel.support
             out["support"].append(sup * sy + mu_y)
@@ -704,23 +710,8 @@ def nonrigid(
         s_c = sx / sy
         out["s"].append(s_c)
         out["t"].append(mu_x - s_c * mu_y)
-        out["sigma2"].append(torch.tensor(s2 * float(sx) ** 2, dtype=dtype))
-        out["it"].append(torch.tensor(it))
-        out["conv"].append(torch.tensor(conv))
     # Supports may differ in size across the batch: pad with zero-weight centres.
     size = max(w_.shape[0] for w_ in out["W"])
     for key in ("W", "support"):
         out[key] = [torch.cat([v, v.new_zeros(size - v.shape[0], v.shape[1])]) for v in out[key]]
-    res = NonrigidResult(
-        points=ys,
-        W=_stack(out["W"], batched),
-        support=_stack(out["support"], batched),
-        width=_stack(out["width"], batched),
-        s=_stack(out["s"], batched),
-        t=_stack(out["t"], batched),
-        sigma2=_stack(out["sigma2"], batched),
-        iterations=_stack(out["it"], batched),
-        converged=_stack(out["conv"], batched),
-    )
-    res.points = res.transform(ys if batched else ys[0])
-    return res
+    return _finish(NonrigidResult, out, ys, batched, "W", "support", "width", "s", "t")
