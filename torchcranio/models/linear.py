@@ -666,13 +666,24 @@ class LinearModel(nn.Module):
         return torch.tensor([self.landmarks[nm] for nm in names], dtype=torch.long)
 
     # -- native file format (torchcranio.io.model_files) ---------------------------------------
-    def to_native(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-        """Tensors and JSON metadata for the native ``.safetensors`` format."""
-        tensors = {
+    def _basis_tensors(self) -> dict[str, torch.Tensor]:
+        """The mean, components and stddev, detached, under their native-file names."""
+        return {
             "mean": self.mean.detach(),
             "components": self.components.detach(),
             "stddev": self.stddev.detach(),
         }
+
+    @staticmethod
+    def _require_basis(tensors: Mapping[str, torch.Tensor]) -> None:
+        """Raise ModelError unless a native file's tensors hold the mean, components and stddev."""
+        for name in ("mean", "components", "stddev"):
+            if name not in tensors:
+                raise ModelError(f"missing tensor {name!r}")
+
+    def to_native(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+        """Tensors and JSON metadata for the native ``.safetensors`` format."""
+        tensors = self._basis_tensors()
         for name in ("triangles", "weights", "sym"):
             value = getattr(self, name)
             if value is not None:
@@ -685,9 +696,7 @@ class LinearModel(nn.Module):
         cls, tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, Any]
     ) -> LinearModel:
         """Inverse of :meth:`to_native`; keeps the stored floating dtype."""
-        for name in ("mean", "components", "stddev"):
-            if name not in tensors:
-                raise ModelError(f"missing tensor {name!r}")
+        cls._require_basis(tensors)
         return cls(
             tensors["mean"],
             tensors["components"],

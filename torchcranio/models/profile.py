@@ -187,11 +187,7 @@ class ProfileModel(LinearModel):
         return ((self.stddev.detach()[:, None] * proj) ** 2).sum(0).sqrt()
 
     def to_native(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-        tensors = {
-            "mean": self.mean.detach(),
-            "components": self.components.detach(),
-            "stddev": self.stddev.detach(),
-        }
+        tensors = self._basis_tensors()
         meta = {
             "metadata": self.metadata,
             "profile": {
@@ -211,9 +207,7 @@ class ProfileModel(LinearModel):
         info = metadata.get("profile")
         if not isinstance(info, Mapping):
             raise ModelError("a ProfileModel file needs its 'profile' metadata")
-        for name in ("mean", "components", "stddev"):
-            if name not in tensors:
-                raise ModelError(f"missing tensor {name!r}")
+        cls._require_basis(tensors)
         return cls(
             tensors["mean"],
             tensors["components"],
@@ -418,11 +412,7 @@ class JointProfileModel(LinearModel):
         ).to(self.device)
 
     def to_native(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-        tensors = {
-            "mean": self.mean.detach(),
-            "components": self.components.detach(),
-            "stddev": self.stddev.detach(),
-        }
+        tensors = self._basis_tensors()
         meta = {
             "metadata": self.metadata,
             "joint_profile": {
@@ -439,9 +429,7 @@ class JointProfileModel(LinearModel):
         info = metadata.get("joint_profile")
         if not isinstance(info, Mapping) or "layouts" not in info:
             raise ModelError("a JointProfileModel file needs its 'joint_profile' metadata")
-        for name in ("mean", "components", "stddev"):
-            if name not in tensors:
-                raise ModelError(f"missing tensor {name!r}")
+        cls._require_basis(tensors)
         return cls(
             tensors["mean"],
             tensors["components"],
