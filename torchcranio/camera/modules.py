@@ -54,7 +54,22 @@ def _check_points(points: torch.Tensor, b: int) -> tuple[torch.Tensor, bool]:
     return points.expand(b, -1, -1), True
 
 
-class ScaledOrthographicCamera(nn.Module):
+class _RotatedCamera(nn.Module):
+    """What both cameras share: a batch of (B, 3) axis-angle rotations, ``axis_angle``."""
+
+    axis_angle: nn.Parameter
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.axis_angle.shape[0])
+
+    @property
+    def R(self) -> torch.Tensor:
+        """(B, 3, 3) model-to-camera rotation matrices."""
+        return axis_angle_to_matrix(self.axis_angle)
+
+
+class ScaledOrthographicCamera(_RotatedCamera):
     """A batch of scaled orthographic cameras (thesis eq. 6.3) as a layer.
 
     ``forward(points (B, N, 3)) → s · (points @ R.T)[..., :2] + t`` of shape (B, N, 2).
@@ -103,15 +118,6 @@ class ScaledOrthographicCamera(nn.Module):
         )
 
     @property
-    def batch_size(self) -> int:
-        return int(self.axis_angle.shape[0])
-
-    @property
-    def R(self) -> torch.Tensor:
-        """(B, 3, 3) rotation matrices."""
-        return axis_angle_to_matrix(self.axis_angle)
-
-    @property
     def s(self) -> torch.Tensor:
         """(B,) scales."""
         return self.log_scale.exp()
@@ -130,7 +136,7 @@ class ScaledOrthographicCamera(nn.Module):
         return f"batch_size={self.batch_size}"
 
 
-class PinholeCamera(nn.Module):
+class PinholeCamera(_RotatedCamera):
     """A batch of pinhole cameras (OpenCV convention, no distortion) as a layer.
 
     ``forward(points (B, N, 3))``: ``X_c = points @ R.T + T``, ``u = f_x x_c / z_c + c_x``,
@@ -178,15 +184,6 @@ class PinholeCamera(nn.Module):
         pp = _tensor(principal_point, "principal_point").to(dtype)
         check_finite(pp, "principal_point")
         self.principal_point = nn.Parameter(_batch_param(pp, "principal_point", b, 2).clone())
-
-    @property
-    def batch_size(self) -> int:
-        return int(self.axis_angle.shape[0])
-
-    @property
-    def R(self) -> torch.Tensor:
-        """(B, 3, 3) model-to-camera rotations."""
-        return axis_angle_to_matrix(self.axis_angle)
 
     @property
     def focal(self) -> torch.Tensor:
