@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchcranio.errors import FileFormatError, ModelError, NotOrthonormalError
+from torchcranio.errors import FileFormatError, ModelError
+from torchcranio.io._pca_arrays import check_pca_arrays, pca_components
 
 __all__ = ["load_lyhm", "save_lyhm", "ORTHONORMAL_TOL"]
 
@@ -100,33 +101,16 @@ def _part_model(
     reorthonormalise: bool,
     dtype: torch.dtype | None,
 ) -> Any:
-    from torchcranio.models.linear import LinearModel, orthonormalise, orthonormality_error
+    from torchcranio.models.linear import LinearModel
 
     struct = data[key]
     mu = _field(struct, "mu", key, path).ravel()
     vec = _field(struct, "eigVec", key, path)
     val = _field(struct, "eigVal", key, path).ravel()
-    if mu.size == 0 or mu.size % 3:
-        raise ModelError(f"{path}: {key}.mu must hold 3N values, got {mu.size}")
-    n = mu.size // 3
-    vec = vec.reshape(mu.size, -1) if vec.ndim < 2 else vec
-    if vec.shape != (mu.size, val.size):
-        raise ModelError(
-            f"{path}: {key}.eigVec has shape {vec.shape}, expected ({mu.size}, {val.size}) to "
-            f"match {key}.mu and {key}.eigVal"
-        )
-    if (val < 0).any():
-        raise ModelError(f"{path}: {key}.eigVal holds negative variances (min {val.min():.3g})")
-    comps = torch.from_numpy(np.ascontiguousarray(vec.T)).reshape(val.size, n, 3)
-    sd = torch.from_numpy(np.sqrt(val))
-    err = orthonormality_error(comps)
-    if err > ORTHONORMAL_TOL:
-        if not reorthonormalise:
-            raise NotOrthonormalError(
-                f"{path}: the columns of {key}.eigVec are not orthonormal (max |VᵀV - I| = "
-                f"{err:.3g}); load(..., reorthonormalise=True) re-diagonalises the covariance"
-            )
-        comps, sd = orthonormalise(comps, sd)
+    n, vec = check_pca_arrays(mu, vec, val, path, (f"{key}.mu", f"{key}.eigVec", f"{key}.eigVal"))
+    comps, sd = pca_components(
+        vec, val, n, path, f"{key}.eigVec", reorthonormalise, ORTHONORMAL_TOL
+    )
     meta = {"source": str(path.name), "format": "lyhm", "part": key}
     return LinearModel(mu.reshape(n, 3), comps, sd, triangles=tri, metadata=meta, dtype=dtype)
 

@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchcranio.errors import FileFormatError, ModelError, NotOrthonormalError
+from torchcranio.errors import FileFormatError, ModelError
+from torchcranio.io._pca_arrays import check_pca_arrays, pca_components
 
 __all__ = ["load_statismo", "save_statismo"]
 
@@ -49,23 +50,14 @@ def _read_part(
     fh: Any, prefix: str, path: Path, reorthonormalise: bool, dtype: torch.dtype | None
 ) -> Any:
     from torchcranio.io.lyhm import ORTHONORMAL_TOL
-    from torchcranio.models.linear import LinearModel, orthonormalise, orthonormality_error
+    from torchcranio.models.linear import LinearModel
 
     g = f"{prefix}/" if prefix else ""
     mean = _dataset(fh, f"{g}model/mean", path).astype(np.float64).ravel()
     basis = _dataset(fh, f"{g}model/pcaBasis", path).astype(np.float64)
     var = _dataset(fh, f"{g}model/pcaVariance", path).astype(np.float64).ravel()
-    if mean.size == 0 or mean.size % 3:
-        raise ModelError(f"{path}: /{g}model/mean must hold 3N values, got {mean.size}")
-    n = mean.size // 3
-    basis = basis.reshape(mean.size, -1) if basis.ndim < 2 else basis
-    if basis.shape != (mean.size, var.size):
-        raise ModelError(
-            f"{path}: /{g}model/pcaBasis has shape {basis.shape}, expected ({mean.size}, "
-            f"{var.size}) to match mean and pcaVariance"
-        )
-    if (var < 0).any():
-        raise ModelError(f"{path}: /{g}model/pcaVariance holds negative variances")
+    names = (f"/{g}model/mean", f"/{g}model/pcaBasis", f"/{g}model/pcaVariance")
+    n, basis = check_pca_arrays(mean, basis, var, path, names)
     noise = 0.0
     if f"{g}model/noiseVariance" in fh:
         noise = float(np.asarray(_dataset(fh, f"{g}model/noiseVariance", path)).ravel()[0])
@@ -89,16 +81,7 @@ def _read_part(
                 f"{path}: /{g}representer/points has {pts.size // 3} points but the mean has {n}"
             )
 
-    comps = torch.from_numpy(np.ascontiguousarray(basis.T)).reshape(var.size, n, 3)
-    sd = torch.from_numpy(np.sqrt(var))
-    err = orthonormality_error(comps)
-    if err > ORTHONORMAL_TOL:
-        if not reorthonormalise:
-            raise NotOrthonormalError(
-                f"{path}: the columns of /{g}model/pcaBasis are not orthonormal (max |UᵀU - I| = "
-                f"{err:.3g}); load(..., reorthonormalise=True) re-diagonalises the covariance"
-            )
-        comps, sd = orthonormalise(comps, sd)
+    comps, sd = pca_components(basis, var, n, path, names[1], reorthonormalise, ORTHONORMAL_TOL)
     meta = {
         "source": path.name,
         "format": "statismo",
