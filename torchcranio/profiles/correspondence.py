@@ -66,6 +66,27 @@ def _prepare(outline: Any, template: Any, layout: ProfileLayout):
     return out[0], tpl[0].detach().cpu().double().numpy()
 
 
+def _align_template(
+    pts: torch.Tensor,
+    tpl: np.ndarray,
+    layout: ProfileLayout,
+    landmarks: Mapping[str, Any] | None,
+    n_anchors: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The template's control indices (C,), their subdivided targets (C, 2) on the outline and
+    the (N, 2) template moved onto those targets by the best similarity."""
+    ctrl = control_indices(layout, n_anchors)
+    target = resample_profile(pts, landmarks, view=layout.view, layout=layout)
+    dst = target.detach().cpu().double().numpy()[ctrl]
+    r, s, t = _similarity(tpl[ctrl], dst)
+    return ctrl, dst, s * tpl @ r.T + t
+
+
+def _dense_outline(pts: torch.Tensor, spacing: float) -> np.ndarray:
+    """The outline in canonical order, resampled every ``spacing`` mm."""
+    return _even_spacing(_canonical_order(pts.detach().cpu().double().numpy()), spacing)
+
+
 def _snap(points: np.ndarray, dense: np.ndarray) -> np.ndarray:
     """Move each point to the nearest point of a densely sampled outline."""
     _, idx = cKDTree(dense).query(points)
@@ -99,15 +120,10 @@ def tps_correspondence(
     pts, tpl = _prepare(outline, template, layout)
     if not smoothing >= 0:
         raise ParameterError(f"smoothing: expected >= 0, got {smoothing}")
-    ctrl = control_indices(layout, n_anchors)
-    target = resample_profile(pts, landmarks, view=layout.view, layout=layout)
-    dst = target.detach().cpu().double().numpy()[ctrl]
-    r, s, t = _similarity(tpl[ctrl], dst)
-    moved = s * tpl @ r.T + t
+    ctrl, dst, moved = _align_template(pts, tpl, layout, landmarks, n_anchors)
     warp = RBFInterpolator(moved[ctrl], dst, kernel="thin_plate_spline", smoothing=smoothing)
     warped = warp(moved)
-    dense = _even_spacing(_canonical_order(pts.detach().cpu().double().numpy()), spacing)
-    out = _snap(warped, dense)
+    out = _snap(warped, _dense_outline(pts, spacing))
     out[ctrl] = dst  # the control points stay exactly where subdivision put them
     return torch.from_numpy(out).to(pts.dtype)
 
@@ -127,10 +143,7 @@ def cpd_correspondence(
     """The template profile moved onto a subject's outline by non-rigid 2D CPD (§3.1.2).
 
     Args:
-        outline: (P, 2) the subject's closed outline, millimetres, view coordinates.
-        template: (N, 2) the template profile in ``layout``.
-        layout: the template's :class:`ProfileLayout`.
-        landmarks: the subject's landmark points (side view; None → found automatically).
+        outline, template, layout, landmarks: as for :func:`tps_correspondence`.
         beta, lam: CPD kernel width (normalised units) and smoothness weight.
         n_anchors: cranial control points used, with the landmarks, for the initial similarity
             and as known correspondences.
@@ -143,12 +156,8 @@ def cpd_correspondence(
     from torchcranio.registration.cpd import nonrigid
 
     pts, tpl = _prepare(outline, template, layout)
-    ctrl = control_indices(layout, n_anchors)
-    target = resample_profile(pts, landmarks, view=layout.view, layout=layout)
-    dst = target.detach().cpu().double().numpy()[ctrl]
-    r, s, t = _similarity(tpl[ctrl], dst)
-    moved = s * tpl @ r.T + t
-    dense = _even_spacing(_canonical_order(pts.detach().cpu().double().numpy()), spacing)
+    ctrl, dst, moved = _align_template(pts, tpl, layout, landmarks, n_anchors)
+    dense = _dense_outline(pts, spacing)
     _, hit = cKDTree(dense).query(dst)
     res = nonrigid(
         torch.from_numpy(moved),
