@@ -44,6 +44,14 @@ def _positive(x: Any, name: str, b: int, width: int | None, dtype: torch.dtype) 
     return v.clone()
 
 
+def _common_batch(sizes: set[int], names: str) -> int:
+    """The one batch size above 1 among ``sizes`` (1 when every value is shared)."""
+    sizes = sizes - {1}
+    if len(sizes) > 1:
+        raise ShapeError(f"{names}: batch sizes differ ({sizes})")
+    return sizes.pop() if sizes else 1
+
+
 def _check_points(points: torch.Tensor, b: int) -> tuple[torch.Tensor, bool]:
     if points.dim() == 2:
         points = points.unsqueeze(0)
@@ -106,10 +114,7 @@ class ScaledOrthographicCamera(_RotatedCamera):
             sizes.add(sc.shape[0])
         if translation is not None and _tensor(translation, "translation").dim() == 2:
             sizes.add(_tensor(translation, "translation").shape[0])
-        sizes.discard(1)
-        if len(sizes) > 1:
-            raise ShapeError(f"rotation, scale, translation: batch sizes differ ({sizes})")
-        b = sizes.pop() if sizes else 1
+        b = _common_batch(sizes, "rotation, scale, translation")
         tr = torch.zeros(2) if translation is None else translation
         self.axis_angle = nn.Parameter(aa.expand(b, 3).clone())
         self.log_scale = nn.Parameter(_positive(scale, "scale", b, None, dtype).log())
@@ -170,12 +175,7 @@ class PinholeCamera(_RotatedCamera):
             vt = _tensor(v, name)
             if vt.dim() == 2:
                 sizes.add(vt.shape[0])
-        sizes.discard(1)
-        if len(sizes) > 1:
-            raise ShapeError(
-                f"rotation, translation, focal, principal_point: batch sizes differ ({sizes})"
-            )
-        b = sizes.pop() if sizes else 1
+        b = _common_batch(sizes, "rotation, translation, focal, principal_point")
         self.axis_angle = nn.Parameter(aa.expand(b, 3).clone())
         tr = _tensor(translation, "translation").to(dtype)
         check_finite(tr, "translation")
