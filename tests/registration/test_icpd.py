@@ -47,3 +47,36 @@ def test_icpd_validates_input(setting):
         icpd(tpl.vertices, sc.vertices, trim=0.5)
     with pytest.raises(ShapeError, match="unbatched"):
         icpd(tpl.vertices[None], sc.vertices)
+
+
+def test_hysteresis_lets_the_selection_settle():
+    # Vertices halfway between two scan points swap them at every small move: without
+    # hysteresis the changed count stays above 0.1 % on this subject; with it the loop stops.
+    from torchcranio.geometry.procrustes import procrustes
+    from torchcranio.synthetic import population
+    from torchcranio.synthetic.scan import scan
+
+    pop = population(1, seed=1, resolution=12)
+    tpl = pop.template
+    sc = scan(pop.vertices[0], seed=0, template=tpl)
+    names = list(tpl.landmarks)
+    ids = torch.tensor([tpl.landmarks[n] for n in names])
+    R, s, t = procrustes(tpl.vertices[ids], torch.stack([sc.landmarks[n] for n in names]))
+    start = s * tpl.vertices @ R.T + t
+    kw = {"max_loops": 12, "tol": 1e-3, "beta": 2.0, "lam": 3.0, "trim": 3.0}
+    kw |= {"max_points": 1000, "low_rank": 30}
+    plain = icpd(start, sc.vertices, **kw)
+    settled = icpd(start, sc.vertices, hysteresis=0.2, **kw)
+    assert settled.converged and settled.changed[-1] < 1e-3 * tpl.n_vertices
+    assert not plain.converged and plain.changed[-1] > settled.changed[-1]
+
+    def tce(points):
+        return float(
+            true_correspondence_error(
+                points, tpl.triangles, sc.vertices, sc.source_triangle, sc.source_barycentric
+            ).median()
+        )
+
+    assert tce(settled.points) <= 1.1 * tce(plain.points)
+    with pytest.raises(ParameterError, match="hysteresis"):
+        icpd(start, sc.vertices, hysteresis=-0.1)

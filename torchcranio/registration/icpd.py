@@ -16,7 +16,9 @@ the end of a loop. The smooth result is then projected onto the scan by LB-regul
 Two additions for raw scans, both off by default: nearest-neighbour pairs further than
 ``trim × median`` are left out of the affine fit and the CPD target (holes and outliers), and CPD
 can run on a random subset of the template, its displacement field being evaluated at every
-vertex afterwards (speed on full-resolution templates).
+vertex afterwards (speed on full-resolution templates). A third, also off by default, is
+hysteresis in the selection: a vertex halfway between two scan points keeps the one it had unless
+the other is clearly nearer, so that such ties stop flipping and the 0.1 % rule can be met.
 """
 
 from __future__ import annotations
@@ -72,6 +74,7 @@ def icpd(
     trim: float | None = None,
     max_points: int | None = None,
     seed: int = 0,
+    hysteresis: float = 0.0,
 ) -> ICPDResult:
     """ICPD registration of an aligned (and adapted) template to a scan (Algorithm 1, steps 4-16).
 
@@ -91,6 +94,11 @@ def icpd(
             left out (robustness to holes and outliers); None keeps all pairs, as the thesis.
         max_points: run CPD-nonrigid on at most this many template vertices; None uses all.
         seed: seed of that subsampling.
+        hysteresis: a vertex keeps its previous scan point unless the nearest one is closer by
+            more than this fraction (0.2: 20 %). Template vertices lying between two scan
+            points otherwise swap them at every small move, and the count of changed
+            selections then levels off at 0.5-2 % instead of reaching ``tol``; 0 re-selects the
+            plain nearest neighbour every time, as the thesis.
 
     Returns:
         :class:`ICPDResult`.
@@ -112,6 +120,8 @@ def icpd(
         raise ParameterError(f"max_loops: expected at least 1, got {max_loops}")
     if not 0 <= tol < 1:
         raise ParameterError(f"tol: expected a fraction in [0, 1), got {tol}")
+    if not hysteresis >= 0:
+        raise ParameterError(f"hysteresis: expected a non-negative fraction, got {hysteresis}")
     if trim is not None and not trim > 1:
         raise ParameterError(f"trim: expected None or a number above 1, got {trim}")
     y, x = y[0], x[0]
@@ -121,7 +131,20 @@ def icpd(
     changed: list[int] = []
     converged = False
     loops = 0
-    nn = index.query(y)
+
+    def select(points: torch.Tensor, previous: torch.Tensor | None) -> Any:
+        # Nearest scan points, keeping the previous selection where it is nearly as close.
+        found = index.query(points)
+        if previous is None or hysteresis == 0:
+            return found
+        d_prev = (points - x[previous]).norm(dim=1)
+        stay = d_prev <= (1 + hysteresis) * found.distance
+        return found._replace(
+            index=torch.where(stay, previous, found.index),
+            distance=torch.where(stay, d_prev, found.distance),
+        )
+
+    nn = select(y, None)
     while loops < max_loops:
         loops += 1
         s_old = nn.index
@@ -130,7 +153,7 @@ def icpd(
         B, t = fit_affine(y, x[s_old], None if keep is None else keep.to(y.dtype))
         y = y @ B.T + t
         # Steps 9-11: CPD-nonrigid from the template to its nearest-neighbour point set.
-        nn = index.query(y)
+        nn = select(y, s_old)
         keep = _inliers(nn.distance, trim)
         ids = torch.arange(m) if sub is None else sub
         if keep is not None:  # the source keeps only vertices whose pair survived the trim
@@ -147,7 +170,7 @@ def icpd(
         )
         y = (res.points if ids.numel() == m else res.transform(y)).to(y.dtype)
         # Steps 12-15: stop once the selection has stabilised.
-        nn = index.query(y)
+        nn = select(y, nn.index)
         n_changed = int((nn.index != s_old).sum())
         changed.append(n_changed)
         if n_changed < tol * m:
