@@ -187,3 +187,35 @@ def test_sacpd_lb_keeps_the_contour_and_symmetry(subject):
         sym.vertices, tpl.triangles, sc.vertices, sc.source_triangle, sc.source_barycentric
     )
     assert torch.isfinite(tan_sym).all()
+
+
+@pytest.mark.slow
+def test_adaptive_template_lowers_loops_and_error_over_subjects():
+    # Thesis Fig. 4.12 is a population claim: over several subjects, starting ICPD from the
+    # adaptive template needs fewer loops and ends closer to the true correspondence than
+    # starting from the similarity-aligned template. Per subject either can win.
+    from torchcranio.synthetic import population
+    from torchcranio.synthetic.scan import scan
+
+    loops = {True: 0.0, False: 0.0}
+    error = {True: 0.0, False: 0.0}
+    for seed in range(1, 6):
+        pop = population(1, seed=seed, resolution=12)
+        tpl = pop.template
+        sc = scan(pop.vertices[0], seed=0, template=tpl)
+        for adapt in (True, False):
+            res = register(tpl, sc, method="icpd", adapt=adapt)
+            # The hysteresis lets every run meet the 0.1 % stopping rule of Algorithm 1.
+            assert res.qc["changed_fraction"] < 1e-3
+            loops[adapt] += res.qc["loops"]
+            error[adapt] += float(
+                true_correspondence_error(
+                    res.vertices,
+                    tpl.triangles,
+                    sc.vertices,
+                    sc.source_triangle,
+                    sc.source_barycentric,
+                ).median()
+            )
+    assert loops[True] < loops[False]
+    assert error[True] < error[False]

@@ -284,6 +284,7 @@ def _register_one(
             x,
             max_loops=opts["max_loops"],
             tol=opts["icpd_tol"],
+            hysteresis=opts["icpd_hysteresis"],
             beta=opts["beta"],
             lam=opts["lam"],
             w=opts["w"],
@@ -387,8 +388,9 @@ def register(
     lb_stiffness: float = 1.0,
     adapt_stiffness: float = 1.0,
     cpd_nonrigid: bool = True,
-    max_loops: int = 10,
-    icpd_tol: float = 1e-2,
+    max_loops: int = 20,
+    icpd_tol: float = 1e-3,
+    icpd_hysteresis: float = 0.2,
     trim: float | None = 3.0,
     max_distance: float | None = None,
     project_onto: str = "surface",
@@ -422,9 +424,11 @@ def register(
             5 and 6 without the parts split); False stops at CPD-affine.
         max_loops: cap on ICPD loops.
         icpd_tol: ICPD stops when fewer than this fraction of the template's nearest-neighbour
-            selections change in a loop. The thesis uses 0.1 %; on the synthetic scans the count
-            levels off at 0.5-1 % (noise-level flips between neighbouring scan points), so the
-            default is 1 %.
+            selections change in a loop (the thesis' 0.1 %).
+        icpd_hysteresis: a vertex keeps its previous scan point unless the nearest one is closer
+            by more than this fraction. Without it, near-tied neighbours flip from loop to loop
+            and the changed fraction levels off at 1-2.5 % on the synthetic scans, never
+            reaching 0.1 %; 0 gives the plain nearest neighbour of Algorithm 1.
         trim: ICPD leaves out nearest-neighbour pairs longer than ``trim`` × their median (holes,
             outliers); None keeps every pair as in the thesis.
         max_distance: optional cut-off, millimetres, on the LB projection's constraints.
@@ -473,6 +477,7 @@ def register(
         "cpd_nonrigid": cpd_nonrigid,
         "max_loops": max_loops,
         "icpd_tol": icpd_tol,
+        "icpd_hysteresis": icpd_hysteresis,
         "trim": trim,
         "max_distance": max_distance,
         "project_onto": project_onto,
