@@ -12,13 +12,12 @@ threading (cKDTree ``workers=-1``, CHOLMOD) is left as it is.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import numpy as np
 import scipy.sparse as sp
 import torch
 import trimesh
+from _timing import median_time
 from scipy.spatial import cKDTree
 
 from torchcranio.geometry import (
@@ -39,15 +38,6 @@ ROWS: list[tuple[str, str, str, str]] = []
 def row(case: str, ours: float, peer: float) -> None:
     ratio = ours / peer if peer else float("nan")
     ROWS.append((case, f"{ours * 1e3:.1f} ms", f"{peer * 1e3:.1f} ms", f"{ratio:.2f}"))
-
-
-def median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def make_mesh(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:

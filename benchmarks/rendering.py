@@ -8,20 +8,10 @@ Python, on template heads of increasing size. Prints one table: case | ours | pe
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import numpy as np
 import torch
-
-
-def _median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+from _timing import median_time
 
 
 def _matplotlib_render(v: np.ndarray, f: np.ndarray, size: int) -> np.ndarray:
@@ -67,8 +57,8 @@ def main() -> None:
         t = head_template(res)
         v, f = t.vertices, t.triangles
         render(v, f, size=size)  # warm-up
-        ours = _median_time(lambda v=v, f=f, size=size: render(v, f, size=size), repeats)
-        peer = _median_time(
+        ours = median_time(lambda v=v, f=f, size=size: render(v, f, size=size), repeats)
+        peer = median_time(
             lambda v=v, f=f, size=size: _matplotlib_render(v.numpy(), f.numpy(), size),
             max(1, repeats // 2),
         )
