@@ -110,3 +110,24 @@ def test_each_hole_removes_its_region(source, hole):
         assert int(behind.sum()) < int(
             ((full.vertices[:, 0].abs() > 62) & (full.vertices[:, 2] < -20)).sum()
         )
+
+
+def test_partial_face_is_a_frontal_face_mask(source):
+    src, tri = source
+    t = population(1, seed=11, resolution=RES).template
+    s = scan(src, seed=3, partial="face")
+    assert s.is_outlier.sum() == 0
+    # Template vertices of the triangles the scan samples, by region.
+    seen = np.unique(tri.numpy()[s.source_triangle.numpy()].ravel())
+    cover = {k: float(np.isin(v.numpy(), seen).mean()) for k, v in t.regions.items()}
+    assert min(cover["eyes"], cover["nose"], cover["mouth"]) > 0.95
+    assert cover["face"] > 0.75
+    assert cover["ear_l"] == 0.0 and cover["ear_r"] == 0.0
+    # Coarse (RES 12) triangles at the cut touch a few cranium and neck vertices.
+    assert cover["cranium"] < 0.15 and cover["neck"] < 0.25
+    head = (s.true_vertices - s.translation) @ s.rotation  # back in the head frame
+    lm = {n: src[i] for n, i in t.landmarks.items()}
+    assert float(head[:, 2].min()) > float(lm["tragion_l"][2])  # nothing behind the ears
+    assert float(head[:, 1].max()) < float(lm["vertex"][1]) - 40.0  # no top of the head
+    rec, ok = _from_truth(s, src, tri)
+    torch.testing.assert_close(rec, s.true_vertices[ok], atol=1e-9, rtol=0)

@@ -147,6 +147,26 @@ def _hole_mask(
     return mask
 
 
+def _face_mask(
+    surf: np.ndarray, normals: np.ndarray, src: np.ndarray, landmarks: dict[str, int]
+) -> np.ndarray:
+    """Points (head frame, with unit normals) a frontal face scanner sees: the face from forehead
+    to chin and between the ears, without cranium, ears or neck.
+
+    The cut follows the subject's own landmarks, so children and adults are cut alike: the
+    hairline lies 0.5 nasion-gnathion face heights above nasion (about 60 mm on an adult), the
+    side cut 15 % of the same height in front of the tragia, the lower cut just under gnathion.
+    Only surface turned towards the camera (normal within about 75° of +z) is kept.
+    """
+    lm = {name: src[i] for name, i in landmarks.items()}
+    height = float(np.linalg.norm(lm["nasion"] - lm["gnathion"]))
+    top = lm["nasion"][1] + 0.5 * height
+    bottom = lm["gnathion"][1] - 0.04 * height
+    front = 0.5 * (lm["tragion_l"][2] + lm["tragion_r"][2]) + 0.15 * height
+    y, z = surf[:, 1], surf[:, 2]
+    return (y < top) & (y > bottom) & (z > front) & (normals[:, 2] > 0.25)
+
+
 def _view_direction(partial: Any) -> np.ndarray | None:
     named = {
         "left": (1.0, 0.0, 0.0),
@@ -154,13 +174,13 @@ def _view_direction(partial: Any) -> np.ndarray | None:
         "front": (0.0, 0.0, 1.0),
         "back": (0.0, 0.0, -1.0),
     }
-    if partial is None:
+    if partial is None or (isinstance(partial, str) and partial == "face"):
         return None
     if isinstance(partial, str):
         if partial not in named:
             raise ParameterError(
-                f"partial: expected None, one of {sorted(named)} or a (3,) direction, got "
-                f"{partial!r}"
+                f"partial: expected None, 'face', one of {sorted(named)} or a (3,) direction, "
+                f"got {partial!r}"
             )
         return np.array(named[partial])
     d = np.asarray(partial, float).reshape(-1)
@@ -194,7 +214,9 @@ def scan(
         outliers: number of outlier points as a fraction of the scan's surface vertices, drawn
             uniformly in the scan's bounding box enlarged by 10 %.
         partial: None (whole head), ``"left"``, ``"right"``, ``"front"``, ``"back"`` or a (3,)
-            head-frame direction: keep only the half seen from that side.
+            head-frame direction: keep only the half seen from that side; ``"face"``: what a
+            frontal face scanner sees, the face regions from near the hairline to the chin and in
+            front of the ears (no cranium, ears or neck).
         resolution: the template resolution of ``vertices`` (inferred from V when None).
         density: geodesic frequency of the scan's triangulation (default: the template's plus 7,
             so that vertex counts always differ).
@@ -247,6 +269,8 @@ def scan(
     nrm = (vn[tf[np.maximum(tri, 0)]] * bary[:, :, None]).sum(1)
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     keep = found & ~_hole_mask(surf, nrm, holes, float(src[:, 1].max()))
+    if isinstance(partial, str) and partial == "face":
+        keep &= _face_mask(surf, nrm, src, t.landmarks)
     faces = sf[keep[sf].all(1)]
     if view is not None:
         fn = np.cross(surf[faces[:, 1]] - surf[faces[:, 0]], surf[faces[:, 2]] - surf[faces[:, 0]])
