@@ -6,15 +6,41 @@ name the argument, what was expected and what was received. Inner functions trus
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import torch
 
-from torchcranio.errors import NonFiniteError, ParameterError, ShapeError
+from torchcranio.errors import (
+    DegenerateInputError,
+    MeshError,
+    NonFiniteError,
+    NotOrthonormalError,
+    ParameterError,
+    ShapeError,
+    TorchcranioError,
+)
 
-__all__ = ["as_tensor", "check_finite", "check_points", "check_indices", "check_shape"]
+__all__ = [
+    "ORTHONORMAL_TOL",
+    "as_tensor",
+    "check_finite",
+    "check_dtype",
+    "check_points",
+    "check_indices",
+    "check_shape",
+    "check_triangles",
+    "check_orthonormal",
+    "check_spread",
+    "check_landmark_indices",
+    "check_mapping",
+]
+
+# Largest |VᵀWV - I| accepted as orthonormal (float32-stored bases of 10⁵ rows reach ~1e-5).
+ORTHONORMAL_TOL = 1e-4
+
+_Error = type[TorchcranioError]
 
 
 def as_tensor(
@@ -42,18 +68,41 @@ def as_tensor(
             np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_
         ):
             raise ShapeError(f"{name}: expected numbers, got an array of dtype {arr.dtype}")
+        if np.issubdtype(arr.dtype, np.complexfloating):
+            raise ShapeError(f"{name}: expected real numbers, got complex dtype {arr.dtype}")
+        if arr.dtype.byteorder == ">" or arr.dtype.kind == "u" and arr.dtype.itemsize > 1:
+            # torch reads neither big-endian nor wide unsigned arrays: widen to int64 / native.
+            arr = arr.astype(arr.dtype.newbyteorder("=") if arr.dtype.kind == "f" else np.int64)
         # np.ascontiguousarray would promote 0-d arrays to 1-d; keep scalars scalar.
         t = torch.from_numpy(np.array(arr, order="C", copy=True))
+    if t.is_complex():
+        raise ShapeError(f"{name}: expected real numbers, got complex dtype {t.dtype}")
     if dtype is not None or device is not None:
         t = t.to(dtype=dtype if dtype is not None else t.dtype, device=device)
     return t
 
 
-def check_finite(x: torch.Tensor, name: str) -> None:
-    """Raise :class:`NonFiniteError` if ``x`` holds NaN or Inf."""
+def check_finite(x: torch.Tensor, name: str, error: _Error = NonFiniteError) -> None:
+    """Raise :class:`NonFiniteError` (or ``error``) if ``x`` holds NaN or Inf."""
     if x.is_floating_point() and not bool(torch.isfinite(x).all()):
         n_bad = int((~torch.isfinite(x)).sum())
-        raise NonFiniteError(f"{name}: {n_bad} of {x.numel()} values are NaN or infinite")
+        raise error(f"{name}: {n_bad} of {x.numel()} values are NaN or infinite")
+
+
+def check_dtype(x: torch.Tensor, name: str, kind: str, error: _Error = ShapeError) -> None:
+    """Raise :class:`ShapeError` (or ``error``) unless ``x`` is of ``kind`` "float" or "int".
+
+    Model files use it on their stored tensors: a basis read as integers (a header edited from
+    F32 to I32) would otherwise be converted to floats of 1e9 without a word.
+    """
+    ok = (
+        x.is_floating_point()
+        if kind == "float"
+        else not (x.is_floating_point() or x.is_complex() or x.dtype == torch.bool)
+    )
+    if not ok:
+        want = "a floating dtype" if kind == "float" else "an integer dtype"
+        raise error(f"{name}: expected {want}, got {x.dtype}")
 
 
 def check_shape(x: torch.Tensor, name: str, shape: Sequence[int | None]) -> None:
@@ -112,3 +161,162 @@ def check_indices(idx: Any, n: int, name: str) -> torch.Tensor:
             f"{name}: indices must lie in [0, {n}), got range [{int(t.min())}, {int(t.max())}]"
         )
     return t
+
+
+def check_triangles(
+    triangles: Any,
+    n_vertices: int | None,
+    name: str = "triangles",
+    *,
+    device: torch.device | str | None = None,
+    integral_floats: bool = False,
+    error: _Error | None = None,
+) -> torch.Tensor:
+    """Validate an ``(F, 3)`` triangle index array against ``n_vertices``; returns int64.
+
+    The one triangle check of the library: meshes, models, model files and the mesh operators
+    all use it. Shape and dtype faults raise :class:`ShapeError`, indices out of range
+    :class:`MeshError` (both replaced by ``error`` when given, e.g. ``ModelError`` in a model
+    file). ``integral_floats`` accepts float arrays holding whole numbers (MATLAB stores faces
+    as doubles); a fractional index is always an error, never truncated. A transposed (3, F)
+    array is an error too: reshaping it would scramble the triangles.
+    """
+    f = as_tensor(triangles, name)
+    if f.is_floating_point() and integral_floats:
+        check_finite(f, name, error or ShapeError)
+        if not bool((f == f.round()).all()):
+            raise (error or ShapeError)(
+                f"{name}: expected whole-number vertex indices, got fractional values such as "
+                f"{float(f[f != f.round()][0])!r}"
+            )
+        f = f.long()
+    if f.is_floating_point() or f.dtype == torch.bool:
+        raise (error or ShapeError)(f"{name}: expected integer vertex indices, got dtype {f.dtype}")
+    if f.dim() != 2 or f.shape[1] != 3:
+        hint = (
+            " (stored transposed? expected one row per triangle)"
+            if f.dim() == 2 and (f.shape[0] == 3)
+            else ""
+        )
+        raise (error or ShapeError)(f"{name}: expected shape (F, 3), got {tuple(f.shape)}{hint}")
+    f = f.long()
+    if device is not None:
+        f = f.to(device)
+    if f.numel():
+        lo, hi = int(f.min()), int(f.max())
+        if lo < 0 or (n_vertices is not None and hi >= n_vertices):
+            hint = (
+                " (1-based indices? subtract 1)"
+                if n_vertices is not None and (hi >= n_vertices and lo >= 1)
+                else ""
+            )
+            want = "≥ 0" if n_vertices is None else f"in [0, {n_vertices})"
+            raise (error or MeshError)(
+                f"{name}: indices must lie {want}, got range [{lo}, {hi}]{hint}"
+            )
+    return f
+
+
+def check_orthonormal(
+    components: torch.Tensor,
+    name: str,
+    weights: torch.Tensor | None = None,
+    tol: float = ORTHONORMAL_TOL,
+    error: _Error = NotOrthonormalError,
+    hint: str = "",
+) -> None:
+    """Raise :class:`NotOrthonormalError` unless the basis (K, N, D) is orthonormal in the metric
+    of the per-vertex ``weights`` (N,): ``max |Cᵀ W C − I| ≤ tol``, accumulated in float64."""
+    k, _, d = components.shape
+    flat = components.detach().reshape(k, -1).double()
+    if weights is not None:
+        wc = weights.detach().double().repeat_interleave(d)
+        gram = (flat * wc) @ flat.T
+    else:
+        gram = flat @ flat.T
+    err = float((gram - torch.eye(k, dtype=gram.dtype, device=gram.device)).abs().max())
+    if not err <= tol:
+        raise error(
+            f"{name}: the basis is not orthonormal (max |VᵀV - I| = {err:.3g} > {tol:g}){hint}"
+        )
+
+
+def check_spread(
+    points: torch.Tensor,
+    name: str,
+    min_rank: int = 1,
+    rtol: float = 1e-3,
+) -> torch.Tensor:
+    """Check that a point set (N, D) is spread over at least ``min_rank`` dimensions.
+
+    Computed in float64 on the centred points: the set "coincides" when its RMS radius is at the
+    rounding level of its coordinates (whatever the units), and spans fewer than ``min_rank``
+    dimensions when the ``min_rank``-th singular value is below ``rtol`` times the first
+    (collinear landmarks: ``min_rank=2``; a flat scan: 3). Raises
+    :class:`DegenerateInputError` naming ``name``; returns the (D,) singular values.
+    """
+    x = points.detach().double()
+    if x.shape[0] == 0:
+        raise DegenerateInputError(f"{name}: expected points, got none")
+    centred = x - x.mean(0)
+    radius = float(centred.square().sum(-1).mean().sqrt())
+    magnitude = float(x.abs().max())
+    eps = torch.finfo(points.dtype if points.is_floating_point() else torch.float64).eps
+    if not radius > 16 * eps * magnitude or radius == 0.0:
+        raise DegenerateInputError(
+            f"{name}: all {x.shape[0]} points coincide (RMS spread {radius:.3g} at coordinates "
+            f"of magnitude {magnitude:.3g})"
+        )
+    sv = torch.linalg.svdvals(centred)
+    if min_rank > 1:
+        shape = {2: "on one line (collinear)", 3: "on one plane"}.get(
+            min_rank, f"in fewer than {min_rank} dimensions"
+        )
+        if x.shape[0] < min_rank + 1 or sv.numel() < min_rank:
+            raise DegenerateInputError(
+                f"{name}: expected at least {min_rank + 1} points spanning {min_rank} dimensions, "
+                f"got {x.shape[0]}"
+            )
+        if not float(sv[min_rank - 1]) > rtol * float(sv[0]):
+            ratio = float(sv[min_rank - 1]) / float(sv[0])
+            raise DegenerateInputError(
+                f"{name}: the {x.shape[0]} points lie {shape} (singular-value ratio {ratio:.2g} ≤ "
+                f"{rtol:g})"
+            )
+    return sv
+
+
+def check_mapping(value: Any, name: str, error: _Error = ParameterError) -> dict[str, Any]:
+    """``value`` as a dict (None gives ``{}``); raises ``error`` naming ``name`` for lists,
+    strings and other non-mappings (JSON metadata that is not an object, say)."""
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise error(f"{name}: expected a mapping (JSON object), got {type(value).__name__}")
+    return dict(value)
+
+
+def check_landmark_indices(
+    landmarks: Any, n: int, name: str = "landmarks", error: _Error = ParameterError
+) -> dict[str, int]:
+    """A name → vertex index mapping checked against ``n`` vertices; returns ``{str: int}``.
+
+    Whole numbers (Python, numpy or 0-d torch integers, or floats such as 3.0) are accepted;
+    strings, booleans, fractions, sequences and indices outside [0, n) raise ``error``.
+    """
+    out: dict[str, int] = {}
+    for key, value in check_mapping(landmarks, name, error).items():
+        idx = (
+            value.item()
+            if isinstance(value, (torch.Tensor, np.ndarray))
+            and (value.size == 1 if isinstance(value, np.ndarray) else value.numel() == 1)
+            else value
+        )
+        if isinstance(idx, float) and idx.is_integer():
+            idx = int(idx)
+        if isinstance(idx, bool) or not isinstance(idx, (int, np.integer)):
+            raise error(f"{name}[{key!r}]: expected a vertex index, got {value!r}")
+        if not 0 <= int(idx) < n:
+            raise error(f"{name}[{key!r}]: vertex index {int(idx)} outside [0, {n})")
+        out[str(key)] = int(idx)
+    return out

@@ -13,12 +13,13 @@ symmetry plane is x = 0; rigid motions act as ``points @ R.T + t``.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 
-from torchcranio._checks import as_tensor, check_finite
+from torchcranio._checks import as_tensor, check_finite, check_indices, check_triangles
 from torchcranio.errors import MeshError, ShapeError
 
 __all__ = ["Mesh", "as_mesh"]
@@ -104,25 +105,26 @@ def as_mesh(obj: Any, name: str = "mesh", dtype: torch.dtype | None = None) -> M
         )
     v = as_tensor(src_v, f"{name}.vertices")
     v = v.to(dtype) if dtype is not None else (v if v.is_floating_point() else v.double())
-    f = as_tensor(src_f, f"{name}.triangles")
     if v.dim() != 2 or v.shape[1] != 3:
         raise ShapeError(f"{name}.vertices: expected shape (V, 3), got {tuple(v.shape)}")
-    if f.dim() != 2 or f.shape[1] != 3:
-        raise ShapeError(f"{name}.triangles: expected shape (F, 3), got {tuple(f.shape)}")
-    if f.is_floating_point():
-        raise ShapeError(f"{name}.triangles: expected integer indices, got dtype {f.dtype}")
     check_finite(v, f"{name}.vertices")
-    f = f.long()
-    if f.numel() and (int(f.min()) < 0 or int(f.max()) >= v.shape[0]):
+    f = check_triangles(src_f, v.shape[0], f"{name}.triangles")
+    raw_landmarks = extra.get("landmarks") or {}
+    if not isinstance(raw_landmarks, Mapping):
         raise MeshError(
-            f"{name}.triangles: indices must lie in [0, {v.shape[0]}), got range "
-            f"[{int(f.min())}, {int(f.max())}] (1-based indices? subtract 1)"
+            f"{name}.landmarks: expected a name → index or name → position mapping, got "
+            f"{type(raw_landmarks).__name__}"
         )
-    landmarks = dict(extra.get("landmarks") or {})
+    landmarks = dict(raw_landmarks)
+    regions_src = extra.get("regions") or {}
+    if not isinstance(regions_src, Mapping):
+        raise MeshError(
+            f"{name}.regions: expected a name → vertex indices mapping, got "
+            f"{type(regions_src).__name__}"
+        )
     regions = {
-        k: as_tensor(r, f"{name}.regions[{k!r}]").long()
-        for k, r in (extra.get("regions") or {}).items()
+        k: check_indices(r, v.shape[0], f"{name}.regions[{k!r}]") for k, r in regions_src.items()
     }
     sym = extra.get("sym")
-    sym = None if sym is None else as_tensor(sym, f"{name}.sym").long()
+    sym = None if sym is None else check_indices(sym, v.shape[0], f"{name}.sym")
     return Mesh(v, f, landmarks, regions, sym)

@@ -12,10 +12,10 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from torchcranio._checks import as_tensor, check_finite
+from torchcranio._checks import as_tensor, check_finite, check_triangles
 from torchcranio.building.gpa import generalized_procrustes
 from torchcranio.building.pca import pca
-from torchcranio.errors import MeshError, ParameterError, ShapeError
+from torchcranio.errors import DegenerateInputError, MeshError, ParameterError, ShapeError
 
 if TYPE_CHECKING:
     from torchcranio.models.linear import LinearModel
@@ -110,17 +110,7 @@ def build_model(
         x = x.to(torch.get_default_dtype())
     check_finite(x, "meshes")
     tri_src = triangles if triangles is not None else mesh_tri
-    tri = None
-    if tri_src is not None:
-        tri = as_tensor(tri_src, "triangles")
-        if tri.is_floating_point() or tri.dim() != 2 or tri.shape[1] != 3:
-            raise ShapeError(f"triangles: expected an integer (F, 3) array, got {tuple(tri.shape)}")
-        tri = tri.long()
-        if tri.numel() and (int(tri.min()) < 0 or int(tri.max()) >= x.shape[1]):
-            raise MeshError(
-                f"triangles: indices must lie in [0, {x.shape[1]}), got range "
-                f"[{int(tri.min())}, {int(tri.max())}]"
-            )
+    tri = None if tri_src is None else check_triangles(tri_src, x.shape[1], "triangles")
     if weighted and (tri is None or x.shape[2] != 3):
         raise ParameterError("weighted: the triangle-area mass needs triangles of 3D meshes")
 
@@ -135,7 +125,10 @@ def build_model(
         raise ParameterError(f"align: expected 'gpa' or None, got {align!r}")
 
     mass = vertex_mass(aligned.mean(0), tri) if weighted else None
-    res = pca(aligned, weights=mass, n_components=n_components)
+    try:
+        res = pca(aligned, weights=mass, n_components=n_components)
+    except DegenerateInputError as exc:  # pca names its argument "data"; ours is "meshes"
+        raise DegenerateInputError(str(exc).replace("data:", "meshes:", 1)) from exc
     meta = {
         "builder": "torchcranio.build_model",
         "n_samples": res.n_samples,

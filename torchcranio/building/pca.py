@@ -12,6 +12,8 @@ copied whole: peak memory stays near the input plus the output basis.
 
 from __future__ import annotations
 
+import math
+import warnings
 from typing import Any, NamedTuple
 
 import torch
@@ -73,6 +75,7 @@ def pca(
     n_components: int | None = None,
     rtol: float = 1e-10,
     method: str = "auto",
+    noise_rtol: float | None = None,
     n_iter: int = 4,
     generator: torch.Generator | None = None,
 ) -> PCAResult:
@@ -85,6 +88,12 @@ def pca(
         n_components: keep at most this many components (default: all with variance above
             ``rtol`` times the largest, at most S - 1).
         rtol: relative threshold under which variances count as zero.
+        noise_rtol: components whose per-vertex RMS displacement (σ / √N) is at most this
+            times the mean shape's RMS radius are alignment / rounding residue: they are
+            dropped with a warning, and :class:`DegenerateInputError` is raised when no
+            component is above that floor (e.g. rigidly moved copies of one mesh). Default
+            ``max(1e-9, 64 · eps)`` of the data's dtype (float32: 7.6e-6, float64: 1e-9); 0
+            turns the floor off.
         method: ``"gram"`` (S x S eigenproblem), ``"covariance"`` (N·D x N·D), ``"randomized"``
             (Halko, Martinsson & Tropp 2011: a randomized range finder with ``n_iter`` power
             iterations over the data, for ``n_components`` ≪ S; needs ``n_components``), or
@@ -121,6 +130,10 @@ def pca(
         if bool((w <= 0).any()):
             raise ParameterError("weights: expected a positive mass at every vertex")
         w = normalise_mass(w)
+    if noise_rtol is None:
+        noise_rtol = max(1e-9, 64 * torch.finfo(x.dtype).eps)
+    elif not noise_rtol >= 0:
+        raise ParameterError(f"noise_rtol: expected a number ≥ 0, got {noise_rtol!r}")
     if n_components is not None and int(n_components) < 1:
         raise ParameterError(f"n_components: expected ≥ 1, got {n_components}")
     if method not in ("auto", "gram", "covariance", "randomized"):
@@ -151,6 +164,7 @@ def pca(
     if total <= 0:
         raise DegenerateInputError("data: all samples are identical; there is no variation")
     keep = int((evals > rtol * evals[0]).sum())
+    keep = _above_noise_floor(evals, keep, mean.reshape(n, d), s, noise_rtol)
     if n_components is not None:
         keep = min(keep, int(n_components))
     keep = max(1, keep)
@@ -164,6 +178,38 @@ def pca(
     comps = comps.reshape(keep, n, d)
     stddev = (evals / (s - 1)).sqrt().to(x.dtype)
     return PCAResult(mean.to(x.dtype).reshape(n, d), comps, stddev, total, s)
+
+
+def _above_noise_floor(
+    evals: torch.Tensor, keep: int, mean: torch.Tensor, s: int, noise_rtol: float
+) -> int:
+    """How many of the leading ``keep`` eigenvalues are above the noise floor.
+
+    A component of standard deviation σ moves each of the N vertices by σ / √N on average (its
+    direction has unit norm); when that is at most ``noise_rtol`` times the RMS radius of the
+    mean shape it is what the alignment's tolerance and rounding leave behind (rigidly moved
+    copies of one mesh give σ ≈ 1e-12 mm in float64, 1e-5 mm in float32), not variation. Such
+    components are dropped with a warning; when none is left the data have no variation at all.
+    """
+    n = mean.shape[0]
+    radius = float((mean - mean.mean(0)).square().sum(-1).mean().sqrt())
+    floor_sd = noise_rtol * radius * math.sqrt(n)
+    sd = (evals[:keep].clamp_min(0) / (s - 1)).sqrt()
+    real = int((sd > floor_sd).sum())
+    if real == 0:
+        raise DegenerateInputError(
+            f"data: the {s} samples differ only at the rounding / alignment level (largest "
+            f"standard deviation {float(sd[0]):.3g} ≤ noise floor {floor_sd:.3g}, "
+            f"{noise_rtol:g} × the mean's RMS radius per vertex): no shape variation to model "
+            "(copies of one mesh, moved rigidly?)"
+        )
+    if real < keep:
+        warnings.warn(
+            f"pca: dropped {keep - real} of {keep} components at the noise floor (standard "
+            f"deviations ≤ {floor_sd:.3g}); they hold rounding / alignment residue, not variation",
+            stacklevel=3,
+        )
+    return real
 
 
 def _gram_route(flat: torch.Tensor, mean: torch.Tensor, wc: torch.Tensor | None, block: int):

@@ -186,12 +186,97 @@ def _check_inputs(
     return x, ids, w, k, lam, batched
 
 
+class _Frame(NamedTuple):
+    """The normalisation of a landmark problem (float64 constants, no gradient): targets
+    ``(x − centre) / scale`` per batch element, model points ``(X − model_centre) /
+    model_scale`` (``model_centre`` is zero today; kept so the inverse stays general)."""
+
+    centre: torch.Tensor  # (B, q)
+    scale: float
+    model_centre: torch.Tensor  # (3,)
+    model_scale: float
+
+
+def _spread(points: torch.Tensor, observed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Centroids (B, q) and RMS radii (B,) of the observed points (B, L, q), in float64."""
+    x = points.detach().double()
+    m = observed.double()
+    n = m.sum(-1).clamp_min(1.0)
+    centre = (x * m[..., None]).sum(1) / n[:, None]
+    radius = (((x - centre[:, None]).square().sum(-1) * m).sum(-1) / n).sqrt()
+    return centre, radius
+
+
 def _landmark_problem(
-    model: Any, ids: torch.Tensor, k: int, x: torch.Tensor, w: torch.Tensor | None, lam: float
-) -> _solver.Problem:
-    mean = model.mean[ids]  # (L, 3)
+    model: Any,
+    ids: torch.Tensor,
+    k: int,
+    x: torch.Tensor,
+    w: torch.Tensor | None,
+    lam: float,
+    name: str,
+    common_scale: bool = False,
+) -> tuple[_solver.Problem, _Frame]:
+    """The fitting problem, centred and scaled to unit size on both sides.
+
+    The minimiser is equivariant under that normalisation (the prior is divided by the square
+    of the targets' scale), so the result is the same in exact arithmetic, and coordinates of
+    1e8 or 1e-6 are solved as well as millimetres. The constants are computed in float64 and
+    carry no gradient: the fit does not depend on them, so the gradients are unchanged.
+    Degenerate targets (all observed landmarks at one place) and model landmarks raise
+    :class:`DegenerateInputError` naming the argument.
+    """
+    b, n_lm, _ = x.shape
+    observed = torch.ones(b, n_lm, dtype=torch.bool, device=x.device)
+    if w is not None:
+        observed = (w > 0).expand(b, n_lm)
+    centre, radius = _spread(x, observed)
+    magnitude = (x.detach().double().abs() * observed[..., None]).amax((1, 2))
+    tiny = 4.0 * torch.finfo(x.dtype).eps
+    flat = ~(radius > tiny * magnitude) | ~(radius > 0)
+    if bool(flat.any()):
+        e = int(flat.nonzero()[0, 0])
+        raise DegenerateInputError(
+            f"{name}: all {int(observed[e].sum())} observed landmarks of batch element {e} lie at "
+            "one place; neither pose nor shape is defined"
+        )
+    lm = model.mean.detach()[ids].double()[None]
+    m_centre, m_radius = _spread(lm, torch.ones(1, n_lm, dtype=torch.bool, device=lm.device))
+    if not float(m_radius[0]) > float(tiny * lm.abs().max()):
+        raise DegenerateInputError(
+            "vertex_ids: the model's landmark vertices lie at one place; no pose is defined"
+        )
+    scale = float(radius.square().mean().sqrt())
+    model_scale = scale if common_scale else float(m_radius[0])
+    # The model is scaled but not moved: eos's linear start keeps the affine camera's
+    # translation, which is equivariant under scaling and target shifts only.
+    frame = _Frame(centre, scale, torch.zeros_like(m_centre[0]), model_scale)
+    dt = x.dtype
+    mean = (model.mean[ids] - frame.model_centre.to(dt)) / model_scale  # (L, 3)
     basis = (model.components[:k, ids] * model.stddev[:k, None, None]).permute(1, 2, 0)
-    return _solver.make_problem(mean, basis.contiguous(), x, w, lam)
+    targets = (x - centre.to(dt)[:, None]) / scale
+    problem = _solver.make_problem(
+        mean, (basis / model_scale).contiguous(), targets, w, lam / scale**2
+    )
+    return problem, frame
+
+
+def _to_caller(fit: LandmarkFit, frame: _Frame) -> LandmarkFit:
+    """A batched fit of the normalised problem in the caller's units (inverse of the frame)."""
+    dt = fit.points.dtype
+    c = frame.centre.to(dt)
+    ratio = frame.scale / frame.model_scale
+    s = fit.s * ratio
+    q = c.shape[-1]
+    moved_centre = (fit.R @ frame.model_centre.to(dt))[:, :q]  # (B, q): R m
+    t = fit.t * frame.scale + c - s[:, None] * moved_centre
+    return fit._replace(
+        s=s,
+        t=t,
+        reprojection_error=fit.reprojection_error * frame.scale,
+        energy=fit.energy * frame.scale**2,
+        points=fit.points * frame.scale + c[:, None],
+    )
 
 
 def _rms(p: _solver.Problem, r: torch.Tensor) -> torch.Tensor:
@@ -273,12 +358,17 @@ def fit_landmarks_2d(
     )
     n_iter = _int_param(n_iter, "n_iter", 0)
     n_alternations = _int_param(n_alternations, "n_alternations", 1)
-    p = _landmark_problem(model, ids, k, x, w, lam)
+    p, frame = _landmark_problem(model, ids, k, x, w, lam, "landmarks")
     if _flat(p, p.mean[None]):
         raise DegenerateInputError(
             "vertex_ids: the model's landmarks lie on a plane or a line; the camera is undetermined"
         )
-    return _chunked(p, batched, lambda q: _fit_2d(q, n_iter, n_alternations, float(ftol)))
+    fit = _chunked(p, True, lambda q: _fit_2d(q, n_iter, n_alternations, float(ftol)))
+    return _unbatched(_to_caller(fit, frame), batched)
+
+
+def _unbatched(fit: LandmarkFit, batched: bool) -> LandmarkFit:
+    return fit if batched else LandmarkFit(*(v[0] for v in fit[:-1]), fit.iterations)
 
 
 def _fit_2d(p: _solver.Problem, n_iter: int, n_alternations: int, ftol: float) -> LandmarkFit:
@@ -388,10 +478,10 @@ def fit_landmarks_3d(
     )
     n_iter = _int_param(n_iter, "n_iter", 0)
     n_alternations = _int_param(n_alternations, "n_alternations", 1)
-    p = _landmark_problem(model, ids, k, x, w, lam)
-    return _chunked(
-        p, batched, lambda q: _fit_3d(q, n_iter, n_alternations, bool(scale), float(ftol))
-    )
+    # A rigid fit keeps s = 1: both sides then share one length unit.
+    p, frame = _landmark_problem(model, ids, k, x, w, lam, "points", common_scale=not scale)
+    fit = _chunked(p, True, lambda q: _fit_3d(q, n_iter, n_alternations, bool(scale), float(ftol)))
+    return _unbatched(_to_caller(fit, frame), batched)
 
 
 def _similarity(p: _solver.Problem, X: torch.Tensor, scale: bool) -> Pose:

@@ -1,4 +1,5 @@
-"""Helpers shared by the mesh operators: triangle validation and torch <-> scipy sparse conversion.
+"""Helpers shared by the mesh operators: vertex validation (triangles go through
+:func:`torchcranio._checks.check_triangles`) and torch <-> scipy sparse conversion.
 
 The operators in this package return ``torch`` sparse COO tensors; the direct solvers they feed
 (scipy SuperLU, cholespy) work on scipy CSC/CSR matrices, so the two conversions live here once.
@@ -12,8 +13,8 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from torchcranio._checks import as_tensor, check_finite
-from torchcranio.errors import MeshError, ShapeError
+from torchcranio._checks import as_tensor, check_finite, check_triangles
+from torchcranio.errors import ShapeError
 
 __all__ = ["check_vertices", "check_triangles", "to_scipy_sparse", "from_scipy_sparse"]
 
@@ -27,27 +28,6 @@ def check_vertices(vertices: Any, name: str = "vertices") -> torch.Tensor:
         raise ShapeError(f"{name}: expected shape (V, 3), got {tuple(v.shape)}")
     check_finite(v, name)
     return v
-
-
-def check_triangles(
-    triangles: Any, n_vertices: int | None, name: str = "triangles", device: Any = None
-) -> torch.Tensor:
-    """Validate an ``(F, 3)`` integer triangle array against ``n_vertices``; returns int64."""
-    f = as_tensor(triangles, name)
-    if f.is_floating_point() or f.dtype == torch.bool:
-        raise ShapeError(f"{name}: expected integer vertex indices, got dtype {f.dtype}")
-    if f.dim() != 2 or f.shape[1] != 3:
-        raise ShapeError(f"{name}: expected shape (F, 3), got {tuple(f.shape)}")
-    f = f.long()
-    if device is not None:
-        f = f.to(device)
-    if f.numel():
-        lo, hi = int(f.min()), int(f.max())
-        if lo < 0 or (n_vertices is not None and hi >= n_vertices):
-            raise MeshError(
-                f"{name}: indices must lie in [0, {n_vertices}), got range [{lo}, {hi}]"
-            )
-    return f
 
 
 def to_scipy_sparse(matrix: torch.Tensor, fmt: str = "csc") -> sp.spmatrix:

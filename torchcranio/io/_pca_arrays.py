@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchcranio._checks import check_orthonormal
 from torchcranio.errors import ModelError, NotOrthonormalError
 
 __all__ = ["check_pca_arrays", "pca_components"]
@@ -30,6 +31,13 @@ def check_pca_arrays(
     mean_name, basis_name, var_name = names
     if mean.size == 0 or mean.size % 3:
         raise ModelError(f"{path}: {mean_name} must hold 3N values, got {mean.size}")
+    if var.size == 0 or basis.size == 0:
+        raise ModelError(
+            f"{path}: {basis_name} / {var_name} hold no component (shapes {basis.shape}, "
+            f"{var.shape}); a model needs at least one"
+        )
+    if basis.ndim > 2:
+        raise ModelError(f"{path}: {basis_name} must be a (3N, K) matrix, got shape {basis.shape}")
     basis = basis.reshape(mean.size, -1) if basis.ndim < 2 else basis
     if basis.shape != (mean.size, var.size):
         raise ModelError(
@@ -55,16 +63,19 @@ def pca_components(
     A basis further than ``tol`` from orthonormal raises NotOrthonormalError unless
     ``reorthonormalise``, which re-diagonalises the covariance it spans.
     """
-    from torchcranio.models.linear import orthonormalise, orthonormality_error
+    from torchcranio.models.linear import orthonormalise
 
     comps = torch.from_numpy(np.ascontiguousarray(basis.T)).reshape(var.size, n, 3)
     sd = torch.from_numpy(np.sqrt(var))
-    err = orthonormality_error(comps)
-    if err > tol:
+    try:
+        check_orthonormal(
+            comps,
+            f"{path}: the columns of {basis_name}",
+            tol=tol,
+            hint="; load(..., reorthonormalise=True) re-diagonalises the covariance",
+        )
+    except NotOrthonormalError:
         if not reorthonormalise:
-            raise NotOrthonormalError(
-                f"{path}: the columns of {basis_name} are not orthonormal (max |VᵀV - I| = "
-                f"{err:.3g}); load(..., reorthonormalise=True) re-diagonalises the covariance"
-            )
+            raise
         comps, sd = orthonormalise(comps, sd)
     return comps, sd

@@ -16,13 +16,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from torchcranio._checks import ORTHONORMAL_TOL, check_triangles
 from torchcranio.errors import FileFormatError, ModelError
 from torchcranio.io._pca_arrays import check_pca_arrays, pca_components
 
 __all__ = ["load_lyhm", "save_lyhm", "ORTHONORMAL_TOL"]
 
-# Largest |VᵀV - I| accepted as orthonormal (float32-stored bases of 10⁵ rows reach ~1e-5).
-ORTHONORMAL_TOL = 1e-4
 _PARTS = {"shape": "shp", "texture": "tex", "color": "tex", "colour": "tex"}
 
 
@@ -58,9 +57,14 @@ def _field(struct: Any, name: str, where: str, path: Path) -> np.ndarray:
         raise FileFormatError(f"{path}: missing field {where}.{name}")
     value = struct[name]
     try:
-        arr = np.asarray(value, dtype=np.float64)
+        raw = np.asarray(value)
+        if raw.dtype.kind not in "biuf":
+            raise TypeError(f"dtype {raw.dtype}")
+        arr = raw.astype(np.float64)
     except (TypeError, ValueError) as exc:
-        raise FileFormatError(f"{path}: field {where}.{name} is not numeric") from exc
+        raise FileFormatError(
+            f"{path}: field {where}.{name} is not a real numeric array ({exc})"
+        ) from exc
     if not np.isfinite(arr).all():
         raise FileFormatError(f"{path}: field {where}.{name} holds NaN or infinite values")
     return arr
@@ -74,23 +78,25 @@ def _faces(data: dict[str, Any], n: int, path: Path) -> np.ndarray | None:
     if raw is None:
         raise FileFormatError(f"{path}: missing field tri.faces")
     f = np.asarray(raw)
-    if f.size % 3 or not np.issubdtype(f.dtype, np.number):
-        raise FileFormatError(f"{path}: tri.faces must be an (F, 3) array, got shape {f.shape}")
-    f = f.reshape(-1, 3) if f.ndim != 2 or f.shape[1] != 3 else f
-    if np.issubdtype(f.dtype, np.floating) and not np.all(f == np.round(f)):
-        raise FileFormatError(f"{path}: tri.faces holds non-integer indices")
-    f = f.astype(np.int64)
-    if f.size and f.min() == 0:
+    if f.dtype.kind not in "biuf":
+        raise FileFormatError(f"{path}: tri.faces must be a numeric (F, 3) array, got {f.dtype}")
+    # The published layout only: a (3, F) or (F·3/2, 2) array reshaped would scramble triangles.
+    tri = check_triangles(
+        f, None, f"{path}: tri.faces", integral_floats=True, error=ModelError
+    ).numpy()
+    if tri.size and tri.min() == 0:
         raise ModelError(
             f"{path}: tri.faces holds index 0; LYHM faces are 1-based (was the file written "
             "with 0-based indices?)"
         )
-    if f.size and (f.min() < 1 or f.max() > n):
+    if tri.size and tri.max() > n:
         raise ModelError(
-            f"{path}: tri.faces indices must lie in [1, {n}], got range [{f.min()}, {f.max()}]"
+            f"{path}: tri.faces indices must lie in [1, {n}] (1-based), got range "
+            f"[{tri.min()}, {tri.max()}]"
         )
     # 1-based clockwise → 0-based counter-clockwise.
-    return (f - 1)[:, [0, 2, 1]]
+    f = tri - 1
+    return f[:, [0, 2, 1]]
 
 
 def _part_model(

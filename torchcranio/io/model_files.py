@@ -28,7 +28,8 @@ from typing import Any
 
 import torch
 
-from torchcranio.errors import FileFormatError, ModelError, TorchcranioError
+from torchcranio._checks import ORTHONORMAL_TOL, check_finite
+from torchcranio.errors import FileFormatError, ModelError, NotOrthonormalError, TorchcranioError
 
 __all__ = [
     "FORMAT_VERSION",
@@ -163,6 +164,9 @@ def _save_native(model: Any, path: Path) -> None:
         "class": name,
         "module": type(model).__module__,
         "metadata": meta,
+        # How far from orthonormal each linear part was when written: a model built with a
+        # skewed basis on purpose still loads, a basis damaged later does not.
+        "orthonormality": {where: err for where, err, _ in _linear_parts(model)},
     }
     try:
         text = json.dumps(header)
@@ -172,7 +176,7 @@ def _save_native(model: Any, path: Path) -> None:
     save_file(clean, str(path), metadata={_HEADER_KEY: text})
 
 
-def _load_native(path: Path) -> Any:
+def _load_native(path: Path, reorthonormalise: bool = False) -> Any:
     from safetensors import SafetensorError, safe_open
 
     try:
@@ -187,6 +191,10 @@ def _load_native(path: Path) -> Any:
         info = json.loads(header[_HEADER_KEY])
     except json.JSONDecodeError as exc:
         raise FileFormatError(f"{path}: the torchcranio metadata is not valid JSON") from exc
+    if not isinstance(info, dict):
+        raise FileFormatError(
+            f"{path}: the torchcranio metadata must be a JSON object, got {type(info).__name__}"
+        )
     version = info.get("format_version")
     if not isinstance(version, int) or version > FORMAT_VERSION:
         raise FileFormatError(
@@ -198,10 +206,66 @@ def _load_native(path: Path) -> Any:
     if cls is None:
         raise FileFormatError(f"{path}: unknown model class {name!r} (not registered)")
     for key, value in tensors.items():
-        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
-            raise FileFormatError(f"{path}: tensor {key!r} holds NaN or infinite values")
+        check_finite(value, f"{path}: tensor {key!r}", FileFormatError)
+    meta = info.get("metadata") or {}
+    if not isinstance(meta, dict):
+        raise FileFormatError(
+            f"{path}: the model metadata must be a JSON object, got {type(meta).__name__}"
+        )
     with _about(path):
-        return cls.from_native(tensors, info.get("metadata") or {})
+        try:
+            model = cls.from_native(tensors, meta)
+        except TorchcranioError:
+            raise
+        except (TypeError, ValueError, KeyError, AttributeError, IndexError, RuntimeError) as exc:
+            # A class's reader meeting content it did not expect: still the file's fault.
+            raise FileFormatError(
+                f"inconsistent {name} content ({type(exc).__name__}: {exc})"
+            ) from exc
+        _check_bases(model, info.get("orthonormality"), reorthonormalise)
+        return model
+
+
+def _linear_parts(model: Any) -> Iterator[tuple[str, float, Any]]:
+    """(name, orthonormality error in its mass metric, module) of each linear part."""
+    if not isinstance(model, torch.nn.Module):
+        return
+    from torchcranio.models.linear import orthonormality_error
+
+    for name, part in model.named_modules():
+        comps = getattr(part, "components", None)
+        if not isinstance(comps, torch.Tensor) or comps.dim() != 3 or comps.shape[0] == 0:
+            continue
+        weights = getattr(part, "weights", None)
+        weights = weights if isinstance(weights, torch.Tensor) else None
+        where = f"{name + '.' if name else ''}components"
+        yield where, orthonormality_error(comps, weights), part
+
+
+def _check_bases(model: Any, recorded: Any, reorthonormalise: bool) -> None:
+    """Every linear part of a loaded model must be as orthonormal (in its mass metric) as when
+    it was written (files without that record: within ORTHONORMAL_TOL), so that a tampered or
+    mis-typed file shows up here rather than as wrong shapes later."""
+    recorded = recorded if isinstance(recorded, dict) else {}
+    for where, err, part in _linear_parts(model):
+        before = recorded.get(where)
+        tol = ORTHONORMAL_TOL
+        if isinstance(before, (int, float)) and not isinstance(before, bool):
+            tol = max(tol, 1.01 * float(before) + 1e-9)
+        if err <= tol:
+            continue
+        if not reorthonormalise or not hasattr(part, "stddev"):
+            raise NotOrthonormalError(
+                f"{where}: the basis is not orthonormal (max |VᵀWV - I| = {err:.3g} > {tol:.3g}); "
+                "the file is damaged or was edited (load(..., reorthonormalise=True) "
+                "re-diagonalises the covariance)"
+            )
+        from torchcranio.models.linear import orthonormalise
+
+        weights = getattr(part, "weights", None)
+        new_c, new_sd = orthonormalise(part.components.detach(), part.stddev.detach(), weights)
+        part.components = torch.nn.Parameter(new_c.contiguous(), requires_grad=False)
+        part.stddev = torch.nn.Parameter(new_sd.contiguous(), requires_grad=False)
 
 
 # -- public ------------------------------------------------------------------------------------
@@ -219,7 +283,8 @@ def load(
             ``"expression"`` to get that LinearModel alone; default: the shape model, or a
             :class:`~torchcranio.models.linear.ShapeTextureModel` when the file has colours.
         reorthonormalise: re-diagonalise a basis that is not orthonormal instead of raising
-            :class:`~torchcranio.errors.NotOrthonormalError` (LYHM / statismo files).
+            :class:`~torchcranio.errors.NotOrthonormalError` (every format; native files are
+            checked in the metric of their stored mass).
         dtype: parameter dtype (default: float32 for LYHM / statismo files, the stored dtype
             for native files).
 
@@ -231,7 +296,7 @@ def load(
     if fmt == "native":
         if part is not None:
             raise FileFormatError(f"{p}: part={part!r} applies to LYHM / statismo files only")
-        model = _load_native(p)
+        model = _load_native(p, reorthonormalise)
         if dtype is not None and isinstance(model, torch.nn.Module):
             model = model.to(dtype)
         return model

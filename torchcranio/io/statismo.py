@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from torchcranio._checks import ORTHONORMAL_TOL, check_triangles
 from torchcranio.errors import FileFormatError, ModelError
 from torchcranio.io._pca_arrays import check_pca_arrays, pca_components
 
@@ -41,7 +42,9 @@ def _dataset(fh: Any, name: str, path: Path) -> np.ndarray:
         arr = np.asarray(fh[name][()])
     except (OSError, ValueError) as exc:
         raise FileFormatError(f"{path}: cannot read /{name} (truncated file?): {exc}") from exc
-    if arr.dtype.kind in "fc" and not np.isfinite(arr).all():
+    if arr.dtype.kind not in "biuf":
+        raise FileFormatError(f"{path}: /{name} must hold real numbers, got dtype {arr.dtype}")
+    if arr.dtype.kind == "f" and not np.isfinite(arr).all():
         raise FileFormatError(f"{path}: /{name} holds NaN or infinite values")
     return arr
 
@@ -49,7 +52,6 @@ def _dataset(fh: Any, name: str, path: Path) -> np.ndarray:
 def _read_part(
     fh: Any, prefix: str, path: Path, reorthonormalise: bool, dtype: torch.dtype | None
 ) -> Any:
-    from torchcranio.io.lyhm import ORTHONORMAL_TOL
     from torchcranio.models.linear import LinearModel
 
     g = f"{prefix}/" if prefix else ""
@@ -60,20 +62,25 @@ def _read_part(
     n, basis = check_pca_arrays(mean, basis, var, path, names)
     noise = 0.0
     if f"{g}model/noiseVariance" in fh:
-        noise = float(np.asarray(_dataset(fh, f"{g}model/noiseVariance", path)).ravel()[0])
+        raw = np.asarray(_dataset(fh, f"{g}model/noiseVariance", path)).ravel()
+        if raw.size != 1 or not raw[0] >= 0:
+            raise ModelError(
+                f"{path}: /{g}model/noiseVariance must be one value ≥ 0, got {raw.tolist()[:4]}"
+            )
+        noise = float(raw[0])
 
     tri = None
     if f"{g}representer/cells" in fh:
         cells = _dataset(fh, f"{g}representer/cells", path)
         if cells.ndim != 2 or 3 not in cells.shape:
             raise ModelError(f"{path}: /{g}representer/cells must be (3, F), got {cells.shape}")
-        tri = (cells.T if cells.shape[0] == 3 else cells).astype(np.int64)
-        if tri.size and (tri.min() < 0 or tri.max() >= n):
-            hint = " (1-based indices? statismo cells are 0-based)" if tri.max() == n else ""
-            raise ModelError(
-                f"{path}: /{g}representer/cells indices must lie in [0, {n}), got range "
-                f"[{tri.min()}, {tri.max()}]{hint}"
-            )
+        where = f"{path}: /{g}representer/cells"
+        try:
+            tri = check_triangles(
+                cells.T if cells.shape[0] == 3 else cells, n, where, error=ModelError
+            ).numpy()
+        except ModelError as exc:
+            raise ModelError(f"{exc} (statismo cells are 0-based)") from exc
     if f"{g}representer/points" in fh:
         pts = _dataset(fh, f"{g}representer/points", path)
         if pts.size != mean.size:

@@ -23,7 +23,16 @@ from typing import Any, NamedTuple
 import torch
 from torch import nn
 
-from torchcranio._checks import as_tensor, check_finite, check_indices, check_points
+from torchcranio._checks import (
+    as_tensor,
+    check_dtype,
+    check_finite,
+    check_indices,
+    check_landmark_indices,
+    check_mapping,
+    check_points,
+    check_triangles,
+)
 from torchcranio.errors import ModelError, NumericalError, ParameterError, ShapeError
 
 __all__ = [
@@ -245,18 +254,7 @@ class LinearModel(nn.Module):
 
         tri = None
         if triangles is not None:
-            tri = as_tensor(triangles, "triangles")
-            if tri.is_floating_point() or tri.dim() != 2 or tri.shape[1] != 3:
-                raise ModelError(
-                    f"triangles: expected an integer (F, 3) array, got {tuple(tri.shape)} "
-                    f"of dtype {tri.dtype}"
-                )
-            tri = tri.long().contiguous()
-            if tri.numel() and (int(tri.min()) < 0 or int(tri.max()) >= n):
-                raise ModelError(
-                    f"triangles: indices must lie in [0, {n}), got range "
-                    f"[{int(tri.min())}, {int(tri.max())}] (1-based indices? subtract 1)"
-                )
+            tri = check_triangles(triangles, n, "triangles", error=ModelError).contiguous()
         self.register_buffer("triangles", tri)
 
         w = None
@@ -276,13 +274,8 @@ class LinearModel(nn.Module):
                 raise ModelError("sym: expected an (N,) involution with sym[sym[i]] == i")
         self.register_buffer("sym", s)
 
-        self.landmarks: dict[str, int] = {}
-        for name, idx in dict(landmarks or {}).items():
-            i = int(idx)
-            if not 0 <= i < n:
-                raise ModelError(f"landmarks[{name!r}]: vertex index {i} outside [0, {n})")
-            self.landmarks[str(name)] = i
-        self.metadata: dict[str, Any] = dict(metadata or {})
+        self.landmarks: dict[str, int] = check_landmark_indices(landmarks, n, error=ModelError)
+        self.metadata: dict[str, Any] = check_mapping(metadata, "metadata", ModelError)
 
     # -- sizes ---------------------------------------------------------------------------------
     @property
@@ -323,6 +316,8 @@ class LinearModel(nn.Module):
         c = as_tensor(coeffs, name)
         if c.dim() not in (1, 2):
             raise ShapeError(f"{name}: expected shape (B, k) or (k,), got {tuple(c.shape)}")
+        if c.shape[-1] == 0:  # no coefficient given: all are zero, the mean shape
+            c = c.new_zeros((*c.shape[:-1], 1))
         if c.shape[-1] > self.n_components:
             raise ShapeError(
                 f"{name}: {c.shape[-1]} coefficients given but the model has only "
@@ -676,10 +671,17 @@ class LinearModel(nn.Module):
 
     @staticmethod
     def _require_basis(tensors: Mapping[str, torch.Tensor]) -> None:
-        """Raise ModelError unless a native file's tensors hold the mean, components and stddev."""
+        """Raise ModelError unless a native file's tensors hold the mean, components and stddev,
+        with floating values (and integer triangles / symmetry map)."""
         for name in ("mean", "components", "stddev"):
             if name not in tensors:
                 raise ModelError(f"missing tensor {name!r}")
+        for name in ("mean", "components", "stddev", "weights"):
+            if name in tensors:
+                check_dtype(tensors[name], f"tensor {name!r}", "float", ModelError)
+        for name in ("triangles", "sym"):
+            if name in tensors:
+                check_dtype(tensors[name], f"tensor {name!r}", "int", ModelError)
 
     def to_native(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
         """Tensors and JSON metadata for the native ``.safetensors`` format."""
@@ -697,6 +699,7 @@ class LinearModel(nn.Module):
     ) -> LinearModel:
         """Inverse of :meth:`to_native`; keeps the stored floating dtype."""
         cls._require_basis(tensors)
+        metadata = check_mapping(metadata, "metadata", ModelError)
         return cls(
             tensors["mean"],
             tensors["components"],
@@ -787,6 +790,7 @@ class ShapeTextureModel(nn.Module):
         cls, tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, Any]
     ) -> ShapeTextureModel:
         parts = []
+        metadata = check_mapping(metadata, "metadata", ModelError)
         for part in ("shape", "texture"):
             prefix = f"{part}."
             sub = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}

@@ -21,7 +21,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from torchcranio._checks import as_tensor, check_finite, check_indices, check_points
+from torchcranio._checks import (
+    as_tensor,
+    check_dtype,
+    check_finite,
+    check_indices,
+    check_landmark_indices,
+    check_mapping,
+    check_points,
+    check_triangles,
+)
 from torchcranio.errors import ModelError, ParameterError, ShapeError
 from torchcranio.models.linear import LinearModel, _solve_coefficients
 from torchcranio.symmetry.topology import SymmetricTopology, check_symmetry, symmetric_topology
@@ -131,14 +140,10 @@ class SymmetryFactoredModel(nn.Module):
         self.register_buffer("_t_sign", sign.to(dtype))
         tri = None
         if triangles is not None:
-            tri = as_tensor(triangles, "triangles").long()
-            if tri.dim() != 2 or tri.shape[1] != 3 or (tri.numel() and int(tri.max()) >= n):
-                raise ModelError(
-                    f"triangles: expected (F, 3) indices < {n}, got {tuple(tri.shape)}"
-                )
+            tri = check_triangles(triangles, n, "triangles", error=ModelError)
         self.register_buffer("triangles", tri)
-        self.landmarks: dict[str, int] = {str(k): int(v) for k, v in dict(landmarks or {}).items()}
-        self.metadata: dict[str, Any] = dict(metadata or {})
+        self.landmarks: dict[str, int] = check_landmark_indices(landmarks, n, error=ModelError)
+        self.metadata: dict[str, Any] = check_mapping(metadata, "metadata", ModelError)
 
     # -- sizes -----------------------------------------------------------------------------
     @property
@@ -415,8 +420,14 @@ class SymmetryFactoredModel(nn.Module):
         for name in (*need, "sym", "left"):
             if name not in tensors:
                 raise ModelError(f"missing tensor {name!r}")
+        for name in need:
+            check_dtype(tensors[name], f"tensor {name!r}", "float", ModelError)
+        for name in ("sym", "left", "triangles"):
+            if name in tensors:
+                check_dtype(tensors[name], f"tensor {name!r}", "int", ModelError)
+        metadata = check_mapping(metadata, "metadata", ModelError)
         sym = check_symmetry(tensors["sym"], name="tensors['sym']")
-        left = tensors["left"].long()
+        left = check_indices(tensors["left"], sym.numel(), "tensors['left']")
         idx = torch.arange(sym.numel())
         self_ = idx[sym == idx]
         covered = torch.cat([left, sym[left], self_]).unique()

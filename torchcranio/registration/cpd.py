@@ -199,26 +199,37 @@ class NonrigidResult:
 # Normalisation and validation
 
 
-def normalise(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def normalise(
+    points: torch.Tensor, name: str = "points"
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Centre and scale one point set: ``(points − mean) / scale``.
 
-    ``scale`` is the root mean squared distance to the centroid.
+    ``scale`` is the root mean squared distance to the centroid. Both are computed in float64
+    and the normalised points returned in the input dtype, so float32 data far from the origin
+    (a 1e6 offset) or at any scale (1e-8) reach the float32 E-step without cancellation.
 
     Args:
         points: (N, D).
+        name: the argument the points came from, for the error message.
 
     Returns:
         ``(normalised (N, D), mean (D,), scale scalar)``; raises
-        :class:`DegenerateInputError` when all points coincide.
+        :class:`DegenerateInputError` when all points coincide (their spread is at the rounding
+        level of their coordinates).
     """
-    mean = points.mean(0)
-    centred = points - mean
+    x = points.double()
+    mean = x.mean(0)
+    centred = x - mean
     scale = centred.pow(2).sum(1).mean().sqrt()
-    if not float(scale) > 0.0 or float(scale) <= 1e3 * torch.finfo(points.dtype).eps * float(
-        mean.abs().max().clamp(min=1.0)
-    ):
-        raise DegenerateInputError("all points of the set coincide: nothing to register")
-    return centred / scale, mean, scale
+    magnitude = float(x.abs().max())
+    eps = torch.finfo(points.dtype).eps
+    if not float(scale) > 4.0 * eps * magnitude or not float(scale) > 0.0:
+        raise DegenerateInputError(
+            f"{name}: all {points.shape[0]} points coincide (RMS spread {float(scale):.3g} at "
+            f"coordinates of magnitude {magnitude:.3g}): nothing to register"
+        )
+    dtype = points.dtype
+    return (centred / scale).to(dtype), mean.to(dtype), scale.to(dtype)
 
 
 @dataclass
@@ -382,8 +393,8 @@ def _em(
 
 
 def _frames(pair: _Pair, common_scale: bool):
-    xn, mu_x, sx = normalise(pair.x)
-    yn, mu_y, sy = normalise(pair.y)
+    xn, mu_x, sx = normalise(pair.x, "target")
+    yn, mu_y, sy = normalise(pair.y, "source")
     if common_scale:
         # A rigid motion without scale needs one length unit for both sets.
         yn = yn * (sy / sx)
