@@ -27,6 +27,7 @@ import torch
 from torchcranio._checks import as_tensor, check_finite, check_indices
 from torchcranio.errors import MeshError, ParameterError, ShapeError
 from torchcranio.registration._fit import facing_subset, random_subset
+from torchcranio.registration._preflight import check_landmark_mapping, check_scan_and_landmarks
 from torchcranio.structures import Mesh, as_mesh
 
 __all__ = ["METHODS", "RegistrationResult", "RegistrationBatch", "register"]
@@ -507,7 +508,9 @@ def register(
         clock = _Clock()
         name = "scan" if single else f"scan[{k}]"
         sc = _read_scan(obj, name)
+        check_landmark_mapping(template_landmarks, lm, name)
         ids, pos, names = _template_landmarks(tpl, sc, template_landmarks, lm)
+        check_scan_and_landmarks(tpl, sc.points, sc.triangles, ids, pos, name)
         clock.lap("input")
         out.append(_register_one(tpl, sc, ids, pos, names, method, opts, clock))
     return out[0] if single else out
