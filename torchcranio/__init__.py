@@ -17,6 +17,7 @@ from torchcranio.errors import (
     NonFiniteError,
     NotOrthonormalError,
     NumericalError,
+    OutputError,
     ParameterError,
     ShapeError,
     TorchcranioError,
@@ -98,4 +99,5 @@ __all__ = [
     "NumericalError",
     "ConvergenceError",
     "DependencyError",
+    "OutputError",
 ]

@@ -105,6 +105,15 @@ def main(argv: list[str] | None = None) -> int:
     except TorchcranioError as exc:
         print(f"torchcranio: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as exc:
+        # Ctrl-C or SIGTERM: finished scans are kept; a rerun resumes from them.
+        signum = getattr(exc, "signum", 2)
+        print(
+            f"torchcranio: interrupted ({exc or 'SIGINT'}); finished results are kept, run "
+            "again to resume",
+            file=sys.stderr,
+        )
+        return 128 + int(signum)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -20,6 +20,7 @@ __all__ = [
     "NumericalError",
     "ConvergenceError",
     "DependencyError",
+    "OutputError",
 ]
 
 
@@ -69,3 +70,7 @@ class ConvergenceError(TorchcranioError, RuntimeError):
 
 class DependencyError(TorchcranioError, ImportError):
     """An optional dependency needed for this feature is not installed."""
+
+
+class OutputError(TorchcranioError, OSError):
+    """An output file or folder cannot be written (permissions, a file in the way, disk full)."""

@@ -103,6 +103,10 @@ def to_onnx(
     p = Path(path)
     if not p.parent.exists():
         raise FileFormatError(f"{p}: the folder {p.parent} does not exist")
+    if p.is_dir():
+        raise FileFormatError(f"{p}: is a folder; expected the path of the .onnx file to write")
+    if not isinstance(model, nn.Module):
+        raise ParameterError(f"model: expected a torch.nn.Module, got {type(model).__name__}")
     names, inputs = _input_spec(model, example_inputs)
     was_training = model.training
     model.eval()
@@ -228,18 +232,17 @@ class OnnxModel:
             raise ShapeError("expected at least one input")
         use_torch = any(isinstance(v, torch.Tensor) for v in given.values())
         device = next((v.device for v in given.values() if isinstance(v, torch.Tensor)), None)
-        unbatched = all(np.ndim(v) == 1 for v in given.values())
+        types = {spec.name: _DTYPES.get(spec.type, np.float32) for spec in self.inputs}
+        given = {k: _as_array(v, k, types[k]) for k, v in given.items()}
+        unbatched = all(v.ndim == 1 for v in given.values())
         feeds: dict[str, np.ndarray] = {}
         batch = None
         for spec in self.inputs:
             width = spec.shape[1] if isinstance(spec.shape[1], int) else None
-            dtype = _DTYPES.get(spec.type, np.float32)
             if spec.name not in given:
                 feeds[spec.name] = None  # filled once the batch size is known
                 continue
-            value = given[spec.name]
-            arr = value.detach().cpu().numpy() if isinstance(value, torch.Tensor) else value
-            arr = np.asarray(arr, dtype=dtype)
+            arr = given[spec.name]
             arr = arr[None] if arr.ndim == 1 else arr
             if arr.ndim != 2:
                 raise ShapeError(f"{spec.name}: expected (B, k) or (k,), got {arr.shape}")
@@ -268,6 +271,14 @@ class OnnxModel:
         if use_torch:
             outs = [torch.from_numpy(o).to(device) for o in outs]
         return outs[0] if len(outs) == 1 else tuple(outs)
+
+
+def _as_array(value: Any, name: str, dtype: Any) -> np.ndarray:
+    """A real numeric array of ``dtype`` from a tensor / array / nested list, or ShapeError."""
+    from torchcranio._checks import as_tensor
+
+    t = as_tensor(value, name)  # refuses strings, objects, complex and ragged input
+    return t.detach().cpu().numpy().astype(dtype, copy=False)
 
 
 def export_model_file(

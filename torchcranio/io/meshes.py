@@ -21,6 +21,20 @@ __all__ = ["load_mesh", "save_mesh", "MESH_SUFFIXES"]
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 
 
+# Formats that are text only: binary bytes in them mean a damaged or misnamed file.
+_TEXT_SUFFIXES = (".obj", ".off")
+
+
+def _looks_binary(path: Path, probe: int = 1 << 16) -> bool:
+    """True when the first 64 KiB hold a NUL byte or more than 1 % control bytes."""
+    with path.open("rb") as fh:
+        head = fh.read(probe)
+    if b"\x00" in head:
+        return True
+    control = sum(head.count(bytes([c])) for c in range(32) if c not in (9, 10, 12, 13))
+    return control > 0.01 * max(len(head), 1)
+
+
 def load_mesh(
     path: str | os.PathLike, dtype: torch.dtype | None = None, with_colors: bool = False
 ) -> Mesh | tuple[Mesh, torch.Tensor | None]:
@@ -43,8 +57,17 @@ def load_mesh(
         raise FileFormatError(f"{p}: no such file")
     if p.stat().st_size == 0:
         raise FileFormatError(f"{p}: the file is empty")
+    if p.suffix.lower() in _TEXT_SUFFIXES and _looks_binary(p):
+        raise FileFormatError(
+            f"{p}: binary content in a {p.suffix} file, which is a text format (corrupt, or "
+            "another format under this name?)"
+        )
     try:
         loaded = trimesh.load(str(p), process=False, force="mesh")
+    except ImportError as exc:  # trimesh falls back to guessing a text encoding, needing extras
+        raise FileFormatError(
+            f"{p}: not a readable {p.suffix} mesh (neither valid binary nor text content)"
+        ) from exc
     except Exception as exc:  # trimesh's parsers raise many kinds for malformed files
         raise FileFormatError(f"{p}: cannot read the mesh ({type(exc).__name__}: {exc})") from exc
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.vertices) == 0:

@@ -14,10 +14,11 @@ Items run in a loop by default, or in a process pool, or on a Dask cluster.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,14 +26,21 @@ from typing import Any
 import numpy as np
 import torch
 
+from torchcranio._checks import as_tensor
 from torchcranio.errors import (
     DegenerateInputError,
-    DependencyError,
     FileFormatError,
+    OutputError,
     ParameterError,
     TorchcranioError,
 )
 from torchcranio.pipeline.config import BuildConfig, load_config
+from torchcranio.pipeline.executors import (
+    EXECUTORS,
+    JobCancelled,
+    cancel_on_sigterm,
+    failed_record,
+)
 from torchcranio.pipeline.jobs import (
     REGISTERED_FOLDER,
     fingerprint,
@@ -40,6 +48,7 @@ from torchcranio.pipeline.jobs import (
     read_registered,
     register_item,
     registered_path,
+    remove_stale_temporaries,
 )
 
 __all__ = ["BuildResult", "build_from_scans"]
@@ -76,13 +85,25 @@ def _plain_landmarks(lms: Any) -> Any:
     """In-memory landmarks as JSON-like values (positions as lists, indices as ints)."""
     if lms is None or isinstance(lms, (str, Path)):
         return None if lms is None else str(lms)
+    if not isinstance(lms, Mapping):
+        raise ParameterError(
+            f"landmarks: expected a file or a name → position mapping, got {type(lms).__name__}"
+        )
     out: dict[str, Any] = {}
     for name, value in dict(lms).items():
         if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
             out[str(name)] = int(value)
-        else:
-            t = torch.as_tensor(value)
-            out[str(name)] = int(t) if t.dim() == 0 else [float(c) for c in t.reshape(-1)]
+            continue
+        t = as_tensor(value, f"landmarks[{name!r}]")
+        if t.dim() == 0 and not t.is_floating_point() and t.dtype != torch.bool:
+            out[str(name)] = int(t)
+            continue
+        if t.numel() != 3:
+            raise ParameterError(
+                f"landmarks[{name!r}]: expected a vertex index or an (x, y, z) position, got "
+                f"shape {tuple(t.shape)}"
+            )
+        out[str(name)] = [float(c) for c in t.reshape(-1)]
     return out
 
 
@@ -94,23 +115,22 @@ def _tasks(cfg: BuildConfig) -> list[dict[str, Any]]:
     tasks = []
     for name, mesh, lms in cfg.scans:
         invalid = None
-        if isinstance(mesh, Path):
-            mesh_src: Any = str(mesh)
-        else:
-            from torchcranio.structures import as_mesh
+        mesh_src: Any = str(mesh) if isinstance(mesh, Path) else None
+        try:  # a bad in-memory mesh or landmark set fails its item only
+            if mesh_src is None:
+                from torchcranio.structures import as_mesh
 
-            try:
                 m = as_mesh(mesh, f"scans[{name!r}]", dtype=torch.float64)
                 mesh_src = {"vertices": m.vertices.numpy(), "triangles": m.triangles.numpy()}
                 if lms is None and getattr(mesh, "landmarks", None):
                     lms = mesh.landmarks
-                lms = _plain_landmarks(lms)
-            except TorchcranioError as exc:  # a bad in-memory mesh fails its item only
-                mesh_src, lms, invalid = None, None, exc
+            lms = _plain_landmarks(lms)
+        except TorchcranioError as exc:
+            mesh_src, lms, invalid = None, None, exc
         task = {
             "name": name,
             "mesh": mesh_src,
-            "landmarks": _plain_landmarks(lms),
+            "landmarks": lms,
             "template": template,
             "method": cfg.registration["method"],
             "options": cfg.registration["options"],
@@ -126,99 +146,19 @@ def _tasks(cfg: BuildConfig) -> list[dict[str, Any]]:
     return tasks
 
 
-def _finished(task: Mapping[str, Any]) -> dict[str, Any] | None:
-    """The stored record of an item finished by an earlier run with the same fingerprint."""
+def _finished(task: Mapping[str, Any], n_vertices: int) -> tuple[dict[str, Any] | None, str]:
+    """The stored record of an item finished by an earlier run with the same fingerprint, or
+    None and why it is computed again (no file, other settings, a file failing verification)."""
     path = registered_path(task["output"], task["name"])
     if not path.is_file():
-        return None
+        return None, ""
     try:
-        _, record = read_registered(path)
-    except FileFormatError:
-        return None  # unreadable: compute it again
+        _, record = read_registered(path, n_vertices)
+    except FileFormatError as exc:
+        return None, f"the stored result failed verification and was recomputed: {exc}"
     if record.get("fingerprint") != task["fingerprint"] or record.get("status") != "done":
-        return None
-    return {**record, "status": "resumed", "file": str(path)}
-
-
-def _failed(task: Mapping[str, Any], exc: BaseException) -> dict[str, Any]:
-    return {
-        "name": task["name"],
-        "status": "failed",
-        "error": f"{type(exc).__name__}: {exc}",
-        "traceback": None,
-        "qc": {},
-        "timings": {},
-        "file": None,
-        "seconds": 0.0,
-        "fingerprint": task["fingerprint"],
-    }
-
-
-def _run_serial(tasks: list[dict[str, Any]], _: BuildConfig, __: Any) -> Iterator[dict[str, Any]]:
-    for task in tasks:
-        yield register_item(task)
-
-
-def _run_processes(
-    tasks: list[dict[str, Any]], cfg: BuildConfig, _: Any
-) -> Iterator[dict[str, Any]]:
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    # spawn: a forked child would inherit the parent's torch thread pools in an unknown state.
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(cfg.execution["workers"], mp_context=ctx) as pool:
-        futures = {pool.submit(register_item, t): t for t in tasks}
-        for fut in as_completed(futures):
-            try:
-                yield fut.result()
-            except Exception as exc:  # a worker that died (memory, signal) fails its item only
-                yield _failed(futures[fut], exc)
-
-
-def _run_dask(
-    tasks: list[dict[str, Any]], cfg: BuildConfig, client: Any
-) -> Iterator[dict[str, Any]]:
-    try:
-        from dask.distributed import Client, LocalCluster, as_completed
-    except ImportError as exc:
-        raise DependencyError(
-            "execution.executor='dask' needs dask.distributed: pip install 'torchcranio[cluster]'"
-        ) from exc
-    own: list[Any] = []
-    if client is None:
-        if cfg.execution["address"] is not None:
-            client = Client(cfg.execution["address"])
-        else:
-            cluster = LocalCluster(
-                n_workers=cfg.execution["workers"],
-                threads_per_worker=1,
-                processes=cfg.execution["dask_processes"],
-                dashboard_address=None,
-            )
-            own.append(cluster)
-            client = Client(cluster)
-        own.insert(0, client)
-    try:
-        futures = {
-            client.submit(register_item, t, key=f"register-{t['name']}-{t['fingerprint']}"): t
-            for t in tasks
-        }
-        for fut in as_completed(list(futures)):
-            try:
-                yield fut.result()
-            except Exception as exc:
-                yield _failed(futures[fut], exc)
-    finally:
-        for obj in own:
-            obj.close()
-
-
-_EXECUTORS: dict[str, Callable[..., Iterator[dict[str, Any]]]] = {
-    "serial": _run_serial,
-    "processes": _run_processes,
-    "dask": _run_dask,
-}
+        return None, ""
+    return {**record, "status": "resumed", "file": str(path)}, ""
 
 
 def _qc_verdict(record: dict[str, Any], cfg: BuildConfig) -> dict[str, Any]:
@@ -372,46 +312,135 @@ def build_from_scans(
     else:
         cfg = load_config(config, **overrides)
     start = time.perf_counter()
-    (cfg.output / REGISTERED_FOLDER).mkdir(parents=True, exist_ok=True)
+    _prepare_output(cfg.output)
     template = load_template(
         {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.template.items()}
     )
     tasks = _tasks(cfg)
+    records, pending = _resume(tasks, cfg, template.n_vertices)
+    try:
+        with cancel_on_sigterm():
+            _run(pending, cfg, client, records)
+    except KeyboardInterrupt:
+        # Ctrl-C or SIGTERM: the executor has cancelled what had not started; record what is
+        # finished (on disk, resumed by the next run) and what is not, then stop.
+        items = [records.get(t["name"]) or _cancelled(t) for t in tasks]
+        report = _report(cfg, items, {"file": None, "error": "interrupted"}, None, start)
+        with contextlib.suppress(OutputError):
+            _write_report(cfg, report)
+        raise
+    items = [_qc_verdict(records[t["name"]], cfg) for t in tasks]
+    x, items = _read_accepted(items, template.n_vertices)
+    model, model_path, model_info, metrics = _model_step(x, items, cfg, template)
+    report = _report(cfg, items, model_info, metrics, start)
+    report_path = _write_report(cfg, report)
+    if model is None:
+        n = 0 if x is None else int(x.shape[0])
+        why = model_info.get("error") or (
+            f"{n} scan(s) registered and passed QC, at least 2 are needed for a model"
+        )
+        raise DegenerateInputError(
+            f"build_from_scans: {why}; see {report_path} for each scan's error"
+        )
+    return BuildResult(model, model_path, report, report_path, items)
 
+
+def _prepare_output(output: Path) -> None:
+    """Create the output folders, prove they take files, and remove what a killed run left."""
+    folders = (output, output / REGISTERED_FOLDER)
+    try:
+        for folder in folders:
+            folder.mkdir(parents=True, exist_ok=True)
+            probe = folder / f".write-test.{os.getpid()}.tmp"
+            probe.write_bytes(b"")
+            probe.unlink()
+    except OSError as exc:
+        raise OutputError(
+            f"config.output: cannot write to {exc.filename or output} ({exc.strerror or exc})"
+        ) from exc
+    for folder in folders:
+        remove_stale_temporaries(folder)
+
+
+def _resume(
+    tasks: list[dict[str, Any]], cfg: BuildConfig, n_vertices: int
+) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]]:
+    """Records of the items already settled (invalid input, verified earlier results) and the
+    tasks left to run; a stored result that fails verification is run again, with a note."""
     records: dict[str, dict[str, Any]] = {}
     pending = []
     for task in tasks:
-        done = _finished(task) if cfg.resume else None
+        done, note = _finished(task, n_vertices) if cfg.resume else (None, "")
         if "invalid" in task:
-            records[task["name"]] = _failed(task, task.pop("invalid"))
+            records[task["name"]] = failed_record(task, task.pop("invalid"))
         elif done is not None:
             records[task["name"]] = done
         else:
+            if note:
+                task["note"] = note
             pending.append(task)
+    return records, pending
 
-    run = _EXECUTORS[cfg.execution["executor"]]
-    stream = run(pending, cfg, client) if pending else iter(())
-    if cfg.progress and pending:
+
+def _run(
+    pending: list[dict[str, Any]],
+    cfg: BuildConfig,
+    client: Any,
+    records: dict[str, dict[str, Any]],
+) -> None:
+    if not pending:
+        return
+    notes = {t["name"]: t.pop("note") for t in pending if "note" in t}
+    run = EXECUTORS[cfg.execution["executor"]]
+    # register_item is looked up here, at call time, so that it can be instrumented.
+    gen = run(pending, cfg, client, register_item)
+    stream: Any = gen
+    if cfg.progress:
         from tqdm.auto import tqdm
 
-        stream = tqdm(stream, total=len(pending), desc="registering", unit="scan")
-    for record in stream:
-        records[record["name"]] = record
+        stream = tqdm(gen, total=len(pending), desc="registering", unit="scan")
+    try:
+        for record in stream:
+            if record["name"] in notes:
+                record = {**record, "note": notes[record["name"]]}
+            records[record["name"]] = record
+    finally:
+        gen.close()  # an interrupted run cancels what is pending and stops its workers
 
-    items = [_qc_verdict(records[t["name"]], cfg) for t in tasks]
+
+def _cancelled(task: Mapping[str, Any]) -> dict[str, Any]:
+    record = failed_record(dict(task), JobCancelled(2))
+    return {**record, "status": "cancelled", "error": "cancelled: the job was interrupted"}
+
+
+def _read_accepted(
+    items: list[dict[str, Any]], n_vertices: int
+) -> tuple[torch.Tensor | None, list[dict[str, Any]]]:
+    """The vertex sets of the accepted items, read back and verified; an item whose file fails
+    (damaged, wrong size, NaN) fails alone, named in the report."""
+    rows: list[torch.Tensor] = []
+    out = []
+    for r in items:
+        if r["status"] in ("done", "resumed"):
+            try:
+                rows.append(read_registered(r["file"], n_vertices)[0])
+            except FileFormatError as exc:
+                r = {**r, "status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+        out.append(r)
+    return (torch.stack(rows) if rows else None), out
+
+
+def _model_step(
+    x: torch.Tensor | None, items: list[dict[str, Any]], cfg: BuildConfig, template: Any
+) -> tuple[Any, Path | None, dict[str, Any], dict[str, Any] | None]:
+    """Build, save and measure the model; a model that cannot be built is reported, not lost."""
+    if x is None or x.shape[0] < 2:
+        return None, None, {"file": None}, None
+    from torchcranio.building.build import build_model
+
     accepted = [r for r in items if r["status"] in ("done", "resumed")]
-
-    model = None
-    model_path = None
-    metrics: dict[str, Any] | None = None
-    model_info: dict[str, Any] = {"file": None}
-    # The model is built from the files, so a resumed run and a fresh one use identical data.
-    x = torch.stack([read_registered(r["file"])[0] for r in accepted]) if accepted else None
-    if x is not None and x.shape[0] >= 2:
-        from torchcranio.building.build import build_model
-        from torchcranio.io.model_files import save
-
-        landmarks = {n: int(i) for n, i in template.landmarks.items() if isinstance(i, int)}
+    landmarks = {n: int(i) for n, i in template.landmarks.items() if isinstance(i, int)}
+    try:
         model = build_model(
             x,
             triangles=template.triangles,
@@ -426,41 +455,63 @@ def build_from_scans(
             },
             dtype=torch.float64,
         )
-        model_path = cfg.output / cfg.model["file"]
-        tmp = model_path.with_name(f".{model_path.stem}.{os.getpid()}.tmp.safetensors")
-        save(model, tmp)
-        os.replace(tmp, model_path)
-        model_info = {
-            "file": str(model_path),
-            "n_components": model.n_components,
-            "n_vertices": model.n_vertices,
-            "n_scans": int(x.shape[0]),
-            "weighted": cfg.model["weighted"],
-            "scale": cfg.model["scale"],
-        }
-        if cfg.metrics["enabled"]:
-            try:
-                metrics = _metrics(model, x, cfg, template.triangles)
-            except TorchcranioError as exc:  # the model is saved; the report says what failed
-                metrics = {"error": f"{type(exc).__name__}: {exc}"}
-
-    counts = {
-        k: sum(r["status"] == k for r in items) for k in ("done", "resumed", "failed", "rejected")
+    except TorchcranioError as exc:
+        return None, None, {"file": None, "error": f"{type(exc).__name__}: {exc}"}, None
+    model_path = cfg.output / cfg.model["file"]
+    _save_model(model, model_path)
+    model_info = {
+        "file": str(model_path),
+        "n_components": model.n_components,
+        "n_vertices": model.n_vertices,
+        "n_scans": int(x.shape[0]),
+        "weighted": cfg.model["weighted"],
+        "scale": cfg.model["scale"],
     }
-    report = {
+    metrics = None
+    if cfg.metrics["enabled"]:
+        try:
+            metrics = _metrics(model, x, cfg, template.triangles)
+        except TorchcranioError as exc:  # the model is saved; the report says what failed
+            metrics = {"error": f"{type(exc).__name__}: {exc}"}
+    return model, model_path, model_info, metrics
+
+
+def _save_model(model: Any, path: Path) -> None:
+    from torchcranio.io.model_files import save
+
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.safetensors")
+    try:
+        save(model, tmp)
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write the model ({exc.strerror or exc})") from exc
+
+
+def _report(
+    cfg: BuildConfig,
+    items: list[dict[str, Any]],
+    model_info: dict[str, Any],
+    metrics: dict[str, Any] | None,
+    start: float,
+) -> dict[str, Any]:
+    kinds = ("done", "resumed", "failed", "rejected", "cancelled")
+    counts = {k: sum(r["status"] == k for r in items) for k in kinds}
+    return {
         "summary": {"n_scans": len(items), **counts, "seconds": time.perf_counter() - start},
         "config": cfg.summary(),
         "model": model_info,
         "metrics": metrics,
         "items": items,
     }
+
+
+def _write_report(cfg: BuildConfig, report: dict[str, Any]) -> Path:
     report_path = cfg.output / REPORT_JSON
-    _write_text(report_path, json.dumps(report, indent=1, default=str))
-    _write_text(cfg.output / REPORT_MD, _markdown(report))
-    if model is None:
-        n = 0 if x is None else int(x.shape[0])
-        raise DegenerateInputError(
-            f"build_from_scans: {n} scan(s) registered and passed QC, at least 2 are needed for a "
-            f"model; see {report_path} for each scan's error"
-        )
-    return BuildResult(model, model_path, report, report_path, items)
+    try:
+        _write_text(report_path, json.dumps(report, indent=1, default=str))
+        _write_text(cfg.output / REPORT_MD, _markdown(report))
+    except OSError as exc:
+        raise OutputError(
+            f"{report_path}: cannot write the report ({exc.strerror or exc})"
+        ) from exc
+    return report_path

@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import copy
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from torchcranio.errors import FileFormatError, ParameterError
 
-__all__ = ["BuildConfig", "DEFAULTS", "EXECUTORS", "load_config"]
+__all__ = ["BuildConfig", "DEFAULTS", "EXECUTORS", "SECTION_CHECKS", "load_config"]
 
 EXECUTORS = ("serial", "processes", "dask")
 
@@ -178,7 +178,9 @@ def _scan_items(value: Any, base: Path | None) -> list[tuple[str, Any, Any]]:
             raise ParameterError(
                 f"config.scans: no mesh files ({', '.join(MESH_SUFFIXES)}) in {folder}"
             )
-        return [(p.stem, p, _landmark_file_for(p)) for p in files]
+        items = [(p.stem, p, _landmark_file_for(p)) for p in files]
+        _check_names(items, [str(p) for p in files])
+        return items
     if isinstance(value, Mapping):
         value = [{"name": str(k), "mesh": v} for k, v in value.items()]
     if not isinstance(value, (list, tuple)) or not value:
@@ -186,11 +188,14 @@ def _scan_items(value: Any, base: Path | None) -> list[tuple[str, Any, Any]]:
             f"config.scans: expected a folder, a non-empty list or a mapping, got {value!r}"
         )
     items: list[tuple[str, Any, Any]] = []
+    sources: list[str] = []
     for i, entry in enumerate(value):
+        sources.append(str(entry) if isinstance(entry, (str, os.PathLike)) else f"scans[{i}]")
         where = f"scans[{i}]"
         if isinstance(entry, (str, os.PathLike)):
             p = _path(entry, where, base)
             items.append((p.stem, p, _landmark_file_for(p)))
+            sources[-1] = str(p)
         elif isinstance(entry, Mapping) and "mesh" in entry:
             extra = sorted(set(entry) - {"name", "mesh", "landmarks"})
             if extra:
@@ -211,6 +216,8 @@ def _scan_items(value: Any, base: Path | None) -> list[tuple[str, Any, Any]]:
                 lms = _path(lms, f"{where}.landmarks", base)
             default = mesh.stem if isinstance(mesh, Path) else f"scan_{i:04d}"
             items.append((str(entry.get("name") or default), mesh, lms))
+            if isinstance(mesh, Path):
+                sources[-1] = f"scans[{i}] ({mesh})"
         elif hasattr(entry, "vertices"):
             items.append((f"scan_{i:04d}", entry, None))
         else:
@@ -218,14 +225,31 @@ def _scan_items(value: Any, base: Path | None) -> list[tuple[str, Any, Any]]:
                 f"config.{where}: expected a path, a {{mesh, landmarks, name}} mapping or a mesh, "
                 f"got {type(entry).__name__}"
             )
+    _check_names(items, sources)
+    return items
+
+
+def _check_names(items: list[tuple[str, Any, Any]], sources: list[str]) -> None:
+    """Scan names become file names under ``registered/``: each must be a plain name, and no two
+    may be equal, even in case (``a.ply`` and ``A.obj`` would share one file on macOS and
+    Windows). A clash lists every file involved."""
     names = [n for n, _, _ in items]
     bad = [n for n in names if not n or any(c in n for c in '/\\:*?"<>|') or n.startswith(".")]
     if bad:
         raise ParameterError(f"config.scans: names must be plain file names, got {bad}")
-    dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:
-        raise ParameterError(f"config.scans: each scan needs a unique name, repeated: {dup}")
-    return items
+    groups: dict[str, list[int]] = {}
+    for i, n in enumerate(names):
+        groups.setdefault(n.lower(), []).append(i)
+    clashes = [idx for idx in groups.values() if len(idx) > 1]
+    if clashes:
+        lines = "; ".join(
+            f"{names[idx[0]]!r}: " + ", ".join(sources[i] for i in idx) for idx in clashes
+        )
+        raise ParameterError(
+            f"config.scans: {len(clashes)} scan name(s) are used by more than one scan, whose "
+            f"results would overwrite each other in registered/ ({lines}); rename the files or "
+            "give each entry a name"
+        )
 
 
 def _template(value: Any, base: Path | None) -> dict[str, Any]:
@@ -256,6 +280,101 @@ def _template(value: Any, base: Path | None) -> dict[str, Any]:
         return out
     res = value.get("synthetic", DEFAULTS["template"]["synthetic"])
     return {"synthetic": _int(res, "template.synthetic", 4), "mesh": None, "landmarks": None}
+
+
+def _registration(section: Mapping[str, Any]) -> dict[str, Any]:
+    import inspect
+
+    from torchcranio.registration._preflight import check_register_options
+    from torchcranio.registration.register import METHODS, register
+
+    if section["method"] not in METHODS:
+        raise ParameterError(
+            f"config.registration.method: expected one of {METHODS}, got {section['method']!r}"
+        )
+    options = section["options"]
+    if options is None:
+        options = {}
+    if not isinstance(options, Mapping):
+        raise ParameterError(f"config.registration.options: expected a mapping, got {options!r}")
+    allowed = {
+        n
+        for n, p in inspect.signature(register).parameters.items()
+        if p.kind is inspect.Parameter.KEYWORD_ONLY
+    }
+    extra = sorted(set(options) - allowed)
+    if extra:
+        raise ParameterError(
+            f"config.registration.options: unknown option(s) {extra}; register() takes "
+            f"{sorted(allowed)}"
+        )
+    check_register_options(options, "config.registration.options")
+    return {"method": section["method"], "options": dict(options)}
+
+
+def _qc(section: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: _positive(v, f"qc.{k}") for k, v in section.items()}
+
+
+def _model(section: Mapping[str, Any]) -> dict[str, Any]:
+    model = dict(section)
+    name = model["file"]
+    if (
+        not isinstance(name, str)
+        or not name.endswith(".safetensors")
+        or Path(name).name != name
+        or name.startswith(".")
+    ):
+        raise ParameterError(
+            f"config.model.file: expected a plain file name ending in .safetensors, got {name!r}"
+        )
+    model["weighted"] = _flag(model["weighted"], "model.weighted")
+    model["scale"] = _flag(model["scale"], "model.scale")
+    model["n_components"] = _int(model["n_components"], "model.n_components", 1, True)
+    return model
+
+
+def _metrics(section: Mapping[str, Any]) -> dict[str, Any]:
+    metrics = dict(section)
+    metrics["enabled"] = _flag(metrics["enabled"], "metrics.enabled")
+    metrics["max_components"] = _int(metrics["max_components"], "metrics.max_components", 1, True)
+    metrics["n_samples"] = _int(metrics["n_samples"], "metrics.n_samples", 1)
+    metrics["seed"] = _int(metrics["seed"], "metrics.seed", 0)
+    return metrics
+
+
+def _execution(section: Mapping[str, Any]) -> dict[str, Any]:
+    ex = dict(section)
+    if ex["executor"] not in EXECUTORS:
+        raise ParameterError(
+            f"config.execution.executor: expected one of {EXECUTORS}, got {ex['executor']!r}"
+        )
+    ex["workers"] = _int(ex["workers"], "execution.workers", 1)
+    ex["threads"] = _int(ex["threads"], "execution.threads", 1, True)
+    ex["dask_processes"] = _flag(ex["dask_processes"], "execution.dask_processes")
+    address = ex["address"]
+    if address is not None and (
+        not isinstance(address, str) or "://" not in address and ":" not in address
+    ):
+        raise ParameterError(
+            f"config.execution.address: expected a scheduler address such as "
+            f"'tcp://host:8786' or null, got {address!r}"
+        )
+    return ex
+
+
+# Section name → check of its merged values (defaults filled in, unknown keys already refused)
+# returning the checked dict that becomes the BuildConfig field of that name. load_config runs
+# every check before the job touches a file; a new section joins with a DEFAULTS entry, a
+# BuildConfig field and one line here.
+SECTION_CHECKS: dict[str, Callable[[Mapping[str, Any]], dict[str, Any]]] = {
+    "registration": _registration,
+    "qc": _qc,
+    "model": _model,
+    "metrics": _metrics,
+    "execution": _execution,
+}
+_FLAGS = ("require_landmarks", "resume", "save_meshes", "progress")
 
 
 def load_config(config: str | os.PathLike | Mapping[str, Any], **overrides: Any) -> BuildConfig:
@@ -297,6 +416,10 @@ def load_config(config: str | os.PathLike | Mapping[str, Any], **overrides: Any)
     data = dict(data)
     for key, value in overrides.items():
         if key in _SECTIONS and key != "template" and isinstance(data.get(key), Mapping):
+            if not isinstance(value, Mapping):
+                raise ParameterError(
+                    f"overrides.{key}: expected a mapping, got {type(value).__name__}"
+                )
             data[key] = {**data[key], **value}
         else:
             data[key] = value
@@ -307,79 +430,15 @@ def load_config(config: str | os.PathLike | Mapping[str, Any], **overrides: Any)
     output = _path(merged["output"], "output", base)
     if output.exists() and not output.is_dir():
         raise ParameterError(f"config.output: {output} exists and is not a folder")
-
-    from torchcranio.registration.register import METHODS
-
-    reg = merged["registration"]
-    if reg["method"] not in METHODS:
-        raise ParameterError(
-            f"config.registration.method: expected one of {METHODS}, got {reg['method']!r}"
-        )
-    if not isinstance(reg["options"], Mapping):
-        raise ParameterError(
-            f"config.registration.options: expected a mapping, got {reg['options']!r}"
-        )
-    import inspect
-
-    from torchcranio.registration.register import register
-
-    allowed = {
-        n
-        for n, p in inspect.signature(register).parameters.items()
-        if p.kind is inspect.Parameter.KEYWORD_ONLY
-    }
-    extra = sorted(set(reg["options"]) - allowed)
-    if extra:
-        raise ParameterError(
-            f"config.registration.options: unknown option(s) {extra}; register() takes "
-            f"{sorted(allowed)}"
-        )
-    reg = {"method": reg["method"], "options": dict(reg["options"])}
-
-    qc = {k: _positive(v, f"qc.{k}") for k, v in merged["qc"].items()}
-
-    model = dict(merged["model"])
-    if not isinstance(model["file"], str) or not model["file"].endswith(".safetensors"):
-        raise ParameterError(
-            f"config.model.file: expected a file name ending in .safetensors, got {model['file']!r}"
-        )
-    model["weighted"] = _flag(model["weighted"], "model.weighted")
-    model["scale"] = _flag(model["scale"], "model.scale")
-    model["n_components"] = _int(model["n_components"], "model.n_components", 1, True)
-
-    metrics = dict(merged["metrics"])
-    metrics["enabled"] = _flag(metrics["enabled"], "metrics.enabled")
-    metrics["max_components"] = _int(metrics["max_components"], "metrics.max_components", 1, True)
-    metrics["n_samples"] = _int(metrics["n_samples"], "metrics.n_samples", 1)
-    metrics["seed"] = _int(metrics["seed"], "metrics.seed", 0)
-
-    ex = dict(merged["execution"])
-    if ex["executor"] not in EXECUTORS:
-        raise ParameterError(
-            f"config.execution.executor: expected one of {EXECUTORS}, got {ex['executor']!r}"
-        )
-    ex["workers"] = _int(ex["workers"], "execution.workers", 1)
-    ex["threads"] = _int(ex["threads"], "execution.threads", 1, True)
-    ex["dask_processes"] = _flag(ex["dask_processes"], "execution.dask_processes")
-    if ex["address"] is not None and not isinstance(ex["address"], str):
-        raise ParameterError(
-            f"config.execution.address: expected a scheduler address string or null, got "
-            f"{ex['address']!r}"
-        )
+    checked = {name: check(merged[name]) for name, check in SECTION_CHECKS.items()}
+    flags = {name: _flag(merged[name], name) for name in _FLAGS}
 
     return BuildConfig(
         scans=_scan_items(merged["scans"], base),
         output=output,
         template=_template(merged["template"], base),
-        registration=reg,
-        qc=qc,
-        model=model,
-        metrics=metrics,
-        execution=ex,
-        require_landmarks=_flag(merged["require_landmarks"], "require_landmarks"),
-        resume=_flag(merged["resume"], "resume"),
-        save_meshes=_flag(merged["save_meshes"], "save_meshes"),
-        progress=_flag(merged["progress"], "progress"),
+        **checked,
+        **flags,
         source=source,
         raw=merged,
     )

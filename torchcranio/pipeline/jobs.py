@@ -14,6 +14,7 @@ import contextlib
 import hashlib
 import json
 import os
+import re
 import time
 import traceback
 from collections.abc import Iterator, Mapping
@@ -28,11 +29,13 @@ from torchcranio.structures import Mesh
 
 __all__ = [
     "REGISTERED_FOLDER",
+    "checksum",
     "fingerprint",
     "load_template",
     "read_registered",
     "register_item",
     "registered_path",
+    "remove_stale_temporaries",
 ]
 
 REGISTERED_FOLDER = "registered"
@@ -94,7 +97,16 @@ def _as_positions(landmarks: Mapping[str, Any], vertices: torch.Tensor) -> dict[
                 )
             out[name] = vertices[int(value)]
         else:
-            out[name] = torch.as_tensor(np.asarray(value, dtype=np.float64)).reshape(3)
+            try:
+                pos = np.asarray(value, dtype=np.float64).reshape(3)
+            except (TypeError, ValueError) as exc:
+                raise FileFormatError(
+                    f"landmark {name!r}: expected a vertex index or an (x, y, z) position, got "
+                    f"{value!r}"
+                ) from exc
+            if not np.isfinite(pos).all():
+                raise FileFormatError(f"landmark {name!r}: NaN or infinite coordinates")
+            out[name] = torch.from_numpy(pos)
     return out
 
 
@@ -127,8 +139,25 @@ def fingerprint(task: Mapping[str, Any]) -> str:
     return h.hexdigest()[:32]
 
 
-def read_registered(path: str | os.PathLike) -> tuple[torch.Tensor, dict[str, Any]]:
-    """The (V, 3) float64 vertices and the record stored in a registered-item file."""
+def checksum(vertices: torch.Tensor) -> str:
+    """SHA-256 of a registered result: its shape and float64 bytes. Stored in the record and
+    verified whenever the file is read back, so a result edited or damaged after it was written
+    is never trusted (the fingerprint covers the inputs only)."""
+    arr = np.ascontiguousarray(vertices.detach().double().cpu().numpy())
+    h = hashlib.sha256(repr(arr.shape).encode())
+    h.update(arr.tobytes())
+    return h.hexdigest()
+
+
+def read_registered(
+    path: str | os.PathLike, n_vertices: int | None = None
+) -> tuple[torch.Tensor, dict[str, Any]]:
+    """The (V, 3) float64 vertices and the record stored in a registered-item file.
+
+    The file is verified: readable, a JSON record with the checksum of the vertices it holds
+    (:func:`checksum`), (V, 3) finite float64 vertices, and V == ``n_vertices`` when given.
+    Any failure raises :class:`~torchcranio.errors.FileFormatError` naming the file.
+    """
     from safetensors import SafetensorError, safe_open
 
     try:
@@ -136,8 +165,28 @@ def read_registered(path: str | os.PathLike) -> tuple[torch.Tensor, dict[str, An
             meta = fh.metadata() or {}
             vertices = fh.get_tensor("vertices")
         record = json.loads(meta[_META_KEY])
-    except (SafetensorError, OSError, KeyError, ValueError) as exc:
+    except (SafetensorError, OSError, KeyError, ValueError, TypeError) as exc:
         raise FileFormatError(f"{path}: not a readable registered-item file ({exc})") from exc
+    if not isinstance(record, dict):
+        raise FileFormatError(f"{path}: the stored record is not a JSON object")
+    if vertices.dtype != torch.float64 or vertices.dim() != 2 or vertices.shape[1] != 3:
+        raise FileFormatError(
+            f"{path}: expected (V, 3) float64 vertices, got {tuple(vertices.shape)} "
+            f"{vertices.dtype}"
+        )
+    if n_vertices is not None and vertices.shape[0] != n_vertices:
+        raise FileFormatError(
+            f"{path}: {vertices.shape[0]} vertices, the template has {n_vertices}"
+        )
+    if not bool(torch.isfinite(vertices).all()):
+        raise FileFormatError(f"{path}: the vertices hold NaN or infinite values")
+    stored = record.get("checksum")
+    if stored is None:
+        raise FileFormatError(f"{path}: no checksum in the record (written by an older version)")
+    if stored != checksum(vertices):
+        raise FileFormatError(
+            f"{path}: the vertices do not match the stored checksum (edited or damaged)"
+        )
     return vertices, record
 
 
@@ -145,12 +194,48 @@ def _write_registered(path: Path, vertices: torch.Tensor, record: dict[str, Any]
     from safetensors.torch import save_file
 
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp")
-    save_file(
-        {"vertices": vertices.detach().double().cpu().contiguous()},
-        str(tmp),
-        metadata={_META_KEY: json.dumps(record)},
-    )
+    data = vertices.detach().double().cpu().contiguous()
+    record["checksum"] = checksum(data)
+    save_file({"vertices": data}, str(tmp), metadata={_META_KEY: json.dumps(record)})
     os.replace(tmp, path)
+
+
+_TMP_NAME = re.compile(r"^\.(?P<stem>.+)\.(?P<pid>\d+)\.tmp(\..+)?$")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True
+    return True
+
+
+def remove_stale_temporaries(folder: str | os.PathLike, max_age: float = 60.0) -> list[Path]:
+    """Delete the temporary files a killed job left in ``folder`` (``.<name>.<pid>.tmp*``).
+
+    A temporary is stale when the process that wrote it is gone, or when it is older than
+    ``max_age`` seconds (a write takes milliseconds). Returns the paths removed.
+    """
+    removed: list[Path] = []
+    root = Path(folder)
+    if not root.is_dir():
+        return removed
+    now = time.time()
+    for p in root.iterdir():
+        m = _TMP_NAME.match(p.name)
+        if m is None or not p.is_file():
+            continue
+        try:
+            old = now - p.stat().st_mtime > max_age
+            if old or not _alive(int(m.group("pid"))):
+                p.unlink()
+                removed.append(p)
+        except OSError:  # raced with its writer, or not ours to delete: leave it
+            continue
+    return removed
 
 
 @contextlib.contextmanager
