@@ -182,6 +182,9 @@ def check_triangles(
     array is an error too: reshaping it would scramble the triangles.
     """
     f = as_tensor(triangles, name)
+    if f.numel() == 0 and tuple(f.shape) in ((0,), (0, 3)):
+        # An empty list reads as float64 in numpy: "no triangles" whatever its dtype.
+        return torch.zeros((0, 3), dtype=torch.long, device=device or f.device)
     if f.is_floating_point() and integral_floats:
         check_finite(f, name, error or ShapeError)
         if not bool((f == f.round()).all()):

@@ -6,15 +6,34 @@ variances (K,); the readers differ only in where those arrays live and what they
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from torchcranio._checks import check_orthonormal
-from torchcranio.errors import ModelError, NotOrthonormalError
+from torchcranio.errors import FileFormatError, ModelError, NotOrthonormalError, TorchcranioError
 
-__all__ = ["check_pca_arrays", "pca_components"]
+__all__ = ["check_pca_arrays", "corrupt_content", "pca_components"]
+
+# What HDF5 and MATLAB readers raise on damaged content, at any access, not only on open.
+_READER_ERRORS = (OSError, RuntimeError, KeyError, ValueError, TypeError, IndexError, EOFError)
+
+
+@contextmanager
+def corrupt_content(path: Path, what: str) -> Iterator[None]:
+    """Turn a reader's own exceptions inside the block into FileFormatError naming the file;
+    the library's errors pass through."""
+    try:
+        yield
+    except TorchcranioError:
+        raise
+    except _READER_ERRORS as exc:
+        raise FileFormatError(
+            f"{path}: corrupt or truncated {what} ({type(exc).__name__}: {exc})"
+        ) from exc
 
 
 def check_pca_arrays(
@@ -38,7 +57,13 @@ def check_pca_arrays(
         )
     if basis.ndim > 2:
         raise ModelError(f"{path}: {basis_name} must be a (3N, K) matrix, got shape {basis.shape}")
-    basis = basis.reshape(mean.size, -1) if basis.ndim < 2 else basis
+    if basis.ndim < 2:  # a single mode stored as a vector
+        if basis.size != mean.size:
+            raise ModelError(
+                f"{path}: {basis_name} has {basis.size} values, expected ({mean.size}, "
+                f"{var.size}) to match {mean_name} and {var_name}"
+            )
+        basis = basis.reshape(mean.size, 1)
     if basis.shape != (mean.size, var.size):
         raise ModelError(
             f"{path}: {basis_name} has shape {basis.shape}, expected ({mean.size}, {var.size}) "

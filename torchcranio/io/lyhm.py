@@ -48,7 +48,7 @@ def _read_v73(path: Path) -> dict[str, Any]:
     try:
         with h5py.File(str(path), "r") as fh:
             return {k: read(fh[k]) for k in fh.keys() if not k.startswith("#")}  # noqa: SIM118
-    except (OSError, KeyError, ValueError) as exc:
+    except (OSError, RuntimeError, KeyError, ValueError, TypeError) as exc:
         raise FileFormatError(f"{path}: corrupt or truncated MAT v7.3 file ({exc})") from exc
 
 

@@ -20,7 +20,7 @@ import torch
 
 from torchcranio._checks import ORTHONORMAL_TOL, check_triangles
 from torchcranio.errors import FileFormatError, ModelError
-from torchcranio.io._pca_arrays import check_pca_arrays, pca_components
+from torchcranio.io._pca_arrays import check_pca_arrays, corrupt_content, pca_components
 
 __all__ = ["load_statismo", "save_statismo"]
 
@@ -134,7 +134,7 @@ def load_statismo(
         fh = h5py.File(str(p), "r")
     except OSError as exc:
         raise FileFormatError(f"{p}: corrupt or truncated HDF5 file ({exc})") from exc
-    with fh:
+    with fh, corrupt_content(p, "HDF5 file"):
         if "shape/model" in fh:
             root = "shape"
         elif "model" in fh:
