@@ -134,7 +134,8 @@ def main() -> None:
     for name, rate in rates.items():
         print(f"{name:<18} {rate:10.1f} {rate / rates['serial']:9.2f}x")
     print(f"2 workers / 1 worker: {rates['dask, 2 workers'] / rates['dask, 1 worker']:.2f}x")
-    print(f"load average: {' '.join(f'{v:.2f}' for v in os.getloadavg())} on {os.cpu_count()} cores")
+    load = " ".join(f"{v:.2f}" for v in os.getloadavg())
+    print(f"load average: {load} on {os.cpu_count()} cores")
 
 
 if __name__ == "__main__":
