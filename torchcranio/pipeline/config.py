@@ -99,7 +99,7 @@ class BuildConfig:
 
 
 def _merge(defaults: dict[str, Any], given: Mapping[str, Any]) -> dict[str, Any]:
-    unknown = sorted(set(given) - set(defaults))
+    unknown = sorted(set(given) - set(defaults), key=str)
     if unknown:
         raise ParameterError(f"config: unknown key(s) {unknown}; known keys: {sorted(defaults)}")
     out = copy.deepcopy(defaults)
@@ -109,7 +109,7 @@ def _merge(defaults: dict[str, Any], given: Mapping[str, Any]) -> dict[str, Any]
                 raise ParameterError(
                     f"config.{key}: expected a mapping, got {type(value).__name__}"
                 )
-            extra = sorted(set(value) - set(defaults[key]))
+            extra = sorted(set(value) - set(defaults[key]), key=str)
             if extra:
                 raise ParameterError(
                     f"config.{key}: unknown key(s) {extra}; known keys: {sorted(defaults[key])}"
@@ -197,7 +197,7 @@ def _scan_items(value: Any, base: Path | None) -> list[tuple[str, Any, Any]]:
             items.append((p.stem, p, _landmark_file_for(p)))
             sources[-1] = str(p)
         elif isinstance(entry, Mapping) and "mesh" in entry:
-            extra = sorted(set(entry) - {"name", "mesh", "landmarks"})
+            extra = sorted(set(entry) - {"name", "mesh", "landmarks"}, key=str)
             if extra:
                 raise ParameterError(
                     f"config.{where}: unknown key(s) {extra}; known: mesh, landmarks, name"
@@ -262,7 +262,7 @@ def _template(value: Any, base: Path | None) -> dict[str, Any]:
             f"config.template: expected a mapping (synthetic: RES, or mesh: + landmarks:), got "
             f"{value!r}"
         )
-    extra = sorted(set(value) - {"synthetic", "mesh", "landmarks"})
+    extra = sorted(set(value) - {"synthetic", "mesh", "landmarks"}, key=str)
     if extra:
         raise ParameterError(
             f"config.template: unknown key(s) {extra}; known: synthetic, mesh, landmarks"
@@ -302,7 +302,7 @@ def _registration(section: Mapping[str, Any]) -> dict[str, Any]:
         for n, p in inspect.signature(register).parameters.items()
         if p.kind is inspect.Parameter.KEYWORD_ONLY
     }
-    extra = sorted(set(options) - allowed)
+    extra = sorted(set(options) - allowed, key=str)
     if extra:
         raise ParameterError(
             f"config.registration.options: unknown option(s) {extra}; register() takes "
