@@ -22,7 +22,8 @@ template:
 require_landmarks: true
 
 registration:
-  # icpd | cpd_lb | sacpd_lb (torchcranio.registration.register).
+  # icpd | cpd_lb | sacpd_lb (torchcranio.registration.register). The method and its options are
+  # checked before any scan is read (e.g. beta: -1 is refused at once).
   method: cpd_lb
   # Keyword options of register(): beta, lam, w, lb_stiffness, adapt, adapt_stiffness, max_loops,
   # trim, max_distance, max_points, low_rank, seed.
@@ -50,6 +51,7 @@ execution:
   workers: 1                  # processes, or LocalCluster workers for dask
   threads: 1                  # torch intra-op threads per registration (null: leave torch's)
   address: null               # dask scheduler address (tcp://host:8786); null: a LocalCluster
+                              # (its workers need torchcranio and must see the scan paths)
   dask_processes: true        # LocalCluster workers as processes (false: threads)
 
 resume: true                  # skip scans whose result is on disk with the same fingerprint

@@ -50,6 +50,12 @@ def _build_parser() -> argparse.ArgumentParser:
         "--executor", choices=("serial", "processes", "dask"), default=None, help="run items here"
     )
     build.add_argument("--workers", type=int, default=None, help="parallel workers")
+    build.add_argument(
+        "--address",
+        default=None,
+        help="a running Dask scheduler (tcp://host:8786) to run the scans on; implies "
+        "--executor dask",
+    )
     build.add_argument("--no-resume", action="store_true", help="recompute finished scans")
     build.add_argument("--progress", action="store_true", help="show a progress bar")
     return parser
@@ -64,6 +70,8 @@ def _run_build(args: argparse.Namespace) -> None:
     execution = {
         k: v for k, v in (("executor", args.executor), ("workers", args.workers)) if v is not None
     }
+    if args.address is not None:
+        execution.update(address=args.address, executor=args.executor or "dask")
     if execution:
         overrides["execution"] = execution
     if args.no_resume:

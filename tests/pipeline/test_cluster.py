@@ -135,11 +135,11 @@ def test_killing_a_worker_mid_job(scans, cluster, tmp_path):
     address, workers = cluster
     out = tmp_path / "kill"
     path = tmp_path / "kill.yaml"
-    path.write_text(yaml.safe_dump(_config(scans, out, executor="dask", address=address)))
+    path.write_text(yaml.safe_dump(_config(scans, out)))
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     # The job as users run it, in its own process; this process only watches the scheduler.
     job = subprocess.Popen(
-        [sys.executable, "-m", "torchcranio.cli", "build", str(path)],
+        [sys.executable, "-m", "torchcranio.cli", "build", str(path), "--address", address],
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
