@@ -423,18 +423,52 @@ class LinearModel(nn.Module):
         lp = -0.5 * (c**2).sum(-1) - 0.5 * c.shape[-1] * math.log(2 * math.pi)
         return lp if batched else lp[0]
 
-    def mahalanobis(self, coeffs_or_points: torch.Tensor) -> torch.Tensor:
+    def _leading_coeffs(
+        self, coeffs_or_points: torch.Tensor, n_components: int | None
+    ) -> tuple[torch.Tensor, bool]:
+        """(B, k) leading coefficients of coefficients or vertex sets, and whether batched."""
+        x = as_tensor(coeffs_or_points, "coeffs_or_points")
+        if x.dim() == 3 or (x.dim() == 2 and tuple(x.shape) == (self.n_vertices, self.dim)):
+            batched = x.dim() == 3
+            c = self.project(x if batched else x[None])
+        else:
+            c, batched = self._check_coeffs(x, "coeffs_or_points")
+        if n_components is not None:
+            k = int(n_components)
+            if not 1 <= k <= c.shape[-1]:
+                raise ParameterError(f"n_components: expected 1..{c.shape[-1]}, got {n_components}")
+            c = c[..., :k]
+        return c, batched
+
+    def mahalanobis(
+        self, coeffs_or_points: torch.Tensor, n_components: int | None = None
+    ) -> torch.Tensor:
         """Distance from the mean in standard deviations, (B,) (or a scalar when unbatched).
 
         Accepts coefficients (B, k) / (k,), or vertex sets (B, N, D) / (N, D), which are first
-        projected onto the model (least squares, :meth:`project`).
+        projected onto the model (least squares, :meth:`project`). ``n_components`` limits the
+        distance to the first k coefficients (default: all given). Over k components a typical
+        member of the population sits near √k SDs (a χ_k distribution): read the distance with
+        :meth:`mahalanobis_percentile`, or use :func:`torchcranio.analysis.mahalanobis`.
         """
-        x = as_tensor(coeffs_or_points, "coeffs_or_points")
-        if x.dim() == 3 or (x.dim() == 2 and tuple(x.shape) == (self.n_vertices, self.dim)):
-            return self.project(x).norm(dim=-1)
-        c, batched = self._check_coeffs(x, "coeffs_or_points")
+        c, batched = self._leading_coeffs(coeffs_or_points, n_components)
         d = c.norm(dim=-1)
         return d if batched else d[0]
+
+    def mahalanobis_percentile(
+        self, coeffs_or_points: torch.Tensor, n_components: int | None = None
+    ) -> torch.Tensor:
+        """Percentile (0–100) of :meth:`mahalanobis` in the χ distribution of the population.
+
+        With ``b ~ N(0, I_k)`` the distance over k components is χ_k distributed; the result is
+        ``100 · P(χ_k ≤ D)``: 50 for a median member, 95 for a shape farther out than 95 % of the
+        population. Same inputs as :meth:`mahalanobis`; (B,) or a scalar.
+        """
+        from torchcranio.models._chi import chi_cdf
+
+        c, batched = self._leading_coeffs(coeffs_or_points, n_components)
+        p = 100.0 * chi_cdf(c.norm(dim=-1), c.shape[-1])
+        return p if batched else p[0]
 
     # -- projection and reconstruction ---------------------------------------------------------
     def project(
