@@ -97,3 +97,19 @@ def test_overlay_png(clinic, tmp_path):
     assert band.shape == (100,) and bool((band > 0).all())
     with pytest.raises(ParameterError, match="folder"):
         plot_profile_overlay(models["side"], None, tmp_path / "missing" / "x.png")
+
+
+def test_distance_comes_with_its_chi_percentile(clinic):
+    import scipy.stats
+
+    models, joint, pre, _, controls = clinic
+    side = models["side"]
+    for outline in [o["side"] for o in controls + pre]:
+        for k in (None, 2):
+            d = profile_distance(side, outline, n_components=k)
+            assert d.n_components == (k or side.n_components)
+            want = 100 * scipy.stats.chi.cdf(d.sd, d.n_components)
+            assert d.percentile == pytest.approx(want, abs=1e-6)
+            assert d.p_value == pytest.approx(1 - want / 100, abs=1e-6)
+    j = profile_distance(joint, pre[0])["joint"]
+    assert j.percentile == pytest.approx(100 * scipy.stats.chi.cdf(j.sd, j.n_components), abs=1e-6)

@@ -36,12 +36,20 @@ class ProfileDistance:
         aligned: (N, D) the resampled profile aligned into the model's frame, millimetres.
         residual: RMS distance (mm) from the aligned profile to its model reconstruction: the
             part of the shape that the model cannot express.
+        percentile: percentile 0–100 of ``sd`` in the χ distribution with ``n_components``
+            degrees of freedom: a typical profile of the population sits near √k SDs from the
+            mean over k components, at the 50th percentile, not near 0.
+        p_value: ``P(χ_k ≥ sd)``, the fraction of the population farther from the mean.
+        n_components: k, the number of components the distance is taken over.
     """
 
     sd: float
     coefficients: torch.Tensor
     aligned: torch.Tensor
     residual: float
+    percentile: float = float("nan")
+    p_value: float = float("nan")
+    n_components: int = 0
 
 
 def outline_normals(points: Any) -> torch.Tensor:
@@ -78,10 +86,16 @@ def _prepare(model: ProfileModel, profile: Any, landmarks: Any, resampled: bool 
 def _distance(model: Any, aligned: torch.Tensor, k: int | None) -> ProfileDistance:
     if k is not None:
         model = model.truncate(min(int(k), model.n_components))
+    from torchcranio.models._chi import chi_cdf, chi_sf
+
     coeffs = model.project(aligned)
     recon = model(coeffs)
     residual = float((recon - aligned).square().sum(-1).mean().sqrt())
-    return ProfileDistance(float(coeffs.norm()), coeffs, aligned, residual)
+    d = coeffs.detach().double().norm()
+    k = int(coeffs.shape[-1])
+    return ProfileDistance(
+        float(d), coeffs, aligned, residual, float(100.0 * chi_cdf(d, k)), float(chi_sf(d, k)), k
+    )
 
 
 def profile_distance(
@@ -97,7 +111,8 @@ def profile_distance(
     The profile is resampled with the model's layout (unless it already has the model's number
     of points, or ``resampled=True``) and aligned like the training profiles (GPA: Procrustes fit
     to the mean; ECN: the model's ECN frame); its coefficients ``b`` (SD units, least-squares
-    projection) give the distance ``‖b‖``.
+    projection) give the distance ``‖b‖``, reported with its percentile in the χ distribution
+    of that many components (a control scores near the 50th percentile whatever k is).
 
     Args:
         model: a :class:`ProfileModel`, or a :class:`JointProfileModel`.
@@ -217,7 +232,7 @@ def plot_profile_overlay(
             a[:, 1],
             color=colours[k % len(colours)],
             lw=1.4,
-            label=f"{label}: {d.sd:.1f} SD",
+            label=f"{label}: {d.percentile:.0f}th pct of {d.n_components} PCs, {d.sd:.1f} SD",
         )
     ax.plot([], [], color="#9ecae1", lw=6, label=f"±{band:g} SD")
     axes = {
