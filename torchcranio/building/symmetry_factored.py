@@ -20,7 +20,7 @@ import torch
 from torchcranio._checks import as_tensor, check_finite
 from torchcranio.building.pca import pca
 from torchcranio.errors import DegenerateInputError, ParameterError, ShapeError
-from torchcranio.models.symmetry_factored import SymmetryFactoredModel
+from torchcranio.models.symmetry_factored import SymmetryFactoredModel, allocate_by_variance
 from torchcranio.symmetry.plane import _align_symmetry_plane
 from torchcranio.symmetry.sagpa import _sa_gpa, rotation_x
 from torchcranio.symmetry.symmetrise import _symmetrise
@@ -166,8 +166,18 @@ def fit_symmetry_factored(
     triangles: Any = None,
     landmarks: Mapping[str, int] | None = None,
     metadata: Mapping[str, Any] | None = None,
+    n_components: int | None = None,
 ) -> SymmetryFactoredModel:
-    """The two PCAs of eq. 5.31–5.32 on prepared data → :class:`SymmetryFactoredModel`."""
+    """The two PCAs of eq. 5.31–5.32 on prepared data → :class:`SymmetryFactoredModel`.
+
+    ``n_components`` (a total, split by explained variance) and ``n_symmetric`` /
+    ``n_asymmetric`` (a fixed split) exclude each other.
+    """
+    if n_components is not None and (n_symmetric is not None or n_asymmetric is not None):
+        raise ParameterError(
+            "n_components: give a total to allocate by variance, or n_symmetric / n_asymmetric "
+            "for a fixed split, not both"
+        )
     topo = symmetric_topology(sym)
     aligned, symm = data
     dtype = aligned.dtype
@@ -178,6 +188,15 @@ def fit_symmetry_factored(
     comps_sym = res.components[..., 0] / root
     resid = aligned - from_reduced(x_sym, topo)
     comps_asym, sd_asym, asym_total = _uncentred_pca(resid, n_asymmetric)
+    sd_sym = res.stddev
+    if n_components is not None:
+        # Pool both parts' variances (mm² of the whole head) and keep the K largest.
+        if isinstance(n_components, bool) or not isinstance(n_components, int) or n_components < 1:
+            raise ParameterError(f"n_components: expected a positive integer, got {n_components!r}")
+        total = int(sd_sym.numel() + sd_asym.numel())
+        ks, ka = allocate_by_variance(sd_sym, sd_asym, min(n_components, total))
+        comps_sym, sd_sym = comps_sym[:ks], sd_sym[:ks]
+        comps_asym, sd_asym = comps_asym[:ka], sd_asym[:ka]
     # Σ‖x − x̄‖² = Σ‖x‖² − S‖x̄‖², accumulated in float64 without a centred copy.
     n_samples = aligned.shape[0]
     sum_sq = float(torch.linalg.vector_norm(aligned, dtype=torch.float64) ** 2)
@@ -194,7 +213,7 @@ def fit_symmetry_factored(
     return SymmetryFactoredModel(
         mean_sym,
         comps_sym,
-        res.stddev,
+        sd_sym,
         comps_asym,
         sd_asym,
         sym=topo,
@@ -220,6 +239,7 @@ def build_symmetry_factored_model(
     reference: Any = None,
     landmarks: Mapping[str, int] | None = None,
     metadata: Mapping[str, Any] | None = None,
+    n_components: int | None = None,
 ) -> SymmetryFactoredModel:
     """Build a symmetry-factored model from subjects with symmetric topology (thesis §5.4).
 
@@ -232,6 +252,11 @@ def build_symmetry_factored_model(
         triangles: (F, 3) triangles (needed for Laplacian symmetrisation; stored on the model).
         n_symmetric: keep at most this many symmetric modes (default all, ≤ S − 1).
         n_asymmetric: keep at most this many asymmetric modes (default all, ≤ S).
+        n_components: instead of a fixed split, keep this many modes in all, allocated by
+            explained variance across the two parts (the K largest pooled variances; see
+            :func:`~torchcranio.models.symmetry_factored.allocate_by_variance`). Thesis §5.5.3
+            compares K/2 + K/2 with PCA K; when asymmetry is a few percent of the variance that
+            split spends half the budget on it.
         symmetrisation: "laplacian" or "average" (see :func:`prepare_symmetry_factored`).
         smoothness: λ of the Laplacian symmetrisation.
         laplacian: "mean" or "subject" Laplacian for the symmetrisation.
@@ -267,4 +292,6 @@ def build_symmetry_factored_model(
     )
     meta = {"symmetrisation": symmetrisation, "smoothness": smoothness, "laplacian": laplacian}
     meta.update(dict(metadata or {}))
-    return fit_symmetry_factored(data, topo, n_symmetric, n_asymmetric, triangles, landmarks, meta)
+    return fit_symmetry_factored(
+        data, topo, n_symmetric, n_asymmetric, triangles, landmarks, meta, n_components
+    )

@@ -26,7 +26,36 @@ from torchcranio.errors import ModelError, ParameterError, ShapeError
 from torchcranio.models.linear import LinearModel, _solve_coefficients
 from torchcranio.symmetry.topology import SymmetricTopology, check_symmetry, symmetric_topology
 
-__all__ = ["SymmetryFactoredModel"]
+__all__ = ["SymmetryFactoredModel", "allocate_by_variance"]
+
+
+def allocate_by_variance(
+    stddev_sym: torch.Tensor, stddev_asym: torch.Tensor, n_components: int
+) -> tuple[int, int]:
+    """Split a budget of K components between the two parts by explained variance.
+
+    Both parts' variances are in mm² of the whole head (see
+    :func:`~torchcranio.building.symmetry_factored.build_symmetry_factored_model`), so the K
+    largest of them, pooled, are the K modes that explain the most variance; the split is how
+    many of those are symmetric. With 2 % of the variance asymmetric, a budget of 10 typically
+    goes 9 + 1, not the 5 + 5 of a fixed half-and-half split.
+
+    Args:
+        stddev_sym: (ks,) symmetric standard deviations, largest first.
+        stddev_asym: (ka,) asymmetric standard deviations, largest first.
+        n_components: K, 1 ≤ K ≤ ks + ka.
+
+    Returns:
+        ``(n_symmetric, n_asymmetric)`` summing to K.
+    """
+    ks, ka = int(stddev_sym.numel()), int(stddev_asym.numel())
+    k = int(n_components)
+    if not 1 <= k <= ks + ka:
+        raise ParameterError(f"n_components: expected 1..{ks + ka}, got {n_components}")
+    var = torch.cat([stddev_sym.detach().double(), stddev_asym.detach().double()]) ** 2
+    top = torch.argsort(var, descending=True, stable=True)[:k]
+    n_sym = int((top < ks).sum())
+    return n_sym, k - n_sym
 
 
 def _t_gather(topo: SymmetricTopology) -> tuple[torch.Tensor, torch.Tensor]:
@@ -205,7 +234,7 @@ class SymmetryFactoredModel(nn.Module):
     def asymmetric(self, b_asym: torch.Tensor) -> torch.Tensor:
         """The asymmetric displacement ``P_asym b_asym``: (B, N, 3), millimetres."""
         b, batched = self._coeffs(b_asym, self.n_asymmetric, "b_asym")
-        flat = self.components_asym.reshape(self.n_asymmetric, -1)
+        flat = self.components_asym.reshape(self.n_asymmetric, 3 * self.n_vertices)
         out = ((b * self.stddev_asym) @ flat).reshape(-1, self.n_vertices, 3)
         return out if batched else out[0]
 
@@ -214,9 +243,57 @@ class SymmetryFactoredModel(nn.Module):
         if b_sym.dim() == 1 and b_asym.dim() == 1:
             return self.symmetric(b_sym) + self.asymmetric(b_asym)
         sym_part = self.expand(self.mean_sym + (b_sym * self.stddev_sym) @ self.components_sym)
-        flat = self.components_asym.reshape(self.n_asymmetric, -1)
+        flat = self.components_asym.reshape(self.n_asymmetric, 3 * self.n_vertices)
         asym = ((b_asym * self.stddev_asym) @ flat).reshape(-1, self.n_vertices, 3)
         return sym_part + asym
+
+    # -- smaller models ----------------------------------------------------------------------
+    def truncate(
+        self,
+        n_components: int | None = None,
+        *,
+        n_symmetric: int | None = None,
+        n_asymmetric: int | None = None,
+    ) -> SymmetryFactoredModel:
+        """A new model with fewer modes: a total budget allocated by variance, or a fixed split.
+
+        Args:
+            n_components: K modes in all, split by :func:`allocate_by_variance` (the K modes of
+                largest variance across both parts).
+            n_symmetric, n_asymmetric: a fixed split instead (each defaults to all its modes).
+
+        Returns:
+            :class:`SymmetryFactoredModel` with the leading modes of each part.
+        """
+        if n_components is not None:
+            if n_symmetric is not None or n_asymmetric is not None:
+                raise ParameterError(
+                    "n_components: give a total to allocate by variance, or n_symmetric / "
+                    "n_asymmetric for a fixed split, not both"
+                )
+            ks, ka = allocate_by_variance(self.stddev_sym, self.stddev_asym, n_components)
+        else:
+            ks = self.n_symmetric if n_symmetric is None else int(n_symmetric)
+            ka = self.n_asymmetric if n_asymmetric is None else int(n_asymmetric)
+            if not 0 <= ks <= self.n_symmetric or not 0 <= ka <= self.n_asymmetric:
+                raise ParameterError(
+                    f"n_symmetric, n_asymmetric: expected at most {self.n_symmetric} and "
+                    f"{self.n_asymmetric}, got {ks} and {ka}"
+                )
+        meta = dict(self.metadata)
+        meta.update({"n_symmetric": ks, "n_asymmetric": ka})
+        return SymmetryFactoredModel(
+            self.mean_sym.detach().clone(),
+            self.components_sym.detach()[:ks].clone(),
+            self.stddev_sym.detach()[:ks].clone(),
+            self.components_asym.detach()[:ka].clone(),
+            self.stddev_asym.detach()[:ka].clone(),
+            sym=self.topology,
+            triangles=self.triangles,
+            landmarks=self.landmarks,
+            metadata=meta,
+            dtype=self.dtype,
+        )
 
     # -- the equivalent plain linear model (eq. 5.34–5.36) -----------------------------------
     def _basis(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -276,8 +353,10 @@ class SymmetryFactoredModel(nn.Module):
         basis: torch.Tensor, sd: torch.Tensor, resid: torch.Tensor, prior: float
     ) -> torch.Tensor:
         """Least-squares (ridge ``prior``) coefficients in SD units for (K, n, 3) ``basis``."""
-        flat = basis.reshape(basis.shape[0], -1).double()
         r = resid.reshape(resid.shape[0], -1).double()
+        if basis.shape[0] == 0:  # a part with no modes explains nothing
+            return r.new_zeros(r.shape[0], 0)
+        flat = basis.reshape(basis.shape[0], r.shape[1]).double()
         gram = flat @ flat.T
         return _solve_coefficients(gram, r @ flat.T, sd.double(), prior, flat.shape[1])
 
