@@ -18,12 +18,16 @@ from torchcranio.synthetic.ears import (
 )
 from torchcranio.synthetic.population import (
     MODE_SD_MM,
+    SURGICAL_CORRECTIONS,
     ClinicalPair,
     Population,
+    asymmetric_fraction,
+    asymmetry_scale,
     growth_factors,
     mode_fields,
     population,
     scaphocephaly,
+    scaphocephaly_cohorts,
 )
 from torchcranio.synthetic.scan import HOLE_NAMES, Scan, scan
 from torchcranio.synthetic.template import LANDMARK_NAMES, REGION_NAMES, HeadTemplate, head_template
@@ -40,6 +44,10 @@ __all__ = [
     "MODE_SD_MM",
     "ClinicalPair",
     "scaphocephaly",
+    "scaphocephaly_cohorts",
+    "SURGICAL_CORRECTIONS",
+    "asymmetry_scale",
+    "asymmetric_fraction",
     "Scan",
     "scan",
     "HOLE_NAMES",

@@ -39,7 +39,11 @@ __all__ = [
     "mode_fields",
     "growth_factors",
     "grow",
+    "asymmetry_scale",
+    "asymmetric_fraction",
     "scaphocephaly",
+    "scaphocephaly_cohorts",
+    "SURGICAL_CORRECTIONS",
     "ClinicalPair",
     "MODE_SD_MM",
 ]
@@ -309,6 +313,99 @@ def _check_range(value, name: str, lo: float, hi: float) -> tuple[float, float]:
     return a, b
 
 
+def _age_quadrature(
+    age_range: tuple[float, float], child_fraction: float, points: int = 200
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ages and weights (summing to 1) of the age distribution :func:`population` draws from."""
+    lo, hi = age_range
+    child_hi, adult_lo = min(hi, 18.0), max(lo, 18.0)
+    p_child = 0.0 if lo >= 18.0 else 1.0 if hi <= 18.0 else float(child_fraction)
+    ages, weights = [], []
+    for a, b, p in ((lo, max(child_hi, lo), p_child), (adult_lo, max(hi, adult_lo), 1 - p_child)):
+        if p <= 0:
+            continue
+        mid = a + (np.arange(points) + 0.5) * (b - a) / points
+        ages.append(mid)
+        weights.append(np.full(points, p / points))
+    return np.concatenate(ages), np.concatenate(weights)
+
+
+def _variance_parts(
+    resolution: int, age_range: tuple[float, float], child_fraction: float, sex: int | None
+) -> tuple[float, float]:
+    """Expected symmetric and asymmetric (per unit ``asymmetry``) total variance, mm², of a
+    population: growth of the template plus the modes, each scaled by the growth field."""
+    t = head_template(resolution)
+    names, d, symmetric = _cached_fields(resolution)
+    weights = _cached_weights(resolution)
+    ages, w_age = _age_quadrature(age_range, child_fraction)
+    sexes = (0, 1) if sex is None else (int(sex),)
+    a = np.concatenate([ages] * len(sexes))
+    wa = np.concatenate([w_age / len(sexes)] * len(sexes))
+    sx = np.concatenate([np.full(len(ages), s) for s in sexes])
+    ones = np.ones((len(a), 1, 1))
+    scale = grow(ones * np.ones((1, t.n_vertices, 1)), weights, growth_factors(a, sx))[..., 0]
+    v = t.vertices.numpy()
+    # Alignment (rigid Procrustes, or symmetry-plane alignment + SA-GPA) takes out what a rigid
+    # motion of the whole head explains (head roll and yaw are largely such motions): measure
+    # every field orthogonally to the six rigid-motion fields of the template.
+    n = v.shape[0]
+    rigid = [np.tile(np.eye(3)[i], (n, 1)) for i in range(3)]
+    rigid += [np.cross(np.eye(3)[i], v - v.mean(0)) for i in range(3)]
+    basis, _ = np.linalg.qr(np.stack([r.reshape(-1) for r in rigid], axis=1))  # (3V, 6)
+
+    def free(x: np.ndarray) -> np.ndarray:  # (..., V, 3) minus its rigid part
+        flat = x.reshape(-1, 3 * n)
+        return (flat - (flat @ basis) @ basis.T).reshape(x.shape)
+
+    grown = scale[:, :, None] * v[None]  # (Q, V, 3) the template at each age
+    mean = np.einsum("q,qvd->vd", wa, grown)
+    growth_var = float(np.einsum("q,qvd->", wa, free(grown - mean) ** 2))
+    field_sq = (free(d) ** 2).sum(-1)  # (K, V)
+    mode_var = np.einsum("q,qv,kv->k", wa, scale**2, field_sq)
+    return growth_var + float(mode_var[symmetric].sum()), float(mode_var[~symmetric].sum())
+
+
+def asymmetry_scale(
+    fraction: float,
+    resolution: int = 30,
+    age_range: tuple[float, float] = (1.0, 90.0),
+    child_fraction: float = 0.3,
+    sex: int | None = None,
+) -> float:
+    """The ``asymmetry`` multiplier that makes the asymmetric modes ``fraction`` of the variance.
+
+    The fraction is of the expected total variance of the generated heads that no rigid motion
+    of the whole head explains (the part that survives alignment): growth of the template over
+    the age distribution plus every mode's variance after growth, each field taken orthogonally
+    to the six rigid-motion fields of the template. Exactly symmetric heads have fraction 0;
+    the default (``asymmetry=1``) is :func:`asymmetric_fraction` (about 2 %).
+
+    Args:
+        fraction: in [0, 1).
+        resolution, age_range, child_fraction, sex: as for :func:`population`.
+    """
+    f = float(fraction)
+    if not 0.0 <= f < 1.0:
+        raise ParameterError(f"asymmetry_fraction: expected a value in [0, 1), got {fraction!r}")
+    sym_var, asym_var = _variance_parts(resolution, age_range, child_fraction, sex)
+    return math.sqrt(f * sym_var / ((1.0 - f) * asym_var))
+
+
+def asymmetric_fraction(
+    asymmetry: float = 1.0,
+    resolution: int = 30,
+    age_range: tuple[float, float] = (1.0, 90.0),
+    child_fraction: float = 0.3,
+    sex: int | None = None,
+) -> float:
+    """The asymmetric modes' expected share of a population's variance (see
+    :func:`asymmetry_scale`, its inverse)."""
+    sym_var, asym_var = _variance_parts(resolution, age_range, child_fraction, sex)
+    a = float(asymmetry) ** 2 * asym_var
+    return a / (sym_var + a)
+
+
 def population(
     n: int,
     seed: int = 0,
@@ -319,6 +416,7 @@ def population(
     asymmetry: float = 1.0,
     shape_scale: float = 1.0,
     dtype: torch.dtype = torch.float64,
+    asymmetry_fraction: float | None = None,
 ) -> Population:
     """Generate ``n`` heads in correspondence with :func:`head_template`.
 
@@ -335,6 +433,9 @@ def population(
             symmetric heads).
         shape_scale: multiplier of all modes' standard deviations.
         dtype: floating dtype of the returned tensors.
+        asymmetry_fraction: instead of ``asymmetry``, the asymmetric modes' share of the
+            population's variance, in [0, 1) (e.g. 0.01, 0.05, 0.10; see
+            :func:`asymmetry_scale`). The default multiplier gives about 2 %.
 
     Returns:
         :class:`Population`.
@@ -354,6 +455,10 @@ def population(
     for name, val in (("asymmetry", asymmetry), ("shape_scale", shape_scale)):
         if not (math.isfinite(float(val)) and float(val) >= 0):
             raise ParameterError(f"{name}: expected a finite value >= 0, got {val!r}")
+    if asymmetry_fraction is not None:
+        if asymmetry != 1.0:
+            raise ParameterError("asymmetry_fraction: give it or asymmetry, not both")
+        asymmetry = asymmetry_scale(asymmetry_fraction, resolution, (lo, hi), child_fraction, sex)
     t = head_template(resolution)
     names, d, symmetric = _cached_fields(resolution)
     rng = np.random.default_rng(seed)
@@ -493,3 +598,56 @@ def scaphocephaly(
         residual=torch.from_numpy(residual).to(dtype),
         field=torch.from_numpy(field).to(dtype),
     )
+
+
+# Residual severity after correction, as a fraction of the pre-operative severity: two synthetic
+# procedures of different strength, standing in for the thesis' barrel staving (BS, the larger
+# improvement, 63 %) and total calvarial remodelling (TCR, 37 %) of §4.8.2. Not clinical data.
+SURGICAL_CORRECTIONS: dict[str, tuple[float, float]] = {
+    "strong": (0.10, 0.35),
+    "mild": (0.45, 0.75),
+}
+
+
+def scaphocephaly_cohorts(
+    n: int | dict[str, int] = 10,
+    seed: int = 0,
+    resolution: int = 30,
+    age_range: tuple[float, float] = (1.0, 4.0),
+    corrections: dict[str, tuple[float, float]] | None = None,
+    dtype: torch.dtype = torch.float64,
+) -> dict[str, ClinicalPair]:
+    """Groups of synthetic scaphocephaly patients, each corrected by its own procedure.
+
+    Every group is an independent :func:`scaphocephaly` cohort (its own patients) whose
+    post-operative residual severity is drawn from that group's ``correction`` range.
+
+    Args:
+        n: patients per group, or group name → count (e.g. ``{"strong": 10, "mild": 7}``, the
+            thesis' 10 BS and 7 TCR patients).
+        seed: random seed (group k uses ``seed + 1000 k``).
+        resolution, age_range, dtype: as for :func:`scaphocephaly`.
+        corrections: group name → (low, high) residual fraction (default
+            :data:`SURGICAL_CORRECTIONS`: "strong" and "mild").
+
+    Returns:
+        group name → :class:`ClinicalPair`.
+    """
+    groups = dict(SURGICAL_CORRECTIONS if corrections is None else corrections)
+    if not groups:
+        raise ParameterError("corrections: expected at least one group")
+    counts = {g: n for g in groups} if not isinstance(n, dict) else dict(n)
+    missing = sorted(set(groups) - set(counts))
+    if missing:
+        raise ParameterError(f"n: no patient count for group(s) {missing}")
+    return {
+        g: scaphocephaly(
+            counts[g],
+            seed=seed + 1000 * k,
+            resolution=resolution,
+            age_range=age_range,
+            correction=groups[g],
+            dtype=dtype,
+        )
+        for k, g in enumerate(groups)
+    }
