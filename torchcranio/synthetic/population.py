@@ -22,6 +22,7 @@ millimetres per unit coefficient), so a test can check that a learnt model spans
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -330,6 +331,7 @@ def _age_quadrature(
     return np.concatenate(ages), np.concatenate(weights)
 
 
+@functools.lru_cache(maxsize=32)
 def _variance_parts(
     resolution: int, age_range: tuple[float, float], child_fraction: float, sex: int | None
 ) -> tuple[float, float]:
@@ -388,7 +390,7 @@ def asymmetry_scale(
     f = float(fraction)
     if not 0.0 <= f < 1.0:
         raise ParameterError(f"asymmetry_fraction: expected a value in [0, 1), got {fraction!r}")
-    sym_var, asym_var = _variance_parts(resolution, age_range, child_fraction, sex)
+    sym_var, asym_var = _variance_parts(resolution, tuple(age_range), child_fraction, sex)
     return math.sqrt(f * sym_var / ((1.0 - f) * asym_var))
 
 
@@ -401,7 +403,7 @@ def asymmetric_fraction(
 ) -> float:
     """The asymmetric modes' expected share of a population's variance (see
     :func:`asymmetry_scale`, its inverse)."""
-    sym_var, asym_var = _variance_parts(resolution, age_range, child_fraction, sex)
+    sym_var, asym_var = _variance_parts(resolution, tuple(age_range), child_fraction, sex)
     a = float(asymmetry) ** 2 * asym_var
     return a / (sym_var + a)
 
