@@ -12,6 +12,7 @@ __all__ = [
     "ShapeError",
     "NonFiniteError",
     "ParameterError",
+    "ExpressionError",
     "ModelError",
     "NotOrthonormalError",
     "FileFormatError",
@@ -37,6 +38,10 @@ class NonFiniteError(TorchcranioError, ValueError):
 
 class ParameterError(TorchcranioError, ValueError):
     """An argument has a value outside its allowed range or set."""
+
+
+class ExpressionError(ParameterError):
+    """A subset expression (e.g. a sub-model's ``"age < 15"``) is malformed or not allowed."""
 
 
 class ModelError(TorchcranioError, ValueError):
