@@ -55,3 +55,18 @@ execution:
 resume: true                  # skip scans whose result is on disk with the same fingerprint
 save_meshes: true             # also write registered/<scan>.ply for viewing
 progress: false               # a progress bar
+
+# Per-scan metadata for sub-models (null: none): a CSV with a header and one row per scan, its
+# `scan` column the scan names (as in registered/<scan>), then sex, age or any other columns.
+metadata: null
+
+# Sub-models (thesis §4.7.2; null: none), each built after the main model from the scans it
+# selects and saved as submodels/<name>.safetensors, with its curves in submodels.png. A value
+# is a subset expression over the metadata columns (comparisons, `in [...]`, and/or/not; never
+# run as Python) or {where: EXPR, region: NAME or [NAMES]} for a region of the template:
+#   submodels:
+#     male: "sex == 'M'"
+#     under_15: "age < 15"
+#     cranium: {region: cranium}
+#     children_cranium: {where: "age < 15", region: cranium}
+submodels: null

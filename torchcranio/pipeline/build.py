@@ -325,6 +325,10 @@ def _markdown(report: dict[str, Any]) -> str:
             gv = f"{gen[i]:.3f}" if i < len(gen) else ""
             sv = f"{spec[i]:.3f}" if i < len(spec) else ""
             lines.append(f"| {i + 1} | {c:.4f} | {gv} | {sv} |")
+    if report.get("submodels"):
+        from torchcranio.pipeline.submodels import submodels_markdown
+
+        lines += submodels_markdown(report["submodels"])
     return "\n".join(lines) + "\n"
 
 
@@ -404,6 +408,7 @@ def build_from_scans(
     model = None
     model_path = None
     metrics: dict[str, Any] | None = None
+    submodels: dict[str, Any] | None = None
     model_info: dict[str, Any] = {"file": None}
     # The model is built from the files, so a resumed run and a fresh one use identical data.
     x = torch.stack([read_registered(r["file"])[0] for r in accepted]) if accepted else None
@@ -443,6 +448,10 @@ def build_from_scans(
                 metrics = _metrics(model, x, cfg, template.triangles)
             except TorchcranioError as exc:  # the model is saved; the report says what failed
                 metrics = {"error": f"{type(exc).__name__}: {exc}"}
+        if cfg.submodels:
+            from torchcranio.pipeline.submodels import build_submodel_outputs
+
+            submodels = build_submodel_outputs(cfg, x, [r["name"] for r in accepted], template)
 
     counts = {
         k: sum(r["status"] == k for r in items) for k in ("done", "resumed", "failed", "rejected")
@@ -454,6 +463,8 @@ def build_from_scans(
         "metrics": metrics,
         "items": items,
     }
+    if submodels is not None:
+        report["submodels"] = submodels
     report_path = cfg.output / REPORT_JSON
     _write_text(report_path, json.dumps(report, indent=1, default=str))
     _write_text(cfg.output / REPORT_MD, _markdown(report))

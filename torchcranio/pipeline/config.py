@@ -46,6 +46,9 @@ DEFAULTS: dict[str, Any] = {
     "resume": True,
     "save_meshes": True,
     "progress": False,
+    # Sub-models (torchcranio.pipeline.submodels): a per-scan CSV and name → subset / region.
+    "metadata": None,
+    "submodels": None,
 }
 
 _SECTIONS = {k for k, v in DEFAULTS.items() if isinstance(v, dict)}
@@ -78,6 +81,8 @@ class BuildConfig:
     progress: bool = False
     source: Path | None = None
     raw: dict[str, Any] = field(default_factory=dict)
+    metadata: Path | None = None
+    submodels: list[Any] = field(default_factory=list)
 
     def summary(self) -> dict[str, Any]:
         """The JSON-serialisable part of the configuration (for the report)."""
@@ -95,6 +100,11 @@ class BuildConfig:
             "require_landmarks": self.require_landmarks,
             "resume": self.resume,
             "source": None if self.source is None else str(self.source),
+            "metadata": None if self.metadata is None else str(self.metadata),
+            "submodels": {
+                s.name: {"where": s.where, "region": None if s.region is None else list(s.region)}
+                for s in self.submodels
+            },
         }
 
 
@@ -367,6 +377,9 @@ def load_config(config: str | os.PathLike | Mapping[str, Any], **overrides: Any)
             f"{ex['address']!r}"
         )
 
+    from torchcranio.pipeline.submodels import check_submodel_config
+
+    metadata, submodels = check_submodel_config(merged["metadata"], merged["submodels"], base)
     return BuildConfig(
         scans=_scan_items(merged["scans"], base),
         output=output,
@@ -382,4 +395,6 @@ def load_config(config: str | os.PathLike | Mapping[str, Any], **overrides: Any)
         progress=_flag(merged["progress"], "progress"),
         source=source,
         raw=merged,
+        metadata=metadata,
+        submodels=submodels,
     )
