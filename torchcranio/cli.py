@@ -1,5 +1,5 @@
 """The ``torchcranio`` command line: ``demo``, ``info MODEL``, ``export MODEL OUT.onnx``,
-``build CONFIG.yaml``."""
+``build CONFIG.yaml``, ``assess MODEL SCAN [SCAN2]``."""
 
 from __future__ import annotations
 
@@ -52,7 +52,94 @@ def _build_parser() -> argparse.ArgumentParser:
     build.add_argument("--workers", type=int, default=None, help="parallel workers")
     build.add_argument("--no-resume", action="store_true", help="recompute finished scans")
     build.add_argument("--progress", action="store_true", help="show a progress bar")
+    _add_assess_parser(sub)
     return parser
+
+
+def _add_assess_parser(sub: argparse._SubParsersAction) -> None:
+    assess = sub.add_parser(
+        "assess",
+        help="distance of a scan (and of a second, post-operative one) from a model's norm",
+        description="Register the scan(s) to the model's mean, project, and print the "
+        "Mahalanobis distance over the first K components with its percentile and z-scores "
+        "(thesis §4.8.2); writes assessment.json, the PC1-PC2 plot and deviation maps.",
+    )
+    assess.add_argument("model", help="model file (.safetensors, .mat, .h5) with triangles")
+    assess.add_argument("scan", help="the scan (mesh file, millimetres)")
+    assess.add_argument("scan2", nargs="?", default=None, help="the same patient after treatment")
+    assess.add_argument(
+        "--landmarks",
+        nargs="+",
+        default=None,
+        metavar="F",
+        help="landmark file(s), one per scan (default: <scan>.json, .pp or _landmarks.json "
+        "next to it, if present)",
+    )
+    assess.add_argument(
+        "--components", type=int, default=2, help="components of the distance (default: 2)"
+    )
+    assess.add_argument(
+        "--config",
+        default=None,
+        help="a build configuration whose registration: section is used (default: the build "
+        "pipeline's default registration)",
+    )
+    assess.add_argument("--out", default=None, help="output folder (default: assess-<scan>)")
+
+
+def _run_assess(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from torchcranio.analysis.scan_assessment import assess_scans
+    from torchcranio.errors import ParameterError
+    from torchcranio.pipeline.config import _landmark_file_for, load_config
+
+    scans = [Path(args.scan)] + ([Path(args.scan2)] if args.scan2 else [])
+    if args.landmarks is not None and len(args.landmarks) != len(scans):
+        raise ParameterError(
+            f"--landmarks: expected {len(scans)} file(s), one per scan, got {len(args.landmarks)}"
+        )
+    marks = args.landmarks or [_landmark_file_for(s) for s in scans]
+    out = Path(args.out) if args.out else Path(f"assess-{scans[0].stem}")
+    # The pipeline's own checks of the registration section (method and register() options).
+    section = {}
+    if args.config is not None:
+        import yaml
+
+        section = (yaml.safe_load(Path(args.config).read_text(encoding="utf-8")) or {}).get(
+            "registration"
+        ) or {}
+    cfg = load_config(
+        {"scans": [str(s) for s in scans], "output": str(out), "registration": section}
+    )
+    res = assess_scans(
+        args.model,
+        [str(s) for s in scans],
+        [None if m is None else str(m) for m in marks],
+        n_components=args.components,
+        method=cfg.registration["method"],
+        options=cfg.registration["options"],
+        out=out,
+    )
+    a = res.assessment
+    print(f"model {args.model}: distances over the first {a.n_components} components")
+    labels = [s.stem for s in scans]
+    for label, result, qc in zip(labels, [a.pre, a.post], res.registration):
+        print(f"{label}: {result.describe(0)}")
+        lme = qc.get("landmark_error")
+        print(
+            f"  registration ({cfg.registration['method']}): nearest-point error "
+            f"{qc.get('nearest_point_error', float('nan')):.2f} mm"
+            + ("" if lme is None else f", landmark error {lme:.2f} mm")
+        )
+    if a.post is not None:
+        s = a.summary()
+        print(
+            f"change: {s['mean_pre_sd']:.2f} → {s['mean_post_sd']:.2f} SD "
+            f"({s['change_percent']:.1f} % closer to the norm)"
+        )
+    for name, path in res.files.items():
+        print(f"wrote {path} ({name})")
 
 
 def _run_build(args: argparse.Namespace) -> None:
@@ -99,6 +186,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"wrote {path}")
         elif args.command == "build":
             _run_build(args)
+        elif args.command == "assess":
+            _run_assess(args)
         else:
             parser.print_help()
         return 0

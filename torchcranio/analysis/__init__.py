@@ -9,7 +9,9 @@
 - Age: :class:`AgeRegression` (linear or natural-spline basis), age from shape
   (:meth:`AgeRegression.estimate_age`, :func:`age_cross_validation`), :func:`growth_sequence`.
 - Anthropometry: :func:`measurements` and :func:`growth_ratio` (eq. 4.14), :func:`growth_table`.
-- Outcome assessment: :func:`assess`, :func:`outcome_table`, :func:`register_to_model`.
+- Outcome assessment: :func:`assess`, :func:`outcome_table`, :func:`register_to_model`, and
+  :func:`assess_scans` (raw scans → registration → distances, JSON and pictures; the command
+  ``torchcranio assess``).
 
 Layering: this package uses models, building, registration and io; the pipeline and the command
 line use it; models never import it.
@@ -55,6 +57,7 @@ from torchcranio.analysis.distance import (
     mahalanobis,
 )
 from torchcranio.analysis.growth import GrowthRow, format_growth_table, growth_table
+from torchcranio.analysis.scan_assessment import ScanAssessment, assess_scans
 from torchcranio.analysis.submodels import (
     SubModel,
     SubModelSpec,
@@ -115,4 +118,6 @@ __all__ = [
     "outcome_table",
     "format_outcome_table",
     "register_to_model",
+    "ScanAssessment",
+    "assess_scans",
 ]

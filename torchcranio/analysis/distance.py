@@ -68,7 +68,7 @@ class MahalanobisResult:
         zs = ", ".join(f"{float(v):+.2f}" for v in z[:6]) + (", …" if z.numel() > 6 else "")
         return (
             f"D = {float(d):.2f} SD over the first {self.n_components} component"
-            f"{'s' if self.n_components != 1 else ''} ({float(pct):.1f}th percentile, "
+            f"{'s' if self.n_components != 1 else ''} (percentile {float(pct):.1f}, "
             f"p = {float(p):.3g}); z = [{zs}]"
         )
 
@@ -209,7 +209,7 @@ def mahalanobis(
     Example:
         >>> r = mahalanobis(model, scans)          # doctest: +SKIP
         >>> print(r.describe())                    # doctest: +SKIP
-        D = 3.21 SD over the first 2 components (99.4th percentile, p = 0.00579); z = [...]
+        D = 3.21 SD over the first 2 components (percentile 99.4, p = 0.00579); z = [...]
     """
     lin = as_linear_model(model)
     c, batched = coefficients(lin, shapes, align=align)
