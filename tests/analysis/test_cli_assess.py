@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import pytest
-import torch
 
 from torchcranio.analysis import mahalanobis
 from torchcranio.building.build import build_model
