@@ -59,7 +59,9 @@ def test_linear_growth_is_recovered():
 def test_spline_on_linear_truth_is_linear():
     model, ages, sex, b, (c0, c1, cs) = _linear_data(1, noise=0.0)
     reg = AgeRegression(model, basis="spline").fit(torch.from_numpy(b), ages, sex)
-    assert reg.n_knots_ in reg.knot_choices and set(reg.cv_errors_) <= set(reg.knot_choices)
+    assert reg.n_knots_ in reg.knot_choices and reg.age_scale_ == "linear"
+    assert {k for _, k in reg.cv_errors_} <= set(reg.knot_choices)
+    assert {sc for sc, _ in reg.cv_errors_} == {"linear", "log"}
     for age in (3.0, 33.0, 77.0):
         np.testing.assert_allclose(reg.predict(age, sex=1).numpy(), c0 + age * c1 + cs, atol=1e-8)
 

@@ -6,10 +6,12 @@ The thesis regresses the shape parameters on age by multiple linear regression (
 documented bases:
 
 - ``"linear"``: ``[1, age]`` (plus a ``sex`` column when sexes are given): the thesis' model;
-- ``"spline"``: a natural cubic spline in age (ESL §5.2.1, eq. 5.4–5.5: cubic between knots,
-  linear beyond the boundary knots) with knots at quantiles of the training ages, and, when sexes
-  are given, a second spline for the male–female difference. The number of knots is chosen by
-  k-fold cross-validation of the coefficient prediction error.
+- ``"spline"``: a natural cubic spline (ESL §5.2.1, eq. 5.4–5.5: cubic between knots, linear
+  beyond the boundary knots) with knots at quantiles of the training ages, and, when sexes are
+  given, a second spline for the male–female difference. The spline runs in age or in
+  ``log(1 + age)`` (growth is fast in infancy and slow later, which the log scale evens out);
+  the scale and the number of knots are chosen by k-fold cross-validation of the prediction
+  error of the shapes.
 
 Coding of sex: 1 male, 0 female (``"M"``/``"F"`` strings are read too); ``predict(age)`` without
 a sex gives the curve at the training set's proportion of men. The inverse,
@@ -42,6 +44,7 @@ __all__ = [
 ]
 
 BASES = ("linear", "spline")
+AGE_SCALES = ("linear", "log")
 KNOT_CHOICES = (3, 4, 5, 6, 7, 8)
 GROWTH_SEQUENCE_AGES = (2.0, 5.0, 10.0, 15.0, 20.0, 40.0, 60.0, 80.0)
 
@@ -98,8 +101,13 @@ def _ages(age: Any, name: str = "ages") -> np.ndarray:
 @dataclass
 class _Fit:
     beta: np.ndarray  # (P, K)
-    knots: np.ndarray | None
+    knots: np.ndarray | None  # years
     residual_var: np.ndarray  # (K,)
+    scale: str = "linear"
+
+
+def _scaled(a: np.ndarray, scale: str) -> np.ndarray:
+    return np.log1p(a) if scale == "log" else a
 
 
 class AgeRegression:
@@ -112,10 +120,13 @@ class AgeRegression:
         n_knots: knots of the spline (≥ 3); None chooses among ``knot_choices`` by cross-validation.
         knot_choices: candidate knot counts for the cross-validation.
         folds: folds of that cross-validation.
+        age_scale: the spline's axis: "linear" (age), "log" (``log(1 + age)``) or None to
+            choose by cross-validation.
 
-    After :meth:`fit`: ``n_knots_`` (the chosen count), ``knots_`` (years), ``cv_errors_`` (knot
-    count → mean squared coefficient prediction error), ``residual_var_`` (K,) and
-    ``age_range_`` (the training ages' minimum and maximum).
+    After :meth:`fit`: ``n_knots_`` and ``age_scale_`` (the choices), ``knots_`` (years),
+    ``cv_errors_`` ((scale, knot count) → mean squared prediction error of the shapes, mm²
+    summed over the vertices), ``residual_var_`` (K,) and ``age_range_`` (the training ages'
+    minimum and maximum).
 
     Example:
         >>> reg = AgeRegression(model, basis="spline").fit(coeffs, ages, sex)   # doctest: +SKIP
@@ -129,6 +140,7 @@ class AgeRegression:
         n_knots: int | None = None,
         knot_choices: Sequence[int] = KNOT_CHOICES,
         folds: int = 5,
+        age_scale: str | None = None,
     ) -> None:
         if basis not in BASES:
             raise ParameterError(f"basis: expected one of {BASES}, got {basis!r}")
@@ -139,36 +151,47 @@ class AgeRegression:
             raise ParameterError(f"knot_choices: expected counts >= 3, got {knot_choices!r}")
         if not isinstance(folds, int) or folds < 2:
             raise ParameterError(f"folds: expected an integer >= 2, got {folds!r}")
+        if age_scale is not None and age_scale not in AGE_SCALES:
+            raise ParameterError(
+                f"age_scale: expected one of {AGE_SCALES} or None, got {age_scale!r}"
+            )
         self.model = model
         self.basis = basis
         self.n_knots = n_knots
         self.knot_choices = choices
         self.folds = folds
+        self.age_scale = age_scale
         self._fit: _Fit | None = None
         self.with_sex = False
         self.male_fraction_ = 0.5
         self.n_knots_: int | None = None
-        self.cv_errors_: dict[int, float] = {}
+        self.age_scale_: str = "linear"
+        self.cv_errors_: dict[tuple[str, int], float] = {}
         self.age_range_: tuple[float, float] = (0.0, 0.0)
 
     # -- design --------------------------------------------------------------------------------
-    def _design(self, a: np.ndarray, s: np.ndarray | None, knots: np.ndarray | None) -> np.ndarray:
+    def _design(
+        self, a: np.ndarray, s: np.ndarray | None, knots: np.ndarray | None, scale: str
+    ) -> np.ndarray:
         if self.basis == "linear":
             cols = [np.ones_like(a), a]
             if self.with_sex:
                 cols.append(s)
             return np.stack(cols, axis=1)
-        base = natural_spline_basis(a, knots)
+        base = natural_spline_basis(_scaled(a, scale), _scaled(knots, scale))
         if not self.with_sex:
             return base
         return np.concatenate([base, base * s[:, None]], axis=1)
 
-    def _solve(self, a, s, b, knots) -> _Fit:
-        x = self._design(a, s, knots)
+    def _solve(self, a, s, b, knots, scale: str = "linear") -> _Fit:
+        x = self._design(a, s, knots, scale)
         beta, *_ = np.linalg.lstsq(x, b, rcond=None)
         resid = b - x @ beta
         dof = max(len(a) - x.shape[1], 1)
-        return _Fit(beta, knots, (resid**2).sum(0) / dof)
+        return _Fit(beta, knots, (resid**2).sum(0) / dof, scale)
+
+    def _predict(self, fit: _Fit, a: np.ndarray, s: np.ndarray | None) -> np.ndarray:
+        return self._design(a, s, fit.knots, fit.scale) @ fit.beta
 
     @staticmethod
     def _knots(a: np.ndarray, n: int) -> np.ndarray:
@@ -177,7 +200,7 @@ class AgeRegression:
             raise DegenerateInputError(f"ages: too few distinct ages for {n} spline knots")
         return knots
 
-    def _cv_error(self, a, s, b, n_knots: int, weight: np.ndarray) -> float:
+    def _cv_error(self, a, s, b, n_knots: int, scale: str, weight: np.ndarray) -> float:
         rng = np.random.default_rng(0)
         order = rng.permutation(len(a))
         err, count = 0.0, 0
@@ -187,8 +210,8 @@ class AgeRegression:
                 knots = self._knots(a[train], n_knots)
             except DegenerateInputError:
                 return math.inf
-            fit = self._solve(a[train], None if s is None else s[train], b[train], knots)
-            pred = self._design(a[fold], None if s is None else s[fold], knots) @ fit.beta
+            fit = self._solve(a[train], None if s is None else s[train], b[train], knots, scale)
+            pred = self._predict(fit, a[fold], None if s is None else s[fold])
             err += float((((b[fold] - pred) ** 2) * weight).sum())
             count += fold.size
         return err / count
@@ -221,23 +244,29 @@ class AgeRegression:
         if len(a) < need + 1:
             raise DegenerateInputError(f"coeffs: {len(a)} shapes are too few for this basis")
         knots = None
+        scale = "linear"
         if self.basis == "spline":
-            if self.n_knots is None:
-                limit = len(a) * (self.folds - 1) // self.folds
-                cands = [k for k in self.knot_choices if k * (2 if s is not None else 1) < limit]
-                if not cands:
-                    raise DegenerateInputError(f"coeffs: {len(a)} shapes are too few for splines")
+            limit = len(a) * (self.folds - 1) // self.folds
+            counts = self.knot_choices if self.n_knots is None else (self.n_knots,)
+            cands = [k for k in counts if k * (2 if s is not None else 1) < limit]
+            scales = AGE_SCALES if self.age_scale is None else (self.age_scale,)
+            if not cands:
+                raise DegenerateInputError(f"coeffs: {len(a)} shapes are too few for splines")
+            if len(cands) * len(scales) > 1:
                 # Errors in shape space (coefficient errors weighted by the model's variances,
                 # mm² summed over the vertices): the components that carry age dominate, not
                 # the many that are noise with respect to age.
                 lin = as_linear_model(self.model)
                 var = lin.stddev.detach().double().cpu().numpy()[: b.shape[1]] ** 2
-                self.cv_errors_ = {k: self._cv_error(a, s, b, k, var) for k in cands}
-                self.n_knots_ = min(self.cv_errors_, key=self.cv_errors_.get)
+                self.cv_errors_ = {
+                    (sc, k): self._cv_error(a, s, b, k, sc, var) for sc in scales for k in cands
+                }
+                scale, self.n_knots_ = min(self.cv_errors_, key=self.cv_errors_.get)
             else:
-                self.n_knots_ = self.n_knots
+                scale, self.n_knots_ = scales[0], cands[0]
             knots = self._knots(a, self.n_knots_)
-        self._fit = self._solve(a, s, b, knots)
+        self.age_scale_ = scale
+        self._fit = self._solve(a, s, b, knots, scale)
         self.age_range_ = (float(a.min()), float(a.max()))
         return self
 
@@ -276,7 +305,7 @@ class AgeRegression:
         scalar = np.ndim(age.cpu().numpy() if isinstance(age, torch.Tensor) else age) == 0
         a = _ages(age, "age")
         s = self._sex_for(sex, len(a))
-        out = self._design(a, s, fit.knots) @ fit.beta
+        out = self._predict(fit, a, s)
         lin = as_linear_model(self.model)
         t = torch.from_numpy(out).to(dtype=lin.dtype, device=lin.device)
         return t[0] if scalar else t
@@ -318,13 +347,11 @@ class AgeRegression:
         age = np.zeros(b.shape[0])
         for code in sexes:
             if given is not None:
-                curves = [
-                    self._design(grid, np.full(len(grid), g), fit.knots) @ fit.beta for g in given
-                ]
+                curves = [self._predict(fit, grid, np.full(len(grid), g)) for g in given]
                 cost = np.stack([(((b[i] - cv) ** 2) * w).sum(1) for i, cv in enumerate(curves)])
             else:
                 s = None if code is None else np.full(len(grid), code)
-                curve = self._design(grid, s, fit.knots) @ fit.beta  # (G, K)
+                curve = self._predict(fit, grid, s)  # (G, K)
                 cost = (b**2 * w).sum(1)[:, None] - 2 * (b * w) @ curve.T + (curve**2 * w).sum(1)
             idx = cost.argmin(1)
             val = cost[np.arange(len(idx)), idx]
