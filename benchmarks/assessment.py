@@ -20,9 +20,9 @@ from __future__ import annotations
 
 import argparse
 import os
-from pathlib import Path
 
 import numpy as np
+from _figures import save_small_png
 
 from torchcranio.analysis import (
     MetadataTable,
@@ -118,8 +118,7 @@ def main() -> None:
             title=f"{g} correction ({len(a.labels)} patients)",
         )
     fig.tight_layout()
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=72)
+    save_small_png(fig, args.out)
     print(f"\nwrote {args.out}")
 
 

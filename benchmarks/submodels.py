@@ -17,10 +17,10 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
+from _figures import save_small_png
 
 from torchcranio.analysis import (
     MetadataTable,
@@ -89,10 +89,10 @@ def main() -> None:
             f"{at(g, 5):.2f} / {at(g, k):.2f} | "
             f"{at(c['specificity_mm'], 5):.2f} / {at(c['specificity_mm'], k):.2f} |"
         )
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    plot_submodel_metrics(
-        curves, args.out, max_components=k, title=f"sub-models of {n} synthetic heads"
+    fig = plot_submodel_metrics(
+        curves, max_components=k, title=f"sub-models of {n} synthetic heads"
     )
+    save_small_png(fig, args.out)
     print(f"\nwrote {args.out}")
 
 

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _figures import save_small_png
 
 from torchcranio.building.build import build_model
 from torchcranio.building.symmetry_factored import build_symmetry_factored_model
@@ -158,8 +159,7 @@ def _plot(sizes, fracs, gen, comp, path: Path) -> None:
         fontsize=8,
     )
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=72)
+    save_small_png(fig, path)
 
 
 def main() -> None:
