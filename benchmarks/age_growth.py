@@ -21,10 +21,10 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
+from _figures import save_small_png
 
 from torchcranio.analysis import (
     AgeRegression,
@@ -101,9 +101,10 @@ def main() -> None:
         basis: AgeRegression(model, basis=basis).fit(c, pop.age, pop.sex)
         for basis in ("linear", "spline")
     }
+    sp = regs["spline"]
     print(
-        f"{n} heads, {model.n_components} components; spline knots chosen by CV: "
-        f"{regs['spline'].n_knots_} (errors {regs['spline'].cv_errors_})"
+        f"{n} heads, {model.n_components} components; spline chosen by CV: {sp.n_knots_} knots "
+        f"in {'log(1 + age)' if sp.age_scale_ == 'log' else 'age'}"
     )
     for basis, reg in regs.items():
         rows = growth_table(reg, reference=truth)
@@ -137,8 +138,7 @@ def main() -> None:
         cv = age_cross_validation(model, c, pop.age, pop.sex, basis=basis)
         groups = ", ".join(f"{g}: {e:.1f} (n={m})" for g, (e, m) in cv.by_group.items())
         print(f"  {basis}: all {cv.mae:.1f} (RMSE {cv.rmse:.1f}); {groups}")
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    growth_sequence(regs["spline"], path=args.out, size=110)
+    save_small_png(growth_sequence(regs["spline"], size=100), args.out)
     print(f"\nload average after: {os.getloadavg()} ({time.perf_counter() - t0:.0f} s)")
     print(f"wrote {args.out}")
 

@@ -84,7 +84,8 @@ def test_natural_spline_basis_spans_scipys_natural_spline():
 def test_growth_law_of_the_synthetic_population_is_recovered(tmp_path):
     # The mean head at (age, sex) is the template grown by growth_factors(age, sex): the
     # regression's heads must measure like it. Stated tolerance: 5 % at every age from 1 to 80
-    # years, both sexes (benchmarks/age_growth.py: median 2 %, worst 4 % over fresh populations).
+    # years, both sexes (benchmarks/age_growth.py, 600 heads: median 2 %, worst 3 % over fresh
+    # populations; 300 heads here).
     pop = population(300, seed=60, resolution=10, age_range=(0.0, 90.0), child_fraction=0.5)
     t = pop.template
     model = build_model(
