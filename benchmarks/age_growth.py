@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -34,6 +35,7 @@ from torchcranio.analysis import (
     growth_ratio,
     growth_sequence,
     growth_table,
+    mahalanobis,
     measurements,
 )
 from torchcranio.analysis.growth import THESIS_GROWTH_0_20
@@ -83,6 +85,35 @@ def curve_errors(reg: AgeRegression, template) -> float:
         for k in CURVE_MEASURES:
             worst = max(worst, float(((got[k] - want[k]) / want[k]).abs().max()))
     return 100 * worst
+
+
+def real_faces() -> None:
+    """The 12 real composite faces of ../shared/data/real (by sex and age group 18-66): age from
+    shape and the distance percentiles, leave one face out. Skipped without ../shared."""
+    path = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+    path = path / "facefuns_composites.npz"
+    if not path.is_file():
+        print("\n../shared/data/real not present: real faces skipped")
+        return
+    d = np.load(path)
+    v = torch.from_numpy(d["vertices"]).double()
+    tri = torch.from_numpy(d["triangles"])
+    ages = d["age"].astype(float)
+    sex = (d["sex"] == "m").astype(int)
+    est, pct = [], []
+    for i in range(len(v)):
+        idx = [j for j in range(len(v)) if j != i]
+        m = build_model(v[idx], triangles=tri)
+        reg = AgeRegression(m, basis="linear").fit(coefficients(m, v[idx])[0], ages[idx], sex[idx])
+        est.append(float(reg.estimate_age(v[i], sex=[sex[i]])))
+        pct.append(float(mahalanobis(m, v[i]).percentile))
+    base = [abs(ages[i] - np.delete(ages, i).mean()) for i in range(len(v))]
+    print(
+        f"\nReal composite faces ({len(v)}, leave one out, linear basis with sex): age from shape "
+        f"MAE {np.abs(np.array(est) - ages).mean():.1f} years (predicting the others' mean age: "
+        f"{np.mean(base):.1f}); PC1-PC2 percentiles of the left-out faces: median "
+        f"{np.median(pct):.0f}, range {min(pct):.0f}-{max(pct):.0f}"
+    )
 
 
 def main() -> None:
@@ -139,6 +170,7 @@ def main() -> None:
         groups = ", ".join(f"{g}: {e:.1f} (n={m})" for g, (e, m) in cv.by_group.items())
         print(f"  {basis}: all {cv.mae:.1f} (RMSE {cv.rmse:.1f}); {groups}")
     save_small_png(growth_sequence(regs["spline"], size=100), args.out)
+    real_faces()
     print(f"\nload average after: {os.getloadavg()} ({time.perf_counter() - t0:.0f} s)")
     print(f"wrote {args.out}")
 
