@@ -47,6 +47,7 @@ _LAZY: dict[str, str] = {
     "build_from_scans": "torchcranio.pipeline.build",
 }
 _SUBMODULES = {
+    "analysis",
     "building",
     "camera",
     "export",
