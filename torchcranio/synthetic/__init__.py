@@ -5,6 +5,7 @@ Frame: millimetres, x towards the subject's left, y up, z forward, origin midway
 canals; the template is mirror-symmetric about x = 0.
 """
 
+from torchcranio.synthetic.cohorts import SURGICAL_CORRECTIONS, scaphocephaly_cohorts
 from torchcranio.synthetic.ears import (
     EAR_LANDMARK_NAMES,
     EAR_PARAMETERS,
@@ -18,7 +19,6 @@ from torchcranio.synthetic.ears import (
 )
 from torchcranio.synthetic.population import (
     MODE_SD_MM,
-    SURGICAL_CORRECTIONS,
     ClinicalPair,
     Population,
     asymmetric_fraction,
@@ -27,7 +27,6 @@ from torchcranio.synthetic.population import (
     mode_fields,
     population,
     scaphocephaly,
-    scaphocephaly_cohorts,
 )
 from torchcranio.synthetic.scan import HOLE_NAMES, Scan, scan
 from torchcranio.synthetic.template import LANDMARK_NAMES, REGION_NAMES, HeadTemplate, head_template
