@@ -81,6 +81,30 @@ def _deviation_picture(model: Any, vertices: torch.Tensor, path: Path, views: Se
     save_png(image_grid([[row]]), str(path))
 
 
+def _write_record(
+    folder: Path, result: ScanAssessment, source: str | None, lin: Any, labels, scans
+) -> Path:
+    """``assessment.json``: the model, each scan's registration QC, the distances, the files."""
+    record = {
+        "model": {"file": source, "n_components": lin.n_components, "n_vertices": lin.n_vertices},
+        "scans": [
+            {
+                "label": lab,
+                "file": str(s) if isinstance(s, (str, os.PathLike)) else None,
+                "registration_qc": qc,
+            }
+            for lab, s, qc in zip(labels, scans, result.registration)
+        ],
+        "assessment": result.assessment.to_dict(),
+        "post_labels": list(labels[1:]),
+        "seconds": result.seconds,
+        "files": {k: str(v) for k, v in result.files.items()},
+    }
+    path = folder / "assessment.json"
+    path.write_text(json.dumps(record, indent=1))
+    return path
+
+
 def assess_scans(
     model: Any,
     scans: Sequence[Any],
@@ -169,26 +193,5 @@ def assess_scans(
             result.files[f"deviation map ({label})"] = path
     seconds["assess"] = time.perf_counter() - t
     if folder is not None:
-        record = {
-            "model": {
-                "file": source,
-                "n_components": lin.n_components,
-                "n_vertices": lin.n_vertices,
-            },
-            "scans": [
-                {
-                    "label": lab,
-                    "file": str(s) if isinstance(s, (str, os.PathLike)) else None,
-                    "registration_qc": qc,
-                }
-                for lab, s, qc in zip(labels, scans, qcs)
-            ],
-            "assessment": a.to_dict(),
-            "post_labels": labels[1:],
-            "seconds": seconds,
-            "files": {k: str(v) for k, v in result.files.items()},
-        }
-        path = folder / "assessment.json"
-        path.write_text(json.dumps(record, indent=1))
-        result.files["JSON"] = path
+        result.files["JSON"] = _write_record(folder, result, source, lin, labels, scans)
     return result
