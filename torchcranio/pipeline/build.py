@@ -265,6 +265,10 @@ def _markdown(report: dict[str, Any]) -> str:
             gv = f"{gen[i]:.3f}" if i < len(gen) else ""
             sv = f"{spec[i]:.3f}" if i < len(spec) else ""
             lines.append(f"| {i + 1} | {c:.4f} | {gv} | {sv} |")
+    if report.get("submodels"):
+        from torchcranio.pipeline.submodels import submodels_markdown
+
+        lines += submodels_markdown(report["submodels"])
     return "\n".join(lines) + "\n"
 
 
@@ -473,6 +477,12 @@ def _model_step(
             metrics = _metrics(model, x, cfg, template.triangles)
         except TorchcranioError as exc:  # the model is saved; the report says what failed
             metrics = {"error": f"{type(exc).__name__}: {exc}"}
+    if cfg.submodels:
+        from torchcranio.pipeline.submodels import build_submodel_outputs
+
+        model_info["submodels"] = build_submodel_outputs(
+            cfg, x, [r["name"] for r in accepted], template
+        )
     return model, model_path, model_info, metrics
 
 
@@ -496,13 +506,18 @@ def _report(
 ) -> dict[str, Any]:
     kinds = ("done", "resumed", "failed", "rejected", "cancelled")
     counts = {k: sum(r["status"] == k for r in items) for k in kinds}
-    return {
+    model_info = dict(model_info)
+    submodels = model_info.pop("submodels", None)
+    report = {
         "summary": {"n_scans": len(items), **counts, "seconds": time.perf_counter() - start},
         "config": cfg.summary(),
         "model": model_info,
         "metrics": metrics,
         "items": items,
     }
+    if submodels is not None:
+        report["submodels"] = submodels
+    return report
 
 
 def _write_report(cfg: BuildConfig, report: dict[str, Any]) -> Path:
