@@ -204,6 +204,8 @@ _TMP_NAME = re.compile(r"^\.(?P<stem>.+)\.(?P<pid>\d+)\.tmp(\..+)?$")
 
 
 def _alive(pid: int) -> bool:
+    if os.name == "nt":  # os.kill would terminate the process there: rely on the age alone
+        return True
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
