@@ -316,7 +316,7 @@ def build_from_scans(
     else:
         cfg = load_config(config, **overrides)
     start = time.perf_counter()
-    _prepare_output(cfg.output)
+    _prepare_output(cfg.output, cfg.model["file"])
     template = load_template(
         {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.template.items()}
     )
@@ -349,7 +349,7 @@ def build_from_scans(
     return BuildResult(model, model_path, report, report_path, items)
 
 
-def _prepare_output(output: Path) -> None:
+def _prepare_output(output: Path, model_file: str) -> None:
     """Create the output folders, prove they take files, and remove what a killed run left."""
     folders = (output, output / REGISTERED_FOLDER)
     try:
@@ -362,8 +362,10 @@ def _prepare_output(output: Path) -> None:
         raise OutputError(
             f"config.output: cannot write to {exc.filename or output} ({exc.strerror or exc})"
         ) from exc
-    for folder in folders:
-        remove_stale_temporaries(folder)
+    # The output folder may hold other files: only the job's own temporaries go there.
+    names = (REPORT_JSON, REPORT_MD, Path(model_file).stem, "write-test")
+    remove_stale_temporaries(output, names=names)
+    remove_stale_temporaries(output / REGISTERED_FOLDER)
 
 
 def _resume(

@@ -17,7 +17,7 @@ import os
 import re
 import time
 import traceback
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -215,12 +215,16 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def remove_stale_temporaries(folder: str | os.PathLike, max_age: float = 60.0) -> list[Path]:
+def remove_stale_temporaries(
+    folder: str | os.PathLike, max_age: float = 60.0, names: Iterable[str] | None = None
+) -> list[Path]:
     """Delete the temporary files a killed job left in ``folder`` (``.<name>.<pid>.tmp*``).
 
     A temporary is stale when the process that wrote it is gone, or when it is older than
-    ``max_age`` seconds (a write takes milliseconds). Returns the paths removed.
+    ``max_age`` seconds (a write takes milliseconds). ``names`` restricts the removal to those
+    ``<name>`` parts (for a folder the job shares with other files). Returns the paths removed.
     """
+    allowed = None if names is None else set(names)
     removed: list[Path] = []
     root = Path(folder)
     if not root.is_dir():
@@ -228,7 +232,7 @@ def remove_stale_temporaries(folder: str | os.PathLike, max_age: float = 60.0) -
     now = time.time()
     for p in root.iterdir():
         m = _TMP_NAME.match(p.name)
-        if m is None or not p.is_file():
+        if m is None or not p.is_file() or (allowed is not None and m.group("stem") not in allowed):
             continue
         try:
             old = now - p.stat().st_mtime > max_age
