@@ -21,7 +21,65 @@ import torch
 from torchcranio._checks import as_tensor, check_finite
 from torchcranio.errors import MeshError, ShapeError
 
-__all__ = ["Mesh", "as_mesh"]
+__all__ = ["Mesh", "TextureAtlas", "as_mesh"]
+
+
+@dataclass
+class TextureAtlas:
+    """Texture images of a mesh and where each triangle corner lies in them.
+
+    A multi-camera scanner gives one image per camera view; a textured OBJ gives one image.
+    Each triangle takes its colour from one view, through its corners' UV coordinates.
+
+    Attributes:
+        images: (C, H, W, 3) float tensor, RGB in [0, 1], one image per view.
+        uv: (F, 3, 2) float tensor, the UV coordinates of each triangle corner in its view's
+            image: u from the left edge, v from the bottom edge, both in [0, 1] (OBJ convention).
+        view: (F,) int64 tensor, the view (image) each triangle is textured from.
+        gains: (C, 3) per-view illumination gain (RGB) when known (synthetic scans), else None.
+    """
+
+    images: torch.Tensor
+    uv: torch.Tensor
+    view: torch.Tensor
+    gains: torch.Tensor | None = None
+
+    @property
+    def n_views(self) -> int:
+        return int(self.images.shape[0])
+
+    def tiled(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The views side by side in one image, and every corner's UV in it.
+
+        Returns:
+            image: (H, C·W, 3) float tensor; uv: (F, 3, 2) coordinates into it.
+        """
+        c, h, w, _ = self.images.shape
+        image = self.images.permute(1, 0, 2, 3).reshape(h, c * w, 3)
+        u = (self.uv[..., 0] + self.view[:, None].to(self.uv.dtype)) / c
+        return image, torch.stack([u, self.uv[..., 1]], -1)
+
+    def check(self, n_triangles: int, name: str = "atlas") -> TextureAtlas:
+        """Validated copy (shapes, ranges, finiteness); raises ShapeError / MeshError."""
+        images = as_tensor(self.images, f"{name}.images")
+        if images.dim() == 3:
+            images = images.unsqueeze(0)
+        if images.dim() != 4 or images.shape[-1] != 3:
+            raise ShapeError(f"{name}.images: expected (C, H, W, 3), got {tuple(images.shape)}")
+        if not images.is_floating_point():
+            images = images.float() / 255.0
+        uv = as_tensor(self.uv, f"{name}.uv")
+        if uv.shape != (n_triangles, 3, 2):
+            raise ShapeError(f"{name}.uv: expected ({n_triangles}, 3, 2), got {tuple(uv.shape)}")
+        uv = uv if uv.is_floating_point() else uv.double()
+        view = as_tensor(self.view, f"{name}.view").long().reshape(-1)
+        if view.shape != (n_triangles,):
+            raise ShapeError(f"{name}.view: expected ({n_triangles},), got {tuple(view.shape)}")
+        if view.numel() and (int(view.min()) < 0 or int(view.max()) >= images.shape[0]):
+            raise MeshError(f"{name}.view: views must lie in [0, {images.shape[0]})")
+        check_finite(images, f"{name}.images")
+        check_finite(uv, f"{name}.uv")
+        return TextureAtlas(images, uv, view, self.gains)
 
 
 @dataclass
@@ -35,6 +93,8 @@ class Mesh:
         landmarks: name → vertex index (int) or name → (3,) tensor position.
         regions: name → (R,) int64 tensor of vertex indices.
         sym: (V,) int64 permutation with ``sym[sym[i]] == i``, or None.
+        colors: (V, 3) per-vertex RGB in [0, 1], or None.
+        atlas: a :class:`TextureAtlas` (texture images and per-corner UVs), or None.
     """
 
     vertices: torch.Tensor
@@ -42,6 +102,8 @@ class Mesh:
     landmarks: dict[str, Any] = field(default_factory=dict)
     regions: dict[str, torch.Tensor] = field(default_factory=dict)
     sym: torch.Tensor | None = None
+    colors: torch.Tensor | None = None
+    atlas: TextureAtlas | None = None
 
     @property
     def n_vertices(self) -> int:
@@ -85,7 +147,13 @@ def as_mesh(obj: Any, name: str = "mesh", dtype: torch.dtype | None = None) -> M
     """
     if isinstance(obj, Mesh):
         src_v, src_f = obj.vertices, obj.triangles
-        extra = {"landmarks": obj.landmarks, "regions": obj.regions, "sym": obj.sym}
+        extra = {
+            "landmarks": obj.landmarks,
+            "regions": obj.regions,
+            "sym": obj.sym,
+            "colors": obj.colors,
+            "atlas": obj.atlas,
+        }
     elif isinstance(obj, (tuple, list)) and len(obj) == 2:
         src_v, src_f = obj
         extra = {}
@@ -96,7 +164,8 @@ def as_mesh(obj: Any, name: str = "mesh", dtype: torch.dtype | None = None) -> M
             not hasattr(obj, "triangles") or type(obj).__module__.startswith("trimesh")
         )
         src_f = obj.faces if use_faces else obj.triangles
-        extra = {k: getattr(obj, k) for k in ("landmarks", "regions", "sym") if hasattr(obj, k)}
+        keys = ("landmarks", "regions", "sym", "colors", "atlas")
+        extra = {k: getattr(obj, k) for k in keys if hasattr(obj, k)}
     else:
         raise MeshError(
             f"{name}: expected a Mesh, a trimesh.Trimesh, a (vertices, triangles) tuple or an "
@@ -125,4 +194,17 @@ def as_mesh(obj: Any, name: str = "mesh", dtype: torch.dtype | None = None) -> M
     }
     sym = extra.get("sym")
     sym = None if sym is None else as_tensor(sym, f"{name}.sym").long()
-    return Mesh(v, f, landmarks, regions, sym)
+    colors = extra.get("colors")
+    if colors is not None:
+        colors = as_tensor(colors, f"{name}.colors")
+        colors = colors if colors.is_floating_point() else colors.double() / 255.0
+        if colors.shape != (v.shape[0], 3):
+            raise ShapeError(
+                f"{name}.colors: expected ({v.shape[0]}, 3), got {tuple(colors.shape)}"
+            )
+        check_finite(colors, f"{name}.colors")
+    atlas = extra.get("atlas")
+    if atlas is not None and not isinstance(atlas, TextureAtlas):
+        raise ShapeError(f"{name}.atlas: expected a TextureAtlas, got {type(atlas).__name__}")
+    atlas = None if atlas is None else atlas.check(f.shape[0], f"{name}.atlas")
+    return Mesh(v, f, landmarks, regions, sym, colors, atlas)

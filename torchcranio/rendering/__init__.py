@@ -6,10 +6,21 @@ returns an (H, W, 3) uint8 image (and writes a PNG when ``path`` is given); no d
 
 from torchcranio.rendering.colormaps import add_colorbar, scalar_colors
 from torchcranio.rendering.grid import image_grid, mode_grid
-from torchcranio.rendering.raster import VIEWS, render, save_png, view_rotation
+from torchcranio.rendering.raster import (
+    VIEWS,
+    orthographic_pixels,
+    rasterise,
+    render,
+    sample_image,
+    save_png,
+    view_rotation,
+)
 
 __all__ = [
     "render",
+    "rasterise",
+    "orthographic_pixels",
+    "sample_image",
     "save_png",
     "view_rotation",
     "VIEWS",

@@ -23,7 +23,15 @@ import torch
 from torchcranio._checks import as_tensor, check_finite
 from torchcranio.errors import ParameterError, ShapeError
 
-__all__ = ["render", "view_rotation", "VIEWS", "save_png"]
+__all__ = [
+    "render",
+    "view_rotation",
+    "VIEWS",
+    "save_png",
+    "rasterise",
+    "sample_image",
+    "orthographic_pixels",
+]
 
 # Each view: (direction the camera looks along, the image's up direction), head frame.
 VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
@@ -157,6 +165,112 @@ def _rasterise(xy: torch.Tensor, depth: torch.Tensor, f: torch.Tensor, h: int, w
     return pix[sel], tri[owner[sel]], bary[sel].to(xy.dtype)
 
 
+def rasterise(
+    xy: torch.Tensor, depth: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The visible triangle and barycentric coordinates of every covered pixel.
+
+    Args:
+        xy: (V, 2) float tensor, pixel coordinates (x right, y down; pixel (i, j) has its
+            centre at x = j, y = i).
+        depth: (V,) float tensor, larger is nearer (the nearest fragment wins).
+        triangles: (F, 3) int64; triangles wound clockwise in these y-down coordinates
+            (counter-clockwise seen by a y-up viewer) are drawn, the others culled.
+        size: (H, W) image size.
+
+    Returns:
+        pixels (P,) int64 flat ids ``i * W + j``, triangles (P,) int64, barycentrics (P, 3).
+    """
+    return _rasterise(xy, depth, triangles.long(), int(size[0]), int(size[1]))
+
+
+def sample_image(image: torch.Tensor, uv: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
+    """Bilinear samples of an image at UV coordinates (torch ``grid_sample``).
+
+    Args:
+        image: (H, W, 3) float tensor.
+        uv: (P, 2) UV coordinates, u from the left edge, v from the bottom edge, in [0, 1];
+            pixel centres sit at ((j + ½) / W, 1 - (i + ½) / H). Outside: the border colour.
+        mode: ``"bilinear"`` or ``"nearest"``.
+
+    Returns:
+        (P, 3) colours in the image's dtype.
+    """
+    if uv.shape[0] == 0:
+        return image.new_zeros((0, image.shape[-1]))
+    grid = torch.stack([2.0 * uv[:, 0] - 1.0, 1.0 - 2.0 * uv[:, 1]], -1).to(image.dtype)
+    out = torch.nn.functional.grid_sample(
+        image.permute(2, 0, 1)[None],
+        grid[None, None],
+        mode=mode,
+        padding_mode="border",
+        align_corners=False,
+    )
+    return out[0, :, 0].T
+
+
+def _corner_uv(uv: Any, n_vertices: int, triangles: torch.Tensor) -> torch.Tensor:
+    """(F, 3, 2) per-corner UVs from (V, 2) per-vertex or (F, 3, 2) per-corner ones."""
+    t = as_tensor(uv, "uv").to(torch.float32)
+    if t.shape == (n_vertices, 2):
+        return t[triangles]
+    if t.shape == (triangles.shape[0], 3, 2):
+        return t
+    raise ShapeError(
+        f"uv: expected ({n_vertices}, 2) per vertex or ({triangles.shape[0]}, 3, 2) per corner, "
+        f"got {tuple(t.shape)}"
+    )
+
+
+def _texture_image(texture: Any) -> torch.Tensor:
+    tex = as_tensor(texture, "texture")
+    if tex.dim() != 3 or tex.shape[-1] != 3:
+        raise ShapeError(f"texture: expected an (H, W, 3) image, got {tuple(tex.shape)}")
+    tex = tex.to(torch.float32) / 255.0 if not tex.is_floating_point() else tex.to(torch.float32)
+    check_finite(tex, "texture")
+    return tex
+
+
+def orthographic_pixels(
+    vertices: torch.Tensor,
+    view: Any,
+    size: tuple[int, int],
+    bounds: tuple[float, float, float, float] | None = None,
+    margin: float = 0.05,
+    triangles: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixel coordinates of the renderer's orthographic camera.
+
+    Args:
+        vertices: (V, 3) float64 tensor, millimetres.
+        view, bounds, margin: as for :func:`render`; without ``bounds`` the extent of the
+            vertices used by ``triangles`` (all vertices when None) plus the margin is framed.
+        size: (H, W).
+
+    Returns:
+        xy: (V, 2) pixel coordinates for :func:`rasterise`; cam: (V, 3) camera-frame
+        coordinates (x right, y up, z towards the viewer, millimetres).
+    """
+    h, w = int(size[0]), int(size[1])
+    rot = torch.as_tensor(view_rotation(view), dtype=torch.float64)
+    cam = vertices.to(torch.float64) @ rot.T
+    if bounds is None:
+        seen = cam[torch.unique(triangles)] if triangles is not None and triangles.numel() else cam
+        lo, hi = seen[:, :2].min(0).values, seen[:, :2].max(0).values
+        pad = margin * float((hi - lo).max())
+        x0, x1 = float(lo[0]) - pad, float(hi[0]) + pad
+        y0, y1 = float(lo[1]) - pad, float(hi[1]) + pad
+    else:
+        x0, x1, y0, y1 = (float(b) for b in bounds)
+    # One isotropic scale (millimetres per pixel) so that shapes are not distorted.
+    scale = min(w / max(x1 - x0, 1e-9), h / max(y1 - y0, 1e-9))
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    xy = torch.stack(
+        [(cam[:, 0] - cx) * scale + 0.5 * w - 0.5, (cy - cam[:, 1]) * scale + 0.5 * h - 0.5], 1
+    )
+    return xy, cam
+
+
 @contextlib.contextmanager
 def _single_thread():
     """Run the rasteriser's many small, memory-bound tensor operations on one intra-op thread:
@@ -184,6 +298,8 @@ def render(
     light: tuple[float, float, float] = (0.3, 0.4, 1.0),
     ambient: float = 0.25,
     margin: float = 0.05,
+    texture: Any = None,
+    uv: Any = None,
 ) -> np.ndarray:
     """Render a triangle mesh to an RGB image (orthographic camera, z-buffer, Lambert shading).
 
@@ -201,6 +317,10 @@ def render(
         light: direction towards the light in camera coordinates (x right, y up, z to viewer).
         ambient: ambient fraction of the shading, in [0, 1].
         margin: fractional margin around the mesh when ``bounds`` is None.
+        texture: an (H, W, 3) texture image (float in [0, 1] or uint8), sampled bilinearly
+            at each pixel's interpolated UV; replaces ``colors``.
+        uv: with ``texture``: (V, 2) per-vertex or (F, 3, 2) per-corner UV coordinates (u
+            from the left, v from the bottom of the texture, in [0, 1]).
 
     Returns:
         (H, W, 3) uint8 image.
@@ -235,26 +355,12 @@ def render(
             raise ShapeError(f"colors: expected (3,) or ({v.shape[0]}, 3), got {tuple(col.shape)}")
         check_finite(col, "colors")
         col = col.clamp(0.0, 1.0)
-    rot = torch.as_tensor(view_rotation(view), dtype=torch.float64)
-    cam = v @ rot.T
-    if bounds is None:
-        seen = cam[torch.unique(f)] if f.numel() else cam
-        lo, hi = seen[:, :2].min(0).values, seen[:, :2].max(0).values
-        pad = margin * float((hi - lo).max())
-        x0, x1, y0, y1 = (
-            float(lo[0]) - pad,
-            float(hi[0]) + pad,
-            float(lo[1]) - pad,
-            float(hi[1]) + pad,
-        )
-    else:
-        x0, x1, y0, y1 = (float(b) for b in bounds)
-    # One isotropic scale (millimetres per pixel) so that shapes are not distorted.
-    scale = min(w / max(x1 - x0, 1e-9), h / max(y1 - y0, 1e-9))
-    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
-    xy = torch.stack(
-        [(cam[:, 0] - cx) * scale + 0.5 * w - 0.5, (cy - cam[:, 1]) * scale + 0.5 * h - 0.5], 1
-    )
+    if (texture is None) != (uv is None):
+        raise ParameterError("texture, uv: give both (a texture image and its UV coordinates)")
+    if texture is not None:
+        tex = _texture_image(texture)
+        corner_uv = _corner_uv(uv, v.shape[0], f)
+    xy, cam = orthographic_pixels(v, view, (h, w), bounds, margin, f)
     # Shading in float32: colours need no more.
     image = torch.empty((h * w, 3), dtype=torch.float32)
     image[:] = torch.as_tensor(background, dtype=torch.float32)
@@ -269,7 +375,10 @@ def render(
         n = torch.einsum("pk,pkd->pd", bary, normals[corners])
         lambert = ((n @ ld) / n.norm(dim=1).clamp_min(1e-12)).clamp_min(0.0)
         shade = ambient + (1.0 - ambient) * lambert
-        rgb = torch.einsum("pk,pkd->pd", bary, col.to(torch.float32)[corners])
+        if texture is None:
+            rgb = torch.einsum("pk,pkd->pd", bary, col.to(torch.float32)[corners])
+        else:
+            rgb = sample_image(tex, torch.einsum("pk,pkd->pd", bary, corner_uv[t]))
         image[pix] = rgb * shade[:, None]
     out = (image.reshape(h, w, 3).clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).numpy()
     if path is not None:

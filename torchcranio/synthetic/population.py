@@ -30,6 +30,7 @@ import torch
 
 from torchcranio.errors import ParameterError
 from torchcranio.structures import Mesh
+from torchcranio.synthetic.albedo import AlbedoField, albedo_fields
 from torchcranio.synthetic.template import HeadTemplate, head_template
 
 __all__ = [
@@ -249,6 +250,11 @@ class Population:
             (applied before growth).
         symmetric: (K,) bool tensor, which modes commute with the mirror.
         template: the :class:`HeadTemplate` used.
+        albedo: (n, V, 3) float tensor, each member's skin albedo (RGB in [0, 1]) at the
+            template's vertices (see :mod:`torchcranio.synthetic.albedo`).
+        albedo_fields: n :class:`~torchcranio.synthetic.albedo.AlbedoField`, the continuous
+            albedo of each member on the template surface (finer than the vertices: pass
+            ``albedo_fields[i]`` to :func:`~torchcranio.synthetic.scan`).
     """
 
     vertices: torch.Tensor
@@ -260,6 +266,8 @@ class Population:
     directions: torch.Tensor
     symmetric: torch.Tensor
     template: HeadTemplate
+    albedo: torch.Tensor | None = None
+    albedo_fields: list[AlbedoField] | None = None
 
     def __len__(self) -> int:
         return int(self.vertices.shape[0])
@@ -296,7 +304,10 @@ class Population:
     def mesh(self, i: int) -> Mesh:
         """Member ``i`` as a :class:`torchcranio.Mesh` with the template's landmarks and regions."""
         t = self.template
-        return Mesh(self.vertices[i], t.triangles, dict(t.landmarks), dict(t.regions), t.sym)
+        colors = None if self.albedo is None else self.albedo[i]
+        return Mesh(
+            self.vertices[i], t.triangles, dict(t.landmarks), dict(t.regions), t.sym, colors
+        )
 
 
 def _check_range(value, name: str, lo: float, hi: float) -> tuple[float, float]:
@@ -373,6 +384,9 @@ def population(
     b = coeffs * scale
     shapes = t.vertices.numpy()[None] + np.einsum("nk,kvd->nvd", b, d)
     shapes = grow(shapes, _cached_weights(resolution), growth_factors(age, sexes))
+    fields = albedo_fields(t, n, seed=seed, age=age)
+    rest = t.vertices.numpy()
+    albedo = np.stack([field(rest) for field in fields])
     return Population(
         vertices=torch.from_numpy(shapes).to(dtype),
         triangles=t.triangles.clone(),
@@ -383,6 +397,8 @@ def population(
         directions=torch.from_numpy(d * scale[:, None, None]).to(dtype),
         symmetric=torch.from_numpy(symmetric),
         template=t,
+        albedo=torch.from_numpy(albedo).to(dtype),
+        albedo_fields=fields,
     )
 
 
@@ -484,6 +500,8 @@ def scaphocephaly(
             directions=base.directions,
             symmetric=base.symmetric,
             template=t,
+            albedo=base.albedo,
+            albedo_fields=base.albedo_fields,
         )
 
     return ClinicalPair(
