@@ -23,7 +23,9 @@ from scipy.spatial.transform import Rotation
 from torchcranio._checks import as_tensor, check_finite
 from torchcranio.errors import ParameterError, ShapeError
 from torchcranio.structures import Mesh
+from torchcranio.synthetic._atlas import capture_atlas, default_views
 from torchcranio.synthetic._sphere import geodesic_sphere
+from torchcranio.synthetic.albedo import albedo_fields
 from torchcranio.synthetic.template import HeadTemplate, head_template
 
 __all__ = ["Scan", "scan", "HOLE_NAMES"]
@@ -44,6 +46,10 @@ class Scan(Mesh):
         source_barycentric: (M, 3) barycentric coordinates in that triangle; NaN for outliers.
         true_vertices: (M, 3) noise-free positions in the scanner frame; NaN for outliers.
         is_outlier: (M,) bool.
+        colors: (M, 3) the true albedo at each vertex, RGB in [0, 1] (random for outliers).
+        atlas: the scanner's :class:`~torchcranio.TextureAtlas`: one image per camera view
+            (true albedo times the view's illumination gain, ``atlas.gains``) and each
+            triangle's corner UVs in the view that textures it; None when ``atlas_size=0``.
     """
 
     rotation: torch.Tensor | None = None
@@ -201,6 +207,9 @@ def scan(
     max_rotation_deg: float = 30.0,
     max_translation_mm: float = 100.0,
     template: HeadTemplate | None = None,
+    albedo: Any = None,
+    views: Sequence[Any] | None = None,
+    atlas_size: int = 256,
 ) -> Scan:
     """Simulate a 3D scan of a head given on the template's topology.
 
@@ -223,6 +232,14 @@ def scan(
         max_rotation_deg: the pose's rotation angle is uniform in [0, this], about a random axis.
         max_translation_mm: the pose's translation is uniform in a ball of this radius.
         template: the template of ``vertices`` (overrides ``resolution``).
+        albedo: the head's colour: an :class:`~torchcranio.synthetic.albedo.AlbedoField`
+            (``population(...).albedo_fields[i]``, detail finer than the vertices), a (V, 3)
+            per-vertex albedo on the template (``population(...).albedo[i]``, interpolated), or
+            None for a default subject's albedo.
+        views: the scanner's camera views (names or (azimuth, elevation) pairs in degrees of
+            :func:`torchcranio.render`, scanner frame); default five around the head and one
+            from above, or three around the face for ``partial="face"``.
+        atlas_size: side of each view's image in pixels; 0 gives no atlas.
 
     Returns:
         :class:`Scan`; ``scan.vertices ≈ source @ R.T + t`` on the true surface plus noise.
@@ -290,6 +307,8 @@ def scan(
     if len(surf) == 0:
         raise ParameterError("holes/partial: nothing of the surface is left in the scan")
 
+    colour_at, colors = _colour_source(albedo, t, tri, bary, faces)
+
     # Random rigid pose.
     angle = np.deg2rad(float(max_rotation_deg)) * rng.random()
     axis = rng.standard_normal(3)
@@ -300,6 +319,17 @@ def scan(
     )
     true = surf @ rot.T + trans
     pts = true + rng.normal(0.0, float(noise), true.shape) if noise > 0 else true.copy()
+    atlas = None
+    if int(atlas_size) > 0:
+        # A stream of its own, so that geometry stays what it was without colour.
+        atlas = capture_atlas(
+            true,
+            faces.astype(np.int64),
+            colour_at,
+            default_views(partial) if views is None else views,
+            int(atlas_size),
+            np.random.default_rng([int(seed), 5]),
+        )
     n_out = int(round(float(outliers) * len(pts)))
     if n_out:
         lo, hi = true.min(0), true.max(0)
@@ -309,6 +339,8 @@ def scan(
         true = np.concatenate([true, np.full((n_out, 3), np.nan)])
         tri = np.concatenate([tri, -np.ones(n_out, np.int64)])
         bary = np.concatenate([bary, np.full((n_out, 3), np.nan)])
+        junk = np.random.default_rng([int(seed), 6]).random((n_out, 3))
+        colors = np.concatenate([colors, junk])
     is_out = np.zeros(len(pts), bool)
     is_out[len(pts) - n_out :] = n_out > 0
     landmarks = {
@@ -327,4 +359,34 @@ def scan(
         source_barycentric=torch.from_numpy(bary).to(x.dtype),
         true_vertices=torch.from_numpy(true).to(x.dtype),
         is_outlier=torch.from_numpy(is_out),
+        colors=torch.from_numpy(colors).to(x.dtype),
+        atlas=atlas,
     )
+
+
+def _colour_source(albedo: Any, t: HeadTemplate, tri: np.ndarray, bary: np.ndarray, faces):
+    """The true albedo of the scan: at its vertices (M, 3), and a function of (scan triangle,
+    barycentric) for the camera images."""
+    tf = t.triangles.numpy()
+    if albedo is not None and not callable(albedo):
+        per_vertex = as_tensor(albedo, "albedo").detach().cpu().double()
+        if per_vertex.shape != (t.n_vertices, 3):
+            raise ShapeError(
+                f"albedo: expected an AlbedoField or ({t.n_vertices}, 3) colours, got "
+                f"{tuple(per_vertex.shape)}"
+            )
+        check_finite(per_vertex, "albedo")
+        vertex_colours = (per_vertex.numpy()[tf[tri]] * bary[:, :, None]).sum(1)
+
+        def colour_at(ids: np.ndarray, w: np.ndarray) -> np.ndarray:
+            return (vertex_colours[faces[ids]] * w[:, :, None]).sum(1)
+
+        return colour_at, np.clip(vertex_colours, 0.0, 1.0)
+    field = albedo if albedo is not None else albedo_fields(t, 1, seed=0)[0]
+    # Rest positions on the template: where the albedo of each scan vertex is defined.
+    rest = (t.vertices.numpy()[tf[tri]] * bary[:, :, None]).sum(1)
+
+    def colour_at(ids: np.ndarray, w: np.ndarray) -> np.ndarray:
+        return field((rest[faces[ids]] * w[:, :, None]).sum(1))
+
+    return colour_at, field(rest)
