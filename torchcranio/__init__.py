@@ -30,6 +30,8 @@ __version__ = "0.1.0"
 _LAZY: dict[str, str] = {
     "LinearModel": "torchcranio.models.linear",
     "ShapeTextureModel": "torchcranio.models.linear",
+    "TextureMapModel": "torchcranio.models.texture",
+    "build_texture_model": "torchcranio.building.texture",
     "SymmetryFactoredModel": "torchcranio.models.symmetry_factored",
     "ProfileModel": "torchcranio.models.profile",
     "JointProfileModel": "torchcranio.models.profile",
@@ -60,6 +62,7 @@ _SUBMODULES = {
     "rendering",
     "symmetry",
     "synthetic",
+    "texture",
 }
 
 

@@ -3,7 +3,10 @@
 Layout, as published: structs ``shp`` (shape, millimetres) and ``tex`` (per-vertex colour in
 [0, 1]), each with ``mu`` (1, 3N) the mean (x, y, z interleaved per vertex), ``eigVec`` (3N, K) an
 orthonormal basis in columns and ``eigVal`` (K,) the variances; ``tri.faces`` (F, 3) the
-triangles, 1-based and wound clockwise seen from outside. On load the faces become 0-based and
+triangles, 1-based and wound clockwise seen from outside. A texture-map colour model
+(:class:`~torchcranio.models.texture.TextureMapModel`) is written with ``tex.pixels`` (1-based
+flat pixel ids), ``tex.image_size`` and ``tex.uv`` (F, 6) beside its PCA arrays and read back
+as one. On load the faces become 0-based and
 counter-clockwise (the library's convention). MAT v5 files are read with scipy.io, v7.3 files
 (HDF5 underneath, arrays stored transposed) with h5py.
 """
@@ -112,6 +115,16 @@ def _part_model(
         vec, val, n, path, f"{key}.eigVec", reorthonormalise, ORTHONORMAL_TOL
     )
     meta = {"source": str(path.name), "format": "lyhm", "part": key}
+    if key == "tex" and isinstance(struct, dict) and "pixels" in struct:
+        # A texture-map model (written by save_lyhm): pixels are 1-based flat ids.
+        from torchcranio.models.texture import TextureMapModel
+
+        size = _field(struct, "image_size", key, path).ravel().astype(np.int64)
+        pixels = _field(struct, "pixels", key, path).ravel().astype(np.int64) - 1
+        uv = _field(struct, "uv", key, path).reshape(-1, 3, 2) if "uv" in struct else None
+        return TextureMapModel(
+            mu.reshape(n, 3), comps, sd, (int(size[0]), int(size[1])), pixels, uv, meta, dtype=dtype
+        )
     return LinearModel(mu.reshape(n, 3), comps, sd, triangles=tri, metadata=meta, dtype=dtype)
 
 
@@ -169,6 +182,13 @@ def save_lyhm(model: Any, path: str | Path) -> None:
     data: dict[str, Any] = {"shp": _struct(shape)}
     if hasattr(model, "texture"):
         data["tex"] = _struct(model.texture)
+        if hasattr(model.texture, "image_size"):
+            # A texture map: the pixel ids (1-based), the map size and the UV layout go along.
+            tex = model.texture
+            data["tex"]["pixels"] = (tex.pixels.cpu().numpy() + 1).astype(float).reshape(-1, 1)
+            data["tex"]["image_size"] = np.asarray(tex.image_size, float).reshape(1, 2)
+            if tex.uv is not None:
+                data["tex"]["uv"] = tex.uv.detach().double().cpu().numpy().reshape(-1, 6)
     if shape.triangles is not None:
         # 0-based counter-clockwise → 1-based clockwise, as published.
         data["tri"] = {"faces": (shape.triangles.cpu().numpy()[:, [0, 2, 1]] + 1).astype(float)}

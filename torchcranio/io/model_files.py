@@ -50,6 +50,7 @@ _REGISTRY: dict[str, type] = {}
 _BUILTIN = {
     "LinearModel": "torchcranio.models.linear",
     "ShapeTextureModel": "torchcranio.models.linear",
+    "TextureMapModel": "torchcranio.models.texture",
     "SymmetryFactoredModel": "torchcranio.models.symmetry_factored",
     "ProfileModel": "torchcranio.models.profile",
     "JointProfileModel": "torchcranio.models.profile",

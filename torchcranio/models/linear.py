@@ -711,13 +711,16 @@ class LinearModel(nn.Module):
 
 
 class ShapeTextureModel(nn.Module):
-    """A shape model and a per-vertex colour model on one topology.
+    """A shape model and a colour model on one topology: per-vertex colours or a texture map.
 
     Args:
         shape: LinearModel of vertex positions (N, 3), millimetres.
-        texture: LinearModel of per-vertex colours (N, 3), RGB in [0, 1].
+        texture: LinearModel of per-vertex colours (N, 3), RGB in [0, 1], or a
+            :class:`~torchcranio.models.texture.TextureMapModel` of texture-map pixels (P, 3)
+            (with ``texture.uv`` the template's UV layout and ``texture.images`` the maps).
 
-    ``model(shape_coeffs, texture_coeffs)`` returns ``(vertices (B, N, 3), colours (B, N, 3))``.
+    ``model(shape_coeffs, texture_coeffs)`` returns ``(vertices (B, N, 3), colours (B, N, 3))``,
+    or ``(vertices, pixels (B, P, 3))`` for a texture map.
     """
 
     def __init__(self, shape: LinearModel, texture: LinearModel) -> None:
@@ -727,7 +730,8 @@ class ShapeTextureModel(nn.Module):
                 f"shape, texture: expected two LinearModels, got {type(shape).__name__} and "
                 f"{type(texture).__name__}"
             )
-        if shape.n_vertices != texture.n_vertices:
+        per_vertex = not hasattr(texture, "image_size")
+        if per_vertex and shape.n_vertices != texture.n_vertices:
             raise ModelError(
                 f"texture: expected {shape.n_vertices} vertices to match the shape model, got "
                 f"{texture.n_vertices}"
@@ -738,6 +742,11 @@ class ShapeTextureModel(nn.Module):
     @property
     def n_vertices(self) -> int:
         return self.shape.n_vertices
+
+    @property
+    def is_texture_map(self) -> bool:
+        """True when the colour model is a texture map (UV-space pixels), not per-vertex."""
+        return hasattr(self.texture, "image_size")
 
     @property
     def triangles(self) -> torch.Tensor | None:
@@ -752,6 +761,9 @@ class ShapeTextureModel(nn.Module):
             "shape_coeffs": self.shape.n_components,
             "texture_coeffs": self.texture.n_components,
         }
+
+    def onnx_outputs(self) -> list[str]:
+        return ["vertices", "texture_pixels" if self.is_texture_map else "colours"]
 
     def forward(
         self, shape_coeffs: torch.Tensor, texture_coeffs: torch.Tensor | None = None
@@ -780,6 +792,8 @@ class ShapeTextureModel(nn.Module):
             t, m = getattr(self, part).to_native()
             tensors.update({f"{part}.{k}": v for k, v in t.items()})
             meta[part] = m
+        if self.is_texture_map:
+            meta["texture_class"] = "TextureMapModel"
         return tensors, meta
 
     @classmethod
@@ -790,5 +804,8 @@ class ShapeTextureModel(nn.Module):
         for part in ("shape", "texture"):
             prefix = f"{part}."
             sub = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
-            parts.append(LinearModel.from_native(sub, metadata.get(part) or {}))
+            kind: Any = LinearModel
+            if part == "texture" and metadata.get("texture_class") == "TextureMapModel":
+                from torchcranio.models.texture import TextureMapModel as kind
+            parts.append(kind.from_native(sub, metadata.get(part) or {}))
         return cls(*parts)
