@@ -94,6 +94,7 @@ def _tasks(cfg: BuildConfig) -> list[dict[str, Any]]:
     tasks = []
     for name, mesh, lms in cfg.scans:
         invalid = None
+        colour: dict[str, Any] = {}
         if isinstance(mesh, Path):
             mesh_src: Any = str(mesh)
         else:
@@ -102,6 +103,10 @@ def _tasks(cfg: BuildConfig) -> list[dict[str, Any]]:
             try:
                 m = as_mesh(mesh, f"scans[{name!r}]", dtype=torch.float64)
                 mesh_src = {"vertices": m.vertices.numpy(), "triangles": m.triangles.numpy()}
+                if cfg.texture["mode"]:
+                    from torchcranio.pipeline.texture import scan_colour_payload
+
+                    colour = scan_colour_payload(m)
                 if lms is None and getattr(mesh, "landmarks", None):
                     lms = mesh.landmarks
                 lms = _plain_landmarks(lms)
@@ -119,6 +124,9 @@ def _tasks(cfg: BuildConfig) -> list[dict[str, Any]]:
             "save_meshes": cfg.save_meshes,
             "threads": cfg.execution["threads"],
         }
+        if cfg.texture["mode"]:
+            task["texture"] = dict(cfg.texture)
+            task["colour"] = colour
         task["fingerprint"] = fingerprint(task)
         if invalid is not None:
             task["invalid"] = invalid
@@ -325,6 +333,21 @@ def _markdown(report: dict[str, Any]) -> str:
             gv = f"{gen[i]:.3f}" if i < len(gen) else ""
             sv = f"{spec[i]:.3f}" if i < len(spec) else ""
             lines.append(f"| {i + 1} | {c:.4f} | {gv} | {sv} |")
+    t = q.get("texture") or {}
+    if t.get("compactness"):
+        lines += [
+            "",
+            "## Texture model quality (RGB in [0, 1])",
+            "",
+            "| m | compactness | generalisation | specificity |",
+            "|---|---|---|---|",
+        ]
+        gen = t.get("generalisation") or []
+        spec = t.get("specificity") or []
+        for i, c in enumerate(t["compactness"]):
+            gv = f"{gen[i]:.4f}" if i < len(gen) else ""
+            sv = f"{spec[i]:.4f}" if i < len(spec) else ""
+            lines.append(f"| {i + 1} | {c:.4f} | {gv} | {sv} |")
     return "\n".join(lines) + "\n"
 
 
@@ -426,21 +449,37 @@ def build_from_scans(
             },
             dtype=torch.float64,
         )
+        texture_metrics = None
+        if cfg.texture["mode"]:
+            from torchcranio.pipeline.texture import texture_model
+
+            model, texture_metrics = texture_model(
+                cfg.texture, template, accepted, model, cfg.model["n_components"], cfg.metrics
+            )
         model_path = cfg.output / cfg.model["file"]
         tmp = model_path.with_name(f".{model_path.stem}.{os.getpid()}.tmp.safetensors")
         save(model, tmp)
         os.replace(tmp, model_path)
+        shape_model = model.shape if cfg.texture["mode"] else model
         model_info = {
             "file": str(model_path),
-            "n_components": model.n_components,
-            "n_vertices": model.n_vertices,
+            "n_components": shape_model.n_components,
+            "n_vertices": shape_model.n_vertices,
             "n_scans": int(x.shape[0]),
             "weighted": cfg.model["weighted"],
             "scale": cfg.model["scale"],
         }
+        if cfg.texture["mode"]:
+            model_info["texture"] = {
+                "mode": cfg.texture["mode"],
+                "n_components": model.texture.n_components,
+                "size": cfg.texture["size"] if cfg.texture["mode"] == "uv" else None,
+            }
         if cfg.metrics["enabled"]:
             try:
-                metrics = _metrics(model, x, cfg, template.triangles)
+                metrics = _metrics(shape_model, x, cfg, template.triangles)
+                if texture_metrics is not None:
+                    metrics["texture"] = texture_metrics
             except TorchcranioError as exc:  # the model is saved; the report says what failed
                 metrics = {"error": f"{type(exc).__name__}: {exc}"}
 

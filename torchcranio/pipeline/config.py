@@ -20,6 +20,8 @@ from torchcranio.errors import FileFormatError, ParameterError
 __all__ = ["BuildConfig", "DEFAULTS", "EXECUTORS", "load_config"]
 
 EXECUTORS = ("serial", "processes", "dask")
+# texture.mode: no colour model, per-vertex colours, or UV texture maps (thesis §4.5).
+TEXTURE_MODES = (None, "vertex", "uv")
 
 # Every key with its default; nested sections mirror configs/build_model.yaml.
 DEFAULTS: dict[str, Any] = {
@@ -43,6 +45,7 @@ DEFAULTS: dict[str, Any] = {
         "address": None,
         "dask_processes": True,
     },
+    "texture": {"mode": None, "size": 1024, "dilation": 4},
     "resume": True,
     "save_meshes": True,
     "progress": False,
@@ -72,6 +75,9 @@ class BuildConfig:
     model: dict[str, Any]
     metrics: dict[str, Any]
     execution: dict[str, Any]
+    texture: dict[str, Any] = field(
+        default_factory=lambda: {"mode": None, "size": 1024, "dilation": 4}
+    )
     require_landmarks: bool = True
     resume: bool = True
     save_meshes: bool = True
@@ -92,6 +98,7 @@ class BuildConfig:
             "model": self.model,
             "metrics": self.metrics,
             "execution": self.execution,
+            "texture": self.texture,
             "require_landmarks": self.require_landmarks,
             "resume": self.resume,
             "source": None if self.source is None else str(self.source),
@@ -367,6 +374,14 @@ def load_config(config: str | os.PathLike | Mapping[str, Any], **overrides: Any)
             f"{ex['address']!r}"
         )
 
+    tex = dict(merged["texture"])
+    if tex["mode"] not in TEXTURE_MODES:
+        raise ParameterError(
+            f"config.texture.mode: expected one of {TEXTURE_MODES}, got {tex['mode']!r}"
+        )
+    tex["size"] = _int(tex["size"], "texture.size", 8)
+    tex["dilation"] = _int(tex["dilation"], "texture.dilation", 0)
+
     return BuildConfig(
         scans=_scan_items(merged["scans"], base),
         output=output,
@@ -376,6 +391,7 @@ def load_config(config: str | os.PathLike | Mapping[str, Any], **overrides: Any)
         model=model,
         metrics=metrics,
         execution=ex,
+        texture=tex,
         require_landmarks=_flag(merged["require_landmarks"], "require_landmarks"),
         resume=_flag(merged["resume"], "resume"),
         save_meshes=_flag(merged["save_meshes"], "save_meshes"),

@@ -121,7 +121,8 @@ def fingerprint(task: Mapping[str, Any]) -> str:
     names or dates), the template and the registration settings. A rerun reuses a result only
     when its fingerprint matches."""
     h = hashlib.sha256()
-    for key in ("mesh", "landmarks", "template", "method", "options", "require_landmarks"):
+    keys = ("mesh", "landmarks", "template", "method", "options", "require_landmarks")
+    for key in keys + (("texture", "colour") if task.get("texture", {}).get("mode") else ()):
         h.update(key.encode())
         _hash_update(h, task.get(key))
     return h.hexdigest()[:32]
@@ -176,6 +177,10 @@ def _read_scan(task: Mapping[str, Any]) -> tuple[Mesh, dict[str, torch.Tensor] |
         scan = load_mesh(mesh_src, dtype=torch.float64)
     else:
         scan = as_mesh((mesh_src["vertices"], mesh_src["triangles"]), "scan", dtype=torch.float64)
+    if task.get("colour"):
+        from torchcranio.pipeline.texture import scan_colour_source
+
+        scan = scan_colour_source(scan, task["colour"])
     lms = task.get("landmarks")
     if isinstance(lms, (str, Path)):
         lms = load_landmarks(lms)
@@ -259,6 +264,10 @@ def register_item(task: Mapping[str, Any]) -> dict[str, Any]:
             tmp = mesh_path.with_name(f".{mesh_path.stem}.{os.getpid()}.tmp.ply")
             save_mesh((vertices, tpl.triangles), tmp)
             os.replace(tmp, mesh_path)
+        if (task.get("texture") or {}).get("mode"):
+            from torchcranio.pipeline.texture import write_item_texture
+
+            record["texture_file"] = write_item_texture(task["texture"], tpl, scan, vertices, out)
         _write_registered(out, vertices, record)  # last: its presence means "finished"
     except Exception as exc:  # a bad scan is reported, never allowed to stop the batch
         record.update(
