@@ -66,7 +66,7 @@ def capture_atlas(
     pts = torch.from_numpy(points)
     f = torch.from_numpy(faces)
     n_views = len(views)
-    gains = rng.uniform(0.85, 1.15, (n_views, 1)) * (1.0 + rng.normal(0.0, 0.03, (n_views, 3)))
+    gains = rng.uniform(0.94, 1.06, (n_views, 1)) * (1.0 + rng.normal(0.0, 0.01, (n_views, 3)))
     images = np.zeros((n_views, size * size, 3), np.float32)
     vertex_uv = np.zeros((n_views, len(points), 2))
     facing = np.full((n_views, len(faces)), -np.inf)
