@@ -258,20 +258,20 @@ def rasterise_layout(layout: UVLayout, size: int) -> tuple[torch.Tensor, ...]:
 
 def dilate(image: torch.Tensor, mask: torch.Tensor, pixels: int) -> torch.Tensor:
     """Grow a masked image by ``pixels`` rings: each new pixel is the mean of its filled
-    3 × 3 neighbours (seam dilation). image: (H, W, 3); mask: (H, W) bool."""
-    img = image.permute(2, 0, 1)[None].to(torch.float32) * mask[None, None]
-    filled = mask[None, None].to(torch.float32)
-    kernel = torch.ones(1, 1, 3, 3)
+    3 × 3 neighbours (seam dilation; OpenCV box filters). image: (H, W, 3); mask: (H, W) bool."""
+    import cv2
+
+    filled = mask.numpy().astype(np.float32)
+    img = np.ascontiguousarray(image.numpy().astype(np.float32) * filled[:, :, None])
     for _ in range(int(pixels)):
-        total = torch.nn.functional.conv2d(img.reshape(3, 1, *img.shape[-2:]), kernel, padding=1)
-        count = torch.nn.functional.conv2d(filled, kernel, padding=1)
+        total = cv2.boxFilter(img, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        count = cv2.boxFilter(filled, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
         grow = (count > 0) & (filled == 0)
-        if not bool(grow.any()):
+        if not grow.any():
             break
-        mean = total.reshape(1, 3, *img.shape[-2:]) / count.clamp_min(1.0)
-        img = torch.where(grow, mean, img)
-        filled = torch.where(grow, torch.ones_like(filled), filled)
-    return img[0].permute(1, 2, 0).contiguous()
+        img[grow] = total[grow] / count[grow][:, None]
+        filled[grow] = 1.0
+    return torch.from_numpy(img)
 
 
 def transfer_uv_map(
