@@ -220,6 +220,32 @@ def run_demo(
         if (grid == 255).all(-1).mean() > 0.95:
             raise NumericalError("figures: the mode grid is blank")
         result.files["mode grid"] = grid_path
+        # Texture (thesis §4.5): a per-vertex colour model of the population's albedo, shown
+        # on the mean head and along its first modes.
+        from torchcranio.building.texture import build_texture_model
+        from torchcranio.models.linear import ShapeTextureModel
+        from torchcranio.rendering import render, texture_mode_grid
+
+        colour_model = build_texture_model(
+            pop.albedo.to(torch.float32), n_components=min(10, k), dtype=torch.float32
+        )
+        textured = ShapeTextureModel(model, colour_model)
+        views = ("front", "three_quarter", "side")
+        mean_head = [
+            render(model.mean.detach(), tri, view=v, size=260, colors=colour_model.mean.detach())
+            for v in views
+        ]
+        from torchcranio.rendering import image_grid
+
+        textured_path = folder / "textured_mean.png"
+        save_png(image_grid([mean_head]), textured_path)
+        tex_grid = texture_mode_grid(textured, k=min(3, colour_model.n_components), size=220)
+        tex_grid_path = folder / "texture_modes.png"
+        save_png(tex_grid, tex_grid_path)
+        if (tex_grid == 255).all(-1).mean() > 0.95:
+            raise NumericalError("figures: the texture mode grid is blank")
+        result.files["textured mean head"] = textured_path
+        result.files["texture mode grid"] = tex_grid_path
         steps.done()
 
         # 6. Native save, reload and compare.

@@ -5,7 +5,7 @@ returns an (H, W, 3) uint8 image (and writes a PNG when ``path`` is given); no d
 """
 
 from torchcranio.rendering.colormaps import add_colorbar, scalar_colors
-from torchcranio.rendering.grid import image_grid, mode_grid
+from torchcranio.rendering.grid import image_grid, mode_grid, texture_mode_grid
 from torchcranio.rendering.raster import (
     VIEWS,
     orthographic_pixels,
@@ -28,4 +28,5 @@ __all__ = [
     "add_colorbar",
     "image_grid",
     "mode_grid",
+    "texture_mode_grid",
 ]

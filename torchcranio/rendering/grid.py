@@ -11,7 +11,7 @@ import torch
 from torchcranio.errors import ModelError, ParameterError
 from torchcranio.rendering.raster import render, save_png, view_rotation
 
-__all__ = ["image_grid", "mode_grid"]
+__all__ = ["image_grid", "mode_grid", "texture_mode_grid"]
 
 
 def _label(img: np.ndarray, text: str) -> np.ndarray:
@@ -119,6 +119,64 @@ def mode_grid(
             block.append(row)
         rows.append(block)
     grid = image_grid([sum((rows[v][j] for v in range(len(views))), []) for j in range(k)])
+    if path is not None:
+        save_png(grid, path)
+    return grid
+
+
+def texture_mode_grid(
+    model: Any,
+    k: int = 3,
+    sd: float = 3.0,
+    view: Any = "front",
+    size: int = 256,
+    path: str | None = None,
+    labels: bool = True,
+) -> np.ndarray:
+    """The mean shape coloured by the mean texture and by mean ± ``sd`` SDs of its first modes.
+
+    Args:
+        model: a :class:`torchcranio.ShapeTextureModel` (per-vertex colours or a texture map).
+        k: number of texture modes (rows). sd: standard deviations either side.
+        view, size, path, labels: as for :func:`mode_grid` (one view).
+
+    Returns:
+        (H, W, 3) uint8 image with ``k`` rows and 3 columns.
+    """
+    tex = getattr(model, "texture", None)
+    if tex is None or not hasattr(tex, "n_components"):
+        raise ModelError("model: expected a ShapeTextureModel")
+    if not 1 <= int(k) <= tex.n_components:
+        raise ParameterError(f"k: expected an integer in [1, {tex.n_components}], got {k!r}")
+    faces = model.shape.triangles
+    if faces is None:
+        raise ModelError("model: the shape model has no triangles")
+    texture_map = hasattr(tex, "image_size")
+    if texture_map and tex.uv is None:
+        raise ModelError("model: the texture map model carries no UV layout (texture.uv)")
+    steps = (-float(sd), 0.0, float(sd))
+    coeffs = torch.zeros(int(k) * 3, tex.n_components, dtype=tex.dtype)
+    for j in range(int(k)):
+        for c, s in enumerate(steps):
+            coeffs[3 * j + c, j] = s
+    with torch.no_grad():
+        shape = model.shape.mean.detach().double()
+        colours = tex.images(coeffs) if texture_map else tex(coeffs)
+    rows = []
+    for j in range(int(k)):
+        row = []
+        for c, s in enumerate(steps):
+            col = colours[3 * j + c].double().clamp(0, 1)
+            if texture_map:
+                img = render(shape, faces, view=view, size=size, texture=col, uv=tex.uv)
+            else:
+                img = render(shape, faces, view=view, size=size, colors=col)
+            if labels:
+                text = "mean" if s == 0 else f"{s:+g} SD"
+                img = _label(img, f"texture {j + 1}: {text}")
+            row.append(img)
+        rows.append(row)
+    grid = image_grid(rows)
     if path is not None:
         save_png(grid, path)
     return grid
