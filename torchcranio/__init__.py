@@ -21,7 +21,7 @@ from torchcranio.errors import (
     ShapeError,
     TorchcranioError,
 )
-from torchcranio.structures import Mesh, as_mesh
+from torchcranio.structures import Mesh, TextureAtlas, as_mesh
 
 __version__ = "0.1.0"
 
@@ -88,6 +88,7 @@ __all__ = [
     "__version__",
     *_LAZY,
     "Mesh",
+    "TextureAtlas",
     "as_mesh",
     "TorchcranioError",
     "ShapeError",

@@ -90,3 +90,22 @@ def test_population_albedo():
     assert bool((red_ratio[:, lip] > red_ratio[:, cheek]).all())
     # Same seed, same albedo; the shapes do not depend on it.
     torch.testing.assert_close(population(6, seed=2, resolution=12).albedo, pop.albedo)
+
+
+def test_texture_mode_grids_show_the_modes():
+    from torchcranio.rendering import texture_mode_grid
+    from torchcranio.texture import template_uv_layout
+
+    pop = population(8, seed=4, resolution=10)
+    shape = build_model(pop.vertices, triangles=pop.triangles)
+    per_vertex = torchcranio.ShapeTextureModel(shape, build_texture_model(pop.albedo))
+    grid = texture_mode_grid(per_vertex, k=2, size=96, labels=False)
+    assert grid.shape[0] > 2 * 96 and grid.shape[1] > 3 * 96
+    # ±3 SD along the first mode look different from each other.
+    cell = lambda r, c: grid[4 + r * 100 : 4 + r * 100 + 96, 4 + c * 100 : 4 + c * 100 + 96]  # noqa: E731
+    assert np.abs(cell(0, 0).astype(int) - cell(0, 2).astype(int)).mean() > 1.0
+    layout = template_uv_layout(pop.template)
+    maps = torch.rand(8, 32, 32, 3, generator=torch.Generator().manual_seed(1))
+    uv_model = torchcranio.ShapeTextureModel(shape, build_texture_model(maps, uv=layout.uv))
+    uv_grid = texture_mode_grid(uv_model, k=1, size=96, labels=False)
+    assert uv_grid.shape[1] == grid.shape[1]

@@ -226,9 +226,9 @@ def _texture_image(texture: Any) -> torch.Tensor:
     tex = as_tensor(texture, "texture")
     if tex.dim() != 3 or tex.shape[-1] != 3:
         raise ShapeError(f"texture: expected an (H, W, 3) image, got {tuple(tex.shape)}")
-    tex = tex.to(torch.float32) / 255.0 if not tex.is_floating_point() else tex.to(torch.float32)
-    check_finite(tex, "texture")
-    return tex
+    # Finiteness is checked on the sampled colours: a full pass over a large texture would
+    # cost more than the rendering.
+    return tex.to(torch.float32) / 255.0 if not tex.is_floating_point() else tex.to(torch.float32)
 
 
 def orthographic_pixels(
@@ -379,6 +379,7 @@ def render(
             rgb = torch.einsum("pk,pkd->pd", bary, col.to(torch.float32)[corners])
         else:
             rgb = sample_image(tex, torch.einsum("pk,pkd->pd", bary, corner_uv[t]))
+            check_finite(rgb, "texture")
         image[pix] = rgb * shade[:, None]
     out = (image.reshape(h, w, 3).clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).numpy()
     if path is not None:

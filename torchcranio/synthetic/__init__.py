@@ -5,6 +5,7 @@ Frame: millimetres, x towards the subject's left, y up, z forward, origin midway
 canals; the template is mirror-symmetric about x = 0.
 """
 
+from torchcranio.synthetic.albedo import AlbedoField, albedo_fields
 from torchcranio.synthetic.ears import (
     EAR_LANDMARK_NAMES,
     EAR_PARAMETERS,
@@ -43,6 +44,8 @@ __all__ = [
     "Scan",
     "scan",
     "HOLE_NAMES",
+    "AlbedoField",
+    "albedo_fields",
     "EarTemplate",
     "ear_template",
     "EarPopulation",
