@@ -11,7 +11,10 @@
    torch ``grid_sample`` in the same run: cold (the layout's rasterisation included) and warm.
 3. ``render(texture=, uv=)`` vs ``render(colors=)`` at 512² for a 10 k-triangle mesh.
 
-Run: ``python benchmarks/texture.py [--scans 20] [--json out.json]``.
+``--registered N`` adds N scans registered by :func:`torchcranio.register` (landmarks, ICPD)
+instead of the ground truth, so registration error enters the numbers.
+
+Run: ``python benchmarks/texture.py [--scans 20] [--registered 5] [--json out.json]``.
 """
 
 from __future__ import annotations
@@ -63,7 +66,18 @@ def _true_uv(layout, size: int, field, template) -> tuple[np.ndarray, np.ndarray
     return pix.numpy(), field(pts)
 
 
-def table_4_2(n: int, resolution: int, atlas: int, uv_size: int, render_size: int) -> dict:
+def _registered(pop, i: int, s) -> torch.Tensor:
+    """The template registered to the scan by ``register`` (landmarks, then ICPD)."""
+    from torchcranio.registration.register import register
+
+    t = pop.template
+    res = register(t, s, template_landmarks=dict(t.landmarks), scan_landmarks=s.landmarks)
+    return res.vertices.detach().double()
+
+
+def table_4_2(
+    n: int, resolution: int, atlas: int, uv_size: int, render_size: int, registered: bool = False
+) -> dict:
     import cv2
 
     pop = population(n, seed=9001, resolution=resolution)
@@ -73,6 +87,8 @@ def table_4_2(n: int, resolution: int, atlas: int, uv_size: int, render_size: in
     for i in range(n):
         s = scan(pop.vertices[i], seed=9100 + i, albedo=pop.albedo_fields[i], atlas_size=atlas)
         reg = pop.vertices[i] @ s.rotation.T + s.translation
+        if registered:
+            reg = _registered(pop, i, s)
         vc = transfer_vertex_colors(reg, s, source="atlas")
         uv_map = transfer_uv_map(reg, s, layout, uv_size)
         image, uv = s.atlas.tiled()
@@ -106,6 +122,7 @@ def table_4_2(n: int, resolution: int, atlas: int, uv_size: int, render_size: in
         "uv_size": uv_size,
         "render_size": render_size,
         "views": list(VIEWS),
+        "correspondence": "register() (ICPD)" if registered else "ground truth",
     }
     return out
 
@@ -155,6 +172,9 @@ def main() -> None:
     parser.add_argument("--render-size", type=int, default=512)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--json", default=None)
+    parser.add_argument(
+        "--registered", type=int, default=0, help="also evaluate N scans registered by register()"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     print(f"load average: {os.getloadavg()}")
@@ -169,20 +189,25 @@ def main() -> None:
         f"render 512², {rs['triangles']} triangles: texture {rs['texture_s']:.3f} s, colours "
         f"{rs['colors_s']:.3f} s (ratio {rs['ratio']:.2f})"
     )
-    table = table_4_2(args.scans, args.resolution, args.atlas, args.uv_size, args.render_size)
-    print("| texture | SSIM | MS-SSIM | true-colour error |")
-    print("|---|---|---|---|")
-    for name, label in (("vertex", "per-vertex colour"), ("uv", "UV texture map")):
-        r = table[name]
-        print(
-            f"| {label} | {r['ssim']['mean']:.4f} ± {r['ssim']['sd']:.4f} | "
-            f"{r['ms_ssim']['mean']:.4f} ± {r['ms_ssim']['sd']:.4f} | "
-            f"{r['true_colour_error']['mean']:.4f} ± {r['true_colour_error']['sd']:.4f} |"
-        )
+    sizes = (args.resolution, args.atlas, args.uv_size, args.render_size)
+    tables = {"ground truth": table_4_2(args.scans, *sizes)}
+    if args.registered:
+        tables["register()"] = table_4_2(args.registered, *sizes, registered=True)
+    print("| correspondence | texture | SSIM | MS-SSIM | true-colour error |")
+    print("|---|---|---|---|---|")
+    for corr, table in tables.items():
+        for name, label in (("vertex", "per-vertex colour"), ("uv", "UV texture map")):
+            r = table[name]
+            print(
+                f"| {corr} ({table['settings']['scans']} scans) | {label} | "
+                f"{r['ssim']['mean']:.4f} ± {r['ssim']['sd']:.4f} | "
+                f"{r['ms_ssim']['mean']:.4f} ± {r['ms_ssim']['sd']:.4f} | "
+                f"{r['true_colour_error']['mean']:.4f} ± {r['true_colour_error']['sd']:.4f} |"
+            )
     print(f"load average: {os.getloadavg()}")
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"uv_speed": speed, "render_speed": rs, "table_4_2": table}, fh, indent=1)
+            json.dump({"uv_speed": speed, "render_speed": rs, "table_4_2": tables}, fh, indent=1)
 
 
 if __name__ == "__main__":
