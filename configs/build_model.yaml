@@ -52,6 +52,11 @@ execution:
   address: null               # dask scheduler address (tcp://host:8786); null: a LocalCluster
   dask_processes: true        # LocalCluster workers as processes (false: threads)
 
+texture:                      # colour model (thesis §4.5)
+  mode: null                  # null (shape only) | vertex (per-vertex colours) | uv (texture maps)
+  size: 1024                  # uv: side of each scan's texture map, pixels
+  dilation: 4                 # uv: pixels of seam dilation around the layout's charts
+
 resume: true                  # skip scans whose result is on disk with the same fingerprint
 save_meshes: true             # also write registered/<scan>.ply for viewing
 progress: false               # a progress bar
