@@ -52,6 +52,11 @@ def _scores(ref: np.ndarray, img: np.ndarray, mask: np.ndarray) -> tuple[float, 
     from kornia.losses import MS_SSIMLoss
     from kornia.metrics import ssim
 
+    # Crop to the silhouette's box (plus the widest filter's reach): the same scores, less work.
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    r0, r1 = max(rows[0] - 20, 0), rows[-1] + 21
+    c0, c1 = max(cols[0] - 20, 0), cols[-1] + 21
+    ref, img, mask = ref[r0:r1, c0:c1], img[r0:r1, c0:c1], mask[r0:r1, c0:c1]
     a, b = _images(ref), _images(img)
     s = ssim(a, b, 11)[0].mean(0).numpy()
     # kornia's MS-SSIM map (one Gaussian per scale at full resolution) is 1 - this loss.
@@ -141,6 +146,18 @@ def uv_speed(repeats: int) -> dict:
             lambda b=backend, lay=layout: transfer_uv_map(reg, s, lay, 1024, backend=b), repeats
         )
     out["torch_over_opencv"] = out["torch_warm_s"] / out["opencv_warm_s"]
+    # The lookups alone: a 1024² map's worth of bilinear samples from the atlas.
+    from torchcranio.texture import sample_atlas
+
+    rng = np.random.default_rng(0)
+    n = 1024 * 1024 // 2
+    view = rng.integers(0, s.atlas.n_views, n)
+    uv = rng.random((n, 2))
+    for backend in ("opencv", "torch"):
+        out[f"lookup_{backend}_s"] = median_time(
+            lambda b=backend: sample_atlas(s.atlas, view, uv, backend=b), repeats
+        )
+    out["lookup_torch_over_opencv"] = out["lookup_torch_s"] / out["lookup_opencv_s"]
     return out
 
 
@@ -169,7 +186,7 @@ def main() -> None:
     parser.add_argument("--resolution", type=int, default=30)
     parser.add_argument("--atlas", type=int, default=512)
     parser.add_argument("--uv-size", type=int, default=1024)
-    parser.add_argument("--render-size", type=int, default=512)
+    parser.add_argument("--render-size", type=int, default=384)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--json", default=None)
     parser.add_argument(
@@ -182,7 +199,9 @@ def main() -> None:
     print(
         f"UV transfer 1024², {speed['triangles']} triangles: opencv {speed['opencv_warm_s']:.3f} s "
         f"(cold {speed['opencv_cold_s']:.3f}), torch {speed['torch_warm_s']:.3f} s (cold "
-        f"{speed['torch_cold_s']:.3f}); torch / opencv = {speed['torch_over_opencv']:.2f}"
+        f"{speed['torch_cold_s']:.3f}); torch / opencv = {speed['torch_over_opencv']:.2f}; "
+        f"lookups alone: opencv {speed['lookup_opencv_s']:.3f} s, torch "
+        f"{speed['lookup_torch_s']:.3f} s (ratio {speed['lookup_torch_over_opencv']:.2f})"
     )
     rs = render_speed(args.repeats)
     print(
