@@ -261,6 +261,10 @@ def scan(
             raise ParameterError(f"{name}: expected a finite value >= 0, got {val!r}")
     if isinstance(holes, str):
         holes = (holes,)
+    if isinstance(atlas_size, bool) or not isinstance(atlas_size, (int, np.integer)):
+        raise ParameterError(f"atlas_size: expected an integer, got {atlas_size!r}")
+    if atlas_size != 0 and not 8 <= atlas_size <= 8192:
+        raise ParameterError(f"atlas_size: expected 0 or an integer in [8, 8192], got {atlas_size}")
     view = _view_direction(partial)
     t = template if template is not None else _template_for(int(x.shape[0]), resolution)
     if t.n_vertices != x.shape[0]:

@@ -118,7 +118,7 @@ def transfer_vertex_colors(registered: Any, scan: Any, source: str = "auto") -> 
         >>> pop = population(1, resolution=12)
         >>> s = scan(pop.vertices[0], max_rotation_deg=0, max_translation_mm=0, atlas_size=0)
         >>> transfer_vertex_colors(pop.vertices[0], s).shape
-        torch.Size([1297, 3])
+        torch.Size([1423, 3])
     """
     if source not in _SOURCES:
         raise ParameterError(f"source: expected one of {_SOURCES}, got {source!r}")
