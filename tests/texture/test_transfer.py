@@ -156,3 +156,21 @@ def test_atlas_views_overlap_and_gain(subject):
     assert bool((seen > 0.1).all())
     assert atlas.gains.shape == (atlas.n_views, 3)
     assert float((atlas.gains - 1).abs().max()) > 0.01
+
+
+def test_uv_map_accepts_plain_uvs_and_rejects_bad_input(subject):
+    from torchcranio.errors import MeshError, ParameterError
+
+    pop, s, registered = subject
+    layout = template_uv_layout(pop.template)
+    mesh = Mesh(registered, pop.triangles)
+    a = transfer_uv_map(mesh, s, layout.uv, size=64)
+    b = transfer_uv_map(registered, s, layout, size=64)
+    # One chart instead of five only changes which neighbours may refine a triangle.
+    assert float((a.image - b.image).abs().mean()) < 0.01
+    with pytest.raises(ParameterError, match="template_uv"):
+        transfer_uv_map(registered, s, layout.uv, size=64)
+    with pytest.raises(ParameterError, match="size"):
+        transfer_uv_map(registered, s, layout, size=4)
+    with pytest.raises(MeshError, match="colours"):
+        transfer_vertex_colors(registered, Mesh(s.vertices, s.triangles))

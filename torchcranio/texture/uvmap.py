@@ -289,7 +289,8 @@ def transfer_uv_map(
             scan's frame, millimetres, on the layout's triangles.
         scan: a mesh with a texture atlas (``.atlas``, e.g. :func:`torchcranio.synthetic.scan`).
         template_uv: the template's :class:`~torchcranio.texture.UVLayout`
-            (:func:`~torchcranio.texture.template_uv_layout`).
+            (:func:`~torchcranio.texture.template_uv_layout`), or its (F, 3, 2) per-corner UVs
+            when ``registered`` is a mesh with triangles.
         size: side of the texture map, pixels.
         dilation: rings of pixels grown around the charts.
         backend: ``"opencv"`` (``cv2.remap``) or ``"torch"`` (``grid_sample``) for the
@@ -300,10 +301,7 @@ def transfer_uv_map(
         refined triangles).
     """
     if not isinstance(template_uv, UVLayout):
-        raise ParameterError(
-            f"template_uv: expected a UVLayout (texture.template_uv_layout), got "
-            f"{type(template_uv).__name__}"
-        )
+        template_uv = _as_layout(template_uv, registered)
     if backend not in _BACKENDS:
         raise ParameterError(f"backend: expected one of {_BACKENDS}, got {backend!r}")
     if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or not 8 <= size <= 16384:
@@ -342,6 +340,27 @@ def transfer_uv_map(
     if dilation > 0:
         image = dilate(image, mask, int(dilation))
     return UVMap(image, mask, torch.from_numpy(view.astype(np.int64)), int(mixed.sum()))
+
+
+def _as_layout(uv: Any, registered: Any) -> UVLayout:
+    """A one-chart layout from (F, 3, 2) per-corner UVs and the registered mesh's triangles."""
+    from torchcranio._checks import as_tensor
+
+    tri = getattr(registered, "triangles", None)
+    t = None
+    try:
+        t = as_tensor(uv, "template_uv")
+    except ShapeError:
+        pass
+    if tri is None or t is None or t.dim() != 3 or t.shape[1:] != (3, 2):
+        raise ParameterError(
+            "template_uv: expected a UVLayout (texture.template_uv_layout), or (F, 3, 2) "
+            f"per-corner UVs with a registered mesh that has triangles; got {type(uv).__name__}"
+        )
+    tri = torch.as_tensor(tri).long()
+    if tri.shape[0] != t.shape[0]:
+        raise ShapeError(f"template_uv: expected ({tri.shape[0]}, 3, 2), got {tuple(t.shape)}")
+    return UVLayout(tri, t.double(), torch.zeros(tri.shape[0], dtype=torch.int64), ["chart"])
 
 
 def _scan_fallback(
