@@ -6,6 +6,7 @@ canals; the template is mirror-symmetric about x = 0.
 """
 
 from torchcranio.synthetic.albedo import AlbedoField, albedo_fields
+from torchcranio.synthetic.cohorts import SURGICAL_CORRECTIONS, scaphocephaly_cohorts
 from torchcranio.synthetic.ears import (
     EAR_LANDMARK_NAMES,
     EAR_PARAMETERS,
@@ -21,6 +22,8 @@ from torchcranio.synthetic.population import (
     MODE_SD_MM,
     ClinicalPair,
     Population,
+    asymmetric_fraction,
+    asymmetry_scale,
     growth_factors,
     mode_fields,
     population,
@@ -41,6 +44,10 @@ __all__ = [
     "MODE_SD_MM",
     "ClinicalPair",
     "scaphocephaly",
+    "scaphocephaly_cohorts",
+    "SURGICAL_CORRECTIONS",
+    "asymmetry_scale",
+    "asymmetric_fraction",
     "Scan",
     "scan",
     "HOLE_NAMES",
