@@ -21,7 +21,7 @@ from torchcranio.errors import (
     ShapeError,
     TorchcranioError,
 )
-from torchcranio.structures import Mesh, as_mesh
+from torchcranio.structures import Mesh, TextureAtlas, as_mesh
 
 __version__ = "0.1.0"
 
@@ -30,6 +30,8 @@ __version__ = "0.1.0"
 _LAZY: dict[str, str] = {
     "LinearModel": "torchcranio.models.linear",
     "ShapeTextureModel": "torchcranio.models.linear",
+    "TextureMapModel": "torchcranio.models.texture",
+    "build_texture_model": "torchcranio.building.texture",
     "SymmetryFactoredModel": "torchcranio.models.symmetry_factored",
     "ProfileModel": "torchcranio.models.profile",
     "JointProfileModel": "torchcranio.models.profile",
@@ -61,6 +63,7 @@ _SUBMODULES = {
     "rendering",
     "symmetry",
     "synthetic",
+    "texture",
 }
 
 
@@ -86,6 +89,7 @@ __all__ = [
     "__version__",
     *_LAZY,
     "Mesh",
+    "TextureAtlas",
     "as_mesh",
     "TorchcranioError",
     "ShapeError",

@@ -14,6 +14,7 @@ _LAZY = {
     "SymmetryFactoredModel": "torchcranio.models.symmetry_factored",
     "ProfileModel": "torchcranio.models.profile",
     "JointProfileModel": "torchcranio.models.profile",
+    "TextureMapModel": "torchcranio.models.texture",
 }
 
 
@@ -32,4 +33,4 @@ def __dir__() -> list[str]:
 
 
 __all__ = ["LinearModel", "ShapeTextureModel", "FlexibilityModes", "SymmetryFactoredModel"]
-__all__ += ["ProfileModel", "JointProfileModel"]
+__all__ += ["ProfileModel", "JointProfileModel", "TextureMapModel"]

@@ -5,6 +5,7 @@ Frame: millimetres, x towards the subject's left, y up, z forward, origin midway
 canals; the template is mirror-symmetric about x = 0.
 """
 
+from torchcranio.synthetic.albedo import AlbedoField, albedo_fields
 from torchcranio.synthetic.cohorts import SURGICAL_CORRECTIONS, scaphocephaly_cohorts
 from torchcranio.synthetic.ears import (
     EAR_LANDMARK_NAMES,
@@ -50,6 +51,8 @@ __all__ = [
     "Scan",
     "scan",
     "HOLE_NAMES",
+    "AlbedoField",
+    "albedo_fields",
     "EarTemplate",
     "ear_template",
     "EarPopulation",

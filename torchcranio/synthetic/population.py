@@ -24,13 +24,14 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 
 from torchcranio.errors import ParameterError
 from torchcranio.structures import Mesh
+from torchcranio.synthetic.albedo import AlbedoField, albedo_fields
 from torchcranio.synthetic.template import HeadTemplate, head_template
 
 __all__ = [
@@ -252,6 +253,8 @@ class Population:
             (applied before growth).
         symmetric: (K,) bool tensor, which modes commute with the mirror.
         template: the :class:`HeadTemplate` used.
+        albedo: (n, V, 3) each member's albedo (RGB in [0, 1]) at the template's vertices.
+        albedo_fields: n continuous :class:`~torchcranio.synthetic.AlbedoField`, for ``scan``.
     """
 
     vertices: torch.Tensor
@@ -263,6 +266,8 @@ class Population:
     directions: torch.Tensor
     symmetric: torch.Tensor
     template: HeadTemplate
+    albedo: torch.Tensor | None = None
+    albedo_fields: list[AlbedoField] | None = None
 
     def __len__(self) -> int:
         return int(self.vertices.shape[0])
@@ -299,7 +304,8 @@ class Population:
     def mesh(self, i: int) -> Mesh:
         """Member ``i`` as a :class:`torchcranio.Mesh` with the template's landmarks and regions."""
         t = self.template
-        return Mesh(self.vertices[i], t.triangles, dict(t.landmarks), dict(t.regions), t.sym)
+        col = None if self.albedo is None else self.albedo[i]
+        return Mesh(self.vertices[i], t.triangles, dict(t.landmarks), dict(t.regions), t.sym, col)
 
 
 def _check_range(value, name: str, lo: float, hi: float) -> tuple[float, float]:
@@ -478,6 +484,8 @@ def population(
     b = coeffs * scale
     shapes = t.vertices.numpy()[None] + np.einsum("nk,kvd->nvd", b, d)
     shapes = grow(shapes, _cached_weights(resolution), growth_factors(age, sexes))
+    fields = albedo_fields(t, n, seed=seed, age=age)
+    albedo = np.stack([field(t.vertices.numpy()) for field in fields])
     return Population(
         vertices=torch.from_numpy(shapes).to(dtype),
         triangles=t.triangles.clone(),
@@ -488,6 +496,8 @@ def population(
         directions=torch.from_numpy(d * scale[:, None, None]).to(dtype),
         symmetric=torch.from_numpy(symmetric),
         template=t,
+        albedo=torch.from_numpy(albedo).to(dtype),
+        albedo_fields=fields,
     )
 
 
@@ -579,17 +589,7 @@ def scaphocephaly(
     post = grow(pre_growth + residual[:, None, None] * field, weights, factors)
 
     def _with(vertices: np.ndarray) -> Population:
-        return Population(
-            vertices=torch.from_numpy(vertices).to(dtype),
-            triangles=base.triangles,
-            age=base.age,
-            sex=base.sex,
-            coeffs=base.coeffs,
-            mode_names=base.mode_names,
-            directions=base.directions,
-            symmetric=base.symmetric,
-            template=t,
-        )
+        return replace(base, vertices=torch.from_numpy(vertices).to(dtype))
 
     return ClinicalPair(
         pre=_with(pre),
