@@ -22,7 +22,7 @@ from torchcranio.errors import (
     ShapeError,
     TorchcranioError,
 )
-from torchcranio.structures import Mesh, as_mesh
+from torchcranio.structures import Mesh, TextureAtlas, as_mesh
 
 __version__ = "0.1.0"
 
@@ -31,6 +31,8 @@ __version__ = "0.1.0"
 _LAZY: dict[str, str] = {
     "LinearModel": "torchcranio.models.linear",
     "ShapeTextureModel": "torchcranio.models.linear",
+    "TextureMapModel": "torchcranio.models.texture",
+    "build_texture_model": "torchcranio.building.texture",
     "SymmetryFactoredModel": "torchcranio.models.symmetry_factored",
     "ProfileModel": "torchcranio.models.profile",
     "JointProfileModel": "torchcranio.models.profile",
@@ -62,6 +64,7 @@ _SUBMODULES = {
     "rendering",
     "symmetry",
     "synthetic",
+    "texture",
 }
 
 
@@ -87,6 +90,7 @@ __all__ = [
     "__version__",
     *_LAZY,
     "Mesh",
+    "TextureAtlas",
     "as_mesh",
     "TorchcranioError",
     "ShapeError",

@@ -115,6 +115,7 @@ def _tasks(cfg: BuildConfig) -> list[dict[str, Any]]:
     tasks = []
     for name, mesh, lms in cfg.scans:
         invalid = None
+        colour: dict[str, Any] = {}
         mesh_src: Any = str(mesh) if isinstance(mesh, Path) else None
         try:  # a bad in-memory mesh or landmark set fails its item only
             if mesh_src is None:
@@ -122,6 +123,10 @@ def _tasks(cfg: BuildConfig) -> list[dict[str, Any]]:
 
                 m = as_mesh(mesh, f"scans[{name!r}]", dtype=torch.float64)
                 mesh_src = {"vertices": m.vertices.numpy(), "triangles": m.triangles.numpy()}
+                if cfg.texture["mode"]:
+                    from torchcranio.pipeline.texture import scan_colour_payload
+
+                    colour = scan_colour_payload(m)
                 if lms is None and getattr(mesh, "landmarks", None):
                     lms = mesh.landmarks
             lms = _plain_landmarks(lms)
@@ -139,6 +144,9 @@ def _tasks(cfg: BuildConfig) -> list[dict[str, Any]]:
             "save_meshes": cfg.save_meshes,
             "threads": cfg.execution["threads"],
         }
+        if cfg.texture["mode"]:
+            task["texture"] = dict(cfg.texture)
+            task["colour"] = colour
         task["fingerprint"] = fingerprint(task)
         if invalid is not None:
             task["invalid"] = invalid
@@ -264,6 +272,21 @@ def _markdown(report: dict[str, Any]) -> str:
         for i, c in enumerate(q["compactness"]):
             gv = f"{gen[i]:.3f}" if i < len(gen) else ""
             sv = f"{spec[i]:.3f}" if i < len(spec) else ""
+            lines.append(f"| {i + 1} | {c:.4f} | {gv} | {sv} |")
+    t = q.get("texture") or {}
+    if t.get("compactness"):
+        lines += [
+            "",
+            "## Texture model quality (RGB in [0, 1])",
+            "",
+            "| m | compactness | generalisation | specificity |",
+            "|---|---|---|---|",
+        ]
+        gen = t.get("generalisation") or []
+        spec = t.get("specificity") or []
+        for i, c in enumerate(t["compactness"]):
+            gv = f"{gen[i]:.4f}" if i < len(gen) else ""
+            sv = f"{spec[i]:.4f}" if i < len(spec) else ""
             lines.append(f"| {i + 1} | {c:.4f} | {gv} | {sv} |")
     if report.get("submodels"):
         from torchcranio.pipeline.submodels import submodels_markdown
@@ -461,22 +484,38 @@ def _model_step(
             },
             dtype=torch.float64,
         )
+        texture_metrics = None
+        if cfg.texture["mode"]:
+            from torchcranio.pipeline.texture import texture_model
+
+            model, texture_metrics = texture_model(
+                cfg.texture, template, accepted, model, cfg.model["n_components"], cfg.metrics
+            )
     except TorchcranioError as exc:
         return None, None, {"file": None, "error": f"{type(exc).__name__}: {exc}"}, None
     model_path = cfg.output / cfg.model["file"]
     _save_model(model, model_path)
+    shape_model = model.shape if cfg.texture["mode"] else model
     model_info = {
         "file": str(model_path),
-        "n_components": model.n_components,
-        "n_vertices": model.n_vertices,
+        "n_components": shape_model.n_components,
+        "n_vertices": shape_model.n_vertices,
         "n_scans": int(x.shape[0]),
         "weighted": cfg.model["weighted"],
         "scale": cfg.model["scale"],
     }
+    if cfg.texture["mode"]:
+        model_info["texture"] = {
+            "mode": cfg.texture["mode"],
+            "n_components": model.texture.n_components,
+            "size": cfg.texture["size"] if cfg.texture["mode"] == "uv" else None,
+        }
     metrics = None
     if cfg.metrics["enabled"]:
         try:
-            metrics = _metrics(model, x, cfg, template.triangles)
+            metrics = _metrics(shape_model, x, cfg, template.triangles)
+            if texture_metrics is not None:
+                metrics["texture"] = texture_metrics
         except TorchcranioError as exc:  # the model is saved; the report says what failed
             metrics = {"error": f"{type(exc).__name__}: {exc}"}
     if cfg.submodels:

@@ -20,6 +20,8 @@ from torchcranio.errors import FileFormatError, ParameterError
 __all__ = ["BuildConfig", "DEFAULTS", "EXECUTORS", "SECTION_CHECKS", "load_config"]
 
 EXECUTORS = ("serial", "processes", "dask")
+# texture.mode: no colour model, per-vertex colours, or UV texture maps (thesis §4.5).
+TEXTURE_MODES = (None, "vertex", "uv")
 
 # Every key with its default; nested sections mirror configs/build_model.yaml.
 DEFAULTS: dict[str, Any] = {
@@ -43,6 +45,7 @@ DEFAULTS: dict[str, Any] = {
         "address": None,
         "dask_processes": True,
     },
+    "texture": {"mode": None, "size": 1024, "dilation": 4},
     "resume": True,
     "save_meshes": True,
     "progress": False,
@@ -75,6 +78,9 @@ class BuildConfig:
     model: dict[str, Any]
     metrics: dict[str, Any]
     execution: dict[str, Any]
+    texture: dict[str, Any] = field(
+        default_factory=lambda: {"mode": None, "size": 1024, "dilation": 4}
+    )
     require_landmarks: bool = True
     resume: bool = True
     save_meshes: bool = True
@@ -97,6 +103,7 @@ class BuildConfig:
             "model": self.model,
             "metrics": self.metrics,
             "execution": self.execution,
+            "texture": self.texture,
             "require_landmarks": self.require_landmarks,
             "resume": self.resume,
             "source": None if self.source is None else str(self.source),
@@ -373,6 +380,17 @@ def _execution(section: Mapping[str, Any]) -> dict[str, Any]:
     return ex
 
 
+def _texture(section: Mapping[str, Any]) -> dict[str, Any]:
+    tex = dict(section)
+    if tex["mode"] not in TEXTURE_MODES:
+        raise ParameterError(
+            f"config.texture.mode: expected one of {TEXTURE_MODES}, got {tex['mode']!r}"
+        )
+    tex["size"] = _int(tex["size"], "texture.size", 8)
+    tex["dilation"] = _int(tex["dilation"], "texture.dilation", 0)
+    return tex
+
+
 # Section name → check of its merged values (defaults filled in, unknown keys already refused)
 # returning the checked dict that becomes the BuildConfig field of that name. load_config runs
 # every check before the job touches a file; a new section joins with a DEFAULTS entry, a
@@ -383,6 +401,7 @@ SECTION_CHECKS: dict[str, Callable[[Mapping[str, Any]], dict[str, Any]]] = {
     "model": _model,
     "metrics": _metrics,
     "execution": _execution,
+    "texture": _texture,
 }
 _FLAGS = ("require_landmarks", "resume", "save_meshes", "progress")
 
