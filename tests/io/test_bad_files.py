@@ -175,3 +175,13 @@ def test_binary_junk_mesh_names_the_file_not_a_module(tmp_path, suffix):
     text = str(info.value)
     assert str(path) in text and "charset" not in text and "module" not in text
     assert os.path.getsize(path) == 3000
+
+
+def test_lyhm_single_triangle_squeezed_by_matlab_still_loads(tmp_path):
+    mu, vec, val, _ = _arrays()
+    path = tmp_path / "one.mat"
+    scipy.io.savemat(
+        str(path),
+        {"shp": {"mu": mu, "eigVec": vec, "eigVal": val}, "tri": {"faces": [[1.0, 3.0, 2.0]]}},
+    )
+    assert load(path).triangles.tolist() == [[0, 1, 2]]

@@ -83,6 +83,8 @@ def _faces(data: dict[str, Any], n: int, path: Path) -> np.ndarray | None:
     f = np.asarray(raw)
     if f.dtype.kind not in "biuf":
         raise FileFormatError(f"{path}: tri.faces must be a numeric (F, 3) array, got {f.dtype}")
+    if f.ndim == 1 and f.size == 3:  # one triangle: scipy squeezes MATLAB's 1 x 3 to (3,)
+        f = f.reshape(1, 3)
     # The published layout only: a (3, F) or (F·3/2, 2) array reshaped would scramble triangles.
     tri = check_triangles(
         f, None, f"{path}: tri.faces", integral_floats=True, error=ModelError
