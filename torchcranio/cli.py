@@ -50,6 +50,12 @@ def _build_parser() -> argparse.ArgumentParser:
         "--executor", choices=("serial", "processes", "dask"), default=None, help="run items here"
     )
     build.add_argument("--workers", type=int, default=None, help="parallel workers")
+    build.add_argument(
+        "--address",
+        default=None,
+        help="a running Dask scheduler (tcp://host:8786) to run the scans on; implies "
+        "--executor dask",
+    )
     build.add_argument("--no-resume", action="store_true", help="recompute finished scans")
     build.add_argument("--progress", action="store_true", help="show a progress bar")
     _add_assess_parser(sub)
@@ -151,6 +157,8 @@ def _run_build(args: argparse.Namespace) -> None:
     execution = {
         k: v for k, v in (("executor", args.executor), ("workers", args.workers)) if v is not None
     }
+    if args.address is not None:
+        execution.update(address=args.address, executor=args.executor or "dask")
     if execution:
         overrides["execution"] = execution
     if args.no_resume:
@@ -194,6 +202,15 @@ def main(argv: list[str] | None = None) -> int:
     except TorchcranioError as exc:
         print(f"torchcranio: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as exc:
+        # Ctrl-C or SIGTERM: finished scans are kept; a rerun resumes from them.
+        signum = getattr(exc, "signum", 2)
+        print(
+            f"torchcranio: interrupted ({exc or 'SIGINT'}); finished results are kept, run "
+            "again to resume",
+            file=sys.stderr,
+        )
+        return 128 + int(signum)
 
 
 if __name__ == "__main__":  # pragma: no cover
