@@ -9,6 +9,11 @@ from torchcranio.metrics.correspondence import (
     true_correspondence_error,
 )
 from torchcranio.metrics.model import compactness, generalisation, plot_model_metrics, specificity
+from torchcranio.metrics.two_sided import (
+    ScanToSurfaceError,
+    scan_to_surface_error,
+    two_sided_error,
+)
 
 __all__ = [
     "compactness",
@@ -21,4 +26,7 @@ __all__ = [
     "symmetry_contour_error",
     "true_correspondence_error",
     "tangential_error",
+    "ScanToSurfaceError",
+    "scan_to_surface_error",
+    "two_sided_error",
 ]
