@@ -33,9 +33,7 @@ def test_scan_to_surface_matches_trimesh_and_brute_force_boundary():
     v, f = _patch()
     rng = np.random.default_rng(3)
     # Points over the patch and well beyond its rim, on both sides of it.
-    q = np.concatenate(
-        [rng.uniform([-30, -30, -6], [30, 30, 6], (400, 3)), v[:5] + [0, 0, 2.0]]
-    )
+    q = np.concatenate([rng.uniform([-30, -30, -6], [30, 30, 6], (400, 3)), v[:5] + [0, 0, 2.0]])
     err = scan_to_surface_error(torch.from_numpy(q), torch.from_numpy(v), torch.from_numpy(f))
     mesh = trimesh.Trimesh(v, f, process=False)
     closest, dist, tri_id = trimesh.proximity.closest_point(mesh, q)
