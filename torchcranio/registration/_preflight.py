@@ -184,6 +184,58 @@ def _parts(name: str, value: Any) -> None:
         )
 
 
+def _region(name: str, value: Any) -> None:
+    if value is None or isinstance(value, str):
+        return
+    if isinstance(value, torch.Tensor):
+        if value.dim() != 1 or value.is_floating_point():
+            raise ParameterError(
+                f"{name}: expected region names, vertex ids or a (V,) bool mask, got a tensor "
+                f"of shape {tuple(value.shape)} and dtype {value.dtype}"
+            )
+        return
+    if hasattr(value, "dtype") and hasattr(value, "ndim"):  # numpy
+        if value.ndim != 1 or value.dtype.kind not in "biu":
+            raise ParameterError(f"{name}: expected names, vertex ids or a bool mask")
+        return
+    items = list(value) if isinstance(value, (list, tuple)) else None
+    ok = (
+        items is not None
+        and len(items) > 0
+        and (
+            all(isinstance(x, str) for x in items)
+            or all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in items)
+        )
+    )
+    if not ok:
+        raise ParameterError(
+            f"{name}: expected null, a region name, a list of region names or a list of vertex "
+            f"ids, got {value!r}"
+        )
+
+
+def _linear_model(name: str, value: Any) -> None:
+    if value is not None and not hasattr(value, "reconstruct_partial"):
+        raise ParameterError(
+            f"{name}: expected a LinearModel (with reconstruct_partial) or null, got "
+            f"{type(value).__name__}"
+        )
+
+
+def _qc_limits(name: str, value: Any) -> None:
+    if value is None:
+        return
+    from torchcranio.registration.qc import QC_LIMITS
+
+    if not isinstance(value, Mapping):
+        raise ParameterError(f"{name}: expected a mapping of limit name → number, got {value!r}")
+    unknown = sorted(set(map(str, value)) - set(QC_LIMITS))
+    if unknown:
+        raise ParameterError(f"{name}: unknown limit(s) {unknown}; known: {sorted(QC_LIMITS)}")
+    for key, limit in value.items():
+        _number(0.0, closed=True)(f"{name}.{key}", limit)
+
+
 # Keyword option → check(name, value); the pipeline checks a configuration's options against
 # it before any scan is registered. Options of register() missing here are passed through and
 # checked when register() runs: a new option joins by adding a line.
@@ -205,6 +257,11 @@ OPTION_CHECKS: dict[str, Callable[[str, Any], None]] = {
     "max_points": _integer(10, none=True),
     "low_rank": _integer(1, none=True),
     "seed": _integer(0),
+    "template_region": _region,
+    "fill": _choice("template", "model", None),
+    "model": _linear_model,
+    "landmark_weight": _number(0.0, closed=True, none=True),
+    "qc_limits": _qc_limits,
 }
 
 

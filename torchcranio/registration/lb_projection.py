@@ -67,11 +67,12 @@ def _edit(
     ids: torch.Tensor,
     positions: torch.Tensor,
     stiffness: float,
+    weights: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Solve [λL; S] X = [λ L X₀; C] in the least-squares sense (one factorisation, 3 columns)."""
     from torchcranio.geometry import SparseLeastSquares
 
-    solver = SparseLeastSquares(laplacian, ids, lam=stiffness)
+    solver = SparseLeastSquares(laplacian, ids, lam=stiffness, weights=weights)
     return solver.solve(x0, positions.to(x0.dtype))
 
 
@@ -124,6 +125,10 @@ def lb_projection(
     stiffness: float = 1.0,
     max_distance: float | None = None,
     target_triangles: Any = None,
+    candidates: Any = None,
+    fixed_ids: Any = None,
+    fixed_positions: Any = None,
+    fixed_weight: float = 1e6,
 ) -> LBProjection:
     """LB-regularised projection of a deformed template onto a scan (thesis §4.3.3, eq. 4.4).
 
@@ -143,6 +148,13 @@ def lb_projection(
             with a mutual nearest neighbour is pulled to the closest point of the scan's
             *surface* rather than to the scan vertex itself, which removes the tangential jitter
             of snapping to a vertex grid (the thesis' eq. 4.4 uses the vertices).
+        candidates: optional (V,) bool, the only vertices that may be constrained (those the
+            scan supports, :mod:`torchcranio.registration.partial`); the others follow the
+            Laplacian of ``vertices``.
+        fixed_ids: optional (Q,) int64 vertices pulled to ``fixed_positions`` (Q, 3) with weight
+            ``fixed_weight`` (landmarks: the default weight makes them hard constraints, met to
+            a small fraction of a millimetre; a weight near 1 makes them as soft as the scan's
+            constraints). They replace any scan constraint on the same vertex.
 
     Returns:
         :class:`LBProjection` ``(vertices, constrained)``.
@@ -170,6 +182,8 @@ def lb_projection(
         vb = v[min(b, v.shape[0] - 1)].double()
         xb_ = x[min(b, x.shape[0] - 1)].double()
         mask, idx, _ = mutual_nearest_neighbours(vb, xb_, max_distance=max_distance)
+        if candidates is not None:
+            mask = mask & as_tensor(candidates, "candidates").bool().reshape(-1)
         ids = mask.nonzero()[:, 0]
         if ids.numel() == 0:
             raise DegenerateInputError(
@@ -182,7 +196,21 @@ def lb_projection(
 
             targets = point_to_surface(vb[ids], xb_, ft).point
         lap = cotangent_laplacian(vb, f)
-        outs.append(_edit(vb, lap, ids, targets, lam).to(v.dtype))
+        weights = None
+        if fixed_ids is not None:
+            fid = check_indices(fixed_ids, vb.shape[0], "fixed_ids")
+            fpos = as_tensor(fixed_positions, "fixed_positions", dtype=vb.dtype).reshape(-1, 3)
+            if fpos.shape[0] != fid.numel():
+                raise ShapeError(
+                    f"fixed_positions: expected ({fid.numel()}, 3), got {tuple(fpos.shape)}"
+                )
+            keep = ~torch.isin(ids, fid)
+            ids, targets = ids[keep], targets[keep]
+            weights = torch.cat(
+                [torch.ones(ids.numel(), dtype=vb.dtype), torch.full_like(fpos[:, 0], fixed_weight)]
+            )
+            ids, targets = torch.cat([ids, fid]), torch.cat([targets, fpos])
+        outs.append(_edit(vb, lap, ids, targets, lam, weights).to(v.dtype))
         masks.append(mask)
     out, mask = torch.stack(outs), torch.stack(masks)
     if not (batched or xb):

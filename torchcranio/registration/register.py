@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from torchcranio._checks import as_tensor, check_finite, check_indices
-from torchcranio.errors import MeshError, ParameterError, ShapeError
+from torchcranio.errors import DegenerateInputError, MeshError, ParameterError, ShapeError
 from torchcranio.registration._fit import facing_subset, random_subset
 from torchcranio.registration._preflight import check_landmark_mapping, check_scan_and_landmarks
 from torchcranio.structures import Mesh, as_mesh
@@ -33,6 +33,9 @@ from torchcranio.structures import Mesh, as_mesh
 __all__ = ["METHODS", "RegistrationResult", "RegistrationBatch", "register"]
 
 METHODS = ("icpd", "cpd_lb", "sacpd_lb")
+# Weight of a landmark constraint in the LB projection against 1 for a scan constraint: large
+# enough that a landmark is met to a small fraction of a millimetre (a hard constraint).
+_HARD_LANDMARK_WEIGHT = 1e6
 
 # Defaults measured on the synthetic population (tests/registration/test_register.py); CPD's
 # beta and lam are in its normalised units (data scaled to unit size).
@@ -57,7 +60,13 @@ class RegistrationResult:
             when the scan has triangles), ``nearest_point_error_median``,
             ``nearest_point_error_p95``, ``landmark_error`` (mean over the landmarks, when
             given), ``constrained_fraction`` (vertices with a mutual nearest neighbour in the LB
-            projection) and, per method, ``loops`` / ``iterations``.
+            projection), per method ``loops`` / ``iterations``, the facts of
+            :mod:`torchcranio.registration.qc` (head size against the scaled template, triangle
+            distortion, supported fraction, two-sided errors, landmark residuals) and their
+            verdict: ``passed`` (bool) and ``failures`` (list of reasons, empty when passed).
+        observed: (V,) bool, the template vertices the scan supports (see
+            :mod:`torchcranio.registration.partial`); with a fill, only these were fitted to
+            the scan.
         per_vertex_error: (V,) nearest-point distance of each vertex (for an error colour map).
         stages: stage name → (V, 3) intermediate vertices in the scan's frame ("aligned",
             "adapted", "deformed").
@@ -67,9 +76,10 @@ class RegistrationResult:
     triangles: torch.Tensor
     method: str
     timings: dict[str, float] = field(default_factory=dict)
-    qc: dict[str, float] = field(default_factory=dict)
+    qc: dict[str, Any] = field(default_factory=dict)
     per_vertex_error: torch.Tensor | None = None
     stages: dict[str, torch.Tensor] = field(default_factory=dict)
+    observed: torch.Tensor | None = None
 
     @property
     def total_time(self) -> float:
@@ -79,7 +89,9 @@ class RegistrationResult:
     def summary(self) -> str:
         """A few lines of text: stage times and QC numbers."""
         times = ", ".join(f"{k} {v:.2f} s" for k, v in self.timings.items())
-        qc = ", ".join(f"{k} {v:.3g}" for k, v in self.qc.items())
+        qc = ", ".join(f"{k} {v:.3g}" for k, v in self.qc.items() if isinstance(v, float))
+        if self.qc.get("failures"):
+            qc += "\n  QC failed: " + "; ".join(self.qc["failures"])
         return f"{self.method}: {times} (total {self.total_time:.2f} s)\n  {qc}"
 
 
@@ -255,6 +267,13 @@ def _register_one(
     stages["aligned"] = aligned
     clock.lap("align")
 
+    # Partial coverage: the coarse stage fits only the vertices the scan supports (a fill given).
+    support = _coarse_support(template, aligned, scan, opts)
+    fit = support if opts["fill"] is not None else None
+    if fit is not None and bool(fit.all()):
+        fit = None  # the whole template is supported: the plain path
+    clock.lap("support")
+
     if method == "icpd":
         from torchcranio.registration.adaptive_template import adaptive_template, part_landmarks
         from torchcranio.registration.icpd import icpd
@@ -281,7 +300,7 @@ def _register_one(
             stages["adapted"] = start
             clock.lap("adapt")
         res = icpd(
-            start,
+            start if fit is None else start[fit],
             x,
             max_loops=opts["max_loops"],
             tol=opts["icpd_tol"],
@@ -294,20 +313,25 @@ def _register_one(
             max_points=opts["max_points"],
             seed=opts["seed"],
         )
-        deformed = res.points
+        deformed = _continue(start, res.points, template.triangles, fit)
         qc["loops"] = float(res.loops)
-        qc["changed_fraction"] = res.changed[-1] / v0.shape[0]
+        qc["changed_fraction"] = res.changed[-1] / (v0.shape[0] if fit is None else int(fit.sum()))
         clock.lap("icpd")
     elif method == "cpd_lb":
         from torchcranio.registration import cpd
 
         g = torch.Generator().manual_seed(opts["seed"])
         a = random_subset(v0.shape[0], opts["max_points"], g)
+        if fit is not None:  # CPD's source: supported vertices only
+            ids = fit.nonzero()[:, 0]
+            pick = random_subset(ids.numel(), opts["max_points"], g)
+            a = ids if pick is None else ids[pick]
         b = None if a is None else facing_subset(aligned[a], x)
         res = cpd.affine(
             aligned if a is None else aligned[a], x if b is None else x[b], w=opts["w"]
         )
         deformed = (res.points if a is None else res.transform(aligned)).to(v0.dtype)
+        deformed = _continue(aligned, deformed, template.triangles, fit, full=True)
         qc["iterations"] = float(res.iterations)
         clock.lap("cpd_affine")
         if opts["cpd_nonrigid"]:
@@ -322,7 +346,8 @@ def _register_one(
                 w=opts["w"],
                 low_rank=None if low_rank is None else min(low_rank, src.shape[0] - 1),
             )
-            deformed = (res.points if a is None else res.transform(deformed)).to(v0.dtype)
+            moved = (res.points if a is None else res.transform(deformed)).to(v0.dtype)
+            deformed = _continue(deformed, moved, template.triangles, fit, full=True)
             clock.lap("cpd_nonrigid")
     else:
         from torchcranio.registration.sacpd import sacpd
@@ -331,10 +356,19 @@ def _register_one(
             raise MeshError("method='sacpd_lb': the template has no .sym (mirror permutation)")
         # The data go to the template's frame (symmetry plane x = 0); the template keeps it.
         x_t = ((x - t) @ R) / s
+        sym, sub = template.sym, None
+        if fit is not None:  # a subset closed under the mirror pairs, re-indexed
+            from torchcranio.registration.partial import symmetric_closure
+
+            keep = symmetric_closure(fit, template.sym)
+            sub = keep.nonzero()[:, 0]
+            new = torch.full((v0.shape[0],), -1, dtype=torch.long)
+            new[sub] = torch.arange(sub.numel())
+            sym = new[template.sym[sub]]
         res = sacpd(
-            v0,
+            v0 if sub is None else v0[sub],
             x_t,
-            template.sym,
+            sym,
             w=opts["w"],
             beta=opts["beta"],
             lam=opts["lam"],
@@ -345,10 +379,18 @@ def _register_one(
         )
         stages["symmetric"] = res.points
         deformed = s * res.on_target() @ R.T + t
+        if sub is not None:
+            full = aligned.clone()
+            full[sub] = deformed
+            keep_sub = torch.zeros_like(fit)
+            keep_sub[sub] = True
+            deformed = _continue(aligned, full, template.triangles, keep_sub, full=True)
         qc["iterations"] = float(res.iterations[0])
         clock.lap("sacpd")
     stages["deformed"] = deformed
 
+    observed, deformed = _fine_support(template, deformed, aligned, scan, support, opts)
+    fixed_ids, fixed_pos, fixed_weight = _landmark_constraints(lm_ids, lm_pos, opts)
     proj = lb_projection(
         deformed,
         template.triangles,
@@ -356,22 +398,128 @@ def _register_one(
         stiffness=opts["lb_stiffness"],
         max_distance=opts["max_distance"],
         target_triangles=scan.triangles if opts["project_onto"] == "surface" else None,
+        candidates=None if opts["fill"] is None else observed,
+        fixed_ids=fixed_ids,
+        fixed_positions=fixed_pos,
+        fixed_weight=fixed_weight,
     )
+    vertices = proj.vertices
+    if opts["fill"] == "model" and not bool(observed.all()):
+        from torchcranio.registration.partial import model_fill
+
+        vertices = model_fill(vertices, template.triangles, observed, opts["model"])
+        if fixed_ids is not None:  # the model may not move a given landmark
+            vertices = lb_projection(
+                vertices, template.triangles, x, stiffness=opts["lb_stiffness"],
+                target_triangles=scan.triangles if opts["project_onto"] == "surface" else None,
+                candidates=observed, fixed_ids=fixed_ids, fixed_positions=fixed_pos,
+                fixed_weight=fixed_weight,
+            ).vertices  # fmt: skip
     clock.lap("lb_projection")
 
     from torchcranio.metrics.correspondence import landmark_error, nearest_point_error
 
-    per_vertex = nearest_point_error(proj.vertices, x, scan.triangles, reduction="none")
-    qc["nearest_point_error"] = float(per_vertex.mean())
-    qc["nearest_point_error_median"] = float(per_vertex.median())
-    qc["nearest_point_error_p95"] = float(torch.quantile(per_vertex.double(), 0.95))
+    per_vertex = nearest_point_error(vertices, x, scan.triangles, reduction="none")
+    # Over the supported vertices: a filled cranium is not meant to lie on a face scan.
+    on = per_vertex if opts["fill"] is None else per_vertex[observed]
+    qc["nearest_point_error"] = float(on.mean())
+    qc["nearest_point_error_median"] = float(on.median())
+    qc["nearest_point_error_p95"] = float(torch.quantile(on.double(), 0.95))
     if lm_ids is not None:
-        qc["landmark_error"] = float(landmark_error(proj.vertices, lm_ids, lm_pos, "mean"))
+        qc["landmark_error"] = float(landmark_error(vertices, lm_ids, lm_pos, "mean"))
     qc["constrained_fraction"] = float(proj.constrained.double().mean())
+    from torchcranio.registration.qc import quality_checks, verdict
+
+    qc.update(
+        quality_checks(template, vertices, R, float(s), observed, x, scan.triangles, lm_ids, lm_pos)
+    )
+    qc["passed"], qc["failures"] = verdict(qc, opts["fill"] is not None, opts["qc_limits"])
     clock.lap("qc")
     return RegistrationResult(
-        proj.vertices, template.triangles, method, clock.timings, qc, per_vertex, stages
+        vertices, template.triangles, method, clock.timings, qc, per_vertex, stages, observed
     )
+
+
+def _coarse_support(template: Mesh, aligned: torch.Tensor, scan: _Scan, opts: dict) -> torch.Tensor:
+    """(V,) bool: the vertices the scan supports after the similarity alignment (or the given
+    ``template_region``)."""
+    from torchcranio.registration.partial import region_mask, support_mask
+
+    if opts["template_region"] is not None:
+        return region_mask(template, opts["template_region"])
+    mask = support_mask(aligned, template.triangles, scan.points.to(aligned.dtype), scan.triangles)
+    if int(mask.sum()) < 10:
+        raise DegenerateInputError(
+            f"the scan supports {int(mask.sum())} of {template.n_vertices} template vertices "
+            "after the similarity alignment: the template and scan do not overlap (landmarks, "
+            "pose or units?)"
+        )
+    return mask
+
+
+def _fine_support(
+    template: Mesh,
+    deformed: torch.Tensor,
+    aligned: torch.Tensor,
+    scan: _Scan,
+    support: torch.Tensor,
+    opts: dict,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The observed mask after the coarse stage, and the deformed template with the vertices
+    that lost their support continued again (fill given). Without a fill the mask is the coarse
+    stage's: after every vertex was pulled onto the scan, distance tells nothing."""
+    from torchcranio.registration.partial import support_mask
+
+    if opts["fill"] is None:
+        return support, deformed
+    observed = support_mask(
+        deformed, template.triangles, scan.points.to(deformed.dtype), scan.triangles, stage="fine"
+    )
+    observed &= support
+    if int(observed.sum()) < 10:  # the coarse stage's support is the better guess
+        observed = support.clone()
+    if not bool(observed.all()):
+        deformed = _continue(aligned, deformed, template.triangles, observed, full=True)
+    if opts["fill"] == "model" and not bool(observed.all()):
+        from torchcranio.registration.partial import model_fill
+
+        deformed = model_fill(deformed, template.triangles, observed, opts["model"])
+    return observed, deformed
+
+
+def _continue(
+    rest: torch.Tensor,
+    moved: torch.Tensor,
+    triangles: torch.Tensor,
+    fit: torch.Tensor | None,
+    full: bool = False,
+) -> torch.Tensor:
+    """``moved`` (the fitted vertices only, or all when ``full``) with the vertices outside
+    ``fit`` continued smoothly from ``rest`` (:func:`~torchcranio.registration.partial.
+    continue_deformation`); ``moved`` itself when nothing was left out."""
+    if fit is None:
+        return moved
+    from torchcranio.registration.partial import continue_deformation
+
+    if not full:
+        whole = rest.clone()
+        whole[fit] = moved.to(rest.dtype)
+        moved = whole
+    return continue_deformation(rest, moved, triangles, fit)
+
+
+def _landmark_constraints(
+    lm_ids: torch.Tensor | None, lm_pos: torch.Tensor | None, opts: dict
+) -> tuple[torch.Tensor | None, torch.Tensor | None, float]:
+    """Given landmarks as constraints of the LB projection: hard by default (met to a small
+    fraction of a millimetre), soft with ``landmark_weight`` (0: not constrained)."""
+    weight = opts["landmark_weight"]
+    if lm_ids is None or lm_pos is None or weight == 0:
+        return None, None, 0.0
+    ids, first = torch.unique(lm_ids, return_inverse=True)
+    pos = torch.zeros(ids.numel(), 3, dtype=lm_pos.dtype).index_add_(0, first, lm_pos)
+    pos /= torch.bincount(first, minlength=ids.numel()).unsqueeze(1).to(pos.dtype)
+    return ids, pos, (_HARD_LANDMARK_WEIGHT if weight is None else float(weight))
 
 
 def register(
@@ -398,6 +546,11 @@ def register(
     max_points: int | None = 1000,
     low_rank: int | None = 30,
     seed: int = 0,
+    template_region: Any = None,
+    fill: str | None = "template",
+    model: Any = None,
+    landmark_weight: float | None = None,
+    qc_limits: Mapping[str, float] | None = None,
 ) -> RegistrationResult | RegistrationBatch:
     """Register a template to one scan or several (thesis §4.3, §5.2, Appendix B).
 
@@ -443,6 +596,25 @@ def register(
             kernel is smooth at these widths, so a few tens of pairs lose nothing visible and
             make each M-step cheap); None uses the full kernel.
         seed: seed of that subsampling.
+        template_region: the template vertices the scan covers, given rather than detected:
+            region names of ``template.regions`` (e.g. ``["face", "eyes", "nose", "mouth"]``) or
+            vertex ids / a (V,) bool mask. None detects them after the similarity alignment and
+            again after the coarse stage (distance, normal agreement, closest point inside the
+            scan's rim, mutual matching; :func:`torchcranio.registration.partial.support_mask`).
+        fill: what the vertices the scan does not support do (they are never pulled onto it):
+            ``"template"`` follows the supported part's deformation with its smoothest
+            (Laplace-Beltrami) continuation; ``"model"`` takes a shape model's conditional mean
+            given the supported part (thesis §4.4.2; needs ``model``); None pulls every vertex
+            onto the scan, the behaviour before partial scans were handled (kept for
+            comparison; QC flags it on a partial scan).
+        model: a :class:`~torchcranio.models.linear.LinearModel` on the template's topology,
+            for ``fill="model"``.
+        landmark_weight: None makes the given landmarks hard constraints of the final LB
+            projection (each ends within a small fraction of a millimetre of its scan position);
+            a number makes them soft, with this weight against 1 for a scan constraint (0: not
+            constrained, as before landmarks were enforced).
+        qc_limits: overrides of :data:`torchcranio.registration.qc.QC_LIMITS` for the
+            ``passed`` / ``failures`` verdict in ``res.qc``.
 
     Returns:
         A :class:`RegistrationResult` for one scan, a :class:`RegistrationBatch` for several.
@@ -465,7 +637,24 @@ def register(
         )
     if max_points is not None and max_points < 10:
         raise ParameterError(f"max_points: expected None or at least 10, got {max_points}")
+    from torchcranio.registration._preflight import OPTION_CHECKS
+
+    for key, value in (
+        ("template_region", template_region),
+        ("fill", fill),
+        ("model", model),
+        ("landmark_weight", landmark_weight),
+        ("qc_limits", qc_limits),
+    ):
+        OPTION_CHECKS[key](key, value)
+    if fill == "model" and model is None:
+        raise ParameterError("fill='model' needs model= (a LinearModel on the template topology)")
     tpl = as_mesh(_faces_first(template), "template")
+    if model is not None and model.mean.reshape(-1, 3).shape[0] != tpl.n_vertices:
+        raise ShapeError(
+            f"model: {model.mean.reshape(-1, 3).shape[0]} vertices, the template has "
+            f"{tpl.n_vertices} (fill='model' needs the template's topology)"
+        )
     defaults = _DEFAULTS[method]
     opts = {
         "adapt": adapt,
@@ -485,6 +674,11 @@ def register(
         "max_points": max_points,
         "low_rank": low_rank,
         "seed": seed,
+        "template_region": template_region,
+        "fill": fill,
+        "model": model,
+        "landmark_weight": landmark_weight,
+        "qc_limits": qc_limits,
     }
     if opts["parts"] is None:
         from torchcranio.registration.adaptive_template import DEFAULT_PARTS
