@@ -65,6 +65,10 @@ class DegenerateInputError(TorchcranioError, ValueError):
     """The input admits no meaningful answer (all points equal, too few points, ...)."""
 
 
+class CoverageError(DegenerateInputError):
+    """Scans do not cover the template: a model would hold vertices that no scan supports."""
+
+
 class NumericalError(TorchcranioError, ArithmeticError):
     """A computation broke down numerically (singular system, loss of positive definiteness)."""
 

@@ -180,6 +180,9 @@ def _qc_verdict(record: dict[str, Any], cfg: BuildConfig) -> dict[str, Any]:
         value = record["qc"].get(qc_name)
         if limit is not None and value is not None and value > limit:
             reasons.append(f"{qc_name} {value:.3g} mm > {key} {limit:g} mm")
+    # The registration's own verdict (torchcranio.registration.qc).
+    if cfg.qc.get("registration_checks", True) and record["qc"].get("passed") is False:
+        reasons += list(record["qc"].get("failures") or ["registration QC failed"])
     if reasons:
         record = {**record, "status": "rejected", "error": "QC: " + "; ".join(reasons)}
     return record
@@ -358,6 +361,7 @@ def build_from_scans(
         raise
     items = [_qc_verdict(records[t["name"]], cfg) for t in tasks]
     x, items = _read_accepted(items, template.n_vertices)
+    _check_coverage(items, cfg, template.n_vertices)
     model, model_path, model_info, metrics = _model_step(x, items, cfg, template)
     report = _report(cfg, items, model_info, metrics, start)
     report_path = _write_report(cfg, report)
@@ -370,6 +374,36 @@ def build_from_scans(
             f"build_from_scans: {why}; see {report_path} for each scan's error"
         )
     return BuildResult(model, model_path, report, report_path, items)
+
+
+def _check_coverage(items: list[dict[str, Any]], cfg: BuildConfig, n_vertices: int) -> None:
+    """Without a fill, a vertex that few scans support was pulled onto scans that do not hold
+    it: refuse the model rather than build one from folded heads."""
+    from torchcranio.errors import CoverageError
+    from torchcranio.pipeline.jobs import observed_mask
+
+    options = cfg.registration["options"]
+    if options.get("fill", "template") is not None:
+        return
+    masks = [
+        observed_mask(r["observed"], n_vertices)
+        for r in items
+        if r["status"] in ("done", "resumed") and r.get("observed") is not None
+    ]
+    if not masks:
+        return
+    share = torch.stack(masks).double().mean(0)
+    least = cfg.qc.get("min_vertex_support", 0.5)
+    low = share < least
+    if bool(low.any()):
+        raise CoverageError(
+            f"build_from_scans: {int(low.sum())} of {n_vertices} template vertices are supported "
+            f"by fewer than {least:g} of the {len(masks)} accepted scans (least "
+            f"{float(share.min()):.2f}) with registration.options.fill: null, so the model "
+            "would learn them from vertices pulled onto scans that do not hold them; choose a "
+            "fill (registration.options.fill: template or model), restrict the template "
+            "(template.regions) or lower qc.min_vertex_support"
+        )
 
 
 def _prepare_output(output: Path, model_file: str) -> None:

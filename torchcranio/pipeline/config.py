@@ -27,10 +27,18 @@ TEXTURE_MODES = (None, "vertex", "uv")
 DEFAULTS: dict[str, Any] = {
     "scans": None,
     "output": None,
-    "template": {"synthetic": 30, "mesh": None, "landmarks": None},
+    "template": {"synthetic": 30, "mesh": None, "landmarks": None, "regions": None},
     "require_landmarks": True,
     "registration": {"method": "cpd_lb", "options": {}},
-    "qc": {"max_nearest_point_error": None, "max_landmark_error": None},
+    # registration_checks: reject a scan whose registration QC failed (res.qc["passed"]);
+    # min_vertex_support: without a fill, refuse a model in which a template vertex is
+    # supported by fewer than this fraction of the accepted scans.
+    "qc": {
+        "max_nearest_point_error": None,
+        "max_landmark_error": None,
+        "registration_checks": True,
+        "min_vertex_support": 0.5,
+    },
     "model": {
         "file": "model.safetensors",
         "weighted": True,
@@ -279,11 +287,22 @@ def _template(value: Any, base: Path | None) -> dict[str, Any]:
             f"config.template: expected a mapping (synthetic: RES, or mesh: + landmarks:), got "
             f"{value!r}"
         )
-    extra = sorted(set(value) - {"synthetic", "mesh", "landmarks"}, key=str)
+    extra = sorted(set(value) - {"synthetic", "mesh", "landmarks", "regions"}, key=str)
     if extra:
         raise ParameterError(
-            f"config.template: unknown key(s) {extra}; known: synthetic, mesh, landmarks"
+            f"config.template: unknown key(s) {extra}; known: synthetic, mesh, landmarks, regions"
         )
+    regions = value.get("regions")
+    if regions is not None and (
+        not isinstance(regions, (list, tuple))
+        or not regions
+        or not all(isinstance(r, str) for r in regions)
+    ):
+        raise ParameterError(
+            f"config.template.regions: expected a list of region names (e.g. [face, eyes, nose, "
+            f"mouth]) or null, got {regions!r}"
+        )
+    regions = None if regions is None else list(regions)
     if value.get("mesh") is not None:
         out: dict[str, Any] = {
             "synthetic": None,
@@ -294,9 +313,15 @@ def _template(value: Any, base: Path | None) -> dict[str, Any]:
         for key in ("mesh", "landmarks"):
             if out[key] is not None and not out[key].is_file():
                 raise ParameterError(f"config.template.{key}: no such file {out[key]}")
+        out["regions"] = regions
         return out
     res = value.get("synthetic", DEFAULTS["template"]["synthetic"])
-    return {"synthetic": _int(res, "template.synthetic", 4), "mesh": None, "landmarks": None}
+    return {
+        "synthetic": _int(res, "template.synthetic", 4),
+        "mesh": None,
+        "landmarks": None,
+        "regions": regions,
+    }
 
 
 def _registration(section: Mapping[str, Any]) -> dict[str, Any]:
@@ -330,7 +355,17 @@ def _registration(section: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _qc(section: Mapping[str, Any]) -> dict[str, Any]:
-    return {k: _positive(v, f"qc.{k}") for k, v in section.items()}
+    out: dict[str, Any] = {}
+    for k, v in section.items():
+        if k == "registration_checks":
+            out[k] = _flag(v, f"qc.{k}")
+        elif k == "min_vertex_support":
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
+                raise ParameterError(f"config.qc.{k}: expected a fraction in [0, 1], got {v!r}")
+            out[k] = float(v)
+        else:
+            out[k] = _positive(v, f"qc.{k}")
+    return out
 
 
 def _model(section: Mapping[str, Any]) -> dict[str, Any]:

@@ -17,7 +17,7 @@ import os
 import re
 import time
 import traceback
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -64,8 +64,59 @@ def load_template(spec: Mapping[str, Any]) -> Mesh:
         tpl = load_mesh(spec["mesh"], dtype=torch.float64)
         if spec.get("landmarks") is not None:
             tpl.landmarks = _as_indices(load_landmarks(spec["landmarks"]), tpl, spec["landmarks"])
+    if spec.get("regions"):
+        tpl = restrict_template(tpl, spec["regions"])
     _TEMPLATES[key] = tpl
     return tpl
+
+
+def observed_runs(observed: torch.Tensor) -> list[list[int]]:
+    """A (V,) bool mask as ``[[start, stop], ...]`` runs of True (compact in a JSON report)."""
+    m = observed.detach().cpu().bool().numpy().astype(np.int8)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], m, [0]])))
+    return [[int(a), int(b)] for a, b in zip(edges[::2], edges[1::2])]
+
+
+def observed_mask(runs: Sequence[Sequence[int]], n_vertices: int) -> torch.Tensor:
+    """The (V,) bool mask of :func:`observed_runs`."""
+    out = torch.zeros(n_vertices, dtype=torch.bool)
+    for a, b in runs:
+        out[int(a) : int(b)] = True
+    return out
+
+
+def restrict_template(template: Mesh, regions: Sequence[str]) -> Mesh:
+    """The part of a template made of the named regions (``template: {regions: [...]}``): its
+    vertices, the triangles with all three corners in it, and the landmarks, regions and mirror
+    pairs that fall inside it, renumbered.
+
+    Raises:
+        ParameterError: a region the template does not have, or regions holding no triangle.
+    """
+    from torchcranio.registration.partial import region_mask
+
+    keep = region_mask(template, list(regions))
+    new = torch.full((template.n_vertices,), -1, dtype=torch.long)
+    new[keep] = torch.arange(int(keep.sum()))
+    tri = template.triangles[keep[template.triangles].all(1)]
+    if tri.shape[0] == 0:
+        raise ParameterError(f"template.regions: {list(regions)} hold no whole triangle")
+    sym = None
+    if template.sym is not None and bool(keep[template.sym].eq(keep).all()):
+        sym = new[template.sym[keep]]
+    return Mesh(
+        vertices=template.vertices[keep].clone(),
+        triangles=new[tri],
+        landmarks={
+            n: int(new[int(i)])
+            for n, i in template.landmarks.items()
+            if isinstance(i, int) and bool(keep[i])
+        },  # fmt: skip
+        regions={
+            n: new[ids[keep[ids]]] for n, ids in template.regions.items() if bool(keep[ids].any())
+        },  # fmt: skip
+        sym=sym,
+    )
 
 
 def _as_indices(landmarks: Mapping[str, Any], mesh: Mesh, where: Any) -> dict[str, int]:
@@ -340,9 +391,17 @@ def register_item(task: Mapping[str, Any]) -> dict[str, Any]:
         vertices = result.vertices.detach().double()
         if not bool(torch.isfinite(vertices).all()):
             raise DegenerateInputError(f"scan {name!r}: the registration produced NaN vertices")
+        qc: dict[str, Any] = {
+            k: float(v) for k, v in result.qc.items() if isinstance(v, (int, float))
+        }
+        if "passed" in result.qc:
+            qc["passed"] = bool(result.qc["passed"])
+            qc["failures"] = [str(r) for r in result.qc["failures"]]
+        if result.observed is not None:
+            record["observed"] = observed_runs(result.observed)
         record.update(
             status="done",
-            qc={k: float(v) for k, v in result.qc.items()},
+            qc=qc,
             timings={k: float(v) for k, v in result.timings.items()},
         )
         out = registered_path(task["output"], name)

@@ -264,7 +264,7 @@ def model_fill(
         raise DegenerateInputError("fill='model': fewer than 3 supported vertices")
     ids = obs.nonzero()[:, 0]
     v = vertices.double()
-    R, s, t = procrustes(v[ids], mean[ids].double(), scale=True)
+    R, s, t = procrustes(v[ids], mean[ids].double(), scale=False)
     R, s, t = R.double(), float(s), t.double()
     in_model = s * v @ R.T + t
     recon = model.reconstruct_partial(in_model[ids].to(mean.dtype), ids, noise=noise)

@@ -265,14 +265,12 @@ def _register_one(
         R, s, t = _rigid_without_landmarks(v0, x, opts["max_points"], opts["seed"])
     aligned = s * v0 @ R.T + t
     stages["aligned"] = aligned
-    clock.lap("align")
-
     # Partial coverage: the coarse stage fits only the vertices the scan supports (a fill given).
     support = _coarse_support(template, aligned, scan, opts)
     fit = support if opts["fill"] is not None else None
     if fit is not None and bool(fit.all()):
         fit = None  # the whole template is supported: the plain path
-    clock.lap("support")
+    clock.lap("align")
 
     if method == "icpd":
         from torchcranio.registration.adaptive_template import adaptive_template, part_landmarks
