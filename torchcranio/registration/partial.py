@@ -42,11 +42,16 @@ FILLS = ("template", "model", None)
 
 # Default support tests, measured on the synthetic face-only and full-head scans: a vertex
 # within this fraction of the template's RMS radius of the scan (about 10 mm on an adult head
-# after the landmark similarity, 3 mm after the coarse stage) and whose normal is within 60° of
+# after the landmark similarity, 5 mm after the coarse stage) and whose normal is within 60° of
 # the scan's there.
 _COARSE_DISTANCE = 0.10
-_FINE_DISTANCE = 0.03
+_FINE_DISTANCE = 0.06
 _MIN_COS = 0.5
+# After the coarse stage the folds of lips and nostrils may face away by more than 60° while the
+# scan holds them: there only a normal turned by more than 90° (the other side of a thin part)
+# and a match that is not mutual within a few template edges rule a vertex out.
+_FINE_MIN_COS = 0.0
+_MUTUAL_EDGES = 3.0
 
 
 def _rms_radius(v: torch.Tensor) -> float:
@@ -59,7 +64,7 @@ def support_mask(
     scan_points: torch.Tensor,
     scan_triangles: torch.Tensor | None = None,
     max_distance: float | None = None,
-    min_cos: float = _MIN_COS,
+    min_cos: float | None = None,
     stage: str = "coarse",
 ) -> torch.Tensor:
     """Template vertices that the scan supports.
@@ -69,7 +74,7 @@ def support_mask(
     that closest point is not on the scan's boundary (a vertex beyond the scan's rim sees the rim
     as its closest point); (iii) its normal and the scan's normal there are within
     ``acos(min_cos)``. After the coarse stage (``stage="fine"``) the match must also be mutual:
-    the template vertex nearest to that closest point lies within two template edge lengths.
+    the template vertex nearest to that closest point lies within three template edge lengths.
 
     Args:
         vertices: (V, 3) float tensor, millimetres, the template in the scan's frame.
@@ -77,8 +82,9 @@ def support_mask(
         scan_points: (N, 3) float tensor, millimetres.
         scan_triangles: optional (F', 3) int64 scan triangles.
         max_distance: millimetres; default a fraction of the template's RMS radius (10 % for
-            ``stage="coarse"``, 3 % for ``stage="fine"``).
-        min_cos: cosine of the largest angle between the two normals.
+            ``stage="coarse"``, 6 % for ``stage="fine"``).
+        min_cos: cosine of the largest angle between the two normals (default 0.5 for
+            ``stage="coarse"``, 0 for ``stage="fine"``).
         stage: "coarse" (after the similarity alignment) or "fine" (after the coarse stage).
 
     Returns:
@@ -94,6 +100,8 @@ def support_mask(
     if max_distance is None:
         frac = _COARSE_DISTANCE if stage == "coarse" else _FINE_DISTANCE
         max_distance = frac * _rms_radius(v)
+    if min_cos is None:
+        min_cos = _MIN_COS if stage == "coarse" else _FINE_MIN_COS
     n_t = vertex_normals(v, triangles)
     if scan_triangles is not None and scan_triangles.numel():
         ft = scan_triangles.long()
@@ -130,7 +138,7 @@ def support_mask(
         e = edges(triangles)
         spacing = float((v[e[:, 0]] - v[e[:, 1]]).norm(dim=1).median())
         back = nearest_neighbours(point[ok], v).index.reshape(-1)
-        mutual = (v[back] - v[ok]).norm(dim=1) <= 2.0 * spacing + 1e-12
+        mutual = (v[back] - v[ok]).norm(dim=1) <= _MUTUAL_EDGES * spacing + 1e-12
         ids = ok.nonzero()[:, 0]
         ok[ids[~mutual]] = False
     return ok

@@ -418,11 +418,10 @@ def _register_one(
     from torchcranio.metrics.correspondence import landmark_error, nearest_point_error
 
     per_vertex = nearest_point_error(vertices, x, scan.triangles, reduction="none")
-    # Over the supported vertices: a filled cranium is not meant to lie on a face scan.
-    on = per_vertex if opts["fill"] is None else per_vertex[observed]
-    qc["nearest_point_error"] = float(on.mean())
-    qc["nearest_point_error_median"] = float(on.median())
-    qc["nearest_point_error_p95"] = float(torch.quantile(on.double(), 0.95))
+    # Over every vertex (template_to_scan_* below: over the supported ones only).
+    qc["nearest_point_error"] = float(per_vertex.mean())
+    qc["nearest_point_error_median"] = float(per_vertex.median())
+    qc["nearest_point_error_p95"] = float(torch.quantile(per_vertex.double(), 0.95))
     if lm_ids is not None:
         qc["landmark_error"] = float(landmark_error(vertices, lm_ids, lm_pos, "mean"))
     qc["constrained_fraction"] = float(proj.constrained.double().mean())
@@ -446,7 +445,7 @@ def _coarse_support(template: Mesh, aligned: torch.Tensor, scan: _Scan, opts: di
     if opts["template_region"] is not None:
         return region_mask(template, opts["template_region"])
     mask = support_mask(aligned, template.triangles, scan.points.to(aligned.dtype), scan.triangles)
-    if int(mask.sum()) < 10:
+    if int(mask.sum()) < 10 and opts["fill"] is not None:
         raise DegenerateInputError(
             f"the scan supports {int(mask.sum())} of {template.n_vertices} template vertices "
             "after the similarity alignment: the template and scan do not overlap (landmarks, "
