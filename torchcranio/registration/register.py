@@ -375,14 +375,14 @@ def _register_one(
             low_rank=opts["low_rank"],
             seed=opts["seed"],
         )
-        stages["symmetric"] = res.points
-        deformed = s * res.on_target() @ R.T + t
-        if sub is not None:
-            full = aligned.clone()
-            full[sub] = deformed
+        points = res.points
+        if sub is not None:  # the rest continued in the template's frame: still symmetric
             keep_sub = torch.zeros_like(fit)
             keep_sub[sub] = True
-            deformed = _continue(aligned, full, template.triangles, keep_sub, full=True)
+            points = _continue(v0, points, template.triangles, keep_sub)
+        stages["symmetric"] = points
+        on_target = points @ res.R.transpose(-1, -2) + res.t.unsqueeze(-2)
+        deformed = s * on_target @ R.T + t
         qc["iterations"] = float(res.iterations[0])
         clock.lap("sacpd")
     stages["deformed"] = deformed
@@ -430,7 +430,10 @@ def _register_one(
     qc.update(
         quality_checks(template, vertices, R, float(s), observed, x, scan.triangles, lm_ids, lm_pos)
     )
-    qc["passed"], qc["failures"] = verdict(qc, opts["fill"] is not None, opts["qc_limits"])
+    limits = dict(opts["qc_limits"] or {})
+    if opts["landmark_weight"] == 0:  # landmarks only placed the template: no residual to meet
+        limits.setdefault("max_landmark_residual", float("inf"))
+    qc["passed"], qc["failures"] = verdict(qc, opts["fill"] is not None, limits)
     clock.lap("qc")
     return RegistrationResult(
         vertices, template.triangles, method, clock.timings, qc, per_vertex, stages, observed
