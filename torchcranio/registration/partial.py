@@ -52,6 +52,8 @@ _MIN_COS = 0.5
 # and a match that is not mutual within a few template edges rule a vertex out.
 _FINE_MIN_COS = 0.0
 _MUTUAL_EDGES = 3.0
+# Alternations of rigid pose and model coefficients in fill="model".
+_MODEL_FILL_ROUNDS = 4
 
 
 def _rms_radius(v: torch.Tensor) -> float:
@@ -243,8 +245,9 @@ def model_fill(
 ) -> torch.Tensor:
     """The unsupported vertices from a shape model's conditional mean given the supported ones.
 
-    The supported vertices are brought into the model's frame by a similarity (Procrustes on
-    the model mean), the model's posterior mean given them is computed
+    The supported vertices are brought into the model's frame by a rigid transformation fitted
+    in turn with the model's coefficients (Procrustes onto the current reconstruction, starting
+    from the mean), the model's posterior mean given them is computed
     (:meth:`~torchcranio.models.linear.LinearModel.reconstruct_partial`, thesis §4.4.2) and
     taken back; the supported vertices keep their positions and the mismatch of the posterior
     mean on them is spread over the rest by :func:`continue_deformation`, so that no seam opens
@@ -272,10 +275,15 @@ def model_fill(
         raise DegenerateInputError("fill='model': fewer than 3 supported vertices")
     ids = obs.nonzero()[:, 0]
     v = vertices.double()
-    R, s, t = procrustes(v[ids], mean[ids].double(), scale=False)
-    R, s, t = R.double(), float(s), t.double()
-    in_model = s * v @ R.T + t
-    recon = model.reconstruct_partial(in_model[ids].to(mean.dtype), ids, noise=noise)
-    back = ((recon.double() - t) @ R) / s
+    # Pose and shape together: the rigid pose of the part is fitted to the model's current
+    # reconstruction, not to its mean (a face posed on the mean face tilts by the subject's own
+    # shape, and a small tilt of the face is a large error at the back of the head).
+    recon = mean.double()
+    for _ in range(_MODEL_FILL_ROUNDS):
+        R, _, t = procrustes(v[ids], recon[ids], scale=False)
+        R, t = R.double(), t.double()
+        in_model = v @ R.T + t
+        recon = model.reconstruct_partial(in_model[ids].to(mean.dtype), ids, noise=noise).double()
+    back = (recon - t) @ R
     # Keep the supported vertices; carry the posterior's mismatch there to the rest smoothly.
     return continue_deformation(back, v, triangles, obs).to(vertices.dtype)
