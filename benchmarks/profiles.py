@@ -31,8 +31,8 @@ import numpy as np
 import torch
 import trimesh
 
-from torchcranio.building.gpa import generalized_procrustes
 from torchcranio.building.profile import build_joint_profile_model, build_profile_model
+from torchcranio.geometry.gpa import generalized_procrustes
 from torchcranio.metrics.model import compactness, generalisation, specificity
 from torchcranio.profiles import (
     VIEWS,

@@ -110,8 +110,8 @@ def run_demo(
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 10:
         raise ParameterError(f"n: expected an integer >= 10, got {n!r}")
     from torchcranio.building.build import build_model
-    from torchcranio.building.gpa import generalized_procrustes
     from torchcranio.export.onnx import OnnxModel, to_onnx
+    from torchcranio.geometry.gpa import generalized_procrustes
     from torchcranio.io.model_files import load, save
     from torchcranio.metrics.model import (
         compactness,

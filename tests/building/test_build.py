@@ -51,7 +51,7 @@ def test_gpa_build_recovers_the_population():
     # With all components the training shapes (as aligned) are reproduced up to the variance
     # below the rank threshold.
     aligned = build_model(torch.from_numpy(moved), align="gpa", dtype=torch.float64)
-    from torchcranio.building.gpa import generalized_procrustes
+    from torchcranio.geometry.gpa import generalized_procrustes
 
     ref = generalized_procrustes(torch.from_numpy(moved)).aligned
     recon = aligned(aligned.project(ref))

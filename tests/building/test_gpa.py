@@ -8,7 +8,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from torchcranio import ShapeError
-from torchcranio.building.gpa import generalized_procrustes
+from torchcranio.geometry.gpa import generalized_procrustes
 from torchcranio.geometry.procrustes import procrustes
 
 

@@ -259,7 +259,7 @@ def submodel_metrics(
         ``{"compactness", "generalisation_mm", "specificity_mm"}`` lists (generalisation is None
         with fewer than 3 members); also stored on ``sub.metrics``.
     """
-    from torchcranio.building.gpa import generalized_procrustes
+    from torchcranio.geometry.gpa import generalized_procrustes
     from torchcranio.metrics import model as qm
 
     if sub.model is None:

@@ -13,38 +13,15 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from torchcranio._checks import as_tensor, check_finite, check_triangles
-from torchcranio.building.gpa import generalized_procrustes
 from torchcranio.building.pca import pca
-from torchcranio.errors import DegenerateInputError, MeshError, ParameterError, ShapeError
+from torchcranio.errors import DegenerateInputError, ParameterError, ShapeError
+from torchcranio.geometry.gpa import generalized_procrustes
+from torchcranio.geometry.laplacian import vertex_mass
 
 if TYPE_CHECKING:
     from torchcranio.models.linear import LinearModel
 
 __all__ = ["build_model", "vertex_mass"]
-
-
-def vertex_mass(vertices: torch.Tensor, triangles: torch.Tensor) -> torch.Tensor:
-    """Barycentric (lumped) vertex mass: a third of the area of each incident triangle.
-
-    Args:
-        vertices: (N, 3) float tensor, millimetres.
-        triangles: (F, 3) int64 vertex indices.
-
-    Returns:
-        (N,) float64 areas, mm². Vertices on no triangle get the smallest positive mass, so
-        that the weighted-PCA metric stays positive definite.
-    """
-    v = vertices.double()
-    f = triangles.long()
-    e1 = v[f[:, 1]] - v[f[:, 0]]
-    e2 = v[f[:, 2]] - v[f[:, 0]]
-    area = 0.5 * torch.linalg.cross(e1, e2).norm(dim=-1)
-    mass = torch.zeros(v.shape[0], dtype=torch.float64, device=v.device)
-    mass.index_add_(0, f.reshape(-1), (area / 3.0).repeat_interleave(3))
-    positive = mass > 0
-    if not bool(positive.any()):
-        raise MeshError("triangles: every triangle has zero area; no mass can be computed")
-    return torch.where(positive, mass, mass[positive].min())
 
 
 def _read_meshes(meshes: Any) -> tuple[torch.Tensor, torch.Tensor | None]:

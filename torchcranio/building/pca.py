@@ -19,6 +19,7 @@ from typing import Any, NamedTuple
 import torch
 
 from torchcranio._checks import as_tensor, check_finite
+from torchcranio._linalg import eigh_descending
 from torchcranio.errors import DegenerateInputError, ParameterError, ShapeError
 
 __all__ = ["PCAResult", "pca", "normalise_mass", "eigh_descending"]
@@ -45,22 +46,6 @@ class PCAResult(NamedTuple):
     stddev: torch.Tensor
     total_variance: float
     n_samples: int
-
-
-def eigh_descending(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Eigenvalues (descending) and eigenvectors (columns) of a symmetric matrix.
-
-    Runs LAPACK on one thread: the S x S problems here are small next to the Gram products,
-    and a threaded tridiagonalisation was measured 10x slower on a shared, busy machine
-    (1 212 x 1 212: 19.6 s on two threads, 1.5 s on one).
-    """
-    threads = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
-        evals, evecs = torch.linalg.eigh(a)
-    finally:
-        torch.set_num_threads(threads)
-    return evals.flip(0), evecs.flip(1)
 
 
 def normalise_mass(weights: torch.Tensor) -> torch.Tensor:

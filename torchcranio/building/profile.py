@@ -14,9 +14,9 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from torchcranio._checks import as_tensor, check_finite
-from torchcranio.building.gpa import generalized_procrustes
 from torchcranio.building.pca import pca
 from torchcranio.errors import ParameterError, ShapeError
+from torchcranio.geometry.gpa import generalized_procrustes
 from torchcranio.profiles.resampling import ProfileLayout, profile_layout, resample_profile
 
 if TYPE_CHECKING:

@@ -8,12 +8,14 @@ from torchcranio.geometry.distance import (
     closest_point_on_triangles,
     point_to_surface,
 )
+from torchcranio.geometry.gpa import GPAResult, generalized_procrustes
 from torchcranio.geometry.laplacian import (
     cotangent_laplacian,
     edges,
     mass_matrix,
     triangle_areas,
     uniform_laplacian,
+    vertex_mass,
 )
 from torchcranio.geometry.neighbours import (
     MutualNeighbours,
@@ -39,6 +41,9 @@ __all__ = [
     "Similarity",
     "cotangent_laplacian",
     "mass_matrix",
+    "vertex_mass",
+    "generalized_procrustes",
+    "GPAResult",
     "uniform_laplacian",
     "edges",
     "triangle_areas",

@@ -16,10 +16,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchcranio.errors import ParameterError
+from torchcranio.errors import MeshError, ParameterError
 from torchcranio.geometry._common import check_triangles, check_vertices
 
-__all__ = ["cotangent_laplacian", "mass_matrix", "uniform_laplacian", "edges", "triangle_areas"]
+__all__ = [
+    "cotangent_laplacian",
+    "mass_matrix",
+    "vertex_mass",
+    "uniform_laplacian",
+    "edges",
+    "triangle_areas",
+]
 
 
 def _corner_geometry(v: torch.Tensor, f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -193,6 +200,26 @@ def mass_matrix(vertices: Any, triangles: Any, kind: str = "barycentric") -> tor
     mixed = torch.where(obtuse, area.unsqueeze(-1) / 2.0, area.unsqueeze(-1) / 4.0)
     corner_area = torch.where(any_obtuse, mixed, voronoi)
     return _diagonal(flat, corner_area.T.reshape(-1), n)
+
+
+def vertex_mass(vertices: Any, triangles: Any) -> torch.Tensor:
+    """Barycentric (lumped) vertex mass, the diagonal of ``mass_matrix(..., "barycentric")``.
+
+    Args:
+        vertices: (N, 3) float tensor, millimetres.
+        triangles: (F, 3) int64 vertex indices.
+
+    Returns:
+        (N,) float64 areas, mm². Vertices on no triangle get the smallest positive mass, so
+        that a metric weighted by it (weighted PCA) stays positive definite.
+    """
+    v = check_vertices(vertices).double()
+    # The barycentric mass matrix is a coalesced diagonal over all N vertices.
+    mass = mass_matrix(v, triangles, "barycentric").values()
+    positive = mass > 0
+    if not bool(positive.any()):
+        raise MeshError("triangles: every triangle has zero area; no mass can be computed")
+    return torch.where(positive, mass, mass[positive].min())
 
 
 def uniform_laplacian(

@@ -22,7 +22,10 @@ from typing import Any
 import torch
 
 from torchcranio._checks import as_tensor, check_finite
+from torchcranio._linalg import eigh_descending
 from torchcranio.errors import ParameterError, ShapeError
+from torchcranio.geometry.gpa import generalized_procrustes
+from torchcranio.geometry.laplacian import vertex_mass
 
 __all__ = ["compactness", "generalisation", "specificity", "plot_model_metrics"]
 
@@ -79,10 +82,6 @@ def generalisation(
     Returns:
         (k,) errors in the data's units, in the input dtype.
     """
-    from torchcranio.building.build import vertex_mass
-    from torchcranio.building.gpa import generalized_procrustes
-    from torchcranio.building.pca import eigh_descending
-
     x = _check_meshes(meshes)
     s, n, d = x.shape
     k_max = s - 2

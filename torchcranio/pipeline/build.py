@@ -191,7 +191,7 @@ def _curve(values: torch.Tensor) -> list[float]:
 
 def _metrics(model: Any, x: torch.Tensor, cfg: BuildConfig, tri: torch.Tensor) -> dict[str, Any]:
     from torchcranio.building.build import vertex_mass
-    from torchcranio.building.gpa import generalized_procrustes
+    from torchcranio.geometry.gpa import generalized_procrustes
     from torchcranio.metrics import model as qm
 
     out: dict[str, Any] = {"compactness": _curve(qm.compactness(model))}

@@ -1,6 +1,6 @@
 """Similarity alignment of corresponding profiles: 2D GPA and the Ellipse-Centre-Nasion frame.
 
-Thesis §3.1.3. GPA (Gower 1975, via :func:`torchcranio.building.gpa.generalized_procrustes`)
+Thesis §3.1.3. GPA (Gower 1975, via :func:`torchcranio.geometry.gpa.generalized_procrustes`)
 aligns every profile to the common mean. The ECN frame of Pears and Duncan instead fixes each
 profile by its own cranium: the origin at the centre of the ellipse fitted to the cranial points,
 the rotation such that the centre-to-nasion direction is a common direction, and (optionally) the
@@ -127,7 +127,7 @@ def align_profiles(
     if x.dim() != 3 or x.shape[-1] != 2:
         raise ShapeError(f"profiles: expected shape (S, P, 2), got {tuple(x.shape)}")
     if method == "gpa":
-        from torchcranio.building.gpa import generalized_procrustes
+        from torchcranio.geometry.gpa import generalized_procrustes
 
         return generalized_procrustes(x, scale=scale).aligned
     if method == "ecn":
