@@ -22,20 +22,17 @@ from torchcranio.errors import (
     ShapeError,
     TorchcranioError,
 )
+from torchcranio.models.registry import MODEL_CLASSES
 from torchcranio.structures import Mesh, TextureAtlas, as_mesh
 
 __version__ = "0.1.0"
 
 # Public names that live in subpackages, imported on first use so that ``import torchcranio`` stays
 # cheap and a subpackage's optional dependencies load only when that part is used.
+# The model classes come from the one table of them (torchcranio.models.registry).
 _LAZY: dict[str, str] = {
-    "LinearModel": "torchcranio.models.linear",
-    "ShapeTextureModel": "torchcranio.models.linear",
-    "TextureMapModel": "torchcranio.models.texture",
+    **MODEL_CLASSES,
     "build_texture_model": "torchcranio.building.texture",
-    "SymmetryFactoredModel": "torchcranio.models.symmetry_factored",
-    "ProfileModel": "torchcranio.models.profile",
-    "JointProfileModel": "torchcranio.models.profile",
     "load": "torchcranio.io.model_files",
     "save": "torchcranio.io.model_files",
     "build_model": "torchcranio.building.build",

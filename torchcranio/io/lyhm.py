@@ -21,6 +21,7 @@ import torch
 
 from torchcranio._checks import ORTHONORMAL_TOL, check_triangles
 from torchcranio.errors import FileFormatError, ModelError
+from torchcranio.io._formats import detect_format
 from torchcranio.io._pca_arrays import check_pca_arrays, pca_components
 
 __all__ = ["load_lyhm", "save_lyhm", "ORTHONORMAL_TOL"]
@@ -147,8 +148,6 @@ def load_lyhm(
     Returns a ShapeTextureModel when the file has ``tex``, else the shape LinearModel;
     ``part="shape"`` / ``"texture"`` returns that LinearModel alone.
     """
-    from torchcranio.io.model_files import detect_format
-
     p = Path(path)
     data = _read_v73(p) if detect_format(p) == "mat73" else _read_v5(p)
     if part is not None and part not in _PARTS:

@@ -5,7 +5,8 @@ Formats:
 - **native** (``.safetensors``): the tensors of a model plus JSON metadata in the safetensors
   header (format version, model class, landmarks, symmetry map, provenance). Any model class that
   implements ``to_native() -> (tensors, metadata)`` and ``from_native(tensors, metadata)`` can be
-  registered with :func:`register_model_class` and then round-trips through this format.
+  registered with :func:`register_model_class` and then round-trips through this format; the
+  built-in classes are listed once, in :mod:`torchcranio.models.registry`.
 - **LYHM MATLAB** ``.mat`` (v5 through scipy.io, v7.3 through h5py), see
   :mod:`torchcranio.io.lyhm`.
 - **statismo / Scalismo HDF5** ``.h5`` (e.g. the Basel Face Model 2017), see
@@ -18,7 +19,6 @@ whose message starts with the file name. No pickle is involved anywhere.
 
 from __future__ import annotations
 
-import importlib
 import json
 import os
 from collections.abc import Callable, Iterator
@@ -30,6 +30,13 @@ import torch
 
 from torchcranio._checks import ORTHONORMAL_TOL, check_finite
 from torchcranio.errors import FileFormatError, ModelError, NotOrthonormalError, TorchcranioError
+from torchcranio.io._formats import _check_file, detect_format
+from torchcranio.models.registry import (
+    model_class,
+    model_class_name,
+    register_model_class,
+    registered_model_classes,
+)
 
 __all__ = [
     "FORMAT_VERSION",
@@ -43,72 +50,16 @@ __all__ = [
 
 FORMAT_VERSION = 1
 _HEADER_KEY = "torchcranio"
-_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
-
-# name -> class, filled by register_model_class. Built-in classes are resolved lazily from
-# _BUILTIN so that importing torchcranio.io does not import the model layer.
-_REGISTRY: dict[str, type] = {}
-_BUILTIN = {
-    "LinearModel": "torchcranio.models.linear",
-    "ShapeTextureModel": "torchcranio.models.linear",
-    "TextureMapModel": "torchcranio.models.texture",
-    "SymmetryFactoredModel": "torchcranio.models.symmetry_factored",
-    "ProfileModel": "torchcranio.models.profile",
-    "JointProfileModel": "torchcranio.models.profile",
-}
-
-
-def register_model_class(name: str, cls: type) -> type:
-    """Make ``cls`` loadable from and savable to the native format under ``name``.
-
-    ``cls`` must implement ``to_native(self) -> (dict[str, Tensor], dict)`` (JSON-serialisable
-    metadata) and ``@classmethod from_native(cls, tensors, metadata)``. Returns ``cls``.
-    """
-    if not callable(getattr(cls, "to_native", None)) or not callable(
-        getattr(cls, "from_native", None)
-    ):
-        raise ModelError(f"register_model_class: {cls!r} lacks to_native / from_native")
-    _REGISTRY[str(name)] = cls
-    return cls
-
-
-def registered_model_classes() -> dict[str, type]:
-    """The classes registered so far (built-ins appear once they are imported)."""
-    return dict(_REGISTRY)
-
-
-def _class_for_name(name: str, module: str | None) -> type | None:
-    if name not in _REGISTRY:
-        candidates = [_BUILTIN.get(name), module]
-        for mod in candidates:
-            # Only the library's own modules are imported on the file's say-so.
-            if mod and (mod == "torchcranio" or mod.startswith("torchcranio.")):
-                try:
-                    loaded = importlib.import_module(mod)
-                except ImportError:
-                    continue
-                cls = getattr(loaded, name, None)
-                if name not in _REGISTRY and isinstance(cls, type):
-                    try:
-                        register_model_class(name, cls)
-                    except ModelError:
-                        continue
-            if name in _REGISTRY:
-                break
-    return _REGISTRY.get(name)
 
 
 def _name_for_model(model: Any) -> str:
-    for name, cls in _REGISTRY.items():
-        if type(model) is cls:
-            return name
-    name = type(model).__name__
-    if _class_for_name(name, type(model).__module__) is type(model):
-        return name
-    raise ModelError(
-        f"save: {type(model).__name__} is not registered for the native format; call "
-        "torchcranio.io.model_files.register_model_class(name, cls) first"
-    )
+    name = model_class_name(model)
+    if name is None:
+        raise ModelError(
+            f"save: {type(model).__name__} is not registered for the native format; call "
+            "torchcranio.io.model_files.register_model_class(name, cls) first"
+        )
+    return name
 
 
 @contextmanager
@@ -121,37 +72,6 @@ def _about(path: Path) -> Iterator[None]:
         if msg.startswith(f"{path}:"):
             raise
         raise type(exc)(f"{path}: {msg}") from exc
-
-
-def _check_file(path: str | os.PathLike) -> Path:
-    p = Path(path)
-    if not p.exists():
-        raise FileFormatError(f"{p}: no such file")
-    if not p.is_file():
-        raise FileFormatError(f"{p}: not a regular file")
-    return p
-
-
-def detect_format(path: str | os.PathLike) -> str:
-    """``"native"``, ``"mat5"``, ``"mat73"`` or ``"statismo"``, read from the file's first bytes."""
-    p = _check_file(path)
-    with p.open("rb") as fh:
-        head = fh.read(1024)
-    if head.startswith(b"MATLAB 5.0 MAT-file") or head[:116].startswith(b"MATLAB 5"):
-        return "mat5"
-    if head.startswith(b"MATLAB 7.3 MAT-file") or head[512:520] == _HDF5_SIGNATURE:
-        return "mat73"
-    if head.startswith(_HDF5_SIGNATURE):
-        return "statismo"
-    if len(head) >= 10:
-        size = int.from_bytes(head[:8], "little")
-        if 0 < size < 100_000_000 and head[8:9] == b"{":
-            return "native"
-    if len(head) == 0:
-        raise FileFormatError(f"{p}: the file is empty")
-    raise FileFormatError(
-        f"{p}: unknown model format (expected native .safetensors, LYHM .mat or statismo .h5)"
-    )
 
 
 # -- native ------------------------------------------------------------------------------------
@@ -203,7 +123,7 @@ def _load_native(path: Path, reorthonormalise: bool = False) -> Any:
             f"versions up to {FORMAT_VERSION})"
         )
     name = info.get("class")
-    cls = _class_for_name(str(name), info.get("module"))
+    cls = model_class(str(name), info.get("module"))
     if cls is None:
         raise FileFormatError(f"{path}: unknown model class {name!r} (not registered)")
     for key, value in tensors.items():

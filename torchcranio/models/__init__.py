@@ -7,15 +7,11 @@ dependencies.
 
 from __future__ import annotations
 
-_LAZY = {
-    "LinearModel": "torchcranio.models.linear",
-    "ShapeTextureModel": "torchcranio.models.linear",
-    "FlexibilityModes": "torchcranio.models.linear",
-    "SymmetryFactoredModel": "torchcranio.models.symmetry_factored",
-    "ProfileModel": "torchcranio.models.profile",
-    "JointProfileModel": "torchcranio.models.profile",
-    "TextureMapModel": "torchcranio.models.texture",
-}
+from torchcranio.models.registry import MODEL_CLASSES
+
+# The native-format classes come from the one table in ``registry``; FlexibilityModes is a
+# result type, not a stored model.
+_LAZY = {**MODEL_CLASSES, "FlexibilityModes": "torchcranio.models.linear"}
 
 
 def __getattr__(name: str):
@@ -32,5 +28,4 @@ def __dir__() -> list[str]:
     return sorted(set(globals()) | set(_LAZY))
 
 
-__all__ = ["LinearModel", "ShapeTextureModel", "FlexibilityModes", "SymmetryFactoredModel"]
-__all__ += ["ProfileModel", "JointProfileModel", "TextureMapModel"]
+__all__ = [*_LAZY]

@@ -439,13 +439,3 @@ class JointProfileModel(LinearModel):
             metadata=metadata.get("metadata") or {},
             dtype=tensors["mean"].dtype,
         )
-
-
-def _register() -> None:
-    from torchcranio.io.model_files import register_model_class
-
-    register_model_class("ProfileModel", ProfileModel)
-    register_model_class("JointProfileModel", JointProfileModel)
-
-
-_register()

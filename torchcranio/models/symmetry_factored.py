@@ -521,14 +521,3 @@ class SymmetryFactoredModel(nn.Module):
             metadata=metadata.get("metadata") or {},
             dtype=tensors["mean_sym"].dtype,
         )
-
-
-def _register() -> None:
-    try:
-        from torchcranio.io.model_files import register_model_class
-    except ImportError:  # the io package is optional at import time
-        return
-    register_model_class("SymmetryFactoredModel", SymmetryFactoredModel)
-
-
-_register()
