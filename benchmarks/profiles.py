@@ -146,7 +146,7 @@ def speed_and_accuracy(args, data) -> None:
     try:
         import pycpd  # noqa: F401
 
-        from torchcranio.profiles.extraction import _canonical_order, _even_spacing
+        from torchcranio.outlines.extraction import _canonical_order, _even_spacing
 
         dense = _even_spacing(_canonical_order(outline.numpy()), 1.0)
         src = template.numpy() - template.numpy().mean(0) + dense.mean(0)

@@ -56,6 +56,7 @@ _SUBMODULES = {
     "io",
     "metrics",
     "models",
+    "outlines",
     "profiles",
     "registration",
     "rendering",

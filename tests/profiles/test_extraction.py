@@ -8,8 +8,8 @@ import torch
 import trimesh
 
 from torchcranio.errors import MeshError, ParameterError, ShapeError
+from torchcranio.outlines.extraction import landmark_positions
 from torchcranio.profiles import VIEWS, extract_profiles, flatten_ears, neck_plane, view_coordinates
-from torchcranio.profiles.extraction import landmark_positions
 
 AXES = np.array([70.0, 90.0, 100.0])  # ellipsoid semi-axes along x, y, z (mm)
 SHIFT = np.array([3.0, -7.0, 11.0])

@@ -17,7 +17,8 @@ from torchcranio._checks import as_tensor, check_finite
 from torchcranio.building.pca import pca
 from torchcranio.errors import ParameterError, ShapeError
 from torchcranio.geometry.gpa import generalized_procrustes
-from torchcranio.profiles.resampling import ProfileLayout, profile_layout, resample_profile
+from torchcranio.outlines.alignment import ecn_align
+from torchcranio.outlines.resampling import ProfileLayout, profile_layout, resample_profile
 
 if TYPE_CHECKING:
     from torchcranio.models.profile import JointProfileModel, ProfileModel
@@ -118,8 +119,6 @@ def build_profile_model(
     if align == "gpa":
         aligned = generalized_procrustes(x, scale=scale).aligned
     elif align == "ecn":
-        from torchcranio.profiles.alignment import ecn_align
-
         res = ecn_align(x, lay, scale=scale)
         aligned = res.aligned
         ecn = {"direction": res.direction.tolist(), "size": res.size}

@@ -2,7 +2,7 @@
 
 A :class:`ProfileModel` is a :class:`~torchcranio.models.linear.LinearModel` with D = 2 whose
 vertices are the corresponding points of one view's outline (side (z, y), top (x, z) or front
-(x, y); eq. 3.1). It knows its view, the :class:`~torchcranio.profiles.resampling.ProfileLayout`
+(x, y); eq. 3.1). It knows its view, the :class:`~torchcranio.outlines.resampling.ProfileLayout`
 of its points (landmark indices, cranial rays) and how its training profiles were aligned, so that
 a new outline can be resampled and aligned the same way before it is compared with the model.
 
@@ -24,9 +24,12 @@ import torch
 
 from torchcranio._checks import as_tensor, check_points
 from torchcranio.errors import ModelError, ParameterError, ShapeError
+from torchcranio.geometry.procrustes import procrustes
 from torchcranio.models.linear import LinearModel, orthonormalise
-from torchcranio.profiles.extraction import VIEWS
-from torchcranio.profiles.resampling import ProfileLayout, profile_layout
+from torchcranio.outlines.alignment import ecn_align
+from torchcranio.outlines.extraction import VIEWS
+from torchcranio.outlines.normals import outline_normals
+from torchcranio.outlines.resampling import ProfileLayout, profile_layout
 
 __all__ = ["ProfileModel", "JointProfileModel", "place_in_planes"]
 
@@ -134,13 +137,9 @@ class ProfileModel(LinearModel):
             )
         mean = self.mean.detach()
         if self.align == "gpa":
-            from torchcranio.geometry.procrustes import procrustes
-
             r, s, t = procrustes(pts, mean.expand_as(pts), scale=self.scale)
             out = s.reshape(-1, 1, 1) * pts @ r.transpose(-1, -2) + t.reshape(-1, 1, 2)
         elif self.align == "ecn" and self.ecn is not None:
-            from torchcranio.profiles.alignment import ecn_align
-
             out = ecn_align(
                 pts,
                 self.layout,
@@ -180,8 +179,6 @@ class ProfileModel(LinearModel):
 
         ``σ_i² = Σ_j σ_j² (c_j[i] · n_i)²``, the band drawn in the clinical overlays (±2 SD).
         """
-        from torchcranio.profiles.clinical import outline_normals
-
         n = outline_normals(self.mean.detach())
         proj = (self.components.detach() * n).sum(-1)  # (K, N)
         return ((self.stddev.detach()[:, None] * proj) ** 2).sum(0).sqrt()
@@ -389,8 +386,6 @@ class JointProfileModel(LinearModel):
         placed, _ = place_in_planes({v: profiles[v] for v in self.views})
         batched = placed.dim() == 3
         pts = (placed if batched else placed[None]).to(self.dtype)
-        from torchcranio.geometry.procrustes import procrustes
-
         mean = self.mean.detach()
         r, s, t = procrustes(pts, mean.expand_as(pts), scale=self.scale)
         out = s.reshape(-1, 1, 1) * pts @ r.transpose(-1, -2) + t.reshape(-1, 1, 3)

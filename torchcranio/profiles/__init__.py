@@ -1,40 +1,47 @@
-"""Orthogonal craniofacial profiles (thesis ch. 3): outlines of 3D heads in the side, top and front
-views, profile landmarks, resampling into correspondence, alignment and clinical tools.
+"""Orthogonal craniofacial profiles (thesis ch. 3): the public names of the profile pipeline and
+the clinical tools on profile models.
 
 Pipeline: :func:`extract_profiles` (3D head → closed outlines) → :func:`profile_landmarks`
 (disc operator) → :func:`resample_profile` (corresponding points) → alignment (GPA / ECN) and
 model building (:func:`torchcranio.build_profile_model`) → :func:`profile_distance` and
-:func:`plot_profile_overlay`. The clinical and correspondence tools use the model and registration
-layers, so they are imported on first use.
+:func:`plot_profile_overlay`.
+
+The outline geometry lives in :mod:`torchcranio.outlines` (below the models, which are built on
+it) and is re-exported here; the clinical tools (:mod:`torchcranio.profiles.clinical`) use the
+models and sit with the analysis layer. The submodules ``profiles.extraction``,
+``profiles.resampling``, ``profiles.landmarks``, ``profiles.alignment`` and
+``profiles.correspondence`` are deprecated paths to their ``outlines`` modules.
 """
 
 from __future__ import annotations
 
-from torchcranio.profiles.extraction import (
+from torchcranio.outlines import (
+    PROFILE_LANDMARKS,
+    SIDE_CHAIN,
     VIEWS,
+    ECNResult,
+    ProfileLayout,
+    align_profiles,
+    disc_operator,
+    ecn_align,
     extract_profiles,
+    fit_ellipse,
     flatten_ears,
     landmark_positions,
     neck_plane,
-    view_coordinates,
-)
-from torchcranio.profiles.landmarks import PROFILE_LANDMARKS, disc_operator, profile_landmarks
-from torchcranio.profiles.resampling import (
-    SIDE_CHAIN,
-    ProfileLayout,
-    fit_ellipse,
+    outline_normals,
+    profile_landmarks,
     profile_layout,
     resample_profile,
+    view_coordinates,
 )
 
+# The correspondence tools import the registration layer, the clinical ones the models: both are
+# imported on first use so that ``import torchcranio.profiles`` stays light.
 _LAZY = {
-    "ECNResult": "torchcranio.profiles.alignment",
-    "ecn_align": "torchcranio.profiles.alignment",
-    "align_profiles": "torchcranio.profiles.alignment",
-    "tps_correspondence": "torchcranio.profiles.correspondence",
-    "cpd_correspondence": "torchcranio.profiles.correspondence",
+    "tps_correspondence": "torchcranio.outlines.correspondence",
+    "cpd_correspondence": "torchcranio.outlines.correspondence",
     "ProfileDistance": "torchcranio.profiles.clinical",
-    "outline_normals": "torchcranio.profiles.clinical",
     "profile_distance": "torchcranio.profiles.clinical",
     "plot_profile_overlay": "torchcranio.profiles.clinical",
 }
@@ -59,6 +66,7 @@ __all__ = [
     "PROFILE_LANDMARKS",
     "SIDE_CHAIN",
     "ProfileLayout",
+    "ECNResult",
     "extract_profiles",
     "flatten_ears",
     "landmark_positions",
@@ -69,5 +77,8 @@ __all__ = [
     "fit_ellipse",
     "profile_layout",
     "resample_profile",
+    "ecn_align",
+    "align_profiles",
+    "outline_normals",
     *_LAZY,
 ]

@@ -19,6 +19,7 @@ import torch
 
 from torchcranio._checks import as_tensor, check_points
 from torchcranio.errors import ParameterError, ShapeError
+from torchcranio.outlines.normals import outline_normals
 
 if TYPE_CHECKING:
     from torchcranio.models.profile import JointProfileModel, ProfileModel
@@ -52,22 +53,8 @@ class ProfileDistance:
     n_components: int = 0
 
 
-def outline_normals(points: Any) -> torch.Tensor:
-    """(N, 2) unit outward normals of a closed counter-clockwise outline (N, 2).
-
-    The normal at each point is the central-difference tangent turned clockwise.
-    """
-    p, batched = check_points(points, "points", dims=(2,), min_points=3)
-    if batched:
-        raise ShapeError(f"points: expected one (N, 2) outline, got {tuple(p.shape)}")
-    q = p[0]
-    tangent = torch.roll(q, -1, 0) - torch.roll(q, 1, 0)
-    normal = torch.stack([tangent[:, 1], -tangent[:, 0]], 1)
-    return normal / normal.norm(dim=1, keepdim=True).clamp_min(1e-12)
-
-
 def _prepare(model: ProfileModel, profile: Any, landmarks: Any, resampled: bool | None):
-    from torchcranio.profiles.resampling import resample_profile
+    from torchcranio.outlines.resampling import resample_profile
 
     p, batched = check_points(profile, "profile", dims=(2,), min_points=3)
     if batched:
