@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from torchcranio._checks import as_tensor
+from torchcranio._files import atomic_write
 from torchcranio.errors import (
     DegenerateInputError,
     FileFormatError,
@@ -296,9 +297,8 @@ def _markdown(report: dict[str, Any]) -> str:
 
 
 def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    with atomic_write(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
 
 
 def build_from_scans(
@@ -386,7 +386,7 @@ def _prepare_output(output: Path, model_file: str) -> None:
             f"config.output: cannot write to {exc.filename or output} ({exc.strerror or exc})"
         ) from exc
     # The output folder may hold other files: only the job's own temporaries go there.
-    names = (REPORT_JSON, REPORT_MD, Path(model_file).stem, "write-test")
+    names = (Path(REPORT_JSON).stem, Path(REPORT_MD).stem, Path(model_file).stem, "write-test")
     remove_stale_temporaries(output, names=names)
     remove_stale_temporaries(output / REGISTERED_FOLDER)
 
@@ -530,10 +530,9 @@ def _model_step(
 def _save_model(model: Any, path: Path) -> None:
     from torchcranio.io.model_files import save
 
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.safetensors")
     try:
-        save(model, tmp)
-        os.replace(tmp, path)
+        with atomic_write(path) as tmp:
+            save(model, tmp)
     except OSError as exc:
         raise OutputError(f"{path}: cannot write the model ({exc.strerror or exc})") from exc
 

@@ -14,7 +14,6 @@ import contextlib
 import hashlib
 import json
 import os
-import re
 import time
 import traceback
 from collections.abc import Iterable, Iterator, Mapping
@@ -24,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from torchcranio._files import TEMPORARY_NAME, atomic_write
 from torchcranio.errors import DegenerateInputError, FileFormatError, ParameterError
 from torchcranio.structures import Mesh
 
@@ -194,14 +194,10 @@ def read_registered(
 def _write_registered(path: Path, vertices: torch.Tensor, record: dict[str, Any]) -> None:
     from safetensors.torch import save_file
 
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp")
     data = vertices.detach().double().cpu().contiguous()
     record["checksum"] = checksum(data)
-    save_file({"vertices": data}, str(tmp), metadata={_META_KEY: json.dumps(record)})
-    os.replace(tmp, path)
-
-
-_TMP_NAME = re.compile(r"^\.(?P<stem>.+)\.(?P<pid>\d+)\.tmp(\..+)?$")
+    with atomic_write(path) as tmp:
+        save_file({"vertices": data}, str(tmp), metadata={_META_KEY: json.dumps(record)})
 
 
 def _alive(pid: int) -> bool:
@@ -232,7 +228,7 @@ def remove_stale_temporaries(
         return removed
     now = time.time()
     for p in root.iterdir():
-        m = _TMP_NAME.match(p.name)
+        m = TEMPORARY_NAME.match(p.name)
         if m is None or not p.is_file() or (allowed is not None and m.group("stem") not in allowed):
             continue
         try:
@@ -351,10 +347,8 @@ def register_item(task: Mapping[str, Any]) -> dict[str, Any]:
         if task.get("save_meshes", True):
             from torchcranio.io import save_mesh
 
-            mesh_path = out.with_suffix(".ply")
-            tmp = mesh_path.with_name(f".{mesh_path.stem}.{os.getpid()}.tmp.ply")
-            save_mesh((vertices, tpl.triangles), tmp)
-            os.replace(tmp, mesh_path)
+            with atomic_write(out.with_suffix(".ply")) as tmp:
+                save_mesh((vertices, tpl.triangles), tmp)
         if (task.get("texture") or {}).get("mode"):
             from torchcranio.pipeline.texture import write_item_texture
 

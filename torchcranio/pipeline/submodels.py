@@ -19,6 +19,7 @@ from typing import Any
 
 import torch
 
+from torchcranio._files import atomic_write
 from torchcranio.errors import ParameterError, TorchcranioError
 
 __all__ = ["check_submodel_config", "build_submodel_outputs", "submodels_markdown"]
@@ -66,9 +67,8 @@ def check_submodel_config(
 def _save(model: Any, path: Path) -> None:
     from torchcranio.io.model_files import save
 
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.safetensors")
-    save(model, tmp)
-    os.replace(tmp, path)
+    with atomic_write(path) as tmp:
+        save(model, tmp)
 
 
 def build_submodel_outputs(

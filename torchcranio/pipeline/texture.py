@@ -10,7 +10,6 @@ scans: a texture PCA over the accepted scans' files, combined with the shape mod
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from torchcranio._files import atomic_write
 from torchcranio.errors import FileFormatError, ParameterError
 from torchcranio.structures import Mesh, TextureAtlas
 
@@ -81,12 +81,12 @@ def write_item_texture(
 
     mode = settings["mode"]
     path = _texture_path(out, mode)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
     if mode == "vertex":
         from safetensors.torch import save_file
 
         colors = transfer_vertex_colors(vertices, scan)
-        save_file({"colors": colors.double().contiguous()}, str(tmp))
+        with atomic_write(path) as tmp:
+            save_file({"colors": colors.double().contiguous()}, str(tmp))
     else:
         from torchcranio.rendering.raster import save_png
 
@@ -95,8 +95,9 @@ def write_item_texture(
         uv_map = transfer_uv_map(
             vertices, scan, _layout(template), int(settings["size"]), int(settings["dilation"])
         )
-        save_png((uv_map.image.clamp(0, 1).numpy() * 255.0 + 0.5).astype(np.uint8), str(tmp))
-    os.replace(tmp, path)
+        image = (uv_map.image.clamp(0, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
+        with atomic_write(path) as tmp:
+            save_png(image, str(tmp))
     return str(path)
 
 
