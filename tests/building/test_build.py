@@ -89,3 +89,18 @@ def test_errors():
         build_model(torch.randn(5, 10, 3), weighted=True)
     with pytest.raises(ParameterError, match="align"):
         build_model(torch.randn(5, 10, 3), align="icp")
+
+
+def test_meshes_from_trimesh_use_their_faces():
+    # A trimesh's .triangles holds corner coordinates; the model must take its .faces.
+    import trimesh
+
+    rng = np.random.default_rng(3)
+    base = trimesh.creation.icosphere(subdivisions=1, radius=50.0)
+    meshes = [
+        trimesh.Trimesh(base.vertices + rng.normal(0, 1.0, base.vertices.shape), base.faces)
+        for _ in range(4)
+    ]
+    model = build_model(meshes, n_components=2)
+    np.testing.assert_array_equal(model.triangles.numpy(), base.faces)
+    assert model.mean.shape == (len(base.vertices), 3)

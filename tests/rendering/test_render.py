@@ -9,7 +9,7 @@ import pytest
 import torch
 from matplotlib.path import Path as MplPath
 
-from torchcranio import ParameterError, ShapeError
+from torchcranio import MeshError, ParameterError, ShapeError
 from torchcranio.rendering import (
     add_colorbar,
     image_grid,
@@ -145,5 +145,5 @@ def test_bad_inputs(head):
         render(head.vertices, head.triangles, view="sideways")
     with pytest.raises(ShapeError, match="colors"):
         render(head.vertices, head.triangles, colors=np.zeros((3, 3)))
-    with pytest.raises(ParameterError):
+    with pytest.raises(MeshError, match="triangles"):
         render(head.vertices, head.triangles + 10**6)

@@ -17,6 +17,7 @@ from torchcranio.building.pca import pca
 from torchcranio.errors import DegenerateInputError, ParameterError, ShapeError
 from torchcranio.geometry.gpa import generalized_procrustes
 from torchcranio.geometry.laplacian import vertex_mass
+from torchcranio.structures import as_mesh
 
 if TYPE_CHECKING:
     from torchcranio.models.linear import LinearModel
@@ -27,13 +28,12 @@ __all__ = ["build_model", "vertex_mass"]
 def _read_meshes(meshes: Any) -> tuple[torch.Tensor, torch.Tensor | None]:
     """(S, N, D) vertices from an array or a sequence of meshes, and the first mesh's triangles."""
     if isinstance(meshes, Sequence) and meshes and hasattr(meshes[0], "vertices"):
-        verts = [as_tensor(m.vertices, f"meshes[{i}].vertices") for i, m in enumerate(meshes)]
-        shapes = {tuple(v.shape) for v in verts}
+        # Through the one mesh reader: a trimesh's indices are its .faces, not .triangles.
+        read = [as_mesh(m, f"meshes[{i}]") for i, m in enumerate(meshes)]
+        shapes = {tuple(m.vertices.shape) for m in read}
         if len(shapes) != 1:
             raise ShapeError(f"meshes: expected one topology, got vertex shapes {sorted(shapes)}")
-        first = meshes[0]
-        tri = getattr(first, "triangles", getattr(first, "faces", None))
-        return torch.stack(verts), None if tri is None else as_tensor(tri, "triangles")
+        return torch.stack([m.vertices for m in read]), read[0].triangles
     x = as_tensor(meshes, "meshes")
     if x.dim() != 3:
         raise ShapeError(f"meshes: expected shape (S, N, D), got {tuple(x.shape)}")

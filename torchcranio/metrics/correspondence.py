@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from torchcranio._checks import as_tensor, check_indices, check_points
+from torchcranio._checks import as_tensor, check_indices, check_points, check_triangles
 from torchcranio.errors import ParameterError, ShapeError
 
 __all__ = [
@@ -48,18 +48,6 @@ def _reduce(d: torch.Tensor, reduction: str) -> torch.Tensor:
 def _check_reduction(reduction: str) -> None:
     if reduction not in _REDUCTIONS:
         raise ParameterError(f"reduction: expected one of {_REDUCTIONS}, got {reduction!r}")
-
-
-def _triangles(triangles: Any, n_vertices: int, name: str) -> torch.Tensor:
-    f = as_tensor(triangles, name)
-    if f.is_floating_point() or f.dim() != 2 or f.shape[1] != 3:
-        raise ShapeError(f"{name}: expected (F, 3) integer indices, got {tuple(f.shape)} {f.dtype}")
-    f = f.long()
-    if f.numel() and (int(f.min()) < 0 or int(f.max()) >= n_vertices):
-        raise ParameterError(
-            f"{name}: indices must lie in [0, {n_vertices}), got [{int(f.min())}, {int(f.max())}]"
-        )
-    return f
 
 
 def nearest_point_error(
@@ -100,7 +88,7 @@ def nearest_point_error(
         if target_triangles is None:
             dist = nearest_neighbours(v[b], xb)[0]
         else:
-            f = _triangles(target_triangles, xb.shape[0], "target_triangles")
+            f = check_triangles(target_triangles, xb.shape[0], "target_triangles", device=xb.device)
             dist = point_to_surface(v[b], xb, f)[0]
         rows.append(dist)
     out = _reduce(torch.stack(rows), reduction)
@@ -171,7 +159,7 @@ def symmetry_contour(
         if rb or ref.shape[1] != v.shape[0]:
             raise ShapeError(f"reference: expected ({v.shape[0]}, 3), got {tuple(ref.shape)}")
         ref = ref[0]
-    f = _triangles(triangles, v.shape[0], "triangles")
+    f = check_triangles(triangles, v.shape[0], device=v.device)
     if samples_per_segment < 2:
         raise ParameterError(f"samples_per_segment: expected at least 2, got {samples_per_segment}")
     x = ref[:, 0][f]  # (F, 3) signed distance of each corner to the plane
@@ -275,7 +263,7 @@ def surface_points(
     if batched:
         raise ShapeError(f"vertices: expected one mesh (V, 3), got shape {tuple(v.shape)}")
     v = v[0]
-    f = _triangles(triangles, v.shape[0], "triangles")
+    f = check_triangles(triangles, v.shape[0], device=v.device)
     tri, bary = _surface_ground_truth(
         v.shape[0],
         f.shape[0],

@@ -28,7 +28,7 @@ import torch
 import trimesh.intersections
 from scipy.ndimage import gaussian_filter1d
 
-from torchcranio._checks import as_tensor, check_finite
+from torchcranio._checks import as_tensor, check_finite, check_triangles
 from torchcranio.errors import DegenerateInputError, MeshError, ParameterError, ShapeError
 
 __all__ = [
@@ -350,18 +350,8 @@ def extract_profiles(
     if v.dim() not in (2, 3) or v.shape[-1] != 3:
         raise ShapeError(f"vertices: expected (V, 3) or (B, V, 3), got {tuple(v.shape)}")
     check_finite(v, "vertices")
-    f = as_tensor(triangles, "triangles")
-    if f.is_floating_point() or f.dim() != 2 or f.shape[1] != 3:
-        raise ShapeError(
-            f"triangles: expected an (F, 3) integer array, got {tuple(f.shape)} {f.dtype}"
-        )
     n_vertices = v.shape[-2]
-    f_np = f.long().numpy()
-    if f_np.size and (f_np.min() < 0 or f_np.max() >= n_vertices):
-        raise MeshError(
-            f"triangles: indices must lie in [0, {n_vertices}), got range "
-            f"[{int(f_np.min())}, {int(f_np.max())}]"
-        )
+    f_np = check_triangles(triangles, n_vertices, device="cpu").numpy()
     if len(f_np) == 0:
         raise MeshError("triangles: the mesh has no triangles")
     for view in views:

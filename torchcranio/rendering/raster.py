@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchcranio._checks import as_tensor, check_finite
+from torchcranio._checks import as_tensor, check_finite, check_triangles
 from torchcranio.errors import ParameterError, ShapeError
 
 __all__ = [
@@ -333,15 +333,10 @@ def render(
     """
     v = as_tensor(vertices, "vertices")
     v = v.double() if not v.is_floating_point() else v.to(torch.float64)
-    f = as_tensor(triangles, "triangles")
     if v.dim() != 2 or v.shape[1] != 3:
         raise ShapeError(f"vertices: expected shape (V, 3), got {tuple(v.shape)}")
-    if f.dim() != 2 or f.shape[1] != 3 or f.is_floating_point():
-        raise ShapeError(f"triangles: expected integer shape (F, 3), got {tuple(f.shape)}")
     check_finite(v, "vertices")
-    f = f.long()
-    if f.numel() and (int(f.min()) < 0 or int(f.max()) >= v.shape[0]):
-        raise ParameterError(f"triangles: indices must lie in [0, {v.shape[0]})")
+    f = check_triangles(triangles, v.shape[0])
     h, w = (int(size), int(size)) if np.isscalar(size) else (int(size[0]), int(size[1]))
     if h < 2 or w < 2:
         raise ParameterError(f"size: expected at least 2 pixels, got {size!r}")
