@@ -148,6 +148,25 @@ def check_points(
     return (t if batched else t.unsqueeze(0)), batched
 
 
+def check_point_set(
+    x: Any,
+    name: str,
+    dims: Sequence[int] = (2, 3),
+    dtype: torch.dtype | None = None,
+    min_points: int = 1,
+) -> torch.Tensor:
+    """Validate one point set ``(N, D)`` (a mesh's vertices, an outline) where a batch is not
+    accepted; returns it as a floating ``(N, D)`` tensor.
+
+    The same checks as :func:`check_points`; a ``(B, N, D)`` input raises :class:`ShapeError`.
+    """
+    t, batched = check_points(x, name, dims, dtype, min_points)
+    if batched:
+        d = str(dims[0]) if len(dims) == 1 else "D"
+        raise ShapeError(f"{name}: expected one (N, {d}) point set, got shape {tuple(t.shape)}")
+    return t[0]
+
+
 def check_indices(idx: Any, n: int, name: str) -> torch.Tensor:
     """Validate a 1-D integer index tensor into a range of size ``n``; returns it as int64."""
     t = as_tensor(idx, name)

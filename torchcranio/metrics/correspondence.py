@@ -19,7 +19,13 @@ from typing import Any
 
 import torch
 
-from torchcranio._checks import as_tensor, check_indices, check_points, check_triangles
+from torchcranio._checks import (
+    as_tensor,
+    check_indices,
+    check_point_set,
+    check_points,
+    check_triangles,
+)
 from torchcranio.errors import ParameterError, ShapeError
 
 __all__ = [
@@ -149,10 +155,7 @@ def symmetry_contour(
     Returns:
         (K, 3) tensor of contour points.
     """
-    v, batched = check_points(vertices, "vertices", dims=(3,))
-    if batched:
-        raise ShapeError(f"vertices: expected one mesh (V, 3), got shape {tuple(v.shape)}")
-    v = v[0]
+    v = check_point_set(vertices, "vertices", dims=(3,))
     ref = v
     if reference is not None:
         ref, rb = check_points(reference, "reference", dims=(3,), dtype=v.dtype)
@@ -215,12 +218,10 @@ def symmetry_contour_error(
     from torchcranio.geometry import nearest_neighbours
 
     _check_reduction(reduction)
-    v, batched = check_points(vertices, "vertices", dims=(3,))
-    if batched:
-        raise ShapeError(f"vertices: expected one mesh (V, 3), got shape {tuple(v.shape)}")
-    ids = check_indices(contour_ids, v.shape[1], "contour_ids")
+    v = check_point_set(vertices, "vertices", dims=(3,))
+    ids = check_indices(contour_ids, v.shape[0], "contour_ids")
     c, _ = check_points(contour, "contour", dims=(3,), dtype=v.dtype)
-    dist = nearest_neighbours(v[0, ids], c[0])[0]
+    dist = nearest_neighbours(v[ids], c[0])[0]
     return _reduce(dist, reduction)
 
 
@@ -259,10 +260,7 @@ def surface_points(
     Returns:
         (P, 3) tensor.
     """
-    v, batched = check_points(vertices, "vertices", dims=(3,))
-    if batched:
-        raise ShapeError(f"vertices: expected one mesh (V, 3), got shape {tuple(v.shape)}")
-    v = v[0]
+    v = check_point_set(vertices, "vertices", dims=(3,))
     f = check_triangles(triangles, v.shape[0], device=v.device)
     tri, bary = _surface_ground_truth(
         v.shape[0],
@@ -281,10 +279,7 @@ def _correspondence_vectors(
     vertices: Any, triangles: Any, scan_points: Any, source_triangle: Any, source_barycentric: Any
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Error vectors (P', 3) at the scan points that have a source, their triangles and the mesh."""
-    v, batched = check_points(vertices, "vertices", dims=(3,))
-    if batched:
-        raise ShapeError(f"vertices: expected one mesh (V, 3), got shape {tuple(v.shape)}")
-    v = v[0]
+    v = check_point_set(vertices, "vertices", dims=(3,))
     x, _ = check_points(scan_points, "scan_points", dims=(3,), dtype=v.dtype)
     x = x[0]
     pts = surface_points(v, triangles, source_triangle, source_barycentric)

@@ -26,7 +26,7 @@ import torch
 from scipy.interpolate import RBFInterpolator
 from scipy.spatial import cKDTree
 
-from torchcranio._checks import check_points
+from torchcranio._checks import check_point_set
 from torchcranio.errors import ParameterError, ShapeError
 from torchcranio.outlines.extraction import _canonical_order, _even_spacing
 from torchcranio.outlines.resampling import ProfileLayout, resample_profile
@@ -55,10 +55,8 @@ def _similarity(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, float, np
 
 
 def _prepare(outline: Any, template: Any, layout: ProfileLayout):
-    out, batched = check_points(outline, "outline", dims=(2,), min_points=16)
-    tpl, tb = check_points(template, "template", dims=(2,))
-    if batched or tb:
-        raise ShapeError("outline, template: expected one (P, 2) outline and one (N, 2) template")
+    out = check_point_set(outline, "outline", dims=(2,), min_points=16)[None]
+    tpl = check_point_set(template, "template", dims=(2,))[None]
     if tpl.shape[1] != layout.n_points:
         raise ShapeError(
             f"template: expected {layout.n_points} points (the layout), got {tuple(tpl.shape[1:])}"

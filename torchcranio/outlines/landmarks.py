@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from scipy.signal import butter, find_peaks, sosfiltfilt
 
-from torchcranio._checks import check_points
+from torchcranio._checks import check_point_set, check_points
 from torchcranio.errors import DegenerateInputError, ParameterError
 from torchcranio.outlines.extraction import VIEWS, _canonical_order, _even_spacing
 
@@ -223,9 +223,7 @@ def profile_landmarks(
     """
     if view not in VIEWS:
         raise ParameterError(f"view: expected one of {tuple(VIEWS)}, got {view!r}")
-    pts, batched = check_points(outline, "outline", dims=(2,), min_points=16)
-    if batched:
-        raise ParameterError("outline: expected one (P, 2) outline, got a batch")
+    pts = check_point_set(outline, "outline", dims=(2,), min_points=16)[None]
     for name, value in (("radius", radius), ("cutoff", cutoff), ("spacing", spacing)):
         if not value > 0:
             raise ParameterError(f"{name}: expected a positive length in mm, got {value}")

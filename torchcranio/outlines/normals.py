@@ -6,8 +6,7 @@ from typing import Any
 
 import torch
 
-from torchcranio._checks import check_points
-from torchcranio.errors import ShapeError
+from torchcranio._checks import check_point_set
 
 __all__ = ["outline_normals"]
 
@@ -17,10 +16,7 @@ def outline_normals(points: Any) -> torch.Tensor:
 
     The normal at each point is the central-difference tangent turned clockwise.
     """
-    p, batched = check_points(points, "points", dims=(2,), min_points=3)
-    if batched:
-        raise ShapeError(f"points: expected one (N, 2) outline, got {tuple(p.shape)}")
-    q = p[0]
+    q = check_point_set(points, "points", dims=(2,), min_points=3)
     tangent = torch.roll(q, -1, 0) - torch.roll(q, 1, 0)
     normal = torch.stack([tangent[:, 1], -tangent[:, 0]], 1)
     return normal / normal.norm(dim=1, keepdim=True).clamp_min(1e-12)

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from scipy.interpolate import CubicSpline
 
-from torchcranio._checks import as_tensor, check_points
+from torchcranio._checks import as_tensor, check_point_set
 from torchcranio.errors import DegenerateInputError, ParameterError, ShapeError
 from torchcranio.outlines.extraction import VIEWS, _canonical_order
 
@@ -192,10 +192,8 @@ def fit_ellipse(points: Any) -> tuple[torch.Tensor, torch.Tensor, float]:
         >>> [round(float(v)) for v in c], sorted(round(float(a)) for a in ax)
         ([3, -2], [25, 40])
     """
-    pts, batched = check_points(points, "points", dims=(2,), min_points=5)
-    if batched:
-        raise ShapeError(f"points: expected one (N, 2) point set, got {tuple(pts.shape)}")
-    centre, axes, angle = _fit_ellipse(pts[0].detach().cpu().double().numpy())
+    pts = check_point_set(points, "points", dims=(2,), min_points=5)
+    centre, axes, angle = _fit_ellipse(pts.detach().cpu().double().numpy())
     return (
         torch.from_numpy(centre).to(pts.dtype),
         torch.from_numpy(axes).to(pts.dtype),
@@ -311,9 +309,7 @@ def resample_profile(
         >>> pts.shape  # doctest: +SKIP
         torch.Size([200, 2])
     """
-    pts, batched = check_points(outline, "outline", dims=(2,), min_points=16)
-    if batched:
-        raise ShapeError(f"outline: expected one (P, 2) outline, got {tuple(pts.shape)}")
+    pts = check_point_set(outline, "outline", dims=(2,), min_points=16)[None]
     if layout is None:
         layout = profile_layout(view, n_points)
     elif layout.view != view and view != "side":

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from torchcranio._checks import as_tensor, check_points
+from torchcranio._checks import as_tensor, check_point_set
 from torchcranio.errors import ParameterError, ShapeError
 from torchcranio.outlines.normals import outline_normals
 
@@ -56,9 +56,7 @@ class ProfileDistance:
 def _prepare(model: ProfileModel, profile: Any, landmarks: Any, resampled: bool | None):
     from torchcranio.outlines.resampling import resample_profile
 
-    p, batched = check_points(profile, "profile", dims=(2,), min_points=3)
-    if batched:
-        raise ShapeError(f"profile: expected one (P, 2) outline, got {tuple(p.shape)}")
+    p = check_point_set(profile, "profile", dims=(2,), min_points=3)[None]
     if resampled is None:
         resampled = p.shape[1] == model.n_vertices
     if not resampled:
