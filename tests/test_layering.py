@@ -61,11 +61,7 @@ def _imports(module: str, path: Path, eager_only: bool = False) -> list[tuple[st
         elif not eager_only and isinstance(node, ast.Constant) and isinstance(node.value, str):
             # A module named in a string: importlib.import_module("..."), lazy-name tables
             # (the layer table itself names modules without importing them).
-            if (
-                node.value in MODULES
-                and node.value != "torchcranio"
-                and module != "torchcranio._layers"
-            ):
+            if node.value in MODULES and node.value != "torchcranio" and module != _TABLE:
                 names = [node.value]
         for name in names:
             if name == "torchcranio" or name.startswith("torchcranio."):
@@ -91,15 +87,31 @@ def test_the_table_names_each_part_once():
     assert [part for part in parts if part not in MODULES] == []  # no stale entry
 
 
-def test_no_upward_import():
-    upward = []
-    for module, imports in _graph().items():
+def _upward(graph: dict[str, list[tuple[str, int]]]) -> list[str]:
+    found = set()
+    for module, imports in graph.items():
         here = layer_of(module)
         for target, line in imports:
             there = layer_of(target)
             if here is not None and there is not None and there[0] > here[0]:
-                upward.append(f"{module}:{line} imports {target} (layer {here[0]} -> {there[0]})")
-    assert not upward, "imports that run up the layers:\n" + "\n".join(sorted(set(upward)))
+                found.add(f"{module}:{line} imports {target} (layer {here[0]} -> {there[0]})")
+    return sorted(found)
+
+
+def _part_edges(graph: dict[str, list[tuple[str, int]]]) -> dict[str, set[str]]:
+    edges: dict[str, set[str]] = {}
+    for module, imports in graph.items():
+        here = layer_of(module)
+        for target, _ in imports:
+            there = layer_of(target)
+            if here and there and here[1] != there[1]:
+                edges.setdefault(here[1], set()).add(there[1])
+    return edges
+
+
+def test_no_upward_import():
+    upward = _upward(_graph())
+    assert not upward, "imports that run up the layers:\n" + "\n".join(upward)
 
 
 def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:
@@ -138,14 +150,21 @@ def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:
 
 
 def test_no_cycle_between_parts():
-    edges: dict[str, set[str]] = {}
-    for module, imports in _graph().items():
-        here = layer_of(module)
-        for target, _ in imports:
-            there = layer_of(target)
-            if here and there and here[1] != there[1]:
-                edges.setdefault(here[1], set()).add(there[1])
-    assert _cycles(edges) == []
+    assert _cycles(_part_edges(_graph())) == []
+
+
+def test_the_checks_catch_a_planted_fault():
+    # geometry importing the models runs up; registration and metrics importing each other is
+    # a cycle inside one layer.
+    graph = {
+        "torchcranio.geometry.probe": [("torchcranio.models.linear", 7)],
+        "torchcranio.registration.probe": [("torchcranio.metrics.model", 1)],
+        "torchcranio.metrics.model": [("torchcranio.registration.probe", 2)],
+    }
+    assert _upward(graph) == [
+        "torchcranio.geometry.probe:7 imports torchcranio.models.linear (layer 2 -> 4)"
+    ]
+    assert _cycles(_part_edges(graph)) == [["torchcranio.metrics", "torchcranio.registration"]]
 
 
 def test_the_root_imports_only_the_bottom_at_import_time():
