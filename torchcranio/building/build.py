@@ -13,9 +13,11 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from torchcranio._checks import as_tensor, check_finite, check_triangles
-from torchcranio.building.gpa import generalized_procrustes
 from torchcranio.building.pca import pca
-from torchcranio.errors import DegenerateInputError, MeshError, ParameterError, ShapeError
+from torchcranio.errors import DegenerateInputError, ParameterError, ShapeError
+from torchcranio.geometry.gpa import generalized_procrustes
+from torchcranio.geometry.laplacian import vertex_mass
+from torchcranio.structures import as_mesh
 
 if TYPE_CHECKING:
     from torchcranio.models.linear import LinearModel
@@ -23,40 +25,15 @@ if TYPE_CHECKING:
 __all__ = ["build_model", "vertex_mass"]
 
 
-def vertex_mass(vertices: torch.Tensor, triangles: torch.Tensor) -> torch.Tensor:
-    """Barycentric (lumped) vertex mass: a third of the area of each incident triangle.
-
-    Args:
-        vertices: (N, 3) float tensor, millimetres.
-        triangles: (F, 3) int64 vertex indices.
-
-    Returns:
-        (N,) float64 areas, mm². Vertices on no triangle get the smallest positive mass, so
-        that the weighted-PCA metric stays positive definite.
-    """
-    v = vertices.double()
-    f = triangles.long()
-    e1 = v[f[:, 1]] - v[f[:, 0]]
-    e2 = v[f[:, 2]] - v[f[:, 0]]
-    area = 0.5 * torch.linalg.cross(e1, e2).norm(dim=-1)
-    mass = torch.zeros(v.shape[0], dtype=torch.float64, device=v.device)
-    mass.index_add_(0, f.reshape(-1), (area / 3.0).repeat_interleave(3))
-    positive = mass > 0
-    if not bool(positive.any()):
-        raise MeshError("triangles: every triangle has zero area; no mass can be computed")
-    return torch.where(positive, mass, mass[positive].min())
-
-
 def _read_meshes(meshes: Any) -> tuple[torch.Tensor, torch.Tensor | None]:
     """(S, N, D) vertices from an array or a sequence of meshes, and the first mesh's triangles."""
     if isinstance(meshes, Sequence) and meshes and hasattr(meshes[0], "vertices"):
-        verts = [as_tensor(m.vertices, f"meshes[{i}].vertices") for i, m in enumerate(meshes)]
-        shapes = {tuple(v.shape) for v in verts}
+        # Through the one mesh reader: a trimesh's indices are its .faces, not .triangles.
+        read = [as_mesh(m, f"meshes[{i}]") for i, m in enumerate(meshes)]
+        shapes = {tuple(m.vertices.shape) for m in read}
         if len(shapes) != 1:
             raise ShapeError(f"meshes: expected one topology, got vertex shapes {sorted(shapes)}")
-        first = meshes[0]
-        tri = getattr(first, "triangles", getattr(first, "faces", None))
-        return torch.stack(verts), None if tri is None else as_tensor(tri, "triangles")
+        return torch.stack([m.vertices for m in read]), read[0].triangles
     x = as_tensor(meshes, "meshes")
     if x.dim() != 3:
         raise ShapeError(f"meshes: expected shape (S, N, D), got {tuple(x.shape)}")
