@@ -15,6 +15,7 @@ output: build/
 # The template: the synthetic head at a geodesic resolution (synthetic: 30), or a mesh file with a
 # landmark file (name → template vertex index, or positions that snap to the nearest vertex):
 #   template: {mesh: template.ply, landmarks: template_landmarks.json}
+# A model of part of the template (face scans): add regions, e.g. regions: [face, eyes, nose, mouth].
 template:
   synthetic: 30
 
@@ -33,6 +34,9 @@ registration:
 qc:
   max_nearest_point_error: null
   max_landmark_error: null
+  registration_checks: true   # reject a scan whose registration QC failed (res.qc["passed"])
+  min_vertex_support: 0.5     # with registration.options.fill: null, refuse a model in which a
+                              # vertex is supported by fewer than this fraction of the scans
 
 model:
   file: model.safetensors     # native safetensors + JSON (torchcranio.load reads it)
