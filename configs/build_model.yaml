@@ -15,7 +15,7 @@ output: build/
 # The template: the synthetic head at a geodesic resolution (synthetic: 30), or a mesh file with a
 # landmark file (name → template vertex index, or positions that snap to the nearest vertex):
 #   template: {mesh: template.ply, landmarks: template_landmarks.json}
-# A model of part of the template (face scans): add regions, e.g. regions: [face, eyes, nose, mouth].
+# A model of part of the template (face scans): add e.g. regions: [face, eyes, nose, mouth].
 template:
   synthetic: 30
 
