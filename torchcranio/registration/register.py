@@ -36,6 +36,10 @@ METHODS = ("icpd", "cpd_lb", "sacpd_lb")
 # Weight of a landmark constraint in the LB projection against 1 for a scan constraint: large
 # enough that a landmark is met to a small fraction of a millimetre (a hard constraint).
 _HARD_LANDMARK_WEIGHT = 1e6
+# A scan supporting at least this fraction of the template after the alignment (a whole head:
+# only the neck rim and small holes unsupported) runs the coarse stage on every vertex, whose
+# outlier term covers the small gaps; the LB projection still constrains supported vertices only.
+_WHOLE_SCAN_SUPPORT = 0.95
 
 # Defaults measured on the synthetic population (tests/registration/test_register.py); CPD's
 # beta and lam are in its normalised units (data scaled to unit size).
@@ -268,8 +272,8 @@ def _register_one(
     # Partial coverage: the coarse stage fits only the vertices the scan supports (a fill given).
     support = _coarse_support(template, aligned, scan, opts)
     fit = support if opts["fill"] is not None else None
-    if fit is not None and bool(fit.all()):
-        fit = None  # the whole template is supported: the plain path
+    if fit is not None and float(fit.double().mean()) >= _WHOLE_SCAN_SUPPORT:
+        fit = None  # (nearly) the whole template is supported: the coarse stage as measured
     clock.lap("align")
 
     if method == "icpd":
