@@ -21,6 +21,7 @@ from torchcranio.errors import (
     ParameterError,
     ShapeError,
     TorchcranioError,
+    UnitsError,
 )
 from torchcranio.structures import Mesh, TextureAtlas, as_mesh
 
@@ -105,4 +106,5 @@ __all__ = [
     "ConvergenceError",
     "DependencyError",
     "OutputError",
+    "UnitsError",
 ]

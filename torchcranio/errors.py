@@ -22,6 +22,7 @@ __all__ = [
     "ConvergenceError",
     "DependencyError",
     "OutputError",
+    "UnitsError",
 ]
 
 
@@ -79,3 +80,8 @@ class DependencyError(TorchcranioError, ImportError):
 
 class OutputError(TorchcranioError, OSError):
     """An output file or folder cannot be written (permissions, a file in the way, disk full)."""
+
+
+class UnitsError(TorchcranioError, ValueError):
+    """A scan's size fits none of the length units it could be in (millimetres, centimetres,
+    metres), so its unit cannot be read from it."""
