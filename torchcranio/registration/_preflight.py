@@ -205,6 +205,7 @@ OPTION_CHECKS: dict[str, Callable[[str, Any], None]] = {
     "max_points": _integer(10, none=True),
     "low_rank": _integer(1, none=True),
     "seed": _integer(0),
+    "units": _choice(None, "mm", "cm", "m"),
 }
 
 

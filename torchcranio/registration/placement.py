@@ -11,13 +11,15 @@ the right pose only when the scan is already roughly upright and facing the temp
 2. A start maps the template's frame onto the scan's with the normals matched (either sign) and a
    rotation about the normal (``turns`` steps): the normal fixes two rotational degrees of
    freedom, the steps sample the third, so the starts cover every orientation.
-3. Each start's translation is refined by a few steps of one-sided ICP (scan → template), so that
-   a face-only scan slides onto the template's face instead of sitting at its centre; then a
-   short similarity CPD on subsampled points (:func:`torchcranio.registration.cpd.rigid`, the
-   template as the mixture and the scan as the data, with an outlier weight) refines it.
-4. Each start is scored by the robust mean distance from the scan's points to the placed template
-   — one-sided, so that template parts that the scan does not cover (the cranium of a face-only
-   scan) cost nothing — and the best start gets a final, longer CPD.
+3. Each start gets its best translation on a grid, with the two symmetry planes kept together
+   (a face-only scan sits at the template's face, not at its centre), scored by a tabulated
+   distance field of the template; the best starts are refined by a short one-sided similarity
+   ICP (scan → template, trimmed), the best of those by a similarity CPD
+   (:func:`torchcranio.registration.cpd.rigid`, the template as the mixture and the scan as the
+   data, with an outlier weight) and a longer ICP.
+4. Every refined start is scored by the robust mean distance from the scan's points to the placed
+   template — one-sided, so that template parts that the scan does not cover (the cranium of a
+   face-only scan) cost nothing — and the lowest score wins.
 
 :func:`unit_factor` reads a scan's length unit from its size against the template's (both are
 heads: a scan in metres is a thousand times smaller) and returns the factor to millimetres.
@@ -28,6 +30,7 @@ from __future__ import annotations
 import math
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
@@ -101,7 +104,7 @@ def unit_factor(template: Any, scan: Any, units: str | None = None, name: str = 
             raise ParameterError(f"units: expected one of {tuple(UNITS)} or None, got {units!r}")
         return UNITS[units]
     ratio = _rms_radius(_points(scan, name)) / _rms_radius(_points(template, "template"))
-    for unit, factor in UNITS.items():
+    for factor in UNITS.values():
         if _SIZE_RANGE[0] <= ratio * factor <= _SIZE_RANGE[1]:
             return factor
     guesses = ", ".join(f"{ratio * f:.3g} in {u}" for u, f in UNITS.items())
@@ -185,52 +188,40 @@ def _starts(f_tpl: torch.Tensor, f_scan: torch.Tensor, turns: int) -> list[torch
     return out
 
 
-def _slide(
-    tpl_tree: cKDTree, tpl: torch.Tensor, scan: torch.Tensor, R: torch.Tensor, s: float,
-    t: torch.Tensor, steps: int,
-) -> torch.Tensor:
-    """Translation-only ICP of the scan onto the placed template (in the template's frame):
-    each step moves by the trimmed mean of the scan points' offsets to their nearest template
-    vertices."""
-    # Work in the template's frame: scan_in_tpl = (scan - t) @ R / s.
-    for _ in range(steps):
-        q = (scan - t) @ R / s
-        _, idx = tpl_tree.query(q.numpy())
-        off = tpl[torch.from_numpy(idx)] - q
-        d = off.norm(dim=1)
-        keep = d <= 2.5 * d.median() + 1e-12
-        t = t - s * off[keep].mean(0) @ R.T
-    return t
-
-
 class _DistanceField:
     """Distance from any point to the nearest template vertex, tabulated on a voxel grid (a
-    coarse search evaluates it at millions of points) and capped at ``cap``."""
+    coarse search evaluates it at millions of points) and capped at ``cap``; the grid reaches
+    two caps beyond the template, so a point outside it reads the cap."""
 
     def __init__(self, tpl: torch.Tensor, voxel: float, cap: float) -> None:
         from scipy.ndimage import distance_transform_edt
 
-        self.lo = tpl.min(0).values - 2 * cap
-        shape = ((tpl.max(0).values + 2 * cap - self.lo) / voxel).ceil().long() + 1
-        occupied = torch.ones(tuple(shape.tolist()), dtype=torch.bool)
-        ijk = ((tpl - self.lo) / voxel).round().long()
-        occupied[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = False
-        self.table = torch.from_numpy(distance_transform_edt(occupied.numpy()) * voxel)
-        self.table.clamp_(max=cap)
-        self.voxel, self.cap, self.shape = voxel, cap, shape
+        p = tpl.numpy()
+        self.lo = p.min(0) - 2 * cap
+        self.shape = np.ceil((p.max(0) + 2 * cap - self.lo) / voxel).astype(np.int64) + 1
+        free = np.ones(tuple(self.shape), dtype=bool)
+        ijk = np.rint((p - self.lo) / voxel).astype(np.int64)
+        free[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = False
+        self.table = np.minimum(distance_transform_edt(free) * voxel, cap).ravel()
+        self.strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1])
+        self.voxel = voxel
 
-    def __call__(self, q: torch.Tensor) -> torch.Tensor:
-        """(..., 3) points → (...) capped distances (the cap outside the grid)."""
-        ijk = ((q - self.lo) / self.voxel).round().long()
-        inside = ((ijk >= 0) & (ijk < self.shape)).all(-1)
-        ijk = torch.where(inside[..., None], ijk, torch.zeros_like(ijk))
-        d = self.table[ijk[..., 0], ijk[..., 1], ijk[..., 2]]
-        return torch.where(inside, d, torch.full_like(d, self.cap))
+    def __call__(self, q: np.ndarray) -> np.ndarray:
+        """(..., 3) points → (...) capped distances."""
+        ijk = np.rint((q - self.lo) / self.voxel).astype(np.int64)
+        np.clip(ijk, 0, self.shape - 1, out=ijk)
+        return self.table[ijk @ self.strides]
 
 
 def _search(
-    field: _DistanceField, scan: torch.Tensor, c_scan: torch.Tensor, f_tpl: torch.Tensor,
-    c_tpl: torch.Tensor, rotations: list[torch.Tensor], step: float, reach: float,
+    field: _DistanceField,
+    scan: torch.Tensor,
+    c_scan: torch.Tensor,
+    f_tpl: torch.Tensor,
+    c_tpl: torch.Tensor,
+    rotations: list[torch.Tensor],
+    step: float,
+    reach: float,
 ) -> list[tuple[float, torch.Tensor, torch.Tensor]]:
     """Each rotation's best translation (s = 1) with the scan's symmetry plane on the
     template's: the scan's plane centre slides over a grid in the template's plane (a part of a
@@ -239,37 +230,56 @@ def _search(
     grid = torch.cartesian_prod(r, r)
     offsets = grid[:, :1] * f_tpl[:, 1] + grid[:, 1:] * f_tpl[:, 2]  # (G, 3) in the plane
     out = []
+    off = offsets.numpy()[:, None]
     for R in rotations:
-        q = (scan - c_scan) @ R + c_tpl  # (P, 3): the scan in the template's frame
-        cost = field(q[None] + offsets[:, None]).mean(1)  # (G,)
+        q = ((scan - c_scan) @ R + c_tpl).numpy()  # (P, 3): the scan in the template's frame
+        cost = field(q[None] + off).mean(1)  # (G,)
         k = int(cost.argmin())
         out.append((float(cost[k]), R, c_scan - (c_tpl + offsets[k]) @ R.T))
     return out
 
 
-def _score(tpl_tree: cKDTree, scan: torch.Tensor, R: torch.Tensor, s: float, t: torch.Tensor,
-           cap: float) -> float:
+def _score(
+    tpl_tree: cKDTree, scan: torch.Tensor, R: torch.Tensor, s: float, t: torch.Tensor, cap: float
+) -> float:
     q = (scan - t) @ R / s
     d, _ = tpl_tree.query(q.numpy())
     return float(torch.from_numpy(d).clamp(max=cap).mean()) * s
 
 
+def _umeyama(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """Least-squares similarity ``b ≈ s a Rᵀ + t`` of paired (K, 3) points (Umeyama 1991)."""
+    ma, mb = a.mean(0), b.mean(0)
+    ac, bc = a - ma, b - mb
+    u, sv, vt = np.linalg.svd(bc.T @ ac)
+    d = np.ones(3)
+    d[2] = np.sign(np.linalg.det(u @ vt)) or 1.0
+    R = (u * d) @ vt
+    s = float((sv * d).sum() / max((ac * ac).sum(), 1e-300))
+    return R, s, mb - s * ma @ R.T
+
+
 def _icp(
-    tpl_tree: cKDTree, tpl: torch.Tensor, scan: torch.Tensor, R: torch.Tensor, s: float,
-    t: torch.Tensor, steps: int, keep: float = 0.8,
+    tpl_tree: cKDTree,
+    tpl: torch.Tensor,
+    scan: torch.Tensor,
+    R: torch.Tensor,
+    s: float,
+    t: torch.Tensor,
+    steps: int,
+    keep: float = 0.8,
 ) -> tuple[torch.Tensor, float, torch.Tensor]:
     """Trimmed similarity ICP, one-sided: each scan point is paired with its nearest template
     vertex, the worst ``1 - keep`` of the pairs are dropped (parts of the scan the template does
     not cover), and the similarity is refitted in closed form (Umeyama)."""
-    from torchcranio.geometry.procrustes import procrustes
-
+    p, x = tpl.numpy(), scan.numpy()
+    Rn, tn = R.numpy(), t.numpy()
+    n_keep = max(3, int(keep * x.shape[0]))
     for _ in range(steps):
-        d, idx = tpl_tree.query(((scan - t) @ R / s).numpy())
-        d = torch.from_numpy(d)
-        k = d <= torch.quantile(d, keep)
-        R, s_, t = procrustes(tpl[torch.from_numpy(idx)[k]], scan[k], scale=True)
-        R, s, t = R.double(), float(s_), t.double()
-    return R, s, t
+        d, idx = tpl_tree.query((x - tn) @ Rn / s)
+        k = np.argpartition(d, n_keep - 1)[:n_keep]
+        Rn, s, tn = _umeyama(p[idx[k]], x[k])
+    return torch.from_numpy(Rn), s, torch.from_numpy(tn)
 
 
 def place(
@@ -315,9 +325,10 @@ def place(
 
     tpl = _points(template, "template")
     x = _points(scan, "scan")
-    for name, value, low in (("turns", turns, 1), ("keep", keep, 1), ("max_points", max_points, 10),
-                             ("final_points", final_points, 10), ("iterations", iterations, 1),
-                             ("icp_steps", icp_steps, 0), ("final_steps", final_steps, 0)):  # fmt: skip
+    counts = {"turns": (turns, 1), "keep": (keep, 1), "max_points": (max_points, 10),
+              "final_points": (final_points, 10), "iterations": (iterations, 1),
+              "icp_steps": (icp_steps, 0), "final_steps": (final_steps, 0)}  # fmt: skip
+    for name, (value, low) in counts.items():
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise ParameterError(f"{name}: expected an integer ≥ {low}, got {value!r}")
     if not 0 <= w < 1:
@@ -341,7 +352,7 @@ def place(
     # the template's own size — the scan is in the template's unit, and a size ratio misleads
     # for part of a head.
     tried = []
-    found = _search(field, x_g, c_scan, f_tpl, c_tpl, _starts(f_tpl, f_scan, turns), radius / 12,
+    found = _search(field, x_g, c_scan, f_tpl, c_tpl, _starts(f_tpl, f_scan, turns), radius / 8,
                     1.2 * radius)  # fmt: skip
     found.sort(key=lambda c: c[0])
     for _, R0, t0 in found[: 2 * keep]:

@@ -5,9 +5,12 @@ Three methods of the thesis, each followed by LB-regularised projection (§4.3.3
 - ``"icpd"`` (§4.3, Algorithm 1, the thesis' best): similarity from landmarks, adaptive template
   by LB mesh editing (§4.3.1), ICPD loops (§4.3.2), LB projection.
 - ``"cpd_lb"`` (Appendix B, the two-stage core of the parts-based CPD-LB): similarity from
-  landmarks (or CPD-rigid without them), CPD-affine, CPD-nonrigid, LB projection.
+  landmarks, CPD-affine, CPD-nonrigid, LB projection.
 - ``"sacpd_lb"`` (§5.2, Fig. 5.5): the scan moved into the template's frame by the landmark
   similarity, symmetry-aware CPD, LB projection. Needs a template with symmetric topology.
+
+Without landmarks, every method starts from the landmark-free placement of
+:func:`.placement.place` (any pose).
 
 Every result carries its vertices in the scan's frame, the time of each stage and quality
 numbers (nearest-point and landmark errors), so that a batch can be screened without looking at
@@ -28,6 +31,7 @@ from torchcranio._checks import as_tensor, check_finite, check_indices
 from torchcranio.errors import MeshError, ParameterError, ShapeError
 from torchcranio.registration._fit import facing_subset, random_subset
 from torchcranio.registration._preflight import check_landmark_mapping, check_scan_and_landmarks
+from torchcranio.registration.placement import unit_factor
 from torchcranio.structures import Mesh, as_mesh
 
 __all__ = ["METHODS", "RegistrationResult", "RegistrationBatch", "register"]
@@ -213,20 +217,11 @@ def _similarity(
 def _rigid_without_landmarks(
     template: torch.Tensor, points: torch.Tensor, max_points: int | None, seed: int
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """CPD-rigid (with scale) from the template to the scan, for scans with no landmarks."""
-    from torchcranio.registration import cpd
+    """Similarity from the template to a scan with no landmarks, in any pose (placement.py)."""
+    from torchcranio.registration.placement import place
 
-    g = torch.Generator().manual_seed(seed)
-    a = random_subset(template.shape[0], max_points, g)
-    b = random_subset(points.shape[0], max_points, g)
-    res = cpd.rigid(
-        template if a is None else template[a], points if b is None else points[b], scale=True
-    )
-    return (
-        res.R.to(template.dtype),
-        torch.as_tensor(res.s, dtype=template.dtype),
-        res.t.to(template.dtype),
-    )
+    R, s, t, _ = place(template, points, final_points=max_points or points.shape[0], seed=seed)
+    return R.to(template.dtype), s.to(template.dtype), t.to(template.dtype)
 
 
 def _register_one(
@@ -398,6 +393,7 @@ def register(
     max_points: int | None = 1000,
     low_rank: int | None = 30,
     seed: int = 0,
+    units: str | None = None,
 ) -> RegistrationResult | RegistrationBatch:
     """Register a template to one scan or several (thesis §4.3, §5.2, Appendix B).
 
@@ -443,6 +439,10 @@ def register(
             kernel is smooth at these widths, so a few tens of pairs lose nothing visible and
             make each M-step cheap); None uses the full kernel.
         seed: seed of that subsampling.
+        units: the scans' length unit, "mm", "cm" or "m"; None reads it from each scan's size
+            against the template's (:func:`~torchcranio.registration.placement.unit_factor`).
+            Scans and their landmarks are converted to millimetres, and so is the result
+            (``qc["scan_to_mm"]`` is the factor).
 
     Returns:
         A :class:`RegistrationResult` for one scan, a :class:`RegistrationBatch` for several.
@@ -511,6 +511,9 @@ def register(
         check_landmark_mapping(template_landmarks, lm, name)
         ids, pos, names = _template_landmarks(tpl, sc, template_landmarks, lm)
         check_scan_and_landmarks(tpl, sc.points, sc.triangles, ids, pos, name)
+        to_mm = unit_factor(tpl.vertices, sc.points, units, name)
+        sc.points, pos = sc.points * to_mm, None if pos is None else pos * to_mm
         clock.lap("input")
         out.append(_register_one(tpl, sc, ids, pos, names, method, opts, clock))
+        out[-1].qc["scan_to_mm"] = to_mm
     return out[0] if single else out

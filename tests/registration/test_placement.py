@@ -1,0 +1,110 @@
+"""Landmark-free placement in any pose, and the scan's length unit (registration/placement.py).
+
+Each scan here is of the template's own head, so that a perfect placement maps the template's
+landmarks exactly onto the scan's true ones: the landmark error measures the pose alone. The
+rotations are uniformly random (scipy's ``Rotation.random``), fixed seeds, small sizes.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from torchcranio.errors import ParameterError, UnitsError
+from torchcranio.registration import register
+from torchcranio.registration._preflight import check_register_options
+from torchcranio.registration.placement import place, symmetry_frame, unit_factor
+
+
+@pytest.fixture(scope="module")
+def tpl():
+    from torchcranio.synthetic import head_template
+
+    return head_template(12)
+
+
+def _posed(tpl, seed: int, partial=None):
+    """A scan of the template head, turned by a uniformly random rotation and shifted: points,
+    true landmarks, template landmark ids, the rotation from the template's frame."""
+    from torchcranio.synthetic.scan import scan
+
+    sc = scan(tpl.vertices, seed=seed, partial=partial, template=tpl, atlas_size=0)
+    rot = torch.from_numpy(Rotation.random(random_state=seed).as_matrix())
+    shift = torch.tensor([120.0, -40.0, 300.0], dtype=torch.float64) * (seed % 3 - 1)
+    names = list(tpl.landmarks)
+    true = torch.stack([torch.as_tensor(sc.landmarks[n], dtype=torch.float64) for n in names])
+    ids = torch.tensor([tpl.landmarks[n] for n in names])
+    return sc.vertices.double() @ rot.T + shift, true @ rot.T + shift, ids, rot @ sc.rotation
+
+
+def _landmark_error(tpl, placement, ids, true) -> float:
+    R, s, t, _ = placement
+    moved = s * tpl.vertices.double()[ids] @ R.T + t
+    return float((moved - true).norm(dim=1).mean())
+
+
+@pytest.mark.parametrize("seed", [3, 8])
+def test_full_head_in_any_pose_is_placed(tpl, seed):
+    x, true, ids, _ = _posed(tpl, seed)
+    res = place(tpl.vertices, x)
+    assert torch.allclose(res.R @ res.R.T, torch.eye(3, dtype=res.R.dtype), atol=1e-8)
+    assert float(torch.det(res.R)) == pytest.approx(1.0, abs=1e-8)
+    assert float(res.s) == pytest.approx(1.0, abs=0.05)
+    assert _landmark_error(tpl, res, ids, true) < 5.0
+
+
+@pytest.mark.parametrize("seed", [5, 11])
+def test_face_only_scan_in_any_pose_is_placed(tpl, seed):
+    # The template's cranium has nothing to match on a face-only scan: it must not be pulled in.
+    x, true, ids, _ = _posed(tpl, seed, partial="face")
+    res = place(tpl.vertices, x)
+    assert float(res.s) == pytest.approx(1.0, abs=0.08)
+    assert _landmark_error(tpl, res, ids, true) < 5.0
+
+
+def test_symmetry_frame_finds_the_mirror_plane(tpl):
+    # The template is mirror-symmetric about x = 0 in its frame: turned by R, the normal is R x̂.
+    x, _, _, rot = _posed(tpl, 4)
+    frame, centre, residual = symmetry_frame(x)
+    assert abs(float(frame[:, 0] @ rot[:, 0])) > 0.995
+    assert torch.allclose(frame.T @ frame, torch.eye(3, dtype=frame.dtype), atol=1e-8)
+    assert residual < 3.0  # mm: the scan's own point spacing
+
+
+@pytest.mark.parametrize(("scale", "factor"), [(1.0, 1.0), (0.1, 10.0), (0.001, 1000.0)])
+def test_units_are_read_from_the_size(tpl, scale, factor):
+    for partial in (None, "face"):
+        x, _, _, _ = _posed(tpl, 2, partial=partial)
+        assert unit_factor(tpl.vertices, x * scale) == factor
+    assert unit_factor(tpl.vertices, x, units="cm") == 10.0  # given units win
+
+
+def test_a_size_that_fits_no_unit_is_a_units_error(tpl):
+    x, _, _, _ = _posed(tpl, 2)
+    for scale in (0.02, 30.0):  # between centimetres and millimetres; far too large
+        with pytest.raises(UnitsError, match="units="):
+            unit_factor(tpl.vertices, x * scale, name="scan[2]")
+    with pytest.raises(ParameterError, match="units"):
+        unit_factor(tpl.vertices, x, units="inch")
+    with pytest.raises(ParameterError, match="options.units"):
+        check_register_options({"units": "feet"})
+
+
+def test_register_converts_a_scan_in_metres(tpl):
+    from torchcranio.synthetic.scan import scan
+
+    sc = scan(tpl.vertices * 1.02, seed=6, template=tpl, atlas_size=0)
+    lms = {n: torch.as_tensor(p) / 1000 for n, p in sc.landmarks.items()}
+    kw = {"method": "cpd_lb", "cpd_nonrigid": False, "scan_landmarks": lms}
+    names = list(lms)
+    tpl_lms = {n: tpl.landmarks[n] for n in names}
+    res = register(tpl, sc.vertices / 1000, template_landmarks=tpl_lms, **kw)
+    assert res.qc["scan_to_mm"] == 1000.0
+    # The same scan given in millimetres is the reference: the result is in millimetres.
+    kw["scan_landmarks"] = {n: torch.as_tensor(p) for n, p in sc.landmarks.items()}
+    ref = register(tpl, sc.vertices, template_landmarks=tpl_lms, **kw)
+    assert ref.qc["scan_to_mm"] == 1.0
+    assert torch.allclose(res.vertices, ref.vertices, atol=1e-3)
+    with pytest.raises(UnitsError):
+        register(tpl, sc.vertices / 50, template_landmarks=tpl_lms, **kw)
