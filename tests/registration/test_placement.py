@@ -106,5 +106,6 @@ def test_register_converts_a_scan_in_metres(tpl):
     ref = register(tpl, sc.vertices, template_landmarks=tpl_lms, **kw)
     assert ref.qc["scan_to_mm"] == 1.0
     assert torch.allclose(res.vertices, ref.vertices, atol=1e-3)
-    with pytest.raises(UnitsError):
+    kw["scan_landmarks"] = {n: torch.as_tensor(p) / 50 for n, p in sc.landmarks.items()}
+    with pytest.raises(UnitsError, match="fits no unit"):
         register(tpl, sc.vertices / 50, template_landmarks=tpl_lms, **kw)
