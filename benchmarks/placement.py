@@ -19,7 +19,8 @@ Per scan:
   mapped through that oracle similarity (the pose alone); success below 5 mm.
 
 Peer: plain similarity CPD from the identity (``cpd.rigid(template, scan, scale=True)`` on 1000
-points each, what ``register`` did without landmarks before), timed in the same run.
+points each, what ``register`` did without landmarks before), timed in the same run on the first
+``--peer`` scans of each kind.
 
 Real faces (``../shared/data/real/facefuns_composites.npz``, skipped when absent): the 12
 composites are in the head frame, so placing the template on a face turned by Q should give a
@@ -64,7 +65,7 @@ def _peer(tpl: torch.Tensor, x: torch.Tensor, seed: int):
     return res.R.double(), res.s.double(), res.t.double()
 
 
-def synthetic(n: int, resolution: int) -> None:
+def synthetic(n: int, resolution: int, kinds: list[str], peer: int) -> None:
     tpl = head_template(resolution)
     v = tpl.vertices.double()
     names = list(tpl.landmarks)
@@ -76,7 +77,7 @@ def synthetic(n: int, resolution: int) -> None:
         "median / p95 (mm) | oracle median (mm) | pose error median / p95 (mm) | s / scan |"
     )
     print("|---|---|---|---|---|---|---|---|")
-    for kind in ("full", "face"):
+    for kind in kinds:
         rec: dict[str, dict[str, list[float]]] = {
             m: {"lm": [], "pose": [], "t": []} for m in ("placement", "cpd from identity")
         }
@@ -91,16 +92,23 @@ def synthetic(n: int, resolution: int) -> None:
             R0, s0, t0 = procrustes(v[ids], true, scale=True)
             best = s0 * v[ids] @ R0.T + t0
             oracle.append(float((best - true).norm(dim=1).mean()))
-            for method in rec:
+            for method in rec if i < peer else ["placement"]:
                 t_start = time.perf_counter()
                 R, s, t = place(v, x, seed=i)[:3] if method == "placement" else _peer(v, x, i)
                 rec[method]["t"].append(time.perf_counter() - t_start)
                 moved = s * v[ids] @ R.T + t
                 rec[method]["lm"].append(float((moved - true).norm(dim=1).mean()))
                 rec[method]["pose"].append(float((moved - best).norm(dim=1).mean()))
+            if (i + 1) % 25 == 0:
+                pose = np.array(rec["placement"]["pose"])
+                lm = np.array(rec["placement"]["lm"])
+                print(f"  {kind} {i + 1} scans: placement success "
+                      f"{100 * (lm < 5).mean():.1f} % (landmark), "
+                      f"{100 * (pose < 5).mean():.1f} % (pose)", flush=True)  # fmt: skip
         for method, r in rec.items():
             lm, pose = np.array(r["lm"]), np.array(r["pose"])
-            print(f"| {kind} | {method} | {100 * (lm < 5).mean():.1f} % | "
+            kind_n = f"{kind} ({lm.size})"
+            print(f"| {kind_n} | {method} | {100 * (lm < 5).mean():.1f} % | "
                   f"{100 * (pose < 5).mean():.1f} % | {np.median(lm):.2f} / "
                   f"{np.percentile(lm, 95):.1f} | {np.median(oracle):.2f} | "
                   f"{np.median(pose):.2f} / {np.percentile(pose, 95):.1f} | "
@@ -144,11 +152,13 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=200, help="scans of each kind")
     ap.add_argument("--resolution", type=int, default=16, help="template resolution")
     ap.add_argument("--real", type=int, default=3, help="random rotations per real face")
+    ap.add_argument("--kinds", default="full,face", help="scan kinds: full, face")
+    ap.add_argument("--peer", type=int, default=50, help="scans of each kind the peer runs on")
     args = ap.parse_args()
     torch.set_num_threads(1)
     print("torch threads: 1 (the machine may be loaded: compare times within this run only)")
     if args.n:
-        synthetic(args.n, args.resolution)
+        synthetic(args.n, args.resolution, args.kinds.split(","), args.peer)
     if args.real:
         real(args.real, args.resolution)
 

@@ -141,8 +141,30 @@ def _mirror_plane(
     return n, c, float(dist.median())
 
 
+def _candidate_frames(
+    p: torch.Tensor, iters: int
+) -> list[tuple[torch.Tensor, torch.Tensor, float]]:
+    """One frame per principal axis taken as the mirror normal (refined by mirror ICP), sorted
+    by mirror residual: ``(F, centre, residual)``."""
+    centred = p - p.mean(0)
+    axes = torch.linalg.eigh(centred.T @ centred).eigenvectors  # ascending spread
+    tree = cKDTree(p.numpy())
+    out = []
+    for k in range(3):
+        n, c, res = _mirror_plane(p, tree, axes[:, k], iters)
+        inplane = centred - (centred @ n)[:, None] * n
+        a2 = torch.linalg.eigh(inplane.T @ inplane).eigenvectors[:, -1]
+        a2 = a2 - (a2 @ n) * n
+        a2 = a2 / a2.norm()
+        out.append((torch.stack([n, a2, torch.linalg.cross(n, a2)], dim=1), c, res))
+    return sorted(out, key=lambda f: f[2])
+
+
 def symmetry_frame(points: Any, iters: int = 8) -> tuple[torch.Tensor, torch.Tensor, float]:
     """A frame from a point set's own geometry: its mirror-symmetry plane and principal axes.
+
+    Each principal axis is tried as the plane's normal, refined by mirror ICP; the plane that
+    reflects the set onto itself best is kept.
 
     Args:
         points: (N, 3) points (a few hundred to a few thousand suffice).
@@ -154,22 +176,7 @@ def symmetry_frame(points: Any, iters: int = 8) -> tuple[torch.Tensor, torch.Ten
         point of the plane; residual the median distance of the reflected points to the set.
         The signs of the axes are arbitrary.
     """
-    p = _points(points, "points")
-    centred = p - p.mean(0)
-    axes = torch.linalg.eigh(centred.T @ centred).eigenvectors  # ascending spread
-    tree = cKDTree(p.numpy())
-    best = None
-    for k in range(3):
-        n, c, res = _mirror_plane(p, tree, axes[:, k], iters)
-        if best is None or res < best[2]:
-            best = (n, c, res)
-    n, c, res = best
-    inplane = centred - (centred @ n)[:, None] * n
-    a2 = torch.linalg.eigh(inplane.T @ inplane).eigenvectors[:, -1]
-    a2 = a2 - (a2 @ n) * n
-    a2 = a2 / a2.norm()
-    frame = torch.stack([n, a2, torch.linalg.cross(n, a2)], dim=1)
-    return frame, c, res
+    return _candidate_frames(_points(points, "points"), iters)[0]
 
 
 def _about_x(angle: float) -> torch.Tensor:
@@ -342,7 +349,9 @@ def place(
     tpl_s, x_s, x_g = subset(tpl, max_points), subset(x, max_points), subset(x, 100)
     x_f = subset(x, final_points)
     f_tpl, c_tpl, _ = symmetry_frame(subset(tpl, 2000))
-    f_scan, c_scan, _ = symmetry_frame(subset(x, 2000))
+    # An asymmetric or partial scan's best mirror plane may be another one: every candidate
+    # plane of the scan gets its starts.
+    scan_frames = _candidate_frames(subset(x, 2000), 8)
     tree = cKDTree(tpl.numpy())
     radius = _rms_radius(tpl)
     cap = _SCORE_CAP * radius
@@ -352,8 +361,10 @@ def place(
     # the template's own size — the scan is in the template's unit, and a size ratio misleads
     # for part of a head.
     tried = []
-    found = _search(field, x_g, c_scan, f_tpl, c_tpl, _starts(f_tpl, f_scan, turns), radius / 8,
-                    1.2 * radius)  # fmt: skip
+    found = []
+    for f_scan, c_scan, _ in scan_frames:
+        found += _search(field, x_g, c_scan, f_tpl, c_tpl, _starts(f_tpl, f_scan, turns),
+                         radius / 8, 1.2 * radius)  # fmt: skip
     found.sort(key=lambda c: c[0])
     for _, R0, t0 in found[: 2 * keep]:
         R, s, t = _icp(tree, tpl, x_s, R0, 1.0, t0, icp_steps)
@@ -368,9 +379,9 @@ def place(
                         init=(R, s, t))  # fmt: skip
         for R1, s1, t1 in ((R, s, t), (res.R.double(), float(res.s), res.t.double())):
             R1, s1, t1 = _icp(tree, tpl, x_s, R1, s1, t1, final_steps)
-            score = _score(tree, x_s, R1, s1, t1, cap)
+            score = _score(tree, x_f, R1, s1, t1, cap)
             if best is None or score < best[0]:
                 best = (score, R1, s1, t1)
     _, R, s, t = best
-    R, s, t = _icp(tree, tpl, x_f, R, s, t, final_steps // 4)
+    R, s, t = _icp(tree, tpl, x_f, R, s, t, final_steps, keep=0.9)
     return Placement(R, torch.tensor(s, dtype=torch.float64), t, _score(tree, x_f, R, s, t, cap))
