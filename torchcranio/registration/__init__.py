@@ -6,6 +6,7 @@
 from torchcranio.registration.adaptive_template import adaptive_template
 from torchcranio.registration.icpd import icpd
 from torchcranio.registration.lb_projection import laplacian_editing, lb_projection
+from torchcranio.registration.placement import place
 from torchcranio.registration.register import RegistrationBatch, RegistrationResult, register
 from torchcranio.registration.sacpd import sacpd
 
@@ -15,6 +16,7 @@ __all__ = [
     "icpd",
     "laplacian_editing",
     "lb_projection",
+    "place",
     "register",
     "RegistrationResult",
     "RegistrationBatch",
