@@ -10,13 +10,18 @@ from torchcranio.synthetic.cohorts import SURGICAL_CORRECTIONS, scaphocephaly_co
 from torchcranio.synthetic.ears import (
     EAR_LANDMARK_NAMES,
     EAR_PARAMETERS,
+    EAR_TO_HEAD,
+    EarCollection,
     EarLandmarks2D,
     EarPopulation,
     EarTemplate,
+    ear_collection,
     ear_landmarks_2d,
     ear_population,
     ear_template,
-    scaled_orthographic,
+    from_canonical_right,
+    mirror_ear,
+    to_canonical_right,
 )
 from torchcranio.synthetic.population import (
     MODE_SD_MM,
@@ -59,7 +64,12 @@ __all__ = [
     "ear_population",
     "EarLandmarks2D",
     "ear_landmarks_2d",
-    "scaled_orthographic",
+    "EarCollection",
+    "ear_collection",
+    "EAR_TO_HEAD",
+    "mirror_ear",
+    "to_canonical_right",
+    "from_canonical_right",
     "EAR_LANDMARK_NAMES",
     "EAR_PARAMETERS",
 ]
