@@ -418,7 +418,9 @@ def _check_views(
 ) -> tuple[tuple[float, float, float], tuple[float, float]]:
     a = tuple(float(x) for x in angles_deg)
     if len(a) != 3 or not all(math.isfinite(x) and 0 <= x <= 90 for x in a):
-        raise ParameterError(f"angles_deg: expected (yaw, pitch, roll) in [0, 90], got {angles_deg!r}")
+        raise ParameterError(
+            f"angles_deg: expected (yaw, pitch, roll) in [0, 90], got {angles_deg!r}"
+        )
     lo, hi = (float(x) for x in scale_range)
     if not 0 < lo <= hi:
         raise ParameterError(f"scale_range: expected 0 < low <= high, got {scale_range!r}")
