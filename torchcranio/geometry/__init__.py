@@ -27,6 +27,7 @@ from torchcranio.geometry.normals import face_normals, vertex_normals
 # Not re-bound: ``torchcranio.geometry.procrustes`` stays the module of ``procrustes``.
 from torchcranio.geometry.procrustes import Similarity, apply_similarity, procrustes_align
 from torchcranio.geometry.sparse_solve import (
+    CoordinateLeastSquares,
     SparseLeastSquares,
     selection_matrix,
     sparse_least_squares,
@@ -50,6 +51,7 @@ __all__ = [
     "Neighbours",
     "MutualNeighbours",
     "SparseLeastSquares",
+    "CoordinateLeastSquares",
     "sparse_least_squares",
     "selection_matrix",
     "point_to_surface",

@@ -45,7 +45,12 @@ from torchcranio.errors import (
 )
 from torchcranio.geometry._common import to_scipy_sparse
 
-__all__ = ["SparseLeastSquares", "sparse_least_squares", "selection_matrix"]
+__all__ = [
+    "SparseLeastSquares",
+    "CoordinateLeastSquares",
+    "sparse_least_squares",
+    "selection_matrix",
+]
 
 _BACKENDS = ("auto", "cholespy", "splu", "factorized")
 
@@ -370,6 +375,90 @@ class SparseLeastSquares:
         rhs = self.lam**2 * torch.sparse.mm(lt, lap) + torch.sparse.mm(stw, c)
         x = self.solve_normal(rhs).reshape(self.n_vertices, b_size, d).permute(1, 0, 2)
         return x if batched else x[0]
+
+
+class CoordinateLeastSquares:
+    """``[λL; S_d] X[:, d] = [λ L X0[:, d]; C_d]`` with a constraint set of its own per coordinate.
+
+    The sibling of :class:`SparseLeastSquares` for constraints that fix some coordinates of a
+    vertex and leave the others free, e.g. 2D landmarks that pin x and y only (thesis eq. 6.5,
+    ``G(M) S`` keeps the first two coordinates of each landmark vertex). Since ``L₃ = I₃ ⊗ L``
+    acts on each coordinate alone, the system splits into one least-squares problem per
+    coordinate; coordinates that share a constraint set share one factorisation (and ``LᵀL``
+    is computed once for all).
+
+    Args:
+        L: (V, V) Laplacian.
+        constraints: a sequence of D constraint sets, each as :class:`SparseLeastSquares`'s
+            ``S`` ((K_d,) vertex indices or a (K_d, V) sparse matrix). Pass the *same object*
+            for coordinates that share a set (they then share a factorisation).
+        lam: stiffness λ ≥ 0.
+        weights: None, or a sequence of D per-constraint weight vectors (or None each).
+        backend: as :class:`SparseLeastSquares`.
+
+    Example:
+        >>> ids = landmark_ids
+        >>> anchor = selection_matrix(ids[None].expand(1, -1), V, torch.full((1, M), 1 / M))
+        >>> solver = CoordinateLeastSquares(L, [ids, ids, anchor], lam=0.1)
+        >>> X = solver.solve(X0, [targets[..., 0], targets[..., 1], mean_z])  # (B, V, 3)
+    """
+
+    def __init__(
+        self,
+        L: Any,
+        constraints: Any,
+        lam: float = 1.0,
+        weights: Any | None = None,
+        backend: str = "auto",
+    ) -> None:
+        sets = list(constraints)
+        if not sets:
+            raise ParameterError("constraints: expected one constraint set per coordinate")
+        w = [None] * len(sets) if weights is None else list(weights)
+        if len(w) != len(sets):
+            raise ShapeError(
+                f"weights: expected {len(sets)} entries (one per coordinate), got {len(w)}"
+            )
+        self.groups: list[tuple[list[int], SparseLeastSquares]] = []
+        first: SparseLeastSquares | None = None
+        for d, (S, wd) in enumerate(zip(sets, w)):
+            for coords, _ in self.groups:
+                e = coords[0]
+                if sets[e] is S and w[e] is wd:
+                    coords.append(d)
+                    break
+            else:
+                if first is None:
+                    first = SparseLeastSquares(L, S, lam, weights=wd, backend=backend)
+                    solver = first
+                else:
+                    solver = first.with_constraints(S, weights=wd)
+                self.groups.append(([d], solver))
+        self.dim = len(sets)
+
+    def solve(self, X0: Any, C: Any) -> torch.Tensor:
+        """Least-squares ``X``, one coordinate group at a time.
+
+        Args:
+            X0: (V, D) or (B, V, D) the shape whose Laplacian is kept.
+            C: a sequence of D targets, each (K_d,) or (B, K_d), for coordinate d.
+
+        Returns:
+            (V, D) or (B, V, D) as :meth:`SparseLeastSquares.solve`.
+        """
+        x0 = as_tensor(X0, "X0")
+        if x0.shape[-1] != self.dim:
+            raise ShapeError(f"X0: expected {self.dim} coordinates, got shape {tuple(x0.shape)}")
+        targets = list(C)
+        if len(targets) != self.dim:
+            raise ShapeError(f"C: expected {self.dim} target sets, got {len(targets)}")
+        out: list[torch.Tensor | None] = [None] * self.dim
+        for coords, solver in self.groups:
+            c = torch.stack([as_tensor(targets[d], "C") for d in coords], -1)
+            x = solver.solve(x0[..., coords], c)
+            for j, d in enumerate(coords):
+                out[d] = x[..., j]
+        return torch.stack(out, -1)  # type: ignore[arg-type]
 
 
 def sparse_least_squares(

@@ -177,6 +177,26 @@ def _params(values: dict[str, float] | None = None) -> dict[str, float]:
     return p
 
 
+# Smooth detail beyond the named parameters: 27 modes (x, y, z in the local frame) of products
+# of cosines over the ear ellipse, SD in millimetres falling with the frequency. With them the
+# population has more shape dimensions than 20 meshes can span, as real ears do.
+N_DETAIL = 27
+_DETAIL_SD = (1.2, 1.2, 0.8)
+
+
+def _detail(ab: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(V, 3) local-frame displacement of the detail coefficients c (27,) in SD units."""
+    a, b = ab[:, 0], ab[:, 1]
+    basis = []
+    for p in range(3):
+        for q in range(3):
+            f = np.cos(0.5 * math.pi * p * (a + 1.0)) * np.cos(0.5 * math.pi * q * (b + 1.0))
+            basis.append(f / (1.0 + p + q))
+    phi = np.stack(basis, 1)  # (V, 9)
+    k = len(basis)
+    return np.stack([_DETAIL_SD[d] * phi @ c[d * k : (d + 1) * k] for d in range(3)], 1)
+
+
 def _ear_vertices(ab: np.ndarray, p: dict[str, float]) -> np.ndarray:
     a, b = ab[:, 0], ab[:, 1]
     h = _height(a, b, p)
@@ -312,7 +332,8 @@ class EarPopulation:
     Attributes:
         vertices: (n, V, 3) float tensor, millimetres.
         triangles: (F, 3) int64.
-        coeffs: (n, P) generating coefficients in SD units, order of :data:`EAR_PARAMETERS`.
+        coeffs: (n, P + 27) generating coefficients in SD units: the P named ones, in the
+            order of :data:`EAR_PARAMETERS`, then 27 smooth detail modes.
         parameters: (n, P) the resulting parameter values (millimetres, degrees).
         landmarks: (n, 55, 3) landmark positions.
         template: the :class:`EarTemplate`.
@@ -338,9 +359,13 @@ def _values(coeffs: np.ndarray) -> np.ndarray:
 def _ears(coeffs: np.ndarray, spacing: float, side: str, dtype: torch.dtype) -> EarPopulation:
     t = ear_template(spacing, side)
     ab = t.coordinates.numpy()
-    values = _values(coeffs)
-    names = [p[0] for p in EAR_PARAMETERS]
-    verts = [_place(_ear_vertices(ab, dict(zip(names, row))), side) for row in values]
+    p = len(EAR_PARAMETERS)
+    values = _values(coeffs[:, :p])
+    names = [q[0] for q in EAR_PARAMETERS]
+    verts = [
+        _place(_ear_vertices(ab, dict(zip(names, row))) + _detail(ab, c[p:]), side)
+        for row, c in zip(values, coeffs)
+    ]
     v = torch.from_numpy(np.stack(verts)).to(dtype)
     return EarPopulation(
         vertices=v,
@@ -370,7 +395,7 @@ def ear_population(
     :data:`EAR_PARAMETERS`)."""
     n = _count(n, "n")
     rng = np.random.default_rng(seed)
-    coeffs = rng.standard_normal((n, len(EAR_PARAMETERS)))
+    coeffs = rng.standard_normal((n, len(EAR_PARAMETERS) + N_DETAIL))
     return _ears(coeffs, _check_spacing(spacing), _side(side), dtype)
 
 
@@ -544,7 +569,7 @@ def ear_collection(
     angles, scales = _check_views(angles_deg, scale_range)
     spacing = _check_spacing(spacing)
     rng = np.random.default_rng([seed, 12])
-    p = len(EAR_PARAMETERS)
+    p = len(EAR_PARAMETERS) + N_DETAIL
     base = rng.standard_normal((n_subjects, p))
     meshes, sides, subjects = [], [], []
     for side in _SIDES:
