@@ -48,6 +48,8 @@ _LAZY: dict[str, str] = {
     "fit_dense": "torchcranio.fitting.dense",
     "register": "torchcranio.registration.register",
     "build_from_scans": "torchcranio.pipeline.build",
+    "build_ear_model": "torchcranio.pipeline.ear",
+    "merge_ear_model": "torchcranio.pipeline.ear",
 }
 _SUBMODULES = {
     "analysis",

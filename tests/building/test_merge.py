@@ -1,0 +1,82 @@
+"""Merging the ear model into the head model (thesis §6.2): the joint template (watertight where
+the head was, consistent winding, exactly symmetric), the seam gap after eq. 6.7, and the
+merged linear model's native files and ONNX export."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+import torchcranio
+from torchcranio import LinearModel
+from torchcranio.building import build_model
+from torchcranio.building.ear import initial_ear_model
+from torchcranio.building.merge import joint_template
+from torchcranio.synthetic import ear_collection, head_template, population
+
+
+@pytest.fixture(scope="module")
+def models():
+    h = head_template(12)
+    heads = population(12, seed=4, resolution=12)
+    base = build_model(heads.vertices, h.triangles, n_components=4)
+    head = LinearModel(
+        base.mean,
+        base.components,
+        base.stddev,
+        triangles=h.triangles,
+        landmarks=h.landmarks,
+        sym=h.sym,
+        dtype=torch.float64,
+    )
+    c = ear_collection(5, n_train=2, n_test=2, n_pairs=1, spacing=1.2)
+    ear = initial_ear_model(c.meshes, c.triangles, c.landmark_ids).truncate(4)
+    return h, head, ear
+
+
+def test_joint_template_is_watertight_where_the_head_was_and_symmetric(models):
+    h, head, ear = models
+    j = joint_template(head.mean, h.triangles, h.sym, h.regions["ear_r"], ear.mean, ear.triangles)
+    m = trimesh.Trimesh(j.vertices.numpy(), j.triangles.numpy(), process=False)
+    plain = trimesh.Trimesh(h.vertices.numpy(), h.triangles.numpy(), process=False)
+    assert m.is_winding_consistent
+    assert m.euler_number == plain.euler_number  # no new hole, no handle
+    # Boundary edges: only the head's own (the neck); the ear holes are closed.
+    assert len(trimesh.grouping.group_rows(m.edges_sorted, require_count=1)) == len(
+        trimesh.grouping.group_rows(plain.edges_sorted, require_count=1)
+    )
+    x, s = j.vertices.numpy(), j.sym.numpy()
+    sym_template = joint_template(
+        h.vertices, h.triangles, h.sym, h.regions["ear_r"], ear.mean, ear.triangles
+    )
+    xs, ss = sym_template.vertices.numpy(), sym_template.sym.numpy()
+    np.testing.assert_allclose(xs[ss] * [-1, 1, 1], xs, atol=1e-9)  # symmetric head: exact
+    assert np.array_equal(s[s], np.arange(len(x)))
+    # eq. 6.6: the seam ring belongs to both the head part and the ear part.
+    seam = set(j.seam_ids["right"].tolist())
+    assert seam <= set(range(j.head_ids.numel())) and seam <= set(j.part_ids["right"].tolist())
+
+
+def test_merged_model_seam_gap_files_and_onnx(models, tmp_path):
+    h, head, ear = models
+    merged, report = torchcranio.merge_ear_model(
+        head, ear, ear_region=h.regions["ear_r"], n_samples=40, return_report=True
+    )
+    assert isinstance(merged, LinearModel) and merged.n_vertices == (
+        head.n_vertices - 2 * h.regions["ear_r"].numel() + 2 * ear.n_vertices
+    )
+    assert report.seam_gap_mm <= 0.05 < report.rigid_gap_mm
+    assert len(merged.metadata["ear_landmark_ids"]["left"]) == 55
+    path = torchcranio.save(merged, tmp_path / "merged.safetensors")
+    back = torchcranio.load(path)
+    torch.testing.assert_close(back.mean, merged.mean)
+    torch.testing.assert_close(back.components, merged.components)
+    assert torch.equal(back.triangles, merged.triangles) and torch.equal(back.sym, merged.sym)
+    from torchcranio.export import OnnxModel, to_onnx
+
+    runner = OnnxModel(to_onnx(merged, tmp_path / "merged.onnx"))
+    c = torch.randn(3, merged.n_components, dtype=merged.dtype)
+    got, ref = np.asarray(runner(c), np.float64), merged(c).numpy()
+    assert np.abs(got - ref).max() / np.abs(ref).max() <= 1e-5
