@@ -17,6 +17,7 @@ SCRIPTS = [
     "profile_distance.py",
     "export_onnx.py",
     "symmetry_factored.py",
+    "ear_model.py",
 ]
 
 

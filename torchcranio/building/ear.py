@@ -124,7 +124,11 @@ def _model(
     landmarks = {}
     if names is not None:
         landmarks = {n: int(i) for n, i in zip(names, landmark_ids.tolist())}
-    metadata = {"landmark_ids": [int(i) for i in landmark_ids], "n_samples": res.n_samples}
+    metadata = {
+        "landmark_ids": [int(i) for i in landmark_ids],
+        "n_samples": res.n_samples,
+        "total_variance": float(res.total_variance),
+    }
     metadata.update(meta)
     return LinearModel(
         res.mean,
