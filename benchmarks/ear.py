@@ -85,18 +85,56 @@ def model_quality(model, held_out: torch.Tensor, ms: list[int]) -> dict[str, lis
     }
 
 
+def merge_benchmark(ear_model, head_resolution: int) -> None:
+    """The merge of §6.2 on a synthetic head model: seam gap, smoothness, ear change."""
+    from torchcranio.synthetic import head_template, population
+
+    h = head_template(head_resolution)
+    heads = population(30, seed=5, resolution=head_resolution)
+    base = torchcranio.build_model(heads.vertices, h.triangles, n_components=8)
+    head = torchcranio.LinearModel(
+        base.mean, base.components, base.stddev, triangles=h.triangles, sym=h.sym,
+        dtype=torch.float64,
+    )  # fmt: skip
+    t0 = time.perf_counter()
+    merged, r = torchcranio.merge_ear_model(
+        head, ear_model.truncate(min(10, ear_model.n_components)),
+        ear_region=h.regions["ear_r"], return_report=True,
+    )  # fmt: skip
+    dt = time.perf_counter() - t0
+    print(
+        f"\nmerge: head {head.n_vertices} vertices ({head.n_components} components), ear "
+        f"{ear_model.n_vertices} (10 components) -> {merged.n_vertices} vertices, "
+        f"{merged.n_components} components from {r.n_samples} samples in {dt:.1f} s"
+    )
+    print(
+        f"seam gap {r.seam_gap_mm:.4f} mm after eq. 6.7 (rigid alignment alone: "
+        f"{r.rigid_gap_mm:.2f} mm); ear change beyond 2 rings {r.ear_change_mm:.2f} mm; "
+        f"95th-percentile dihedral angle on the seam band {r.seam_dihedral_deg:.1f}° (rigid + "
+        f"fairing only: {r.rigid_dihedral_deg:.1f}°; plain head, all edges: "
+        f"{r.head_dihedral_deg:.1f}°); generalisation to fresh merged samples "
+        f"{r.generalisation_mm:.4f} mm vs training {r.training_mm:.4f} mm"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="1 531-vertex ears, 120 + 40 sets")
     ap.add_argument("--seed", type=int, default=101)
     ap.add_argument("--test-stiffness", type=float, default=1.0)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--merge-only", action="store_true", help="only the merge (initial model)")
     args = ap.parse_args()
     if args.quick:
         c = ear_collection(args.seed, n_train=120, n_test=40, n_pairs=10, spacing=1.2)
     else:
         c = ear_collection(args.seed)
     ids = c.landmark_ids
+    if args.merge_only:
+        from torchcranio.building.ear import initial_ear_model
+
+        merge_benchmark(initial_ear_model(c.meshes, c.triangles, ids), 12 if args.quick else 20)
+        return
     v = c.template.n_vertices
     n_train, n_test = len(c.train_landmarks_2d), len(c.test_landmarks_2d)
     print(f"ear collection: {v} vertices, {len(c.meshes)} meshes, {n_train} + {n_test} sets")
@@ -142,6 +180,7 @@ def main() -> None:
             f"{float(shape_error(out.meshes, c.test_ears).mean()):.2f} | {gen} | {spec} |"
         )
     print(f"(generalisation and specificity at m = {ms} components, against {n_unique} true ears)")
+    merge_benchmark(boot.model, 12 if args.quick else 20)
 
 
 if __name__ == "__main__":
