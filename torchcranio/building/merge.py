@@ -12,9 +12,11 @@
    corresponds vertex to vertex with the template's, so the alignment is the closed-form
    similarity (Umeyama) of the template ring onto it, applied to the template placement, with
    the ear's scale normalised to the template ear (not an ICP per sample); the ring's rest
-   position moves rigidly with the ear. Seam
+   position follows the head's ring by the same similarity. Seam
    editing, eq. 6.7: ``[L ; λ S_pf] X = [L X_ear ; λ S_pf X_head]`` (λ on the constraint rows)
-   pulls the ear part's ring onto the head's; then implicit fairing (Desbrun et al. 1999),
+   pulls the ear part's ring onto the head's, editing the ear within ``edit_rings`` of the seam
+   (a region of interest; the ear beyond is held by constraint rows of the same λ); then
+   implicit fairing (Desbrun et al. 1999),
    ``(I − λ dt L) X' = X`` on a band of rings around the seam with the rest fixed (``L`` the
    umbrella Laplacian, negative semi-definite).
 3. **Linear model**: alignment and fairing are not linear in the coefficients, so the merged
@@ -346,6 +348,7 @@ class Merger:
         stiffness: float = 100.0,
         fairing: float = 0.5,
         band_rings: int = 2,
+        edit_rings: int = 4,
     ) -> None:
         self.joint = joint
         self.head_triangles = torch.as_tensor(head_triangles)
@@ -358,13 +361,18 @@ class Merger:
         self.n_ear = joint.ear_ids["right"].numel()
         part = joint.part_ids["right"]
         L = cotangent_laplacian(joint.vertices[part].double(), joint.part_triangles)
-        ring_local = torch.arange(self.n_ear, part.numel())
-        # eq. 6.7 puts λ on the constraint rows: [L; λS] has the solution of [L/λ; S].
-        self.edit = SparseLeastSquares(L, ring_local, lam=1.0 / float(stiffness))
+        ring_local = np.arange(self.n_ear, part.numel())
         n = joint.vertices.shape[0]
         f = joint.triangles.numpy()
         seams = np.concatenate([joint.seam_ids["right"].numpy(), joint.seam_ids["left"].numpy()])
-        self.ring_distance = _rings(f, n, seams, band_rings + 8)
+        self.ring_distance = _rings(f, n, seams, max(band_rings, edit_rings) + 8)
+        # The edit's region of interest: the ear within edit_rings of the seam; the rest of
+        # the ear is held at its rigid position (constraint rows of the same weight λ).
+        far = np.flatnonzero(self.ring_distance[part.numpy()[: self.n_ear]] > edit_rings)
+        self.held = far
+        ids = torch.from_numpy(np.concatenate([ring_local, far]))
+        # eq. 6.7 puts λ on the constraint rows: [L; λS] has the solution of [L/λ; S].
+        self.edit = SparseLeastSquares(L, ids, lam=1.0 / float(stiffness))
         free = np.flatnonzero(self.ring_distance <= band_rings)
         fixed = np.flatnonzero(~(self.ring_distance <= band_rings))
         Lu = _to_scipy(uniform_laplacian(joint.triangles, n, normalized=True))
@@ -392,7 +400,9 @@ class Merger:
             # Centroid of the ear's boundary where the template's went, moved with the ring.
             c = sr * Rr @ (s0 * R0 @ self.loop_centre + t0) + tr
             tf = c - s * (Rf @ ear[loop].mean(0))
-            rest = s * j.ring_rest @ Rf.T + tf
+            # The ring's rest position follows the head's ring by the same similarity (the
+            # strip takes up any difference of ear size).
+            rest = sr * self.ring_template @ Rr.T + tr
             parts.append(np.concatenate([s * ear @ Rf.T + tf, rest]))
             targets.append(ring)
         return np.stack(parts), np.stack(targets)
@@ -403,7 +413,9 @@ class Merger:
         b = heads.shape[0]
         mirrored = _mirror(heads[:, self.head_sym])  # left side seen as a right side
         parts, targets = self.place(np.concatenate([ears, ears]), np.concatenate([heads, mirrored]))
-        edited = self.edit.solve(torch.from_numpy(parts), torch.from_numpy(targets)).numpy()
+        held = parts[:, self.held]
+        goal = np.concatenate([targets, held], 1)
+        edited = self.edit.solve(torch.from_numpy(parts), torch.from_numpy(goal)).numpy()
         gap = np.linalg.norm(edited[:, self.n_ear :] - targets, axis=-1)  # (2B, R)
         j = self.joint
         out = np.empty((b, j.vertices.shape[0], 3))
@@ -491,6 +503,7 @@ def merge_ear_model(
     stiffness: float = 100.0,
     fairing: float = 0.5,
     band_rings: int = 2,
+    edit_rings: int = 4,
     generalisation_tol: float = 0.1,
     seed: int = 0,
     return_report: bool = False,
@@ -507,6 +520,8 @@ def merge_ear_model(
             until fresh samples are reconstructed within ``generalisation_tol`` mm of the
             training samples (at most ``max_samples``).
         stiffness: λ of eq. 6.7. fairing: λ dt of the implicit fairing; band_rings: its band.
+        edit_rings: eq. 6.7 edits the ear within this many rings of the seam; the ear beyond is
+            held at its rigid position (constraint rows of weight λ).
         seed: random coefficient pairs. return_report: also return a :class:`MergeReport`.
 
     Returns:
@@ -523,7 +538,7 @@ def merge_ear_model(
     hf = head_model.triangles.numpy()
     hs = head_model.sym.numpy()
     joint = joint_template(hm, hf, hs, ear_region, em, ear_model.triangles)
-    merger = Merger(joint, hm, em, hf, hs, stiffness, fairing, band_rings)
+    merger = Merger(joint, hm, em, hf, hs, stiffness, fairing, band_rings, edit_rings)
     g = torch.Generator().manual_seed(int(seed))
     kh, ke = head_model.n_components, ear_model.n_components
 
