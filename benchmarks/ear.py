@@ -85,7 +85,7 @@ def model_quality(model, held_out: torch.Tensor, ms: list[int]) -> dict[str, lis
     }
 
 
-def merge_benchmark(ear_model, head_resolution: int) -> None:
+def merge_benchmark(ear_model, head_resolution: int, edit_rings: int = 4) -> None:
     """The merge of §6.2 on a synthetic head model: seam gap, smoothness, ear change."""
     from torchcranio.synthetic import head_template, population
 
@@ -99,7 +99,7 @@ def merge_benchmark(ear_model, head_resolution: int) -> None:
     t0 = time.perf_counter()
     merged, r = torchcranio.merge_ear_model(
         head, ear_model.truncate(min(10, ear_model.n_components)),
-        ear_region=h.regions["ear_r"], return_report=True,
+        ear_region=h.regions["ear_r"], return_report=True, edit_rings=edit_rings,
     )  # fmt: skip
     dt = time.perf_counter() - t0
     print(
@@ -133,7 +133,11 @@ def main() -> None:
     if args.merge_only:
         from torchcranio.building.ear import initial_ear_model
 
-        merge_benchmark(initial_ear_model(c.meshes, c.triangles, ids), 12 if args.quick else 20)
+        for rings in (2, 4):
+            print(f"\nedit region: {rings} rings around the seam")
+            merge_benchmark(
+                initial_ear_model(c.meshes, c.triangles, ids), 12 if args.quick else 20, rings
+            )
         return
     v = c.template.n_vertices
     n_train, n_test = len(c.train_landmarks_2d), len(c.test_landmarks_2d)

@@ -64,10 +64,16 @@ def test_merged_model_seam_gap_files_and_onnx(models, tmp_path):
     merged, report = torchcranio.merge_ear_model(
         head, ear, ear_region=h.regions["ear_r"], n_samples=40, return_report=True
     )
-    assert isinstance(merged, LinearModel) and merged.n_vertices == (
-        head.n_vertices - 2 * h.regions["ear_r"].numel() + 2 * ear.n_vertices
+    joint = joint_template(
+        head.mean, h.triangles, h.sym, h.regions["ear_r"], ear.mean, ear.triangles
     )
+    assert isinstance(merged, LinearModel) and torch.equal(merged.triangles, joint.triangles)
     assert report.seam_gap_mm <= 0.05 < report.rigid_gap_mm
+    # Smooth across the seam: the band's dihedral angles within the plain head's distribution.
+    assert report.seam_dihedral_deg < report.head_dihedral_deg
+    # The ear beyond the edited region is held at its rigid position.
+    assert report.ear_change_mm <= 0.2
+    assert report.generalisation_mm - report.training_mm <= 0.1
     assert len(merged.metadata["ear_landmark_ids"]["left"]) == 55
     path = torchcranio.save(merged, tmp_path / "merged.safetensors")
     back = torchcranio.load(path)

@@ -171,6 +171,48 @@ def _orient(tris: list[tuple[int, int, int]], owned: set[tuple[int, int]]) -> np
     return np.array(out, dtype=np.int64)
 
 
+def _cut(
+    hf: np.ndarray, reg_r: np.ndarray, sym: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]:
+    """Cut the right region and its mirror image out of the head: the kept faces, the kept
+    vertices, the old → new vertex index and the right hole's boundary loop."""
+    n = len(sym)
+    reg_l = np.unique(sym[reg_r])
+    if np.intersect1d(reg_r, reg_l).size:
+        raise ParameterError("ear_region: the right ear region overlaps its mirror image")
+    cut = np.zeros(n, bool)
+    cut[reg_r] = cut[reg_l] = True
+    keep_faces = hf[~cut[hf].any(1)]
+    kept = np.flatnonzero(~cut)
+    new_index = -np.ones(n, np.int64)
+    new_index[kept] = np.arange(len(kept))
+    loops = _boundary_loops(keep_faces)
+    near_r = np.zeros(n, bool)
+    near_r[hf[np.isin(hf, reg_r).any(1)].reshape(-1)] = True
+    ring_r = [lp for lp in loops if near_r[lp].mean() > 0.5]
+    if len(ring_r) != 1:
+        raise MeshError(f"ear_region: expected one hole loop around the cut, found {len(ring_r)}")
+    return keep_faces, kept, new_index, ring_r[0]
+
+
+def _footprint(hv: np.ndarray, loop: np.ndarray, margin: float) -> np.ndarray:
+    """Head vertices whose projection on the ear's plane falls inside the ear's boundary
+    ``loop`` (scaled by ``margin`` about its centroid) and that lie near that plane."""
+    from matplotlib.path import Path as _Path
+
+    c = loop.mean(0)
+    _, _, vt = np.linalg.svd(loop - c)
+    u, w, normal = vt[0], vt[1], vt[2]
+    poly = np.c_[(loop - c) @ u, (loop - c) @ w] * margin
+    rel = hv - c
+    depth = np.abs(rel @ normal)
+    radius = np.linalg.norm(poly, axis=1).max()
+    near = (depth < 0.5 * radius) & (np.linalg.norm(rel, axis=1) < 1.5 * radius)
+    pts = np.c_[rel @ u, rel @ w]
+    inside = _Path(poly).contains_points(pts) & near
+    return np.flatnonzero(inside)
+
+
 @dataclass
 class JointTemplate:
     """The joint head-and-ears topology of §6.2.1.
@@ -233,26 +275,18 @@ def joint_template(
     reg_l = np.unique(sym[reg_r])
     if np.intersect1d(reg_r, reg_l).size:
         raise ParameterError("ear_region: the right ear region overlaps its mirror image")
-    cut = np.zeros(len(hv), bool)
-    cut[reg_r] = cut[reg_l] = True
-    keep_faces = hf[~cut[hf].any(1)]
-    kept = np.flatnonzero(~cut)
-    new_index = -np.ones(len(hv), np.int64)
-    new_index[kept] = np.arange(len(kept))
-    # The hole of the right region: the loop made of vertices adjacent to the region.
-    loops = _boundary_loops(keep_faces)
-    near_r = np.zeros(len(hv), bool)
-    near_r[hf[np.isin(hf, reg_r).any(1)].reshape(-1)] = True
-    ring_r = [lp for lp in loops if near_r[lp].mean() > 0.5]
-    if len(ring_r) != 1:
-        raise MeshError(f"ear_region: expected one hole loop around the cut, found {len(ring_r)}")
-    ring_r = ring_r[0]
     ear_loops = _boundary_loops(ef)
     if len(ear_loops) != 1:
         raise MeshError(f"ear_triangles: expected a disc (one boundary loop), got {len(ear_loops)}")
     ear_loop = ear_loops[0]
+    keep_faces, kept, new_index, ring_r = _cut(hf, reg_r, sym)
     s, R, t = _place_ear(ev[ear_loop], hv[ring_r], scale)
     placed_r = s * ev @ R.T + t
+    # Widen the hole to the placed ear's footprint (plus a margin), so that the stitching
+    # strip runs outwards from the ear's boundary everywhere instead of folding back.
+    inside = _footprint(hv, placed_r[ear_loop], margin=1.15)
+    reg_r = np.union1d(reg_r, np.setdiff1d(inside, sym[inside]))
+    keep_faces, kept, new_index, ring_r = _cut(hf, reg_r, sym)
     placed_l = _mirror(placed_r)
     nh, ne = len(kept), len(ev)
     pos = np.concatenate([hv[kept], placed_r, placed_l])
@@ -348,7 +382,7 @@ class Merger:
         stiffness: float = 100.0,
         fairing: float = 0.5,
         band_rings: int = 2,
-        edit_rings: int = 4,
+        edit_rings: int = 2,
     ) -> None:
         self.joint = joint
         self.head_triangles = torch.as_tensor(head_triangles)
@@ -503,7 +537,7 @@ def merge_ear_model(
     stiffness: float = 100.0,
     fairing: float = 0.5,
     band_rings: int = 2,
-    edit_rings: int = 4,
+    edit_rings: int = 2,
     generalisation_tol: float = 0.1,
     seed: int = 0,
     return_report: bool = False,
