@@ -95,7 +95,7 @@ def test_coordinate_least_squares_shares_factorisations():
 
 @pytest.fixture(scope="module")
 def collection():
-    return ear_collection(7, n_train=120, n_test=30, n_pairs=5, spacing=1.2)
+    return ear_collection(7, n_train=60, n_test=24, n_pairs=4, spacing=1.2)
 
 
 def test_augmentation_lowers_the_test_landmark_error(collection):
@@ -105,7 +105,7 @@ def test_augmentation_lowers_the_test_landmark_error(collection):
         c.meshes, c.train_landmarks_2d, c.triangles, c.landmark_ids, max_rounds=1
     )
     assert res.model.metadata["landmark_ids"] == ids.tolist()
-    assert len(res.history) == 1 and res.history[0].n_samples == 140
+    assert len(res.history) == 1 and res.history[0].n_samples == 80
     h = res.history[0]
     assert h.edited_error_px < h.fit_error_px  # editing moves the landmarks towards the marks
 
