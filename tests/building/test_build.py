@@ -51,7 +51,7 @@ def test_gpa_build_recovers_the_population():
     # With all components the training shapes (as aligned) are reproduced up to the variance
     # below the rank threshold.
     aligned = build_model(torch.from_numpy(moved), align="gpa", dtype=torch.float64)
-    from torchcranio.building.gpa import generalized_procrustes
+    from torchcranio.geometry.gpa import generalized_procrustes
 
     ref = generalized_procrustes(torch.from_numpy(moved)).aligned
     recon = aligned(aligned.project(ref))
@@ -89,3 +89,18 @@ def test_errors():
         build_model(torch.randn(5, 10, 3), weighted=True)
     with pytest.raises(ParameterError, match="align"):
         build_model(torch.randn(5, 10, 3), align="icp")
+
+
+def test_meshes_from_trimesh_use_their_faces():
+    # A trimesh's .triangles holds corner coordinates; the model must take its .faces.
+    import trimesh
+
+    rng = np.random.default_rng(3)
+    base = trimesh.creation.icosphere(subdivisions=1, radius=50.0)
+    meshes = [
+        trimesh.Trimesh(base.vertices + rng.normal(0, 1.0, base.vertices.shape), base.faces)
+        for _ in range(4)
+    ]
+    model = build_model(meshes, n_components=2)
+    np.testing.assert_array_equal(model.triangles.numpy(), base.faces)
+    assert model.mean.shape == (len(base.vertices), 3)
