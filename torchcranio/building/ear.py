@@ -47,7 +47,6 @@ from typing import Any, NamedTuple
 import torch
 
 from torchcranio._checks import as_tensor, check_finite, check_indices
-from torchcranio.building.gpa import generalized_procrustes
 from torchcranio.building.pca import pca
 from torchcranio.errors import ParameterError, ShapeError
 from torchcranio.geometry import (
@@ -56,6 +55,7 @@ from torchcranio.geometry import (
     cotangent_laplacian,
     selection_matrix,
 )
+from torchcranio.geometry.gpa import generalized_procrustes
 from torchcranio.models.linear import LinearModel
 
 __all__ = [
