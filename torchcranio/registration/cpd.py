@@ -6,6 +6,9 @@ data). Each public function:
 
 - validates ``(M, D)`` / ``(N, D)`` or batched ``(B, M, D)`` / ``(B, N, D)`` inputs (D = 2 or 3,
   float32 or float64) with optional boolean masks for padded sets;
+- runs all B pairs as one tensor program (batched products, solves and eigendecompositions,
+  no loop over the pairs); a pair that has converged is left unchanged while the others
+  iterate, so each pair's result equals that of a call with its real points alone;
 - moves each set to zero mean and unit scale (the root mean squared distance to the centroid), so
   that ``beta``, ``lam`` and ``tol`` mean the same at any scale (pycpd issue 33);
 - runs EM with the chunked E-step of :mod:`._cpd_estep` (never an M×N matrix) and the M-steps of
@@ -32,15 +35,20 @@ from typing import Any
 
 import torch
 
-from torchcranio._checks import as_tensor, check_indices, check_points
+from torchcranio._checks import as_tensor
 from torchcranio.errors import DegenerateInputError, ParameterError, ShapeError
-from torchcranio.registration._cpd_estep import Posterior, e_step, initial_sigma2
+from torchcranio.registration._cpd_estep import Posterior, e_step, e_step_batched, initial_sigma2
 from torchcranio.registration._cpd_kernel import (
     DENSE_KERNEL_BYTES,
+    LANCZOS_AUTO_LIMIT,
     LowRankKernel,
+    exact_eigenpairs_batched,
     gaussian_kernel,
     kernel_matmul,
+    kernel_matmul_batched,
     low_rank_kernel,
+    masked_kernel,
+    nystrom_batched,
 )
 from torchcranio.registration._cpd_mstep import (
     add_prior,
@@ -49,6 +57,16 @@ from torchcranio.registration._cpd_mstep import (
     update_nonrigid,
     update_rigid,
 )
+from torchcranio.registration._cpd_prepare import (
+    Batch,
+    Options,
+    check_float,
+    normalise,
+    normalise_batched,
+    options,
+    prepare,
+)
+from torchcranio.registration._cpd_results import AffineResult, NonrigidResult, RigidResult
 
 __all__ = [
     "rigid",
@@ -81,373 +99,144 @@ _DIRECT_LIMIT = 600
 # from 40-1000 products with G per EM iteration to 2-6.
 _PRECOND_RANK = 100
 
-
-# --------------------------------------------------------------------------------------------
-# Results
-
-
-def _unbatch(x: torch.Tensor, batched: bool) -> torch.Tensor:
-    return x if batched else x[0]
-
-
-def _points_for(result_batched: bool, points: Any, dtype: torch.dtype, dim: int):
-    pts, pb = check_points(points, "points", dims=(dim,), dtype=dtype, min_points=0)
-    return pts, (result_batched or pb)
-
-
-@dataclass
-class RigidResult:
-    """A rigid or similarity CPD result, ``points = s · source @ Rᵀ + t``.
-
-    Attributes (batched inputs give a leading B axis on each):
-        points: (M, D) transformed source, caller's units.
-        R: (D, D) rotation (det +1). s: scalar scale (1 when ``scale=False``). t: (D,) translation.
-        sigma2: final GMM variance, caller's units squared.
-        iterations: EM iterations run. converged: whether the tolerance was met.
-    """
-
-    points: torch.Tensor
-    R: torch.Tensor
-    s: torch.Tensor
-    t: torch.Tensor
-    sigma2: torch.Tensor
-    iterations: torch.Tensor
-    converged: torch.Tensor
-
-    def transform(self, points: Any) -> torch.Tensor:
-        """Apply the motion to other points: (P, D) or (B, P, D) → same layout (B when batched)."""
-        batched = self.R.dim() == 3
-        pts, out_b = _points_for(batched, points, self.R.dtype, self.R.shape[-1])
-        r = self.R if batched else self.R[None]
-        s = self.s.reshape(-1, 1, 1)
-        t = self.t.reshape(-1, 1, self.R.shape[-1])
-        return _unbatch(s * pts @ r.transpose(-1, -2) + t, out_b)
-
-
-@dataclass
-class AffineResult:
-    """An affine CPD result, ``points = source @ Bᵀ + t``.
-
-    Attributes (batched inputs give a leading B axis on each):
-        points: (M, D) transformed source. B: (D, D) linear part. t: (D,) translation.
-        sigma2, iterations, converged: as for :class:`RigidResult`.
-    """
-
-    points: torch.Tensor
-    B: torch.Tensor
-    t: torch.Tensor
-    sigma2: torch.Tensor
-    iterations: torch.Tensor
-    converged: torch.Tensor
-
-    def transform(self, points: Any) -> torch.Tensor:
-        """Apply the affine map to other points: (P, D) or (B, P, D)."""
-        batched = self.B.dim() == 3
-        pts, out_b = _points_for(batched, points, self.B.dtype, self.B.shape[-1])
-        b = self.B if batched else self.B[None]
-        t = self.t.reshape(-1, 1, self.B.shape[-1])
-        return _unbatch(pts @ b.transpose(-1, -2) + t, out_b)
-
-
-@dataclass
-class NonrigidResult:
-    """A non-rigid CPD result: the displacement field of a Gaussian kernel, in caller's units.
-
-    ``transform(z) = s · z + t + Σ_j exp(−‖z − support_j‖² / 2 width²) · W_j``: the similarity
-    ``(s, t)`` is the one between the two normalisations, ``support`` the kernel centres (the
-    source points, or the Nyström landmarks of a low-rank run), ``W`` their coefficients.
-
-    Attributes (batched inputs give a leading B axis on each):
-        points: (M, D) transformed source. W: (S, D) coefficients, target units.
-        support: (S, D) kernel centres, source units. width: kernel width β in source units.
-        s: scalar, t: (D,): the similarity part. sigma2, iterations, converged: as for rigid.
-    """
-
-    points: torch.Tensor
-    W: torch.Tensor
-    support: torch.Tensor
-    width: torch.Tensor
-    s: torch.Tensor
-    t: torch.Tensor
-    sigma2: torch.Tensor
-    iterations: torch.Tensor
-    converged: torch.Tensor
-
-    def transform(self, points: Any) -> torch.Tensor:
-        """Apply the similarity and the kernel field to other points: (P, D) or (B, P, D)."""
-        batched = self.W.dim() == 3
-        d = self.W.shape[-1]
-        pts, out_b = _points_for(batched, points, self.W.dtype, d)
-        w = self.W if batched else self.W[None]
-        sup = self.support if batched else self.support[None]
-        width = self.width.reshape(-1)
-        s = self.s.reshape(-1)
-        t = self.t.reshape(-1, d)
-        n_batch = max(pts.shape[0], w.shape[0])
-        out = []
-        for b in range(n_batch):
-            z = pts[b if pts.shape[0] > 1 else 0]
-            bb = b if w.shape[0] > 1 else 0
-            # Centre before the kernel so the exponent's expansion keeps its precision.
-            c = sup[bb].mean(0)
-            field = kernel_matmul(z - c, sup[bb] - c, w[bb], float(width[bb]))
-            out.append(s[bb] * z + t[bb] + field)
-        return _unbatch(torch.stack(out), out_b)
+# Per-pair tensors (leading B axis) that the EM carries or reads.
+_State = dict[str, Any]
+_Step = Callable[[_State, _State, Posterior], _State]
 
 
 # --------------------------------------------------------------------------------------------
-# Normalisation and validation
+# The EM loop (B pairs, normalised frame)
 
 
-def normalise(
-    points: torch.Tensor, name: str = "points"
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Centre and scale one point set: ``(points − mean) / scale``.
+def _take(value: Any, idx: torch.Tensor | None) -> Any:
+    """The active pairs' rows of a per-pair tensor or batched low-rank kernel."""
+    if idx is None:
+        return value
+    if isinstance(value, LowRankKernel):
+        return LowRankKernel(
+            q=value.q[idx], lam=value.lam[idx], support=value.support[idx],
+            extension=value.extension[idx],
+        )  # fmt: skip
+    return value[idx]
 
-    ``scale`` is the root mean squared distance to the centroid. Both are computed in float64
-    and the normalised points returned in the input dtype, so float32 data far from the origin
-    (a 1e6 offset) or at any scale (1e-8) reach the float32 E-step without cancellation.
 
-    Args:
-        points: (N, D).
-        name: the argument the points came from, for the error message.
+def _put(full: torch.Tensor, idx: torch.Tensor | None, part: torch.Tensor) -> torch.Tensor:
+    """``full`` with the active pairs' rows replaced by ``part``."""
+    if idx is None:
+        return part
+    out = full.clone()
+    out[idx] = part
+    return out
+
+
+def _em(data: _State, state: _State, opts: Options, step: _Step, prior, objective: bool):
+    """EM iterations on B pairs at once; each pair stops on its own tolerance.
+
+    ``data`` holds the per-pair constants (``x``, ``x_mask``, ``y_mask``, ``floor`` and what
+    ``step`` reads), ``state`` the evolving tensors (``ty``, ``sigma2`` in float64, and the
+    M-step's parameters). Each iteration runs on the pairs still active only, so a pair that
+    has converged keeps its values. ``step(data, state, posterior)`` returns the new state
+    (with ``ty``) of the pairs it is given.
 
     Returns:
-        ``(normalised (N, D), mean (D,), scale scalar)``; raises
-        :class:`DegenerateInputError` when all points coincide (their spread is at the rounding
-        level of their coordinates).
+        ``(state, iterations (B,), converged (B,))``.
     """
-    x = points.double()
-    mean = x.mean(0)
-    centred = x - mean
-    scale = centred.pow(2).sum(1).mean().sqrt()
-    magnitude = float(x.abs().max())
-    eps = torch.finfo(points.dtype).eps
-    if not float(scale) > 4.0 * eps * magnitude or not float(scale) > 0.0:
-        raise DegenerateInputError(
-            f"{name}: all {points.shape[0]} points coincide (RMS spread {float(scale):.3g} at "
-            f"coordinates of magnitude {magnitude:.3g}): nothing to register"
-        )
-    dtype = points.dtype
-    return (centred / scale).to(dtype), mean.to(dtype), scale.to(dtype)
-
-
-@dataclass
-class _Pair:
-    x: torch.Tensor  # (N, D) valid targets of one element
-    y: torch.Tensor  # (M, D) valid sources
-    y_all: torch.Tensor  # (M_all, D) every source row (padding included)
-    y_valid: torch.Tensor  # (M_all,) bool
-    prior: tuple[torch.Tensor, torch.Tensor] | None
-
-
-def _check_float(value: Any, name: str, low: float, high: float | None = None, *, open_low=True):
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise ParameterError(f"{name}: expected a number, got {value!r}") from exc
-    bad_low = v <= low if open_low else v < low
-    if not math.isfinite(v) or bad_low or (high is not None and v >= high):
-        rng = f"({low}, {high})" if high is not None else f"> {low}"
-        if not open_low:
-            rng = f"[{low}, {high})" if high is not None else f">= {low}"
-        raise ParameterError(f"{name}: expected a value in {rng}, got {value!r}")
-    return v
-
-
-def _mask(mask: Any, name: str, batch: int, n: int) -> torch.Tensor:
-    if mask is None:
-        return torch.ones(batch, n, dtype=torch.bool)
-    m = as_tensor(mask, name)
-    if m.dtype != torch.bool:
-        raise ShapeError(f"{name}: expected a boolean mask, got dtype {m.dtype}")
-    if m.dim() == 1:
-        m = m.expand(batch, -1)
-    if tuple(m.shape) != (batch, n):
-        raise ShapeError(f"{name}: expected shape ({batch}, {n}) or ({n},), got {tuple(m.shape)}")
-    return m
-
-
-def _prepare(
-    source: Any,
-    target: Any,
-    source_mask: Any,
-    target_mask: Any,
-    prior: Any,
-    extra_points: int,
-) -> tuple[list[_Pair], bool, torch.Tensor]:
-    ys, yb = check_points(source, "source")
-    xs, xb = check_points(target, "target")
-    dtype = torch.promote_types(ys.dtype, xs.dtype)
-    if dtype not in (torch.float32, torch.float64):
-        raise ShapeError(f"source, target: expected float32 or float64, got {dtype}")
-    ys, xs = ys.to(dtype), xs.to(dtype)
-    if ys.shape[-1] != xs.shape[-1]:
-        raise ShapeError(
-            f"source and target: expected the same dimension D, got {ys.shape[-1]} and "
-            f"{xs.shape[-1]}"
-        )
-    batch = max(ys.shape[0], xs.shape[0])
-    if ys.shape[0] not in (1, batch) or xs.shape[0] not in (1, batch):
-        raise ShapeError(
-            f"source and target: batch sizes differ, got {ys.shape[0]} and {xs.shape[0]}"
-        )
-    ys, xs = ys.expand(batch, -1, -1), xs.expand(batch, -1, -1)
-    ym = _mask(source_mask, "source_mask", batch, ys.shape[1])
-    xm = _mask(target_mask, "target_mask", batch, xs.shape[1])
-    prior_ids = None
-    if prior is not None:
-        if not isinstance(prior, (tuple, list)) or len(prior) != 2:
-            raise ParameterError("prior: expected a pair (source_ids, target_ids)")
-        sid = check_indices(prior[0], ys.shape[1], "prior[0] (source_ids)")
-        tid = check_indices(prior[1], xs.shape[1], "prior[1] (target_ids)")
-        if sid.shape != tid.shape:
-            raise ShapeError(
-                f"prior: source_ids and target_ids differ in length, got {sid.shape[0]} and "
-                f"{tid.shape[0]}"
-            )
-        prior_ids = (sid, tid)
-    d = ys.shape[-1]
-    # At least D points (D + 1 for an affine map) in each set.
-    min_points = d + extra_points
-    pairs = []
-    for b in range(batch):
-        for name, m in (("source", ym[b]), ("target", xm[b])):
-            if int(m.sum()) < min_points:
-                raise DegenerateInputError(
-                    f"{name}: expected at least {min_points} points for D = {d}, got "
-                    f"{int(m.sum())}" + (f" in batch element {b}" if batch > 1 else "")
-                )
-        pr = None
-        if prior_ids is not None:
-            sid, tid = prior_ids
-            if not bool(ym[b][sid].all() and xm[b][tid].all()):
-                raise ParameterError("prior: known pairs must refer to unmasked points")
-            # Indices into the unmasked subsets.
-            pr = ((ym[b].cumsum(0) - 1)[sid], (xm[b].cumsum(0) - 1)[tid])
-        pairs.append(_Pair(x=xs[b][xm[b]], y=ys[b][ym[b]], y_all=ys[b], y_valid=ym[b], prior=pr))
-    return pairs, (yb or xb), ys
-
-
-@dataclass
-class _Options:
-    w: float
-    max_iter: int
-    tol: float
-    sigma2: float | None
-    sigma2_min: float | None
-    prior_weight: float
-
-
-def _options(w, max_iter, tol, sigma2, sigma2_min, prior_weight) -> _Options:
-    w = _check_float(w, "w", 0.0, 1.0, open_low=False)
-    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 0:
-        raise ParameterError(f"max_iter: expected a non-negative int, got {max_iter!r}")
-    tol = _check_float(tol, "tol", 0.0, open_low=False)
-    if sigma2 is not None:
-        sigma2 = _check_float(sigma2, "sigma2", 0.0)
-    if sigma2_min is not None:
-        sigma2_min = _check_float(sigma2_min, "sigma2_min", 0.0, open_low=False)
-    prior_weight = _check_float(prior_weight, "prior_weight", 0.0)
-    return _Options(w, max_iter, tol, sigma2, sigma2_min, prior_weight)
-
-
-# --------------------------------------------------------------------------------------------
-# The EM loop (one pair, normalised frame)
-
-
-def _em(
-    x: torch.Tensor,
-    ty: torch.Tensor,
-    opts: _Options,
-    sigma2: float,
-    floor: float,
-    step: Callable[[Posterior, float], torch.Tensor],
-    prior: tuple[torch.Tensor, torch.Tensor] | None,
-    objective: bool,
-) -> tuple[torch.Tensor, float, int, bool]:
-    """EM iterations; ``step(posterior, σ²)`` runs the M-step and returns the new ``ty``."""
-    d = x.shape[1]
-    q = math.inf
-    it = 0
-    converged = False
-    while it < opts.max_iter:
-        post = e_step(x, ty, sigma2, opts.w)
-        post_m = post if prior is None else add_prior(post, x, *prior, opts.prior_weight * sigma2)
-        ty = step(post_m, sigma2)
-        ssq = float(residual_sum(x, ty, post))
-        np_ = max(float(post.np), torch.finfo(x.dtype).tiny)
-        new_sigma2 = max(ssq / (np_ * d), floor)
+    x = data["x"]
+    n_batch, _, d = x.shape
+    device = x.device
+    tiny = torch.finfo(x.dtype).tiny
+    q = torch.full((n_batch,), math.inf, dtype=torch.float64, device=device)
+    it = torch.zeros(n_batch, dtype=torch.long, device=device)
+    conv = torch.zeros(n_batch, dtype=torch.bool, device=device)
+    active = torch.full((n_batch,), opts.max_iter > 0, dtype=torch.bool, device=device)
+    while bool(active.any()):
+        idx = None if bool(active.all()) else active.nonzero()[:, 0]
+        dd = {k: _take(v, idx) for k, v in data.items()}
+        ss = {k: _take(v, idx) for k, v in state.items()}
+        s2 = ss["sigma2"]
+        post = e_step_batched(dd["x"], ss["ty"], s2, opts.w, dd["x_mask"], dd["y_mask"])
+        post_m = post if prior is None else add_prior(post, dd["x"], *prior, opts.prior_weight * s2)
+        new = step(dd, ss, post_m)
+        ssq = residual_sum(dd["x"], new["ty"], post).double()
+        np_ = post.np.double().clamp(min=tiny)
+        new["sigma2"] = torch.maximum(ssq / (np_ * d), dd["floor"])
         if objective:
-            q_new = ssq / (2.0 * sigma2) + 0.5 * d * np_ * math.log(sigma2)
-            diff = abs(q_new - q)
-            q = q_new
+            q_new = ssq / (2.0 * s2) + 0.5 * d * np_ * torch.log(s2)
+            diff = (q_new - _take(q, idx)).abs()
+            q = _put(q, idx, q_new)
         else:
-            diff = abs(new_sigma2 - sigma2)
-        sigma2 = new_sigma2
-        it += 1
-        if diff <= opts.tol:
-            converged = True
-            break
-    return ty, sigma2, it, converged
+            diff = (new["sigma2"] - s2).abs()
+        for k, v in new.items():
+            state[k] = _put(state[k], idx, v)
+        done = diff <= opts.tol
+        it_now = _take(it, idx) + 1
+        it = _put(it, idx, it_now)
+        conv = _put(conv, idx, done)
+        active = _put(active, idx, ~done & (it_now < opts.max_iter))
+    return state, it, conv
 
 
-def _frames(pair: _Pair, common_scale: bool):
-    xn, mu_x, sx = normalise(pair.x, "target")
-    yn, mu_y, sy = normalise(pair.y, "source")
+@dataclass
+class _Frames:
+    xn: torch.Tensor  # (B, N, D) normalised targets, padded rows zero
+    mu_x: torch.Tensor  # (B, D)
+    sx: torch.Tensor  # (B,)
+    yn: torch.Tensor  # (B, M, D) normalised sources, padded rows zero
+    mu_y: torch.Tensor
+    sy: torch.Tensor
+
+
+def _frames(bt: Batch, common_scale: bool) -> _Frames:
+    xn, mu_x, sx = normalise_batched(bt.x, bt.x_mask, "target")
+    yn, mu_y, sy = normalise_batched(bt.y, bt.y_mask, "source")
     if common_scale:
         # A rigid motion without scale needs one length unit for both sets.
-        yn = yn * (sy / sx)
+        yn = yn * (sy / sx)[:, None, None]
         sy = sx
-    return xn, mu_x, sx, yn, mu_y, sy
+    return _Frames(xn, mu_x, sx, yn, mu_y, sy)
 
 
-def _start_sigma2(opts: _Options, xn, tyn, sx) -> tuple[float, float]:
-    dtype = xn.dtype
-    s2 = opts.sigma2 / float(sx) ** 2 if opts.sigma2 is not None else float(initial_sigma2(xn, tyn))
-    floor = (
-        opts.sigma2_min / float(sx) ** 2 if opts.sigma2_min is not None else _SIGMA2_FLOOR[dtype]
-    )
-    return max(s2, floor), floor
+def _data(opts: Options, bt: Batch, fr: _Frames, ty0: torch.Tensor, **extra: Any):
+    """The EM's constants and starting state: σ² and its floor per pair, normalised frame."""
+    sx2 = fr.sx.double() ** 2
+    if opts.sigma2 is not None:
+        s2 = opts.sigma2 / sx2
+    else:
+        s2 = initial_sigma2(fr.xn, ty0, bt.x_mask, bt.y_mask).double()
+    if opts.sigma2_min is not None:
+        floor = opts.sigma2_min / sx2
+    else:
+        floor = torch.full_like(s2, _SIGMA2_FLOOR[fr.xn.dtype])
+    data = {"x": fr.xn, "x_mask": bt.x_mask, "y_mask": bt.y_mask, "floor": floor, **extra}
+    return data, torch.maximum(s2, floor)
 
 
-def _stack(values: list[torch.Tensor], batched: bool) -> torch.Tensor:
-    return _unbatch(torch.stack(values), batched)
+def _result(cls, bt: Batch, fr: _Frames, state: _State, it, conv, **fields: torch.Tensor):
+    """The result in the caller's units, unbatched for unbatched input."""
 
+    def ub(v: torch.Tensor) -> torch.Tensor:
+        return v if bt.batched else v[0]
 
-def _run_em(
-    opts: _Options,
-    xn: torch.Tensor,
-    ty0: torch.Tensor,
-    sx: torch.Tensor,
-    step: Callable[[Posterior, float], torch.Tensor],
-    pair: _Pair,
-    objective: bool,
-    out: dict[str, list[torch.Tensor]],
-) -> None:
-    """Run EM on one normalised pair and record σ² (caller's units), iterations, convergence."""
-    s2, floor = _start_sigma2(opts, xn, ty0, sx)
-    _, s2, it, conv = _em(xn, ty0, opts, s2, floor, step, pair.prior, objective=objective)
-    out["sigma2"].append(torch.tensor(s2 * float(sx) ** 2, dtype=xn.dtype))
-    out["it"].append(torch.tensor(it))
-    out["conv"].append(torch.tensor(conv))
-
-
-def _new_record(*keys: str) -> dict[str, list[torch.Tensor]]:
-    return {k: [] for k in (*keys, "sigma2", "it", "conv")}
-
-
-def _finish(cls, out: dict[str, list[torch.Tensor]], ys: torch.Tensor, batched: bool, *keys: str):
-    """Stack the per-element records into ``cls`` and move the source with the fitted map."""
+    sigma2 = (state["sigma2"] * fr.sx.double() ** 2).to(fr.xn.dtype)
     res = cls(
-        points=ys,
-        sigma2=_stack(out["sigma2"], batched),
-        iterations=_stack(out["it"], batched),
-        converged=_stack(out["conv"], batched),
-        **{k: _stack(out[k], batched) for k in keys},
+        points=bt.source,
+        sigma2=ub(sigma2),
+        iterations=ub(it),
+        converged=ub(conv),
+        **{k: ub(v) for k, v in fields.items()},
     )
-    res.points = res.transform(ys if batched else ys[0])
+    res.points = res.transform(ub(bt.source))
     return res
+
+
+def _init_tensor(value: Any, name: str, ref: torch.Tensor, shape: tuple[int, ...]):
+    """An ``init`` part, one for all pairs or one per pair, as (B, *shape)."""
+    t = as_tensor(value, name, dtype=ref.dtype).to(ref.device)
+    return t.reshape(-1, *shape).expand(ref.shape[0], *shape)
+
+
+def _matvec(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    return (a @ v[..., None])[..., 0]
 
 
 # --------------------------------------------------------------------------------------------
@@ -483,7 +272,8 @@ def rigid(
         prior: known pairs ``(source_ids (K,), target_ids (K,))`` into the unpadded arrays.
         prior_weight: confidence of the pairs (pycpd's 1 / e_alpha, normalised frame).
         source_mask, target_mask: (M,) / (B, M) and (N,) / (B, N) bool, True = real point.
-        init: starting ``(R (D, D), s, t (D,))``, caller's units (e.g. from a previous run).
+        init: starting ``(R (D, D), s, t (D,))``, caller's units (e.g. from a previous run);
+            each part may also carry a leading B axis (one start per pair).
 
     Returns:
         :class:`RigidResult` with ``points ≈ s · source @ Rᵀ + t`` on the target.
@@ -492,37 +282,32 @@ def rigid(
         >>> res = rigid(source, target)
         >>> moved = res.transform(other_points)
     """
-    opts = _options(w, max_iter, tol, sigma2, sigma2_min, prior_weight)
-    pairs, batched, ys = _prepare(source, target, source_mask, target_mask, prior, 0)
-    dtype = ys.dtype
-    out = _new_record("R", "s", "t")
-    for pair in pairs:
-        xn, mu_x, sx, yn, mu_y, sy = _frames(pair, common_scale=not scale)
-        d = xn.shape[1]
-        params = [
-            torch.eye(d, dtype=dtype),
-            torch.ones((), dtype=dtype),
-            torch.zeros(d, dtype=dtype),
-        ]
-        if init is not None:
-            r0 = as_tensor(init[0], "init[0] (R)", dtype=dtype).reshape(d, d)
-            s0 = float(init[1])
-            t0 = as_tensor(init[2], "init[2] (t)", dtype=dtype).reshape(d)
-            params = [r0, torch.tensor(s0 * float(sy / sx), dtype=dtype),
-                      (t0 + s0 * (r0 @ mu_y) - mu_x) / sx]  # fmt: skip
-        ty0 = params[1] * yn @ params[0].T + params[2]
+    opts = options(w, max_iter, tol, sigma2, sigma2_min, prior_weight)
+    bt = prepare(source, target, source_mask, target_mask, prior, 0)
+    fr = _frames(bt, common_scale=not scale)
+    n_batch, _, d = fr.yn.shape
+    r0 = torch.eye(d, dtype=fr.yn.dtype, device=fr.yn.device).expand(n_batch, d, d)
+    s0, t0 = torch.ones_like(fr.sx), torch.zeros_like(fr.mu_x)
+    if init is not None:
+        r_in = _init_tensor(init[0], "init[0] (R)", fr.sx, (d, d))
+        s_in = _init_tensor(init[1], "init[1] (s)", fr.sx, ())
+        t_in = _init_tensor(init[2], "init[2] (t)", fr.sx, (d,))
+        r0, s0 = r_in, s_in * (fr.sy / fr.sx)
+        t0 = (t_in + s_in[:, None] * _matvec(r_in, fr.mu_y) - fr.mu_x) / fr.sx[:, None]
+    ty0 = s0[:, None, None] * fr.yn @ r0.transpose(1, 2) + t0[:, None]
+    data, s2 = _data(opts, bt, fr, ty0, y=fr.yn)
 
-        def step(post: Posterior, _s2: float, xn=xn, yn=yn, params=params) -> torch.Tensor:
-            params[:] = update_rigid(xn, yn, post, scale=scale)
-            return params[1] * yn @ params[0].T + params[2]
+    def step(dd: _State, _ss: _State, post: Posterior) -> _State:
+        r, s, t = update_rigid(dd["x"], dd["y"], post, scale=scale)
+        ty = s[:, None, None] * dd["y"] @ r.transpose(1, 2) + t[:, None]
+        return {"R": r, "s": s, "t": t, "ty": ty}
 
-        _run_em(opts, xn, ty0, sx, step, pair, True, out)
-        r, s_n, t_n = params
-        s_c = s_n * sx / sy
-        out["R"].append(r)
-        out["s"].append(s_c)
-        out["t"].append(sx * t_n + mu_x - s_c * (r @ mu_y))
-    return _finish(RigidResult, out, ys, batched, "R", "s", "t")
+    state = {"R": r0, "s": s0, "t": t0, "ty": ty0, "sigma2": s2}
+    state, it, conv = _em(data, state, opts, step, bt.prior, objective=True)
+    r, s_n, t_n = state["R"], state["s"], state["t"]
+    s_c = s_n * fr.sx / fr.sy
+    t_c = fr.sx[:, None] * t_n + fr.mu_x - s_c[:, None] * _matvec(r, fr.mu_y)
+    return _result(RigidResult, bt, fr, state, it, conv, R=r, s=s_c, t=t_c)
 
 
 def affine(
@@ -544,41 +329,88 @@ def affine(
     Args:
         source, target, w, max_iter, tol, sigma2, sigma2_min, prior, prior_weight, source_mask,
             target_mask: as for :func:`rigid`.
-        init: starting ``(B (D, D), t (D,))``, caller's units.
+        init: starting ``(B (D, D), t (D,))``, caller's units (optionally one per pair).
 
     Returns:
         :class:`AffineResult` with ``points ≈ source @ Bᵀ + t`` on the target.
     """
-    opts = _options(w, max_iter, tol, sigma2, sigma2_min, prior_weight)
-    pairs, batched, ys = _prepare(source, target, source_mask, target_mask, prior, 1)
-    dtype = ys.dtype
-    out = _new_record("B", "t")
-    for pair in pairs:
-        xn, mu_x, sx, yn, mu_y, sy = _frames(pair, common_scale=False)
-        d = xn.shape[1]
-        sv = torch.linalg.svdvals(yn)
-        if float(sv[-1]) <= 1e3 * torch.finfo(dtype).eps * float(sv[0]):
-            raise DegenerateInputError(
-                f"source: the points span fewer than D = {d} dimensions; an affine map is "
-                "undetermined"
+    opts = options(w, max_iter, tol, sigma2, sigma2_min, prior_weight)
+    bt = prepare(source, target, source_mask, target_mask, prior, 1)
+    fr = _frames(bt, common_scale=False)
+    n_batch, _, d = fr.yn.shape
+    sv = torch.linalg.svdvals(fr.yn)
+    if bool((sv[:, -1] <= 1e3 * torch.finfo(fr.yn.dtype).eps * sv[:, 0]).any()):
+        raise DegenerateInputError(
+            f"source: the points span fewer than D = {d} dimensions; an affine map is undetermined"
+        )
+    b0 = torch.eye(d, dtype=fr.yn.dtype, device=fr.yn.device).expand(n_batch, d, d)
+    t0 = torch.zeros_like(fr.mu_x)
+    if init is not None:
+        b_in = _init_tensor(init[0], "init[0] (B)", fr.sx, (d, d))
+        t_in = _init_tensor(init[1], "init[1] (t)", fr.sx, (d,))
+        b0 = b_in * (fr.sy / fr.sx)[:, None, None]
+        t0 = (t_in + _matvec(b_in, fr.mu_y) - fr.mu_x) / fr.sx[:, None]
+    ty0 = fr.yn @ b0.transpose(1, 2) + t0[:, None]
+    data, s2 = _data(opts, bt, fr, ty0, y=fr.yn)
+
+    def step(dd: _State, _ss: _State, post: Posterior) -> _State:
+        b, t = update_affine(dd["x"], dd["y"], post)
+        return {"B": b, "t": t, "ty": dd["y"] @ b.transpose(1, 2) + t[:, None]}
+
+    state = {"B": b0, "t": t0, "ty": ty0, "sigma2": s2}
+    state, it, conv = _em(data, state, opts, step, bt.prior, objective=True)
+    b_c = state["B"] * (fr.sx / fr.sy)[:, None, None]
+    t_c = fr.sx[:, None] * state["t"] + fr.mu_x - _matvec(b_c, fr.mu_y)
+    return _result(AffineResult, bt, fr, state, it, conv, B=b_c, t=t_c)
+
+
+def _chunked(beta: float) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]:
+    """``(y, mask, V) ↦ G V`` for the masked kernel, one block of rows at a time."""
+
+    def apply(y: torch.Tensor, mask: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        mf = mask.to(y.dtype)[:, :, None]
+        return kernel_matmul_batched(y, y, v * mf, beta) * mf
+
+    return apply
+
+
+def _nonrigid_kernel(fr: _Frames, bt: Batch, beta: float, low_rank, low_rank_method, solver):
+    """The kernel (dense, low-rank or None for chunked products), the solver and the CG
+    preconditioner, one choice for the whole batch (by its largest pair)."""
+    yn, ym = fr.yn, bt.y_mask
+    n_batch, m_pad, _ = yn.shape
+    counts = ym.sum(1).tolist()
+    m_lo, m_hi = min(counts), max(counts)
+    kernel: torch.Tensor | LowRankKernel | None
+    if low_rank is not None:
+        if isinstance(low_rank, bool) or not isinstance(low_rank, int) or not 1 <= low_rank < m_lo:
+            raise ParameterError(
+                f"low_rank: expected an int in [1, {m_lo}) (M = {m_lo} source points), got "
+                f"{low_rank!r}"
             )
-        params = [torch.eye(d, dtype=dtype), torch.zeros(d, dtype=dtype)]
-        if init is not None:
-            b0 = as_tensor(init[0], "init[0] (B)", dtype=dtype).reshape(d, d)
-            t0 = as_tensor(init[1], "init[1] (t)", dtype=dtype).reshape(d)
-            params = [b0 * (sy / sx), (t0 + b0 @ mu_y - mu_x) / sx]
-        ty0 = yn @ params[0].T + params[1]
-
-        def step(post: Posterior, _s2: float, xn=xn, yn=yn, params=params) -> torch.Tensor:
-            params[:] = update_affine(xn, yn, post)
-            return yn @ params[0].T + params[1]
-
-        _run_em(opts, xn, ty0, sx, step, pair, True, out)
-        b_n, t_n = params
-        b_c = b_n * (sx / sy)
-        out["B"].append(b_c)
-        out["t"].append(sx * t_n + mu_x - b_c @ mu_y)
-    return _finish(AffineResult, out, ys, batched, "B", "t")
+        method = low_rank_method
+        if method == "auto":
+            method = "lanczos" if m_hi <= LANCZOS_AUTO_LIMIT else "nystrom"
+        if method == "lanczos":
+            kernel = exact_eigenpairs_batched(yn, ym, beta, low_rank)
+        else:
+            kernel = nystrom_batched(yn, ym, beta, [low_rank] * n_batch)
+    elif n_batch * m_pad * m_pad * yn.element_size() <= DENSE_KERNEL_BYTES:
+        kernel = masked_kernel(yn, ym, beta)
+    else:
+        kernel = None
+    use = solver
+    if use == "auto":
+        use = "direct" if (isinstance(kernel, torch.Tensor) and m_hi <= _DIRECT_LIMIT) else "cg"
+    if use == "direct" and not isinstance(kernel, torch.Tensor):
+        raise ParameterError(
+            "solver: 'direct' needs the full kernel in memory (no low_rank, M small enough)"
+        )
+    precond = None
+    if use == "cg" and not isinstance(kernel, LowRankKernel):
+        ranks = [min(_PRECOND_RANK, m_b - 1) for m_b in counts]
+        precond = nystrom_batched(yn, ym, beta, ranks)
+    return kernel, use, precond
 
 
 def nonrigid(
@@ -604,7 +436,8 @@ def nonrigid(
     """Non-rigid (coherent) CPD (Myronenko & Song 2010, Fig. 4 and §5.1 for ``low_rank``).
 
     The displacement of the normalised source is ``G W`` with the Gaussian kernel
-    ``G_ij = exp(−‖y_i − y_j‖² / 2β²)``; ``lam`` weighs its smoothness prior.
+    ``G_ij = exp(−‖y_i − y_j‖² / 2β²)``; ``lam`` weighs its smoothness prior. In a batch the
+    ``"auto"`` choices below are made once, by the largest pair.
 
     Args:
         source, target, w, max_iter, sigma2, sigma2_min, prior, prior_weight, source_mask,
@@ -613,11 +446,11 @@ def nonrigid(
         lam: regularisation weight (pycpd's alpha).
         low_rank: use the ``low_rank`` leading eigenpairs of G (None: the full kernel).
         tol: change of σ² (normalised frame) that stops EM.
-        init: (M, D) starting kernel coefficients W (the ``.W`` of an earlier full-rank run on
-            the same source, caller's units), e.g. to alternate with other steps.
-        low_rank_method: ``"lanczos"`` (ARPACK on exact kernel products), ``"nystrom"``
-            (max(4k, k + 50) random landmarks, seed 0) or ``"auto"`` (Lanczos up to 2 000
-            points, else Nyström).
+        init: (M, D) or (B, M, D) starting kernel coefficients W (the ``.W`` of an earlier
+            full-rank run on the same source, caller's units), e.g. to alternate with other steps.
+        low_rank_method: ``"lanczos"`` (the exact leading eigenpairs, from a batched dense
+            eigendecomposition of G), ``"nystrom"`` (max(4k, k + 50) random landmarks, seed 0)
+            or ``"auto"`` (exact up to 2 000 points, else Nyström).
         solver: full-kernel M-step, ``"cg"`` (warm-started conjugate gradient preconditioned
             by a rank-100 Nyström approximation of G; same solution as the dense solve),
             ``"direct"`` (dense solve, as the paper) or ``"auto"`` (direct up to 600 points).
@@ -626,103 +459,70 @@ def nonrigid(
     Returns:
         :class:`NonrigidResult`; ``result.transform(z)`` moves any points with the same field.
     """
-    opts = _options(w, max_iter, tol, sigma2, sigma2_min, prior_weight)
-    beta = _check_float(beta, "beta", 0.0)
-    lam = _check_float(lam, "lam", 0.0)
-    cg_tol = _check_float(cg_tol, "cg_tol", 0.0)
+    opts = options(w, max_iter, tol, sigma2, sigma2_min, prior_weight)
+    beta = check_float(beta, "beta", 0.0)
+    lam = check_float(lam, "lam", 0.0)
+    cg_tol = check_float(cg_tol, "cg_tol", 0.0)
     if low_rank_method not in ("auto", "lanczos", "nystrom"):
         raise ParameterError(
             f"low_rank_method: expected 'auto', 'lanczos' or 'nystrom', got {low_rank_method!r}"
         )
     if solver not in ("auto", "cg", "direct"):
         raise ParameterError(f"solver: expected 'auto', 'cg' or 'direct', got {solver!r}")
-    pairs, batched, ys = _prepare(source, target, source_mask, target_mask, prior, 0)
-    dtype = ys.dtype
-    out = _new_record("W", "support", "width", "s", "t")
-    for b, pair in enumerate(pairs):
-        xn, mu_x, sx, yn, mu_y, sy = _frames(pair, common_scale=False)
-        m, d = yn.shape
-        kernel: torch.Tensor | LowRankKernel | Callable[[torch.Tensor], torch.Tensor]
-        if low_rank is not None:
-            if (
-                isinstance(low_rank, bool)
-                or not isinstance(low_rank, int)
-                or not (1 <= low_rank < m)
-            ):
-                raise ParameterError(
-                    f"low_rank: expected an int in [1, {m}) (M = {m} source points), got "
-                    f"{low_rank!r}"
-                )
-            kernel = low_rank_kernel(yn, beta, low_rank, method=low_rank_method)
-        elif m * m * yn.element_size() <= DENSE_KERNEL_BYTES:
-            kernel = gaussian_kernel(yn, yn, beta)
-        else:
+    bt = prepare(source, target, source_mask, target_mask, prior, 0)
+    fr = _frames(bt, common_scale=False)
+    yn, ym = fr.yn, bt.y_mask
+    kernel, use, precond = _nonrigid_kernel(fr, bt, beta, low_rank, low_rank_method, solver)
+    chunked = _chunked(beta)
 
-            def kernel(v: torch.Tensor, yn=yn) -> torch.Tensor:
-                return kernel_matmul(yn, yn, v, beta)
+    def apply(dd: _State, v: torch.Tensor) -> torch.Tensor:
+        k = dd.get("kernel")
+        if isinstance(k, LowRankKernel):
+            return k.matmul(v)
+        return k @ v if k is not None else chunked(dd["y"], dd["y_mask"], v)
 
-        use = solver
-        if use == "auto":
-            use = "direct" if (isinstance(kernel, torch.Tensor) and m <= _DIRECT_LIMIT) else "cg"
-        if use == "direct" and not isinstance(kernel, torch.Tensor):
-            raise ParameterError(
-                "solver: 'direct' needs the full kernel in memory (no low_rank, M small enough)"
+    w_n = torch.zeros_like(yn)
+    extra = {"y": yn, **({} if kernel is None else {"kernel": kernel})}
+    if precond is not None:
+        extra["precond"] = precond
+    if init is not None:
+        w0 = as_tensor(init, "init (W)", dtype=yn.dtype).to(yn.device)
+        if tuple(w0.shape[-2:]) != tuple(yn.shape[1:]) or w0.dim() not in (2, 3):
+            raise ShapeError(
+                f"init: expected W of shape ({yn.shape[1]}, {yn.shape[2]}), got {tuple(w0.shape)}"
             )
-        precond = None
-        if use == "cg" and not isinstance(kernel, LowRankKernel):
-            precond = low_rank_kernel(yn, beta, min(_PRECOND_RANK, m - 1), method="nystrom")
-        w_n = torch.zeros_like(yn)
-        gw = torch.zeros_like(yn)
-        if init is not None:
-            w0 = as_tensor(init, "init (W)", dtype=dtype)
-            w0 = w0[b] if w0.dim() == 3 else w0
-            if tuple(w0.shape) != (pair.y_all.shape[0], d):
-                raise ShapeError(
-                    f"init: expected W of shape ({pair.y_all.shape[0]}, {d}), got {tuple(w0.shape)}"
-                )
-            w_n = w0[pair.y_valid] / sx
-            gw = (
-                kernel.matmul(w_n)
-                if isinstance(kernel, LowRankKernel)
-                else (kernel @ w_n if isinstance(kernel, torch.Tensor) else kernel(w_n))
-            )
-        state = {"w": w_n, "disp": gw}
-        ty0 = yn + gw
-        # CG cannot resolve residuals much below the working precision (float32: ~1e-5).
-        eff_tol = max(cg_tol, 100.0 * torch.finfo(dtype).eps)
+        w_n = w0.expand_as(yn) * ym[:, :, None] / fr.sx[:, None, None]
+    gw = apply({**extra, "y_mask": ym}, w_n)
+    # CG cannot resolve residuals much below the working precision (float32: ~1e-5).
+    eff_tol = max(cg_tol, 100.0 * torch.finfo(yn.dtype).eps)
 
-        def step(post: Posterior, s2_now: float, yn=yn, kernel=kernel, state=state, use=use,
-                 precond=precond, eff_tol=eff_tol):  # fmt: skip
-            w_new, disp = update_nonrigid(
-                yn,
-                post,
-                lam * s2_now,
-                kernel,
-                w0=state["w"],
-                solver=use,
-                cg_tol=eff_tol,
-                precond_kernel=precond,
-            )
-            state["w"], state["disp"] = w_new, disp
-            return yn + disp
+    def step(dd: _State, ss: _State, post: Posterior) -> _State:
+        k = dd.get("kernel")
+        if k is None:
 
-        _run_em(opts, xn, ty0, sx, step, pair, False, out)
-        if isinstance(kernel, LowRankKernel):
-            coef, sup = kernel.field_coefficients(state["disp"]), kernel.support
-            out["support"].append(sup * sy + mu_y)
-        else:
-            # Full kernel: one coefficient row per source row (zero on padding), so that ``.W``
-            # can start a later run on the same source.
-            coef = torch.zeros_like(pair.y_all).index_put_((pair.y_valid,), state["w"])
-            out["support"].append(pair.y_all)
-        # Back to caller's units: coefficients in target lengths, centres in the source frame.
-        out["W"].append(coef * sx)
-        out["width"].append(torch.tensor(beta * float(sy), dtype=dtype))
-        s_c = sx / sy
-        out["s"].append(s_c)
-        out["t"].append(mu_x - s_c * mu_y)
-    # Supports may differ in size across the batch: pad with zero-weight centres.
-    size = max(w_.shape[0] for w_ in out["W"])
-    for key in ("W", "support"):
-        out[key] = [torch.cat([v, v.new_zeros(size - v.shape[0], v.shape[1])]) for v in out[key]]
-    return _finish(NonrigidResult, out, ys, batched, "W", "support", "width", "s", "t")
+            def k(v: torch.Tensor) -> torch.Tensor:
+                return chunked(dd["y"], dd["y_mask"], v)
+
+        w_new, disp = update_nonrigid(
+            dd["y"], post, lam * ss["sigma2"], k, w0=ss["w"], solver=use, cg_tol=eff_tol,
+            precond_kernel=dd.get("precond"),
+        )  # fmt: skip
+        return {"w": w_new, "disp": disp, "ty": dd["y"] + disp}
+
+    data, s2 = _data(opts, bt, fr, yn + gw, **extra)
+    state = {"w": w_n, "disp": gw, "ty": yn + gw, "sigma2": s2}
+    state, it, conv = _em(data, state, opts, step, bt.prior, objective=False)
+    if isinstance(kernel, LowRankKernel):
+        coef = kernel.field_coefficients(state["disp"])
+        support = kernel.support * fr.sy[:, None, None] + fr.mu_y[:, None]
+    else:
+        # Full kernel: one coefficient row per source row (zero on padding), so that ``.W``
+        # can start a later run on the same source.
+        coef, support = state["w"] * ym[:, :, None], bt.source
+    # Back to caller's units: coefficients in target lengths, centres in the source frame.
+    s_c = fr.sx / fr.sy
+    return _result(
+        NonrigidResult, bt, fr, state, it, conv,
+        W=coef * fr.sx[:, None, None], support=support, width=beta * fr.sy, s=s_c,
+        t=fr.mu_x - s_c[:, None] * fr.mu_y,
+    )  # fmt: skip
