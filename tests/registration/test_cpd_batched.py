@@ -80,9 +80,10 @@ def test_linear_variants_batched_equal_per_pair(method: str) -> None:
         {"solver": "direct"},
         {"solver": "cg", "cg_tol": 1e-8},
         {"low_rank": 12, "low_rank_method": "lanczos"},
+        {"low_rank": 12, "low_rank_method": "eigh"},
         {"low_rank": 12, "low_rank_method": "nystrom"},
     ],
-    ids=["direct", "cg", "lanczos", "nystrom"],
+    ids=["direct", "cg", "lanczos", "eigh", "nystrom"],
 )
 def test_nonrigid_batched_equal_per_pair(options: dict) -> None:
     src, tgt, smask, tmask = PADDED
@@ -101,6 +102,15 @@ def test_nonrigid_batched_equal_per_pair(options: dict) -> None:
     assert len(set(batched.iterations.tolist())) > 1
 
 
+def test_eigh_and_lanczos_give_the_same_registration() -> None:
+    src, tgt, smask, tmask = PADDED
+    kw = {"source_mask": smask, "target_mask": tmask, "max_iter": 30, "low_rank": 12}
+    a = cpd.nonrigid(src, tgt, low_rank_method="eigh", **kw)
+    b = cpd.nonrigid(src, tgt, low_rank_method="lanczos", **kw)
+    assert torch.equal(a.iterations, b.iterations)
+    assert _max_diff(a.transform(PROBE), b.transform(PROBE)) < 1e-8
+
+
 def test_padding_values_do_not_matter() -> None:
     src, tgt, smask, tmask = PADDED
     other_src = torch.where(smask[:, :, None], src, -src)
@@ -116,7 +126,7 @@ DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("method", ["rigid", "affine", "nonrigid", "nonrigid_low_rank"])
+@pytest.mark.parametrize("method", ["rigid", "affine", "nonrigid", "nonrigid_eigh"])
 def test_device_and_dtype_follow_the_inputs(method: str, dtype: torch.dtype, device: str) -> None:
     src, tgt, smask, tmask = PADDED
     src, tgt = src.to(device, dtype), tgt.to(device, dtype)
@@ -125,7 +135,7 @@ def test_device_and_dtype_follow_the_inputs(method: str, dtype: torch.dtype, dev
         "rigid": cpd.rigid,
         "affine": cpd.affine,
         "nonrigid": cpd.nonrigid,
-        "nonrigid_low_rank": lambda *a, **k: cpd.nonrigid(*a, low_rank=12, **k),
+        "nonrigid_eigh": lambda *a, **k: cpd.nonrigid(*a, low_rank=12, low_rank_method="eigh", **k),
     }[method]
     # Few iterations: σ² stays above float32's floor, so both precisions solve the same problem.
     res = fn(src, tgt, source_mask=smask, target_mask=tmask, max_iter=8, tol=0.0)

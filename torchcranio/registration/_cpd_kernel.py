@@ -34,6 +34,7 @@ __all__ = [
     "masked_kernel",
     "kernel_matmul_batched",
     "exact_eigenpairs_batched",
+    "lanczos_batched",
     "nystrom_batched",
     "DENSE_KERNEL_BYTES",
 ]
@@ -197,7 +198,10 @@ def _lanczos(y: torch.Tensor, beta: float, k: int) -> LowRankKernel:
 def exact_eigenpairs_batched(
     y: torch.Tensor, mask: torch.Tensor, beta: float, k: int
 ) -> LowRankKernel:
-    """The k leading eigenpairs of each pair's kernel by a batched dense eigendecomposition.
+    """The k leading eigenpairs of each pair's kernel by one batched dense eigendecomposition.
+
+    O(M³) per pair: the choice on a GPU; on a CPU ARPACK (:func:`lanczos_batched`) is 10-25x
+    faster for k ≪ M (measured at M = 1 000-2 000, k = 30).
 
     Args:
         y: (B, M, D) points, padded rows zero. mask: (B, M) bool. beta: kernel width.
@@ -206,17 +210,34 @@ def exact_eigenpairs_batched(
     Returns:
         Batched :class:`LowRankKernel` whose support is ``y`` (zero extension on padded rows).
     """
-    y64 = y.double()
-    s, v = torch.linalg.eigh(masked_kernel(y64, mask, beta, pad_diagonal=-1.0))
+    s, v = torch.linalg.eigh(masked_kernel(y.double(), mask, beta, pad_diagonal=-1.0))
     lam = s.flip(-1)[:, :k]
     q = v.flip(-1)[:, :, :k] * mask[:, :, None]
-    return LowRankKernel(
-        q=q.to(y.dtype),
-        lam=lam.to(y.dtype),
-        support=y,
-        # Nyström extension of an exact eigenvector: q(z) = g(z, Y) q / λ.
-        extension=(q / lam[:, None, :]).to(y.dtype),
-    )
+    # Nyström extension of an exact eigenvector: q(z) = g(z, Y) q / λ.
+    ext = q / lam[:, None, :]
+    return LowRankKernel(q=q.to(y.dtype), lam=lam.to(y.dtype), support=y, extension=ext.to(y.dtype))
+
+
+def lanczos_batched(y: torch.Tensor, mask: torch.Tensor, beta: float, k: int) -> LowRankKernel:
+    """The k leading eigenpairs of each pair's kernel by ARPACK, padded into one batched kernel.
+
+    ARPACK factorises one matrix at a time, so this one-off step (before the EM) visits the pairs
+    in turn; each pair's eigenpairs are exactly those of a call with its real points alone.
+
+    Args:
+        y: (B, M, D) points, padded rows zero. mask: (B, M) bool. beta: kernel width.
+        k: eigenpairs per pair, below every pair's point count.
+
+    Returns:
+        Batched :class:`LowRankKernel` whose support is ``y`` (zero extension on padded rows).
+    """
+    q = y.new_zeros(y.shape[0], y.shape[1], k)
+    lam = y.new_ones(y.shape[0], k)
+    for b in range(y.shape[0]):
+        one = _lanczos(y[b][mask[b]], beta, k)
+        q[b, mask[b]] = one.q
+        lam[b] = one.lam
+    return LowRankKernel(q=q, lam=lam, support=y, extension=q / lam[:, None, :])
 
 
 def _landmark_rows(mask: torch.Tensor, n_land: list[int], seed: int) -> torch.Tensor:

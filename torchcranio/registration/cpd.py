@@ -46,6 +46,7 @@ from torchcranio.registration._cpd_kernel import (
     gaussian_kernel,
     kernel_matmul,
     kernel_matmul_batched,
+    lanczos_batched,
     low_rank_kernel,
     masked_kernel,
     nystrom_batched,
@@ -392,6 +393,8 @@ def _nonrigid_kernel(fr: _Frames, bt: Batch, beta: float, low_rank, low_rank_met
         if method == "auto":
             method = "lanczos" if m_hi <= LANCZOS_AUTO_LIMIT else "nystrom"
         if method == "lanczos":
+            kernel = lanczos_batched(yn, ym, beta, low_rank)
+        elif method == "eigh":
             kernel = exact_eigenpairs_batched(yn, ym, beta, low_rank)
         else:
             kernel = nystrom_batched(yn, ym, beta, [low_rank] * n_batch)
@@ -448,9 +451,10 @@ def nonrigid(
         tol: change of σ² (normalised frame) that stops EM.
         init: (M, D) or (B, M, D) starting kernel coefficients W (the ``.W`` of an earlier
             full-rank run on the same source, caller's units), e.g. to alternate with other steps.
-        low_rank_method: ``"lanczos"`` (the exact leading eigenpairs, from a batched dense
-            eigendecomposition of G), ``"nystrom"`` (max(4k, k + 50) random landmarks, seed 0)
-            or ``"auto"`` (exact up to 2 000 points, else Nyström).
+        low_rank_method: ``"lanczos"`` (ARPACK on exact kernel products, pair by pair before
+            the EM), ``"eigh"`` (the same eigenpairs from one batched dense eigendecomposition:
+            the GPU choice), ``"nystrom"`` (max(4k, k + 50) random landmarks, seed 0) or
+            ``"auto"`` (Lanczos up to 2 000 points, else Nyström).
         solver: full-kernel M-step, ``"cg"`` (warm-started conjugate gradient preconditioned
             by a rank-100 Nyström approximation of G; same solution as the dense solve),
             ``"direct"`` (dense solve, as the paper) or ``"auto"`` (direct up to 600 points).
@@ -463,9 +467,10 @@ def nonrigid(
     beta = check_float(beta, "beta", 0.0)
     lam = check_float(lam, "lam", 0.0)
     cg_tol = check_float(cg_tol, "cg_tol", 0.0)
-    if low_rank_method not in ("auto", "lanczos", "nystrom"):
+    if low_rank_method not in ("auto", "lanczos", "eigh", "nystrom"):
         raise ParameterError(
-            f"low_rank_method: expected 'auto', 'lanczos' or 'nystrom', got {low_rank_method!r}"
+            "low_rank_method: expected 'auto', 'lanczos', 'eigh' or 'nystrom', got "
+            f"{low_rank_method!r}"
         )
     if solver not in ("auto", "cg", "direct"):
         raise ParameterError(f"solver: expected 'auto', 'cg' or 'direct', got {solver!r}")
