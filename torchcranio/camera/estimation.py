@@ -105,7 +105,7 @@ def _check_pairs(
         check_shape(w, "weights", (b, x.shape[1]))
         if bool((w < 0).any()):
             raise DegenerateInputError("weights: expected non-negative weights")
-    n_used = (w > 0).sum(1) if w is not None else torch.full((b,), x.shape[1])
+    n_used = (w > 0).sum(1) if w is not None else torch.full((b,), x.shape[1], device=x.device)
     if bool((n_used < 4).any()):
         raise DegenerateInputError(
             f"image_points: an affine camera needs at least 4 weighted points, got "

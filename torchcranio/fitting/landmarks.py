@@ -169,7 +169,7 @@ def _check_inputs(
         raise ParameterError(f"prior: expected a number ≥ 0, got {prior!r}") from exc
     if not math.isfinite(lam) or lam < 0:
         raise ParameterError(f"prior: expected a finite number ≥ 0, got {prior!r}")
-    n_obs = (w > 0).sum(-1).expand(b) if w is not None else torch.full((b,), n_lm)
+    n_obs = (w > 0).sum(-1).expand(b) if w is not None else torch.full((b,), n_lm, device=x.device)
     need = 4 if dim == 2 else 3
     if bool((n_obs < need).any()):
         raise DegenerateInputError(

@@ -249,13 +249,14 @@ def uniform_laplacian(
     if n_vertices is None and f.numel() == 0:
         n = 0
     e = _unique_edges(f)
-    deg = torch.zeros(n, dtype=dtype).index_add_(
-        0, e.reshape(-1), torch.ones(e.numel(), dtype=dtype)
+    dev = f.device
+    deg = torch.zeros(n, dtype=dtype, device=dev).index_add_(
+        0, e.reshape(-1), torch.ones(e.numel(), dtype=dtype, device=dev)
     )
     rows = torch.cat([e[:, 0], e[:, 1]])
     cols = torch.cat([e[:, 1], e[:, 0]])
-    ones = torch.ones(rows.shape[0], dtype=dtype)
-    diag = torch.arange(n)
+    ones = torch.ones(rows.shape[0], dtype=dtype, device=dev)
+    diag = torch.arange(n, device=dev)
     if normalized:
         inv = torch.where(deg > 0, 1.0 / deg.clamp_min(1.0), torch.zeros_like(deg))
         off = ones * inv[rows]

@@ -270,7 +270,7 @@ class LinearModel(nn.Module):
         s = None
         if sym is not None:
             s = check_indices(sym, n, "sym")
-            if s.shape != (n,) or not bool((s[s] == torch.arange(n)).all()):
+            if s.shape != (n,) or not bool((s[s] == torch.arange(n, device=s.device)).all()):
                 raise ModelError("sym: expected an (N,) involution with sym[sym[i]] == i")
         self.register_buffer("sym", s)
 
@@ -692,7 +692,9 @@ class LinearModel(nn.Module):
         missing = [nm for nm in names if nm not in self.landmarks]
         if missing:
             raise ParameterError(f"names: landmarks {missing} are not defined on this model")
-        return torch.tensor([self.landmarks[nm] for nm in names], dtype=torch.long)
+        return torch.tensor(
+            [self.landmarks[nm] for nm in names], dtype=torch.long, device=self.device
+        )
 
     # -- native file format (torchcranio.io.model_files) ---------------------------------------
     def _basis_tensors(self) -> dict[str, torch.Tensor]:

@@ -71,15 +71,16 @@ def _t_gather(topo: SymmetricTopology) -> tuple[torch.Tensor, torch.Tensor]:
     """Index (N·3,) into ``[x_sym, 0]`` and sign (N·3,) such that ``T x = sign * ext[index]``."""
     n, m, s = topo.n_vertices, topo.n_pairs, topo.n_self
     zero = 3 * m + 2 * s  # position of the appended 0
-    index = torch.full((n, 3), zero, dtype=torch.long)
-    sign = torch.zeros(n, 3)
-    base = 3 * torch.arange(m)
+    dev = topo.sym.device
+    index = torch.full((n, 3), zero, dtype=torch.long, device=dev)
+    sign = torch.zeros(n, 3, device=dev)
+    base = 3 * torch.arange(m, device=dev)
     for c in range(3):
         index[topo.left, c] = base + c
         index[topo.right, c] = base + c
         sign[topo.left, c] = 1.0
         sign[topo.right, c] = -1.0 if c == 0 else 1.0
-    mid = 3 * m + 2 * torch.arange(s)
+    mid = 3 * m + 2 * torch.arange(s, device=dev)
     index[topo.self_, 1], index[topo.self_, 2] = mid, mid + 1
     sign[topo.self_, 1], sign[topo.self_, 2] = 1.0, 1.0
     return index.reshape(-1), sign.reshape(-1)
@@ -507,7 +508,7 @@ class SymmetryFactoredModel(nn.Module):
         metadata = check_mapping(metadata, "metadata", ModelError)
         sym = check_symmetry(tensors["sym"], name="tensors['sym']")
         left = check_indices(tensors["left"], sym.numel(), "tensors['left']")
-        idx = torch.arange(sym.numel())
+        idx = torch.arange(sym.numel(), device=sym.device)
         self_ = idx[sym == idx]
         covered = torch.cat([left, sym[left], self_]).unique()
         if covered.numel() != sym.numel() or 2 * left.numel() + self_.numel() != sym.numel():

@@ -55,7 +55,7 @@ class TextureMapModel(LinearModel):
                 raise ModelError(
                     f"pixels: None needs {h * w} modelled pixels, the model has {self.n_vertices}"
                 )
-            ids = torch.arange(h * w)
+            ids = torch.arange(h * w, device=self.device)
         else:
             ids = as_tensor(pixels, "pixels").long().reshape(-1)
             if ids.numel() != self.n_vertices:
