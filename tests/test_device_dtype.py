@@ -184,7 +184,7 @@ def test_symmetry_factored_model(sym_reference, device, dtype):
     model = SymmetryFactoredModel(
         *(getattr(ref, n).detach().to(device) for n in names),
         # The topology fixes which member of each pair is the "left" of the reduced vector.
-        SymmetricTopology(*(t.to(device) for t in ref.topology)),
+        SymmetricTopology(*(t.to(device) for t in (ref.sym, ref.left, ref.self_, ref.right))),
         triangles=ref.triangles.to(device),
         dtype=dtype,
     )
