@@ -19,7 +19,12 @@ import torch
 import trimesh
 
 from torchcranio import LinearModel
-from torchcranio.camera import axis_angle_to_matrix, scaled_orthographic_projection
+from torchcranio.camera import (
+    PinholeCamera,
+    ScaledOrthographicCamera,
+    axis_angle_to_matrix,
+    scaled_orthographic_projection,
+)
 from torchcranio.fitting import fit_landmarks_2d
 from torchcranio.models.profile import ProfileModel
 from torchcranio.models.symmetry_factored import SymmetryFactoredModel
@@ -115,6 +120,15 @@ def test_camera_projection(device, dtype):
     # Python-number camera parameters follow the points' device and dtype too.
     one = scaled_orthographic_projection(pts[0].to(device, dtype), aa[0].to(device), 2.0, [1, 2])
     _same_place(one, device, dtype)
+    # The camera layers put their parameters where their initial values are.
+    cam = ScaledOrthographicCamera(aa.to(device), s.to(device), t.to(device), dtype=dtype)
+    for prm in cam.parameters():
+        _same_place(prm, device, dtype)
+    _close(cam(pts.to(device, dtype)), ref, _tol(dtype))
+    pin = PinholeCamera(translation=torch.tensor([0.0, 0.0, 500.0], device=device), dtype=dtype)
+    for prm in pin.parameters():
+        _same_place(prm, device, dtype)
+    _same_place(pin(pts[0].to(device, dtype)), device, dtype)
 
 
 def test_lb_projection_onto_shifted_copy(device, dtype):

@@ -44,6 +44,11 @@ def _positive(x: Any, name: str, b: int, width: int | None, dtype: torch.dtype) 
     return v.clone()
 
 
+def _device_of(*values: Any) -> torch.device:
+    """The device of the first tensor among ``values`` (the CPU when none is a tensor)."""
+    return next((v.device for v in values if isinstance(v, torch.Tensor)), torch.device("cpu"))
+
+
 def _common_batch(sizes: set[int], names: str) -> int:
     """The one batch size above 1 among ``sizes`` (1 when every value is shared)."""
     sizes = sizes - {1}
@@ -121,6 +126,7 @@ class ScaledOrthographicCamera(_RotatedCamera):
         self.translation = nn.Parameter(
             _batch_param(_tensor(tr, "translation").to(dtype), "translation", b, 2).clone()
         )
+        self.to(_device_of(rotation, scale, translation))  # the parameters follow the inputs
 
     @property
     def s(self) -> torch.Tensor:
@@ -184,6 +190,7 @@ class PinholeCamera(_RotatedCamera):
         pp = _tensor(principal_point, "principal_point").to(dtype)
         check_finite(pp, "principal_point")
         self.principal_point = nn.Parameter(_batch_param(pp, "principal_point", b, 2).clone())
+        self.to(_device_of(rotation, translation, focal, principal_point))
 
     @property
     def focal(self) -> torch.Tensor:
