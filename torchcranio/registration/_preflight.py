@@ -262,6 +262,7 @@ OPTION_CHECKS: dict[str, Callable[[str, Any], None]] = {
     "model": _linear_model,
     "landmark_weight": _number(0.0, closed=True, none=True),
     "qc_limits": _qc_limits,
+    "units": _choice(None, "mm", "cm", "m"),
 }
 
 
