@@ -173,6 +173,13 @@ def _choice(*allowed: Any):
     return check
 
 
+def _adapt(name: str, value: Any) -> None:
+    if value not in (None, "lb", "posterior") and not isinstance(value, bool):
+        raise ParameterError(
+            f"{name}: expected true, false, null, 'lb' or 'posterior', got {value!r}"
+        )
+
+
 def _parts(name: str, value: Any) -> None:
     if value is None:
         return
@@ -188,7 +195,8 @@ def _parts(name: str, value: Any) -> None:
 # it before any scan is registered. Options of register() missing here are passed through and
 # checked when register() runs: a new option joins by adding a line.
 OPTION_CHECKS: dict[str, Callable[[str, Any], None]] = {
-    "adapt": _flag,
+    "adapt": _adapt,
+    "gp_fit": _flag,
     "parts": _parts,
     "beta": _number(0.0, none=True),
     "lam": _number(0.0, none=True),

@@ -12,6 +12,10 @@ which moves the parts' vertices to their rigidly transformed positions and carri
 the mesh along as rigidly as the Laplacian allows. The result is a starting shape for ICPD whose
 parts already sit where the scan's are: fewer ICPD loops and a lower correspondence error
 (thesis Fig. 4.12).
+
+The thesis' second adaptation, :func:`posterior_template`, is the posterior mean of a
+Gaussian-process deformation model given the landmark displacements (eq. 4.2-4.3): the template
+plus the smoothest (in the kernel's sense) deformation that takes its landmarks to the scan's.
 """
 
 from __future__ import annotations
@@ -26,7 +30,18 @@ from torchcranio._checks import as_tensor, check_indices, check_points
 from torchcranio.errors import ParameterError, ShapeError
 from torchcranio.registration.lb_projection import laplacian_editing
 
-__all__ = ["DEFAULT_PARTS", "AdaptedTemplate", "adaptive_template", "part_landmarks"]
+__all__ = [
+    "ADAPT_METHODS",
+    "DEFAULT_PARTS",
+    "AdaptedTemplate",
+    "adaptive_template",
+    "adapt_method",
+    "part_landmarks",
+    "posterior_template",
+]
+
+# register()'s ``adapt`` values: True is the thesis' default ("lb"), False or None no adaptation.
+ADAPT_METHODS = ("lb", "posterior")
 
 # Facial parts of the thesis (Fig. 4.7) and the landmarks that place each of them. Parts whose
 # region or landmarks a template lacks are skipped.
@@ -155,3 +170,64 @@ def adaptive_template(
         v, triangles, torch.cat(handles), torch.cat(targets), stiffness=stiffness
     )
     return AdaptedTemplate(out, transforms, parts)
+
+
+def adapt_method(adapt: Any) -> str | None:
+    """register()'s ``adapt`` option as "lb", "posterior" or None (True ≡ "lb", False ≡ None).
+
+    Raises:
+        ParameterError: any other value.
+    """
+    if adapt is True:
+        return "lb"
+    if adapt is False or adapt is None:
+        return None
+    if isinstance(adapt, str) and adapt in ADAPT_METHODS:
+        return adapt
+    raise ParameterError(
+        f"adapt: expected True, False, None, 'lb' or 'posterior', got {adapt!r}"
+    )
+
+
+def posterior_template(
+    vertices: Any,
+    landmark_ids: Any,
+    scan_landmarks: Any,
+    regions: Mapping[str, Any] | None = None,
+    kernel: Any = None,
+    noise: float = 1.0,
+) -> AdaptedTemplate:
+    """Adapt a globally aligned template to a scan by a GP posterior (thesis §4.3.1, eq. 4.2-4.3).
+
+    The deformation ``u`` of the template is a Gaussian process with the multi-scale,
+    per-region kernel of :class:`~torchcranio.registration.gpmm.DeformationKernel`; the landmark
+    displacements ``scan_landmarks - vertices[landmark_ids]`` are noisy observations of it, and
+    the adapted template is ``vertices + E[u | landmarks]`` (exact, not low-rank).
+
+    Args:
+        vertices: (V, 3) float tensor, millimetres, the template after the global similarity
+            alignment to the scan.
+        landmark_ids: (L,) int64 template vertex ids of the landmarks.
+        scan_landmarks: (L, 3) float tensor, millimetres, the same landmarks on the scan.
+        regions: region name → vertex ids, for the kernel's per-region weights.
+        kernel: a ``DeformationKernel``; None uses the default one.
+        noise: landmark noise variance, mm² (1 mm² ≈ landmarks placed to about 1 mm).
+
+    Returns:
+        :class:`AdaptedTemplate` (no part transforms; ``parts`` is empty).
+
+    Example:
+        >>> adapted = posterior_template(v, ids, scan_lm, regions=tpl.regions)
+    """
+    from torchcranio.registration.gpmm import gp_regression
+
+    v, batched = check_points(vertices, "vertices", dims=(3,))
+    if batched:
+        raise ShapeError(f"vertices: expected one mesh (V, 3), got shape {tuple(v.shape)}")
+    v = v[0]
+    ids = check_indices(landmark_ids, v.shape[0], "landmark_ids")
+    lm = as_tensor(scan_landmarks, "scan_landmarks", dtype=v.dtype)
+    if lm.shape != (ids.numel(), 3):
+        raise ShapeError(f"scan_landmarks: expected ({ids.numel()}, 3), got {tuple(lm.shape)}")
+    u = gp_regression(v, ids, lm - v[ids], kernel, regions, noise)
+    return AdaptedTemplate(v + u)

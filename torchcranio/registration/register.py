@@ -256,11 +256,16 @@ def _register_one(
     clock.lap("align")
 
     if method == "icpd":
-        from torchcranio.registration.adaptive_template import adaptive_template, part_landmarks
+        from torchcranio.registration.adaptive_template import (
+            adaptive_template,
+            part_landmarks,
+            posterior_template,
+        )
+        from torchcranio.registration.gpmm import gp_fit, template_basis
         from torchcranio.registration.icpd import icpd
 
         start = aligned
-        if opts["adapt"] and lm_ids is not None and template.regions:
+        if opts["adapt"] == "lb" and lm_ids is not None and template.regions:
             if lm_names is not None:
                 parts = part_landmarks(lm_names, opts["parts"])
             else:  # names unknown: a part is placed by the landmarks lying in its region
@@ -280,6 +285,15 @@ def _register_one(
             ).vertices
             stages["adapted"] = start
             clock.lap("adapt")
+        if opts["adapt"] == "posterior" and lm_ids is not None:  # eq. 4.2-4.3
+            start = posterior_template(aligned, lm_ids, lm_pos, template.regions).vertices
+            stages["adapted"] = start
+            clock.lap("adapt")
+        if opts["gp_fit"]:  # GP coefficients fitted to the scan, before ICPD and LB
+            basis = template_basis(v0, template.regions)
+            start = gp_fit(start, x, basis, lm_ids, lm_pos).vertices
+            stages["gp_fit"] = start
+            clock.lap("gp_fit")
         res = icpd(
             start,
             x,
@@ -381,7 +395,8 @@ def register(
     scan_landmarks: Any = None,
     method: str = "icpd",
     *,
-    adapt: bool = True,
+    adapt: bool | str = True,
+    gp_fit: bool = False,
     parts: Mapping[str, Sequence[str]] | None = None,
     beta: float | None = None,
     lam: float | None = None,
@@ -413,7 +428,12 @@ def register(
         scan_landmarks: (L, 3) float tensor, millimetres (or name → (3,)); for a batch, (B, L, 3)
             or a list.
         method: "icpd", "cpd_lb" or "sacpd_lb".
-        adapt: use the adaptive template (method "icpd"; needs landmarks and ``.regions``).
+        adapt: the adaptive template of method "icpd" (needs landmarks): "lb" (or True) LB
+            mesh editing of the parts (eq. 4.1; needs ``.regions``), "posterior" the GP
+            posterior mean given the landmarks (eq. 4.2-4.3), False or None none.
+        gp_fit: method "icpd" first fits a GP deformation of the (adapted) template to the scan
+            (robust closest points, coefficients regularised by the GP prior; see
+            :func:`torchcranio.registration.gpmm.gp_fit`) and starts ICPD from it.
         parts: part name → landmark names for the adaptive template (default
             :data:`torchcranio.registration.adaptive_template.DEFAULT_PARTS`).
         beta, lam: CPD-nonrigid kernel width and regularisation (CPD's normalised units;
@@ -465,10 +485,15 @@ def register(
         )
     if max_points is not None and max_points < 10:
         raise ParameterError(f"max_points: expected None or at least 10, got {max_points}")
+    from torchcranio.registration.adaptive_template import adapt_method
+
+    if gp_fit and method != "icpd":
+        raise ParameterError(f"gp_fit: available with method='icpd', got method={method!r}")
     tpl = as_mesh(_faces_first(template), "template")
     defaults = _DEFAULTS[method]
     opts = {
-        "adapt": adapt,
+        "adapt": adapt_method(adapt),
+        "gp_fit": gp_fit,
         "parts": parts,
         "beta": defaults["beta"] if beta is None else beta,
         "lam": defaults["lam"] if lam is None else lam,
