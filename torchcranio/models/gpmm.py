@@ -76,7 +76,10 @@ def basis_of(model: LinearModel) -> KLBasis:
         expect[:, :, c] = phi.T
         if not torch.allclose(comps[c::3], expect, atol=1e-10):
             raise ModelError("model: its components are not the x/y/z copies of a scalar basis")
-    lam = model.stddev.detach().to(torch.float64)[0::3].square()
+    sd = model.stddev.detach().to(torch.float64)
+    if not (torch.equal(sd[0::3], sd[1::3]) and torch.equal(sd[0::3], sd[2::3])):
+        raise ModelError("model: the x/y/z copies of a scalar basis need equal stddev")
+    lam = sd[0::3].square()
     return KLBasis(lam, phi)
 
 
