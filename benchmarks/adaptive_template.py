@@ -38,6 +38,9 @@ CONFIGS = [
     ("none+gp_fit", {"adapt": False, "gp_fit": True}),
     ("lb+gp_fit", {"adapt": "lb", "gp_fit": True}),
     ("posterior+gp_fit", {"adapt": "posterior", "gp_fit": True}),
+    # Not register() options: the adapted template straight into the LB projection, no ICPD.
+    ("lb/no-icpd", {"adapt": "lb", "skip_icpd": True}),
+    ("posterior/no-icpd", {"adapt": "posterior", "skip_icpd": True}),
 ]
 REGIONS = ("face", "cranium", "neck", "ear_l")
 
@@ -54,6 +57,31 @@ def _tce(v: torch.Tensor, tpl, sc, mask: torch.Tensor | None = None) -> float:
             reduction="median",
         )
     )
+
+
+def _without_icpd(tpl, sc, t_lm, lms, adapt: str):
+    """The similarity alignment, the adaptive template and the LB projection of register()
+    without the ICPD loops between them (same functions, same defaults)."""
+    from torchcranio.geometry.procrustes import procrustes
+    from torchcranio.registration.adaptive_template import (
+        adaptive_template,
+        part_landmarks,
+        posterior_template,
+    )
+    from torchcranio.registration.lb_projection import lb_projection
+
+    names = list(t_lm)
+    ids = torch.tensor([t_lm[n] for n in names])
+    pos = torch.stack([torch.as_tensor(lms[n], dtype=tpl.vertices.dtype) for n in names])
+    R, s, t = procrustes(tpl.vertices[ids], pos, scale=True)
+    aligned = s * tpl.vertices @ R.T + t
+    if adapt == "posterior":
+        start = posterior_template(aligned, ids, pos, tpl.regions).vertices
+    else:
+        parts = part_landmarks(names)
+        start = adaptive_template(aligned, tpl.triangles, tpl.regions, ids, pos, parts).vertices
+    out = lb_projection(start, tpl.triangles, sc.vertices, target_triangles=sc.triangles)
+    return out.vertices, start
 
 
 def main() -> None:
@@ -102,17 +130,22 @@ def main() -> None:
             print("|---|---|---|---|---|---|" + "---|" * len(REGIONS), flush=True)
         for name, kw in chosen:
             t0 = time.perf_counter()
-            res = register(tpl, sc, t_lm, lms, method="icpd", **kw)
+            if kw.get("skip_icpd"):
+                final, start = _without_icpd(tpl, sc, t_lm, lms, kw["adapt"])
+                loops = 0.0
+            else:
+                res = register(tpl, sc, t_lm, lms, method="icpd", **kw)
+                final, loops = res.vertices, res.qc["loops"]
+                start = res.stages.get("gp_fit", res.stages.get("adapted", res.stages["aligned"]))
             elapsed = time.perf_counter() - t0
-            start = res.stages.get("gp_fit", res.stages.get("adapted", res.stages["aligned"]))
             row = {
-                "loops": res.qc["loops"],
+                "loops": loops,
                 "time": elapsed,
                 "start": _tce(start, tpl, sc),
-                "tce": _tce(res.vertices, tpl, sc),
+                "tce": _tce(final, tpl, sc),
             }
             for r, mask in tri_regions.items():
-                row[r] = _tce(res.vertices, tpl, sc, mask)
+                row[r] = _tce(final, tpl, sc, mask)
             rows[name].append(row)
             print(
                 f"| {seed} | {name} | {row['loops']:.0f} | {elapsed:.1f} | {row['start']:.2f} | "

@@ -176,7 +176,7 @@ def test_gp_fit_brings_the_template_onto_a_scan(small, basis40):
     true = tpl.vertices + (basis.eigenvectors * basis.eigenvalues.sqrt()) @ coeff
     sc = scan(true, seed=1, template=tpl)
     pts = (sc.vertices - sc.translation) @ sc.rotation  # back to the template's frame
-    fit = gp_fit(tpl.vertices, pts, basis, iterations=10)
+    fit = gp_fit(tpl.vertices, pts, basis, noise=1.0, iterations=10)
 
     def to_surface(v: torch.Tensor) -> float:
         return float(point_to_surface(v, true, tpl.triangles).distance.mean())

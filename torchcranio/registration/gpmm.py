@@ -529,7 +529,7 @@ def gp_fit(
     basis: KLBasis,
     landmark_ids: Any = None,
     landmarks: Any = None,
-    noise: float = 1.0,
+    noise: float = 16.0,
     landmark_noise: float = 0.25,
     iterations: int = 10,
     trim: float | None = 2.5,
@@ -554,7 +554,10 @@ def gp_fit(
         basis: :class:`KLBasis` of the kernel on the template (Φ, λ).
         landmark_ids: optional (L,) int64 template vertex ids of landmarks.
         landmarks: optional (L, 3) their scan positions, millimetres.
-        noise: variance of a closest-point pair, mm².
+        noise: variance of a closest-point pair, mm². Closest points are biased (they pull
+            along the surface as well as onto it), so they are trusted little: 16 mm² fitted
+            better than 1 or 4 on synthetic subjects (seeds 3000-3002, no test or benchmark
+            uses them).
         landmark_noise: variance of a landmark, mm².
         iterations: closest-point / least-squares iterations.
         trim: pairs longer than this × the median pair are dropped; None keeps all.
