@@ -474,6 +474,10 @@ def register(
     """
     if method not in METHODS:
         raise ParameterError(f"method: expected one of {METHODS}, got {method!r}")
+    from torchcranio.registration.adaptive_template import adapt_method
+
+    if gp_fit and method != "icpd":
+        raise ParameterError(f"gp_fit: available with method='icpd', got method={method!r}")
     if not 0 <= w < 1:
         raise ParameterError(f"w: expected a weight in [0, 1), got {w}")
     for name, value in (("lb_stiffness", lb_stiffness), ("adapt_stiffness", adapt_stiffness)):
@@ -485,10 +489,6 @@ def register(
         )
     if max_points is not None and max_points < 10:
         raise ParameterError(f"max_points: expected None or at least 10, got {max_points}")
-    from torchcranio.registration.adaptive_template import adapt_method
-
-    if gp_fit and method != "icpd":
-        raise ParameterError(f"gp_fit: available with method='icpd', got method={method!r}")
     tpl = as_mesh(_faces_first(template), "template")
     defaults = _DEFAULTS[method]
     opts = {
