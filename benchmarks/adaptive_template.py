@@ -41,6 +41,7 @@ CONFIGS = [
     # Not register() options: the adapted template straight into the LB projection, no ICPD.
     ("lb/no-icpd", {"adapt": "lb", "skip_icpd": True}),
     ("posterior/no-icpd", {"adapt": "posterior", "skip_icpd": True}),
+    ("posterior+gp_fit/no-icpd", {"adapt": "posterior", "gp_fit": True, "skip_icpd": True}),
 ]
 REGIONS = ("face", "cranium", "neck", "ear_l")
 
@@ -59,7 +60,7 @@ def _tce(v: torch.Tensor, tpl, sc, mask: torch.Tensor | None = None) -> float:
     )
 
 
-def _without_icpd(tpl, sc, t_lm, lms, adapt: str):
+def _without_icpd(tpl, sc, t_lm, lms, adapt: str, gp_fit: bool = False):
     """The similarity alignment, the adaptive template and the LB projection of register()
     without the ICPD loops between them (same functions, same defaults)."""
     from torchcranio.geometry.procrustes import procrustes
@@ -80,6 +81,11 @@ def _without_icpd(tpl, sc, t_lm, lms, adapt: str):
     else:
         parts = part_landmarks(names)
         start = adaptive_template(aligned, tpl.triangles, tpl.regions, ids, pos, parts).vertices
+    if gp_fit:
+        from torchcranio.registration.gpmm import gp_fit as fit, template_basis
+
+        basis = template_basis(tpl.vertices, tpl.regions)
+        start = fit(start, sc.vertices, basis, ids, pos).vertices
     out = lb_projection(start, tpl.triangles, sc.vertices, target_triangles=sc.triangles)
     return out.vertices, start
 
@@ -131,7 +137,9 @@ def main() -> None:
         for name, kw in chosen:
             t0 = time.perf_counter()
             if kw.get("skip_icpd"):
-                final, start = _without_icpd(tpl, sc, t_lm, lms, kw["adapt"])
+                final, start = _without_icpd(
+                    tpl, sc, t_lm, lms, kw["adapt"], kw.get("gp_fit", False)
+                )
                 loops = 0.0
             else:
                 res = register(tpl, sc, t_lm, lms, method="icpd", **kw)
