@@ -82,7 +82,8 @@ def _without_icpd(tpl, sc, t_lm, lms, adapt: str, gp_fit: bool = False):
         parts = part_landmarks(names)
         start = adaptive_template(aligned, tpl.triangles, tpl.regions, ids, pos, parts).vertices
     if gp_fit:
-        from torchcranio.registration.gpmm import gp_fit as fit, template_basis
+        from torchcranio.registration.gpmm import gp_fit as fit
+        from torchcranio.registration.gpmm import template_basis
 
         basis = template_basis(tpl.vertices, tpl.regions)
         start = fit(start, sc.vertices, basis, ids, pos).vertices
