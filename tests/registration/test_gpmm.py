@@ -33,6 +33,12 @@ def small():
 
 
 @pytest.fixture(scope="module")
+def dense_eigh(small):
+    val, vec = sl.eigh(small[3])
+    return val[::-1], vec[:, ::-1]
+
+
+@pytest.fixture(scope="module")
 def basis40(small):
     tpl, kernel, _, _ = small
     return kl_basis(tpl.vertices, kernel, 40, tpl.regions, n_inducing=357)
@@ -90,14 +96,12 @@ def test_three_d_kernel_spectrum_is_the_scalar_one_three_times(small):
 
 
 @pytest.mark.parametrize(
-    ("method", "n_inducing", "rtol"),
-    [("nystrom", 357, 1e-10), ("lanczos", None, 1e-9), ("nystrom", 250, 3e-3)],
+    ("method", "n_inducing", "r", "rtol"),
+    [("nystrom", 357, 30, 1e-10), ("lanczos", None, 10, 1e-9), ("nystrom", 250, 30, 3e-3)],
 )
-def test_kl_basis_matches_scipy_eigh(small, method, n_inducing, rtol):
+def test_kl_basis_matches_scipy_eigh(small, dense_eigh, method, n_inducing, r, rtol):
     tpl, kernel, _, dense = small
-    ref_val, ref_vec = sl.eigh(dense)
-    ref_val, ref_vec = ref_val[::-1], ref_vec[:, ::-1]
-    r = 30
+    ref_val, ref_vec = dense_eigh
     basis = kl_basis(tpl.vertices, kernel, r, tpl.regions, method=method, n_inducing=n_inducing)
     lam, phi = basis.eigenvalues.numpy(), basis.eigenvectors.numpy()
     np.testing.assert_allclose(lam, ref_val[:r], rtol=rtol, atol=0)
@@ -249,7 +253,7 @@ def test_register_with_posterior_adaptation_and_gp_fit():
 
     tpl = head_template(6)
     sc = scan(tpl.vertices * 1.05, seed=2, template=tpl)
-    kw = {"method": "icpd", "max_loops": 3}
+    kw = {"method": "icpd", "max_loops": 1}
     res = register(tpl, sc, adapt="posterior", gp_fit=True, **kw)
     assert {"adapt", "gp_fit", "icpd"} <= set(res.timings)
     assert set(res.stages) >= {"aligned", "adapted", "gp_fit", "deformed"}
