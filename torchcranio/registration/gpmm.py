@@ -239,7 +239,9 @@ def _kernel_apply(
     vec: torch.Tensor,
     chunk: int = 2048,
 ) -> torch.Tensor:
-    """(N, k) product of the (N, M) scalar kernel with (M, k) ``vec``, ``chunk`` rows at a time."""
+    """(N, k) product of the (N, M) scalar kernel with (M, k) ``vec``, ``chunk`` rows at a time
+    (fewer when M is large: a block holds at most ~4 M entries, 32 MB in float64)."""
+    chunk = max(1, min(chunk, 4_000_000 // max(y.shape[0], 1)))
     out = torch.empty(x.shape[0], vec.shape[1], dtype=x.dtype)
     for lo in range(0, x.shape[0], chunk):
         d2 = _sqdist(x[lo : lo + chunk], y)
