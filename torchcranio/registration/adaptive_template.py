@@ -184,9 +184,7 @@ def adapt_method(adapt: Any) -> str | None:
         return None
     if isinstance(adapt, str) and adapt in ADAPT_METHODS:
         return adapt
-    raise ParameterError(
-        f"adapt: expected True, False, None, 'lb' or 'posterior', got {adapt!r}"
-    )
+    raise ParameterError(f"adapt: expected True, False, None, 'lb' or 'posterior', got {adapt!r}")
 
 
 def posterior_template(
