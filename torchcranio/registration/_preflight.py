@@ -184,6 +184,16 @@ def _parts(name: str, value: Any) -> None:
         )
 
 
+def _fine(name: str, value: Any) -> None:
+    if isinstance(value, bool) or (
+        isinstance(value, Mapping) and all(isinstance(k, str) for k in value)
+    ):
+        return
+    raise ParameterError(
+        f"{name}: expected true, false or a mapping of fine-stage options, got {value!r}"
+    )
+
+
 # Keyword option → check(name, value); the pipeline checks a configuration's options against
 # it before any scan is registered. Options of register() missing here are passed through and
 # checked when register() runs: a new option joins by adding a line.
@@ -205,6 +215,7 @@ OPTION_CHECKS: dict[str, Callable[[str, Any], None]] = {
     "max_points": _integer(10, none=True),
     "low_rank": _integer(1, none=True),
     "seed": _integer(0),
+    "fine": _fine,
 }
 
 

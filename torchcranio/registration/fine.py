@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -41,7 +41,7 @@ import torch
 from torchcranio._checks import as_tensor, check_finite, check_indices, check_points
 from torchcranio.errors import ParameterError, ShapeError
 
-__all__ = ["DEFAULT_SCHEDULE", "FineFit", "fine_fit", "flipped_triangles"]
+__all__ = ["DEFAULT_SCHEDULE", "FineFit", "fine_fit", "fine_stage", "flipped_triangles"]
 
 # Stiffness α per stage (dimensionless: L holds cotangent weights, so L·X is in millimetres).
 # Measured on the synthetic population (benchmarks/registration_accuracy.py).
@@ -110,6 +110,20 @@ def _tangents(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return t1, np.cross(n, t1)
 
 
+def _face_cross(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(F, 3) area-weighted face normals (twice the area long)."""
+    return np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+
+
+def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(V, 3) unit, area-weighted vertex normals (numpy: called once per solve)."""
+    fn = _face_cross(v, f)
+    out = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(out, f[:, k], fn)
+    return _unit(out)
+
+
 def _unit(x: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
 
@@ -139,7 +153,7 @@ def fine_fit(
     reference: Any = None,
     schedule: Sequence[float] = DEFAULT_SCHEDULE,
     iterations: int = 2,
-    landmark_weight: float = 10.0,
+    landmark_weight: float = 100.0,
     point_weight: float = 0.1,
     hold: float = 0.0,
     hold_after: int = 1,
@@ -205,11 +219,9 @@ def fine_fit(
     from torchcranio.geometry import (
         SparseLeastSquares,
         cotangent_laplacian,
-        face_normals,
         nearest_neighbours,
         point_to_surface,
         to_scipy_sparse,
-        vertex_normals,
     )
     from torchcranio.registration.lb_projection import _triangles
 
@@ -275,8 +287,8 @@ def fine_fit(
     boundary = _boundary_vertices(fnp, n_v)
     x_np = x.numpy()
     if ft is not None:
-        scan_fn = _unit(face_normals(x, ft, normalized=False).numpy())
-        scan_vn = _unit(vertex_normals(x, ft).numpy())
+        scan_fn = _unit(_face_cross(x_np, ft.numpy()))
+        scan_vn = _vertex_normals(x_np, ft.numpy())
         on_surface = np.zeros(x.shape[0], bool)
         on_surface[ft.numpy().ravel()] = True
         # Scan points on the scan's boundary have no reliable closest point on the template.
@@ -294,7 +306,7 @@ def fine_fit(
             held = current.numpy().copy()
         for _ in range(iterations):
             cur = current.numpy()
-            tpl_n = _unit(vertex_normals(current, f).numpy())
+            tpl_n = _vertex_normals(current.numpy(), fnp)
             asm.clear()
             # Template → scan: closest points and the scan's normals there.
             if ft is not None:
@@ -532,3 +544,59 @@ def _on_boundary(bary: np.ndarray, tri: np.ndarray, boundary: np.ndarray) -> np.
     # The point lies on the face spanned by its nonzero corners; it is on the boundary when
     # all of those are boundary vertices and it is not in the interior.
     return zero.any(1) & ~(inner & ~zero).any(1)
+
+
+def fine_stage(
+    vertices: torch.Tensor,
+    template: Any,
+    points: torch.Tensor,
+    triangles: torch.Tensor | None,
+    lm_ids: torch.Tensor | None,
+    lm_pos: torch.Tensor | None,
+    stages: dict[str, torch.Tensor],
+    options: bool | Mapping[str, Any],
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """The fine stage as :func:`~torchcranio.registration.register` runs it after the LB
+    projection: the stiffness term keeps the deformation of the similarity-aligned template
+    (``stages["aligned"]``) smooth; ``options`` (True or a mapping of :func:`fine_fit`
+    keywords) override the defaults. Records the input as ``stages["projected"]``.
+
+    Returns:
+        (V, 3) refined vertices and QC numbers (``fine_flipped``: triangles turned over).
+    """
+    kw = dict(options) if isinstance(options, Mapping) else {}
+    unknown = set(kw) - _STAGE_OPTIONS
+    if unknown:
+        raise ParameterError(
+            f"fine: unknown options {sorted(unknown)}; expected some of {sorted(_STAGE_OPTIONS)}"
+        )
+    stages["projected"] = vertices
+    out = fine_fit(
+        vertices,
+        template.triangles,
+        points,
+        triangles,
+        lm_ids,
+        lm_pos,
+        reference=stages.get("aligned", vertices),
+        **kw,
+    )
+    return out.vertices, {"fine_flipped": float(out.flipped.sum())}
+
+
+_STAGE_OPTIONS = {
+    "schedule",
+    "iterations",
+    "landmark_weight",
+    "point_weight",
+    "hold",
+    "hold_after",
+    "two_sided",
+    "max_distance",
+    "max_angle",
+    "max_reverse_points",
+    "affine_reference",
+    "step",
+    "cg_tol",
+    "seed",
+}

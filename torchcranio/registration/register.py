@@ -358,6 +358,15 @@ def _register_one(
         target_triangles=scan.triangles if opts["project_onto"] == "surface" else None,
     )
     clock.lap("lb_projection")
+    if opts["fine"]:  # the final non-rigid ICP stage (torchcranio.registration.fine)
+        from torchcranio.registration.fine import fine_stage
+
+        fine_v, fine_qc = fine_stage(
+            proj.vertices, template, x, scan.triangles, lm_ids, lm_pos, stages, opts["fine"]
+        )
+        proj = proj._replace(vertices=fine_v)
+        qc.update(fine_qc)
+        clock.lap("fine")
 
     from torchcranio.metrics.correspondence import landmark_error, nearest_point_error
 
@@ -398,6 +407,7 @@ def register(
     max_points: int | None = 1000,
     low_rank: int | None = 30,
     seed: int = 0,
+    fine: bool | Mapping[str, Any] = True,
 ) -> RegistrationResult | RegistrationBatch:
     """Register a template to one scan or several (thesis §4.3, §5.2, Appendix B).
 
@@ -443,6 +453,9 @@ def register(
             kernel is smooth at these widths, so a few tens of pairs lose nothing visible and
             make each M-step cheap); None uses the full kernel.
         seed: seed of that subsampling.
+        fine: run the final fine stage after the LB projection (non-rigid ICP with decreasing
+            stiffness, :func:`torchcranio.registration.fine.fine_fit`): True, False, or a
+            mapping of its options (``schedule``, ``iterations``, ...).
 
     Returns:
         A :class:`RegistrationResult` for one scan, a :class:`RegistrationBatch` for several.
@@ -452,6 +465,8 @@ def register(
         >>> res = register(tpl, scan)                 # landmarks from tpl / scan .landmarks
         >>> res.vertices.shape, res.timings, res.qc["nearest_point_error"]
     """
+    from torchcranio.registration._preflight import OPTION_CHECKS
+
     if method not in METHODS:
         raise ParameterError(f"method: expected one of {METHODS}, got {method!r}")
     if not 0 <= w < 1:
@@ -465,6 +480,7 @@ def register(
         )
     if max_points is not None and max_points < 10:
         raise ParameterError(f"max_points: expected None or at least 10, got {max_points}")
+    OPTION_CHECKS["fine"]("fine", fine)
     tpl = as_mesh(_faces_first(template), "template")
     defaults = _DEFAULTS[method]
     opts = {
@@ -485,6 +501,7 @@ def register(
         "max_points": max_points,
         "low_rank": low_rank,
         "seed": seed,
+        "fine": fine,
     }
     if opts["parts"] is None:
         from torchcranio.registration.adaptive_template import DEFAULT_PARTS

@@ -1,0 +1,188 @@
+"""The fine non-rigid ICP stage: synthetic ground truth on small spheres, trimesh's nricp_amberg
+as the peer, and its place in register()."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from torchcranio.errors import ParameterError, ShapeError
+from torchcranio.registration.fine import fine_fit, flipped_triangles
+
+trimesh = pytest.importorskip("trimesh")
+
+
+def _sphere(subdivisions: int = 3, radius: float = 80.0):
+    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return torch.tensor(s.vertices, dtype=torch.float64), torch.tensor(s.faces, dtype=torch.int64)
+
+
+def _smooth_warp(v: torch.Tensor) -> torch.Tensor:
+    """A smooth, non-affine deformation: anisotropic scale, a bend and a 12 mm 'nose' bump."""
+    u = v / v.norm(dim=1, keepdim=True)
+    out = v * torch.tensor([1.05, 0.93, 1.1]) + 6.0 * torch.stack(
+        [torch.sin(u[:, 1] * 2.0), torch.zeros_like(u[:, 0]), u[:, 0] ** 2], 1
+    )
+    bump = 12.0 * torch.exp(-(((u - torch.tensor([0.0, 0.0, 1.0])).norm(dim=1) / 0.3) ** 2))
+    return out + bump.unsqueeze(1) * u
+
+
+def _landmark_ids(v: torch.Tensor) -> torch.Tensor:
+    dirs = torch.tensor(
+        [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=v.dtype
+    )
+    return (v / v.norm(dim=1, keepdim=True) @ dirs.T).argmax(0)
+
+
+def test_a_registered_mesh_is_a_fixed_point():
+    # A mesh already on its target (the same surface, the reference itself): every term of the
+    # energy is zero there, so nothing moves.
+    v, f = _sphere(2)
+    out = fine_fit(v, f, v, f, schedule=(10.0, 1.0))
+    torch.testing.assert_close(out.vertices, v, atol=1e-6, rtol=0)
+    assert int(out.flipped.sum()) == 0
+
+
+@pytest.fixture(scope="module")
+def warped():
+    v, f = _sphere(2)
+    truth = _smooth_warp(v)
+    ids = _landmark_ids(v)
+    # A target triangulation of its own: the warped surface sampled at a finer sphere's points,
+    # so the ground truth of each template vertex is its warped position.
+    dense = trimesh.creation.icosphere(subdivisions=3, radius=80.0)
+    rot = trimesh.transformations.rotation_matrix(0.3, [1.0, 2.0, 0.5])[:3, :3]
+    tv = _smooth_warp(torch.tensor(dense.vertices @ rot.T, dtype=torch.float64))
+    tf = torch.tensor(dense.faces, dtype=torch.int64)
+    return v, f, truth, ids, tv, tf
+
+
+def test_a_known_smooth_deformation_is_recovered(warped):
+    from torchcranio.registration.lb_projection import lb_projection
+
+    v, f, truth, ids, tv, tf = warped
+    before = (v - truth).norm(dim=1)
+    out = fine_fit(v, f, tv, tf, ids, truth[ids], reference=v)
+    err = (out.vertices - truth).norm(dim=1)
+    # From a start 7 mm (median) off, to under 2 mm on a sphere of 14 mm edges (measured 1.70).
+    assert float(before.median()) > 6.0
+    assert float(err.median()) < 2.2
+    assert float(err.quantile(0.95)) < 4.5
+    # The LB projection from the same start stays about as far off as it started (6.3 mm).
+    lb = lb_projection(v, f, tv, target_triangles=tf).vertices
+    lb_err = (lb - truth).norm(dim=1)
+    assert float(err.median()) < 0.4 * float(lb_err.median())
+    # The bump's top (the +z landmark is constrained, the vertices around it are not): the LB
+    # projection leaves it 7 mm short, here it is reached to within about a third of an edge.
+    tip = (v[:, 2] > 0.9 * 80.0) & (v[:, 2] < 80.0 - 1e-6)
+    assert tip.any() and float(err[tip].max()) < 0.75 * float(lb_err[tip].max())
+    # No fold, and landmarks met.
+    assert int(out.flipped.sum()) == 0
+    assert float((out.vertices[ids] - truth[ids]).norm(dim=1).max()) < 0.5
+    assert out.history[0]["stiffness"] > out.history[-1]["stiffness"]
+
+
+def test_a_slid_start_is_put_back(warped):
+    # A start that lies on the target surface but has slid along it (a rotation about z of the
+    # true correspondence, 6° ≈ 8 mm at the equator): nearest-point errors are zero, and only
+    # the stiffness term and the landmarks can undo the slide. The point-to-plane step lets it.
+    v, f, truth, ids, tv, tf = warped
+    c, s = np.cos(0.1), np.sin(0.1)
+    rot = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=v.dtype)
+    slid = _smooth_warp(v @ rot.T)
+    before = (slid - truth).norm(dim=1)
+    plane = fine_fit(slid, f, tv, tf, ids, truth[ids], reference=v)
+    normal = fine_fit(slid, f, tv, tf, ids, truth[ids], reference=v, step="normal")
+    err_plane = (plane.vertices - truth).norm(dim=1)
+    err_normal = (normal.vertices - truth).norm(dim=1)
+    assert float(before.median()) > 5.0  # measured 7.1
+    assert float(err_plane.median()) < 0.5 * float(before.median())  # measured 2.1
+    assert float(err_plane.median()) < 0.85 * float(err_normal.median())  # measured 2.1 / 3.0
+
+
+def test_no_more_folds_than_the_start(warped):
+    # A noisy start with some folded triangles: the fine stage leaves no more folds.
+    v, f, truth, ids, tv, tf = warped
+    g = torch.Generator().manual_seed(0)
+    start = truth + 8.0 * torch.randn(truth.shape, generator=g, dtype=truth.dtype)
+    folds = int(flipped_triangles(start, v, f).sum())
+    out = fine_fit(start, f, tv, tf, ids, truth[ids], reference=v)
+    assert folds > 0
+    assert int(out.flipped.sum()) <= folds
+    assert int(out.flipped.sum()) == 0
+
+
+def test_better_than_nricp_amberg_on_a_small_case(warped):
+    # trimesh's Amberg NICP (point-to-point, per-vertex affine stiffness) from the same start
+    # with the same landmarks: the true correspondence error is lower here.
+    from trimesh.registration import nricp_amberg
+
+    v, f, truth, ids, tv, tf = warped
+    source = trimesh.Trimesh(v.numpy(), f.numpy(), process=False)
+    target = trimesh.Trimesh(tv.numpy(), tf.numpy(), process=False)
+    peer = torch.as_tensor(
+        nricp_amberg(
+            source, target, source_landmarks=ids.numpy(), target_positions=truth[ids].numpy()
+        )
+    )
+    ours = fine_fit(v, f, tv, tf, ids, truth[ids], reference=v).vertices
+    e_peer = float((peer - truth).norm(dim=1).median())
+    e_ours = float((ours - truth).norm(dim=1).median())
+    assert e_peer < 4.0  # the peer works on this case too (measured 2.94)
+    assert e_ours < 0.8 * e_peer  # measured 1.70
+
+
+def test_point_cloud_target_without_triangles(warped):
+    v, f, truth, ids, tv, _ = warped
+    out = fine_fit(v, f, tv, None, ids, truth[ids], reference=v)
+    assert float((out.vertices - truth).norm(dim=1).median()) < 2.6  # measured 2.10
+
+
+def test_fine_fit_rejects_bad_arguments(warped):
+    v, f, truth, ids, tv, tf = warped
+    with pytest.raises(ParameterError, match="schedule"):
+        fine_fit(v, f, tv, tf, schedule=())
+    with pytest.raises(ParameterError, match="schedule"):
+        fine_fit(v, f, tv, tf, schedule=(10.0, -1.0))
+    with pytest.raises(ParameterError, match="step"):
+        fine_fit(v, f, tv, tf, step="affine")
+    with pytest.raises(ParameterError, match="give both"):
+        fine_fit(v, f, tv, tf, landmark_ids=ids)
+    with pytest.raises(ShapeError, match="landmark_targets"):
+        fine_fit(v, f, tv, tf, ids, truth[:2])
+    with pytest.raises(ShapeError, match="reference"):
+        fine_fit(v, f, tv, tf, reference=v[:10])
+    with pytest.raises(ParameterError, match="iterations"):
+        fine_fit(v, f, tv, tf, iterations=0)
+
+
+def test_register_runs_the_fine_stage_by_default():
+    from torchcranio.metrics.correspondence import true_correspondence_error
+    from torchcranio.registration import register
+    from torchcranio.synthetic import population
+    from torchcranio.synthetic.scan import scan
+
+    pop = population(1, seed=3, resolution=8)
+    tpl = pop.template
+    sc = scan(pop.vertices[0], seed=2, template=tpl)
+    kw = {"method": "cpd_lb", "cpd_nonrigid": False}
+    fine = register(tpl, sc, **kw)
+    coarse = register(tpl, sc, fine=False, **kw)
+    assert "fine" in fine.timings and "fine" not in coarse.timings
+    torch.testing.assert_close(fine.stages["projected"], coarse.vertices)
+    assert fine.qc["fine_flipped"] == 0
+
+    def tce(res):
+        return float(
+            true_correspondence_error(
+                res.vertices, tpl.triangles, sc.vertices, sc.source_triangle,
+                sc.source_barycentric, reduction="median",
+            )
+        )  # fmt: skip
+
+    assert tce(fine) < 0.8 * tce(coarse)
+    with pytest.raises(ParameterError, match="fine"):
+        register(tpl, sc, fine="yes", **kw)
+    with pytest.raises(ParameterError, match="unknown options"):
+        register(tpl, sc, fine={"stifness": 3.0}, **kw)
