@@ -31,8 +31,8 @@ import numpy as np
 import torch
 import trimesh
 
-from torchcranio.building.gpa import generalized_procrustes
 from torchcranio.building.profile import build_joint_profile_model, build_profile_model
+from torchcranio.geometry.gpa import generalized_procrustes
 from torchcranio.metrics.model import compactness, generalisation, specificity
 from torchcranio.profiles import (
     VIEWS,
@@ -146,7 +146,7 @@ def speed_and_accuracy(args, data) -> None:
     try:
         import pycpd  # noqa: F401
 
-        from torchcranio.profiles.extraction import _canonical_order, _even_spacing
+        from torchcranio.outlines.extraction import _canonical_order, _even_spacing
 
         dense = _even_spacing(_canonical_order(outline.numpy()), 1.0)
         src = template.numpy() - template.numpy().mean(0) + dense.mean(0)
