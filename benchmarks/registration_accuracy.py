@@ -2,7 +2,7 @@
 
 For each subject (population seeds that no test uses; default 1000-1019), a clean full-head scan
 is registered with 12 face landmarks given (the first 12 of ``LANDMARK_NAMES``) by each method of
-``torchcranio.registration.register``, with the fine stage (the default) and without it (the
+``torchcranio.registration.register``, with the fine stage (``fine=True``) and without it (the
 same run's ``stages["projected"]``: the LB projection's output). Trimesh's non-rigid ICP
 (``nricp_amberg``, Amberg et al. 2007) runs on the same landmark-aligned template and scan in the
 same process, for time and both error directions.
@@ -101,7 +101,7 @@ def main() -> None:
         print(f"subject {seed}: template {tpl.n_vertices}, scan {sc.vertices.shape[0]} points")
         for method in methods:
             start = time.perf_counter()
-            res = register(tpl, sc, ids, lm, method=method)
+            res = register(tpl, sc, ids, lm, method=method, fine=True)
             total = time.perf_counter() - start
             fine_s = res.timings.get("fine", 0.0)
             record(method, _errors(res.stages["projected"], tpl, sc, label), total - fine_s)

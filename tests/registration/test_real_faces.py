@@ -21,7 +21,7 @@ def test_fine_stage_lowers_the_real_face_correspondence_error(shared_dir):
     spec.loader.exec_module(bench)
     faces = bench.load_faces(path)
     f = faces["triangles"]
-    v, t, lms = bench.face_template(16)
+    v, t, lms = bench.face_template(24)
     tip = lms["pronasale"]
     ra, _ = bench.register_face(v, t, tip, faces["f18"], f, "cpd_lb", 15.0)
     rb, _ = bench.register_face(v, t, tip, faces["m66"], f, "cpd_lb", 15.0)
@@ -29,9 +29,9 @@ def test_fine_stage_lowers_the_real_face_correspondence_error(shared_dir):
         ra.stages["projected"], rb.stages["projected"], faces["f18"], faces["m66"], f
     )
     fine, ok = bench.carried_error(ra.vertices, rb.vertices, faces["f18"], faces["m66"], f)
-    assert float(ok.double().mean()) > 0.85
+    assert float(ok.double().mean()) > 0.85  # measured 0.94
     # Measured: median 4.1 -> 2.5 mm, p90 7.0 -> 5.3 mm (resolution 24); targets of 1.5 / 3 mm
     # are not reached with this rough, landmark-free placement.
-    assert float(fine[ok].median()) < 3.2
+    assert float(fine[ok].median()) < 3.0
     assert float(fine[ok].quantile(0.9)) < 6.5
     assert float(fine[ok].median()) < 0.8 * float(coarse[ok_c].median())

@@ -407,7 +407,7 @@ def register(
     max_points: int | None = 1000,
     low_rank: int | None = 30,
     seed: int = 0,
-    fine: bool | Mapping[str, Any] = True,
+    fine: bool | Mapping[str, Any] = False,
 ) -> RegistrationResult | RegistrationBatch:
     """Register a template to one scan or several (thesis §4.3, §5.2, Appendix B).
 
@@ -455,7 +455,9 @@ def register(
         seed: seed of that subsampling.
         fine: run the final fine stage after the LB projection (non-rigid ICP with decreasing
             stiffness, :func:`torchcranio.registration.fine.fine_fit`): True, False, or a
-            mapping of its options (``schedule``, ``iterations``, ...).
+            mapping of its options (``schedule``, ``iterations``, ...). It halves the median
+            true correspondence error on fresh synthetic subjects
+            (``benchmarks/registration_accuracy.py``) at a few seconds a scan.
 
     Returns:
         A :class:`RegistrationResult` for one scan, a :class:`RegistrationBatch` for several.
