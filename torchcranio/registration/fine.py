@@ -22,9 +22,11 @@ The stiffness α decreases over the schedule, as in Amberg et al.: the first, st
 the whole template as a smooth deformation of R, so that a cranium that the coarse stage left
 slid along the scan is put back where the smooth deformation from the landmarks and the
 features puts it (the point-to-plane data term exerts no tangential force); the later, soft
-steps reach the tips. The hold positions h are the result of the stiff steps, so the soft steps
-move vertices across the surface only as far as the data demand it. Each step is one
-:class:`~torchcranio.geometry.SparseLeastSquares` solve over the 3V unknowns.
+steps reach the tips. The tangential hold (positions h: the result of the first stages) is
+optional and off by default: on the synthetic population it kept some of the slide that the
+stiff stages had not yet undone, and measured worse than the stiffness term alone. Each step is
+one point-to-plane solve over the 3V unknowns by conjugate gradients, preconditioned with the
+per-vertex :class:`~torchcranio.geometry.SparseLeastSquares` factorisation.
 """
 
 from __future__ import annotations
