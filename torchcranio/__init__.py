@@ -21,6 +21,7 @@ from torchcranio.errors import (
     ParameterError,
     ShapeError,
     TorchcranioError,
+    UnitsError,
 )
 from torchcranio.models.registry import MODEL_CLASSES
 from torchcranio.structures import Mesh, TextureAtlas, as_mesh
@@ -103,4 +104,5 @@ __all__ = [
     "ConvergenceError",
     "DependencyError",
     "OutputError",
+    "UnitsError",
 ]

@@ -216,6 +216,7 @@ OPTION_CHECKS: dict[str, Callable[[str, Any], None]] = {
     "low_rank": _integer(1, none=True),
     "seed": _integer(0),
     "fine": _fine,
+    "units": _choice(None, "mm", "cm", "m"),
 }
 
 
