@@ -1,6 +1,11 @@
 # Configuration of `torchcranio build` / torchcranio.pipeline.build_from_scans.
-# Relative paths are read from this file's folder. Every key but `scans` and `output` is optional;
-# the values below are the defaults.
+# Every key but `scans` and `output` is optional; the values below are the defaults, except
+# `paths_relative_to`. A fresh start: `torchcranio synth-scans scans --n 10` writes ./scans, then
+# `torchcranio build configs/build_model.yaml` writes ./build (both in the current folder).
+
+# Relative paths below are read from this file's folder (config, the default) or from the
+# folder the command runs in (cwd).
+paths_relative_to: cwd
 
 # The scans: a folder (every .obj/.ply/.stl/.off/.glb/.gltf file in it, each with a landmark file
 # <stem>.json, <stem>.pp or <stem>_landmarks.json next to it), or a list of paths, or a list of

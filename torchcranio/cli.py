@@ -1,5 +1,10 @@
 """The ``torchcranio`` command line: ``demo``, ``info MODEL``, ``export MODEL OUT.onnx``,
-``build CONFIG.yaml``, ``assess MODEL SCAN [SCAN2]``."""
+``synth-scans OUT``, ``build CONFIG.yaml``, ``assess MODEL SCAN [SCAN2]``.
+
+Exit status: 0 done; 2 bad input or a failed step (a typed :class:`TorchcranioError`); 3
+``build`` made its model but some scans failed or were rejected (``--allow-failures`` gives 0);
+130 Ctrl-C and 143 SIGTERM (finished work is kept; the same command resumes).
+"""
 
 from __future__ import annotations
 
@@ -8,6 +13,15 @@ import sys
 
 from torchcranio import __version__
 from torchcranio.errors import TorchcranioError
+
+EXIT_OK = 0
+EXIT_ERROR = 2
+EXIT_SCANS_FAILED = 3
+
+
+def _progress(quiet: bool) -> bool:
+    """A progress bar by default when stderr is a terminal; never with ``--quiet``."""
+    return not quiet and sys.stderr.isatty()
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -57,7 +71,30 @@ def _build_parser() -> argparse.ArgumentParser:
         "--executor dask",
     )
     build.add_argument("--no-resume", action="store_true", help="recompute finished scans")
-    build.add_argument("--progress", action="store_true", help="show a progress bar")
+    build.add_argument(
+        "--progress", action="store_true", help="show a progress bar even when not on a terminal"
+    )
+    build.add_argument("--quiet", action="store_true", help="no progress bar")
+    build.add_argument(
+        "--allow-failures",
+        action="store_true",
+        help=f"exit 0 when some scans failed or were rejected (default: exit {EXIT_SCANS_FAILED})",
+    )
+    synth = sub.add_parser(
+        "synth-scans",
+        help="write simulated scans of synthetic heads with landmark files (input for build)",
+    )
+    synth.add_argument("out", help="output folder (e.g. scans)")
+    synth.add_argument("--n", type=int, default=10, help="number of scans (default: %(default)s)")
+    synth.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    synth.add_argument(
+        "--resolution", type=int, default=20, help="head template resolution (default: 20)"
+    )
+    synth.add_argument("--format", choices=("ply", "obj"), default="ply", help="mesh format")
+    synth.add_argument(
+        "--landmarks", choices=("json", "pp"), default="json", help="landmark file format"
+    )
+    synth.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_assess_parser(sub)
     return parser
 
@@ -148,7 +185,7 @@ def _run_assess(args: argparse.Namespace) -> None:
         print(f"wrote {path} ({name})")
 
 
-def _run_build(args: argparse.Namespace) -> None:
+def _run_build(args: argparse.Namespace) -> int:
     from torchcranio.pipeline import build_from_scans
 
     overrides: dict = {}
@@ -163,16 +200,76 @@ def _run_build(args: argparse.Namespace) -> None:
         overrides["execution"] = execution
     if args.no_resume:
         overrides["resume"] = False
-    if args.progress:
+    if args.progress or _progress(args.quiet):
         overrides["progress"] = True
-    res = build_from_scans(args.config, **overrides)
+    try:
+        res = build_from_scans(args.config, **overrides)
+    except KeyboardInterrupt as exc:
+        saved, total = getattr(exc, "saved", None), getattr(exc, "total", None)
+        if saved is not None:
+            exc.args = (f"interrupted: {saved} of {total} scans saved; rerun the same command to "
+                        "resume",)
+        raise
+    except TorchcranioError:
+        _print_failed(_read_report_items(args, overrides))
+        raise
     s = res.report["summary"]
     print(
         f"scans {s['n_scans']}: done {s['done']}, resumed {s['resumed']}, failed {s['failed']}, "
         f"rejected {s['rejected']}"
     )
-    print(f"wrote {res.model_path} ({res.model.n_components} components)")
+    bad = _print_failed(res.items)
+    shape = getattr(res.model, "shape", res.model)
+    print(f"wrote {res.model_path} ({shape.n_components} components)")
     print(f"wrote {res.report_path}")
+    if bad and not args.allow_failures:
+        print(
+            f"torchcranio: {bad} scan(s) failed or were rejected (listed above); exit "
+            f"{EXIT_SCANS_FAILED} (--allow-failures to accept)",
+            file=sys.stderr,
+        )
+        return EXIT_SCANS_FAILED
+    return EXIT_OK
+
+
+def _print_failed(items: list[dict]) -> int:
+    """Name each failed or rejected scan with its reason; the count."""
+    bad = [r for r in items if r.get("status") in ("failed", "rejected")]
+    for r in bad:
+        reason = (r.get("error") or "").strip().splitlines()
+        print(f"  {r['status']}: {r['name']}: {reason[0] if reason else 'no reason recorded'}",
+              file=sys.stderr)
+    return len(bad)
+
+
+def _read_report_items(args: argparse.Namespace, overrides: dict) -> list[dict]:
+    """The items of the report a failed build left behind (none when it stopped before)."""
+    import json
+    from pathlib import Path
+
+    try:
+        from torchcranio.pipeline.config import load_config
+
+        out = load_config(args.config, **overrides).output
+        return json.loads((Path(out) / "report.json").read_text(encoding="utf-8"))["items"]
+    except (TorchcranioError, OSError, ValueError, KeyError, TypeError):
+        return []
+
+
+def _run_synth_scans(args: argparse.Namespace) -> None:
+    from torchcranio.pipeline.synth_scans import write_synthetic_scans
+
+    paths = write_synthetic_scans(
+        args.out,
+        args.n,
+        seed=args.seed,
+        resolution=args.resolution,
+        mesh_format=args.format,
+        landmark_format=args.landmarks,
+        progress=_progress(args.quiet),
+    )
+    print(f"wrote {len(paths)} scans with .{args.landmarks} landmarks and metadata.csv to "
+          f"{args.out}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -182,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "demo":
             from torchcranio.demo import run_demo
 
-            run_demo(out=args.out, n=args.n, seed=args.seed, progress=not args.quiet)
+            run_demo(out=args.out, n=args.n, seed=args.seed, progress=_progress(args.quiet))
         elif args.command == "info":
             from torchcranio.io import describe
 
@@ -193,23 +290,29 @@ def main(argv: list[str] | None = None) -> int:
             path = export_model_file(args.path, args.out, n_components=args.components)
             print(f"wrote {path}")
         elif args.command == "build":
-            _run_build(args)
+            return _run_build(args)
+        elif args.command == "synth-scans":
+            _run_synth_scans(args)
         elif args.command == "assess":
             _run_assess(args)
         else:
             parser.print_help()
-        return 0
+        return EXIT_OK
     except TorchcranioError as exc:
         print(f"torchcranio: error: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_ERROR
     except KeyboardInterrupt as exc:
         # Ctrl-C or SIGTERM: finished scans are kept; a rerun resumes from them.
         signum = getattr(exc, "signum", 2)
-        print(
-            f"torchcranio: interrupted ({exc or 'SIGINT'}); finished results are kept, run "
-            "again to resume",
-            file=sys.stderr,
-        )
+        text = str(exc)
+        if text.startswith("interrupted:"):
+            print(f"torchcranio: {text}", file=sys.stderr)
+        else:
+            print(
+                f"torchcranio: interrupted ({text or 'SIGINT'}); finished results are kept, "
+                "rerun the same command to resume",
+                file=sys.stderr,
+            )
         return 128 + int(signum)
 
 

@@ -295,6 +295,8 @@ def test_shipped_config_documents_the_defaults():
     for key, default in DEFAULTS.items():
         if key in ("scans", "output"):
             assert shipped[key], key  # example values
+        elif key == "paths_relative_to":
+            assert shipped[key] == "cwd"  # ./scans and ./build beside the user, not the source
         elif key == "template":
             assert shipped[key] == {"synthetic": default["synthetic"]}
         else:

@@ -272,8 +272,9 @@ def build_symmetry_factored_model(
         ``total_variance``, ``symmetric_variance`` and ``asymmetric_variance`` (mm²).
 
     Example:
-        >>> pop = torchcranio.synthetic.population(60, seed=0)
-        >>> model = build_symmetry_factored_model(pop.vertices, tmpl.sym, tmpl.triangles, 10, 10)
+        >>> fm = build_symmetry_factored_model(meshes, template.sym, template.triangles, 4, 4)
+        >>> fm.n_symmetric, fm.n_asymmetric
+        (4, 4)
     """
     x = _read(meshes)
     if isinstance(sym, SymmetricTopology):

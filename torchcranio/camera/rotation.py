@@ -35,7 +35,7 @@ def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
     result orthonormal and its gradient finite at the zero rotation. Inputs are trusted.
 
     Example:
-        >>> axis_angle_to_matrix(torch.tensor([0.0, 0.0, torch.pi / 2])).round()
+        >>> axis_angle_to_matrix(torch.tensor([0.0, 0.0, torch.pi / 2])).round() + 0.0  # no -0.
         tensor([[ 0., -1.,  0.],
                 [ 1.,  0.,  0.],
                 [ 0.,  0.,  1.]])

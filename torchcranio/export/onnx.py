@@ -301,6 +301,14 @@ def export_model_file(
         k = int(n_components)
         if k < 1:
             raise ParameterError(f"n_components: expected ≥ 1, got {k}")
+        parts = [getattr(model, "shape", None), getattr(model, "texture", None)]
+        counts = [int(p.n_components) for p in parts if hasattr(p, "n_components")]
+        if not counts and hasattr(model, "n_components"):
+            counts = [int(model.n_components)]
+        if counts and k > max(counts):
+            raise ParameterError(
+                f"n_components: {path} has {max(counts)} component(s), cannot keep {k}"
+            )
         if hasattr(model, "texture") and hasattr(model, "shape"):
             from torchcranio.models.linear import ShapeTextureModel
 

@@ -156,9 +156,9 @@ def fit_dense(
         :class:`DenseFit`.
 
     Example:
-        >>> fit = fit_dense(model, [scan_a.vertices, scan_b.vertices], trim=0.1)
+        >>> fit = fit_dense(model, [scan.vertices, pop.vertices[1]], trim=0.1, n_iter=5)
         >>> fit.vertices.shape
-        torch.Size([2, N, 3])
+        torch.Size([2, 1423, 3])
     """
     _check_model(model)
     dtype, device = model.mean.dtype, model.mean.device

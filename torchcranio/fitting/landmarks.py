@@ -349,9 +349,12 @@ def fit_landmarks_2d(
             more unknowns than equations with ``prior=0``.
 
     Example:
-        >>> fit = fit_landmarks_2d(model, landmarks_2d, model.landmark_indices(names))
+        >>> ids = model.landmark_indices()                    # (L,) vertex indices
+        >>> heads = model(torch.randn(3, model.n_components))  # (3, N, 3)
+        >>> landmarks_2d = 2.0 * heads[:, ids, :2] + 100.0    # frontal views, 2 px per mm
+        >>> fit = fit_landmarks_2d(model, landmarks_2d, ids)
         >>> fit.coeffs.shape, fit.R.shape, fit.reprojection_error.shape
-        (torch.Size([B, K]), torch.Size([B, 3, 3]), torch.Size([B]))
+        (torch.Size([3, 10]), torch.Size([3, 3, 3]), torch.Size([3]))
     """
     x, ids, w, k, lam, batched = _check_inputs(
         model, landmarks, vertex_ids, weights, n_components, prior, dim=2

@@ -207,7 +207,9 @@ def check_mesh(
 
     Example:
         >>> report = check_mesh(scan, fix=True)
-        >>> clean = report.mesh; print(report.problems())
+        >>> clean = report.mesh
+        >>> report.problems()
+        []
     """
     if tol < 0 or area_tol < 0:
         raise ParameterError(f"tol, area_tol: expected >= 0, got {tol} and {area_tol}")

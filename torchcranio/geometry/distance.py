@@ -198,8 +198,8 @@ def point_to_surface(
         almost everywhere).
 
     Example:
-        >>> d, x, t, bc = point_to_surface(registered_vertices, scan.vertices, scan.triangles)
-        >>> mean_error = d.mean()
+        >>> d, x, t, bc = point_to_surface(v, scan.vertices, scan.triangles)   # (V,) each
+        >>> mean_error = d.mean()                                             # mm
     """
     if method not in ("auto", "kdtree", "igl"):
         raise ParameterError(f"method: expected 'auto', 'kdtree' or 'igl', got {method!r}")

@@ -123,8 +123,10 @@ def cotangent_laplacian(vertices: Any, triangles: Any) -> torch.Tensor:
         (V, V) coalesced sparse COO tensor, dtype of ``vertices`` (dimensionless: cotangents).
 
     Example:
-        >>> L = cotangent_laplacian(mesh.vertices, mesh.triangles)
-        >>> smooth = torch.sparse.mm(L, mesh.vertices)  # (V, 3) mean-curvature normal × area
+        >>> L = cotangent_laplacian(v, f)
+        >>> smooth = torch.sparse.mm(L, v)  # (V, 3) mean-curvature normal × area
+        >>> smooth.shape
+        torch.Size([1423, 3])
     """
     v = check_vertices(vertices)
     f = check_triangles(triangles, v.shape[0], device=v.device)

@@ -150,7 +150,7 @@ def nearest_neighbours(query: Any, points: Any, k: int = 1, method: str = "auto"
         batched only if an input was. Distances are differentiable.
 
     Example:
-        >>> d, i = nearest_neighbours(template_vertices, scan_points)
+        >>> d, i = nearest_neighbours(v, scan_points)   # (V,) distances and indices
     """
     q, p, batched = _check_pair(query, points)
     n = p.shape[1]
@@ -176,8 +176,8 @@ class NearestNeighbourIndex:
 
     Example:
         >>> index = NearestNeighbourIndex(scan_points)
-        >>> for _ in range(iterations):
-        ...     d, i = index.query(moving_vertices)
+        >>> for step in range(3):                  # the index is built once, queried often
+        ...     d, i = index.query(v + step)
     """
 
     def __init__(self, points: Any) -> None:
@@ -216,7 +216,7 @@ def mutual_nearest_neighbours(
         :class:`MutualNeighbours` ``(mask, index, distance)``, each (…, M).
 
     Example:
-        >>> mask, j, d = mutual_nearest_neighbours(template_vertices, scan_points)
+        >>> mask, j, d = mutual_nearest_neighbours(v, scan_points)
         >>> i = mask.nonzero()[:, 0]  # template vertices constrained to scan_points[j[i]]
     """
     qa, pb, batched = _check_pair(a, b)

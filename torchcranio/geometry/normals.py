@@ -58,7 +58,9 @@ def vertex_normals(vertices: Any, triangles: Any) -> torch.Tensor:
         (V, 3) or (B, V, 3) unit normals (zero for vertices no triangle uses); differentiable.
 
     Example:
-        >>> n = vertex_normals(population_vertices, template.triangles)  # (B, V, 3)
+        >>> n = vertex_normals(meshes, template.triangles)  # (B, V, 3)
+        >>> n.shape
+        torch.Size([12, 1423, 3])
     """
     v, batched = check_points(vertices, "vertices", dims=(3,))
     f = check_triangles(triangles, v.shape[1], device=v.device)

@@ -208,9 +208,12 @@ class SparseLeastSquares:
         NumericalError: the factorisation failed.
 
     Example:
-        >>> L = cotangent_laplacian(template_vertices, triangles)
-        >>> solver = SparseLeastSquares(L, constrained_ids, lam=1.0)
-        >>> X = solver.solve(deformed_vertices, scan_points[matched_ids])  # (V, 3)
+        >>> from torchcranio.geometry import cotangent_laplacian, mutual_nearest_neighbours
+        >>> L = cotangent_laplacian(v, f)
+        >>> mask, j, _ = mutual_nearest_neighbours(v, scan_points)
+        >>> i = mask.nonzero()[:, 0]
+        >>> solver = SparseLeastSquares(L, i, lam=1.0)
+        >>> X = solver.solve(v, scan_points[j[i]])  # (V, 3)
     """
 
     def __init__(

@@ -151,7 +151,7 @@ def loop_subdivide(
         triangles: (4^iterations · F, 3) int64.
 
     Example:
-        >>> fine_v, fine_f = loop_subdivide(registered, template.triangles)  # (B, V', 3)
+        >>> fine_v, fine_f = loop_subdivide(meshes[:2], template.triangles)  # (B, V', 3)
     """
     v, batched = check_points(vertices, "vertices", dims=(3,))
     b, n, _ = v.shape

@@ -175,6 +175,10 @@ def _save_native(model: Any, path: Path) -> None:
         raise ModelError(f"{path}: model metadata is not JSON-serialisable: {exc}") from exc
     clean = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
     save_file(clean, str(path), metadata={_HEADER_KEY: text})
+    # safetensors writes its files 0600; a model file is shared like any other output.
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(path, 0o666 & ~mask)
 
 
 def _load_native(path: Path, reorthonormalise: bool = False) -> Any:

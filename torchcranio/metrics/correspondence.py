@@ -83,7 +83,7 @@ def nearest_point_error(
         () or (B,) for "mean"/"median"; (V,) or (B, V) for "none".
 
     Example:
-        >>> npe = nearest_point_error(result.vertices, scan.vertices, scan.triangles)
+        >>> npe = nearest_point_error(pop.vertices[0], scan.vertices, scan.triangles)
     """
     from torchcranio.geometry import nearest_neighbours, point_to_surface
 
@@ -335,7 +335,7 @@ def true_correspondence_error(
         (P',) distances over the P' scan points with a source, or their mean / median.
 
     Example:
-        >>> err = true_correspondence_error(res.vertices, tpl.triangles, scan.vertices,
+        >>> err = true_correspondence_error(pop.vertices[0], tpl.triangles, scan.vertices,
         ...                                 scan.source_triangle, scan.source_barycentric)
     """
     _check_reduction(reduction)

@@ -106,8 +106,9 @@ class SymmetryFactoredModel(nn.Module):
     ``requires_grad=False``; ``model.requires_grad_(True)`` makes them trainable.
 
     Example:
-        >>> model = build_symmetry_factored_model(meshes, template.sym, template.triangles)
-        >>> heads = model(torch.zeros(2, model.n_symmetric), torch.zeros(2, model.n_asymmetric))
+        >>> from torchcranio import build_symmetry_factored_model
+        >>> fm = build_symmetry_factored_model(meshes, template.sym, template.triangles)
+        >>> heads = fm(torch.zeros(2, fm.n_symmetric), torch.zeros(2, fm.n_asymmetric))
     """
 
     def __init__(

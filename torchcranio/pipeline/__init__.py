@@ -9,6 +9,7 @@ a JSON/markdown report (compactness, generalisation, specificity, per-scan QC). 
 from torchcranio.pipeline.build import BuildResult, build_from_scans
 from torchcranio.pipeline.config import BuildConfig, load_config
 from torchcranio.pipeline.jobs import read_registered, register_item
+from torchcranio.pipeline.synth_scans import write_synthetic_scans
 
 __all__ = [
     "BuildConfig",
@@ -17,4 +18,5 @@ __all__ = [
     "load_config",
     "read_registered",
     "register_item",
+    "write_synthetic_scans",
 ]

@@ -15,8 +15,10 @@ Items run in a loop by default, or in a process pool, or on a Dask cluster.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
+import sys
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -247,7 +249,7 @@ def _markdown(report: dict[str, Any]) -> str:
         "",
         "## Scans",
         "",
-        "| scan | status | NPE mean (mm) | landmark error (mm) | s | note |",
+        "| scan | status | NPE mean (mm) | landmark error (mm) | time (s) | note |",
         "|---|---|---|---|---|---|",
     ]
     for r in report["items"]:
@@ -327,7 +329,7 @@ def build_from_scans(
 
     Example:
         >>> res = build_from_scans({"scans": "scans/", "output": "out/"})   # doctest: +SKIP
-        >>> res.model.n_components, res.report["summary"]["failed"]
+        >>> res.model.n_components, res.report["summary"]["failed"]   # doctest: +SKIP
     """
     if isinstance(config, BuildConfig):
         if overrides:
@@ -355,6 +357,10 @@ def build_from_scans(
         report = _report(cfg, items, {"file": None, "error": "interrupted"}, None, start)
         with contextlib.suppress(OutputError):
             _write_report(cfg, report)
+        # What the command line tells the user: how much a rerun will resume.
+        exc = sys.exc_info()[1]
+        exc.saved = sum(r["status"] in ("done", "resumed") for r in items)  # type: ignore[union-attr]
+        exc.total = len(items)  # type: ignore[union-attr]
         raise
     items = [_qc_verdict(records[t["name"]], cfg) for t in tasks]
     x, items = _read_accepted(items, template.n_vertices)
@@ -511,11 +517,15 @@ def _model_step(
             "size": cfg.texture["size"] if cfg.texture["mode"] == "uv" else None,
         }
     metrics = None
+    model_info["fingerprint"] = _model_fingerprint(x, cfg)
     if cfg.metrics["enabled"]:
+        # A rerun over the same registered scans and settings reuses the stored metrics.
+        metrics = _stored_metrics(cfg, model_info["fingerprint"])
         try:
-            metrics = _metrics(shape_model, x, cfg, template.triangles)
-            if texture_metrics is not None:
-                metrics["texture"] = texture_metrics
+            if metrics is None:
+                metrics = _metrics(shape_model, x, cfg, template.triangles)
+                if texture_metrics is not None:
+                    metrics["texture"] = texture_metrics
         except TorchcranioError as exc:  # the model is saved; the report says what failed
             metrics = {"error": f"{type(exc).__name__}: {exc}"}
     if cfg.submodels:
@@ -525,6 +535,31 @@ def _model_step(
             cfg, x, [r["name"] for r in accepted], template
         )
     return model, model_path, model_info, metrics
+
+
+def _model_fingerprint(x: torch.Tensor, cfg: BuildConfig) -> str:
+    """A hash of what the model and its metrics depend on: the training vertex sets and the
+    model, metrics, texture and sub-model settings."""
+    h = hashlib.sha256(x.detach().to(torch.float64).contiguous().numpy().tobytes())
+    settings = {k: getattr(cfg, k, None) for k in ("model", "metrics", "texture", "submodels")}
+    h.update(json.dumps(settings, sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
+def _stored_metrics(cfg: BuildConfig, fp: str) -> dict[str, Any] | None:
+    """The metrics of the previous report in the output folder when its model fingerprint is
+    ``fp``; None when there is none, it differs, or the report cannot be read."""
+    try:
+        old = json.loads((cfg.output / REPORT_JSON).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    metrics = old.get("metrics") if isinstance(old, dict) else None
+    model = old.get("model") if isinstance(old, dict) else None
+    if not isinstance(model, dict) or model.get("fingerprint") != fp:
+        return None
+    if not isinstance(metrics, dict) or "error" in metrics or not metrics.get("compactness"):
+        return None
+    return {**metrics, "reused": True}
 
 
 def _save_model(model: Any, path: Path) -> None:

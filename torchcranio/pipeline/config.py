@@ -49,6 +49,8 @@ DEFAULTS: dict[str, Any] = {
     "resume": True,
     "save_meshes": True,
     "progress": False,
+    # Relative paths of a YAML file: from its own folder ("config") or the current one ("cwd").
+    "paths_relative_to": "config",
     # Sub-models (torchcranio.pipeline.submodels): a per-scan CSV and name → subset / region.
     "metadata": None,
     "submodels": None,
@@ -420,7 +422,7 @@ def load_config(config: str | os.PathLike | Mapping[str, Any], **overrides: Any)
 
     Example:
         >>> cfg = load_config({"scans": "scans/", "output": "out/"})   # doctest: +SKIP
-        >>> cfg.registration["method"]
+        >>> cfg.registration["method"]   # doctest: +SKIP
         'cpd_lb'
     """
     source = None
@@ -453,6 +455,13 @@ def load_config(config: str | os.PathLike | Mapping[str, Any], **overrides: Any)
         else:
             data[key] = value
     merged = _merge(DEFAULTS, data)
+    if merged["paths_relative_to"] not in ("config", "cwd"):
+        raise ParameterError(
+            "config.paths_relative_to: expected 'config' or 'cwd', got "
+            f"{merged['paths_relative_to']!r}"
+        )
+    if source is not None and merged["paths_relative_to"] == "cwd":
+        base = Path.cwd()
 
     if merged["output"] is None:
         raise ParameterError("config.output: required (the folder the job writes to)")

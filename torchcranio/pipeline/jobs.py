@@ -85,6 +85,24 @@ def _as_indices(landmarks: Mapping[str, Any], mesh: Mesh, where: Any) -> dict[st
     return out
 
 
+def _check_landmark_names(scan: str, names: Any, known: Mapping[str, Any]) -> None:
+    """A landmark name the template does not know is a typo until shown otherwise: refuse it,
+    with the closest known names, rather than drop it."""
+    import difflib
+
+    unknown = [str(n) for n in names if n not in known]
+    if not unknown:
+        return
+    hints = []
+    for n in unknown:
+        close = difflib.get_close_matches(n, [str(k) for k in known], n=3, cutoff=0.5)
+        hints.append(f"{n!r} (closest: {', '.join(close)})" if close else f"{n!r}")
+    raise ParameterError(
+        f"scan {scan!r}: unknown landmark name(s) {', '.join(hints)}; the template's are "
+        f"{sorted(known)}"
+    )
+
+
 def _as_positions(landmarks: Mapping[str, Any], vertices: torch.Tensor) -> dict[str, torch.Tensor]:
     """Scan landmarks as (3,) positions (vertex indices look up the scan's vertices)."""
     out: dict[str, torch.Tensor] = {}
@@ -321,6 +339,7 @@ def register_item(task: Mapping[str, Any]) -> dict[str, Any]:
                 )
             tpl_lms = None
             if lms is not None:
+                _check_landmark_names(name, lms, tpl.landmarks)
                 shared = [n for n in tpl.landmarks if n in lms]
                 if len(shared) < 3:
                     raise DegenerateInputError(

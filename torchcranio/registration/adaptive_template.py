@@ -114,6 +114,9 @@ def adaptive_template(
         :class:`AdaptedTemplate`; when no part can be placed its vertices are the input's.
 
     Example:
+        >>> names = list(tpl.landmarks)
+        >>> ids = [tpl.landmarks[n] for n in names]
+        >>> scan_lm = torch.stack([scan.landmarks[n] for n in names])   # (L, 3)
         >>> idx = part_landmarks(names)
         >>> adapted = adaptive_template(v, f, tpl.regions, ids, scan_lm, idx, stiffness=1.0)
     """

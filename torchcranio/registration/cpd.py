@@ -489,8 +489,8 @@ def rigid(
         :class:`RigidResult` with ``points ≈ s · source @ Rᵀ + t`` on the target.
 
     Example:
-        >>> res = rigid(source, target)
-        >>> moved = res.transform(other_points)
+        >>> res = rigid(v, scan_points)
+        >>> moved = res.transform(v[:10])             # any points, by the same motion
     """
     opts = _options(w, max_iter, tol, sigma2, sigma2_min, prior_weight)
     pairs, batched, ys = _prepare(source, target, source_mask, target_mask, prior, 0)

@@ -151,7 +151,7 @@ def lb_projection(
         DegenerateInputError: no vertex has a mutual nearest neighbour on the target.
 
     Example:
-        >>> proj = lb_projection(deformed, tpl.triangles, scan.vertices, stiffness=1.0)
+        >>> proj = lb_projection(v, tpl.triangles, scan.vertices, stiffness=1.0)
     """
     from torchcranio.errors import DegenerateInputError
     from torchcranio.geometry import cotangent_laplacian, mutual_nearest_neighbours

@@ -448,9 +448,10 @@ def register(
         A :class:`RegistrationResult` for one scan, a :class:`RegistrationBatch` for several.
 
     Example:
-        >>> tpl = torchcranio.synthetic.head_template(resolution=16)
+        >>> tpl = torchcranio.synthetic.head_template(resolution=12)
         >>> res = register(tpl, scan)                 # landmarks from tpl / scan .landmarks
-        >>> res.vertices.shape, res.timings, res.qc["nearest_point_error"]
+        >>> res.vertices.shape, "nearest_point_error" in res.qc   # and res.timings (s)
+        (torch.Size([1423, 3]), True)
     """
     if method not in METHODS:
         raise ParameterError(f"method: expected one of {METHODS}, got {method!r}")

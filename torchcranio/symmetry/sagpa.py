@@ -152,9 +152,9 @@ def sa_gpa(
         An :class:`SAGPAResult`.
 
     Example:
-        >>> res = sa_gpa(aligned_meshes)
+        >>> res = sa_gpa(meshes)
         >>> res.aligned.shape
-        torch.Size([S, N, 3])
+        torch.Size([12, 1423, 3])
     """
     x, batched = check_points(shapes, "shapes", dims=(3,))
     if not batched:

@@ -226,7 +226,7 @@ def symmetrise(
         sparse solves run on the CPU, in float64).
 
     Example:
-        >>> sym_mesh = symmetrise(aligned, template.sym, template.triangles)
+        >>> sym_mesh = symmetrise(meshes[0], template.sym, template.triangles)
     """
     v, batched = check_points(vertices, "vertices", dims=(3,))
     topo = symmetric_topology(sym)

@@ -18,6 +18,7 @@ from torchcranio.synthetic.ears import (
     ear_template,
     scaled_orthographic,
 )
+from torchcranio.synthetic.models import head_model
 from torchcranio.synthetic.population import (
     MODE_SD_MM,
     ClinicalPair,
@@ -35,6 +36,7 @@ from torchcranio.synthetic.template import LANDMARK_NAMES, REGION_NAMES, HeadTem
 __all__ = [
     "HeadTemplate",
     "head_template",
+    "head_model",
     "LANDMARK_NAMES",
     "REGION_NAMES",
     "Population",
