@@ -5,6 +5,11 @@ its landmarks and deformed onto the scan by ``torchcranio.registration.register`
 scan is simulated, the true position of every template vertex on it is known.
 
     python examples/register_scan.py --quick [--method cpd_lb|icpd|sacpd_lb]
+
+The check compares the median true correspondence error (each scan point's true place on the
+registered template against the point; thesis §4.7.1) with the README's benchmark figures
+(10 101-vertex template): 1.5 times them at the full resolution here (8 302 vertices), and twice
+them with ``--quick``, whose 1 423-vertex template cannot follow the surface as closely.
 """
 
 from __future__ import annotations
@@ -14,8 +19,13 @@ import sys
 
 import torch
 
+from torchcranio.metrics import true_correspondence_error
 from torchcranio.registration.register import register
 from torchcranio.synthetic import head_template, population, scan
+
+
+# Median true correspondence error (mm) in the README's registration benchmark.
+README_TCE_MM = {"cpd_lb": 2.15, "icpd": 1.70, "sacpd_lb": 1.64}
 
 
 def main() -> int:
@@ -23,23 +33,30 @@ def main() -> int:
     parser.add_argument("--quick", action="store_true", help="a coarse template")
     parser.add_argument("--method", default="cpd_lb", choices=("cpd_lb", "icpd", "sacpd_lb"))
     args = parser.parse_args()
-    res = 8 if args.quick else 16
+    res = 12 if args.quick else 30
     torch.set_num_threads(1)  # one registration: extra threads cost more than they give on CPU
 
     tpl = head_template(res)
     head = population(1, seed=4, resolution=res).vertices[0]
     s = scan(head, seed=2, noise=0.3, holes=("top",), density=res + 4)
     result = register(tpl, s, method=args.method)
-    truth = head @ s.rotation.T + s.translation
-    err = (result.vertices - truth).norm(dim=1)
+    tce = true_correspondence_error(
+        result.vertices, tpl.triangles, s.vertices, s.source_triangle, s.source_barycentric
+    )
+    tce = tce[torch.isfinite(tce)]  # outliers have no true place
     print(f"template {tpl.n_vertices} vertices, scan {s.vertices.shape[0]} vertices")
     print(result.summary())
+    limit = (2.0 if args.quick else 1.5) * README_TCE_MM[args.method]
+    median = float(tce.median())
     print(
-        f"correspondence error against the truth: mean {float(err.mean()):.2f} mm, "
-        f"median {float(err.median()):.2f} mm"
+        f"true correspondence error: mean {float(tce.mean()):.2f} mm, median {median:.2f} mm "
+        f"(limit {limit:.2f} mm: README {README_TCE_MM[args.method]} mm at 10 101 vertices)"
     )
-    # Vertices over the hole have no surface under them; the median measures the fit elsewhere.
-    ok = bool(torch.isfinite(result.vertices).all()) and result.qc["nearest_point_error_median"] < 1
+    ok = (
+        bool(torch.isfinite(result.vertices).all())
+        and result.qc["nearest_point_error_median"] < 1
+        and median < limit
+    )
 
     print(f"check: register_scan {'ok' if ok else 'FAILED'}")
     return 0 if ok else 1

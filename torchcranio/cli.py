@@ -207,8 +207,9 @@ def _run_build(args: argparse.Namespace) -> int:
     except KeyboardInterrupt as exc:
         saved, total = getattr(exc, "saved", None), getattr(exc, "total", None)
         if saved is not None:
-            exc.args = (f"interrupted: {saved} of {total} scans saved; rerun the same command to "
-                        "resume",)
+            exc.args = (
+                f"interrupted: {saved} of {total} scans saved; rerun the same command to resume",
+            )
         raise
     except TorchcranioError:
         _print_failed(_read_report_items(args, overrides))
@@ -237,8 +238,10 @@ def _print_failed(items: list[dict]) -> int:
     bad = [r for r in items if r.get("status") in ("failed", "rejected")]
     for r in bad:
         reason = (r.get("error") or "").strip().splitlines()
-        print(f"  {r['status']}: {r['name']}: {reason[0] if reason else 'no reason recorded'}",
-              file=sys.stderr)
+        print(
+            f"  {r['status']}: {r['name']}: {reason[0] if reason else 'no reason recorded'}",
+            file=sys.stderr,
+        )
     return len(bad)
 
 
@@ -268,8 +271,9 @@ def _run_synth_scans(args: argparse.Namespace) -> None:
         landmark_format=args.landmarks,
         progress=_progress(args.quiet),
     )
-    print(f"wrote {len(paths)} scans with .{args.landmarks} landmarks and metadata.csv to "
-          f"{args.out}")
+    print(
+        f"wrote {len(paths)} scans with .{args.landmarks} landmarks and metadata.csv to {args.out}"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

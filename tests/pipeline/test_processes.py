@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -122,6 +123,10 @@ def test_signals_cancel_pending_items_and_keep_finished_ones(scans, tmp_path, ho
         _, err = job.communicate(timeout=60)
         assert job.returncode == (143 if how == "sigterm" else 130), err.decode()
         assert "interrupted" in err.decode() and "Traceback" not in err.decode()
+        assert re.search(
+            r"interrupted: \d+ of %d scans saved; rerun the same command to resume" % N_SCANS,
+            err.decode(),
+        ), err.decode()
         alive = _none_alive(kids, within=5.0)
         assert not alive, [(p.pid, p.cmdline()) for p in alive]
         report = json.loads((out / "report.json").read_text())

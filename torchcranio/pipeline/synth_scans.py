@@ -72,8 +72,7 @@ def write_synthetic_scans(
     paths = []
     rows = []
     for i in steps:
-        s = scan(pop.vertices[i], seed=seed * 100_003 + i, noise=noise, holes=holes,
-                 atlas_size=0)
+        s = scan(pop.vertices[i], seed=seed * 100_003 + i, noise=noise, holes=holes, atlas_size=0)
         name = f"scan_{i:03d}"
         mesh_path = save_mesh((s.vertices, s.triangles), folder / f"{name}.{mesh_format}")
         save_landmarks(s.landmarks, folder / f"{name}.{landmark_format}")
