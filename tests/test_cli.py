@@ -114,3 +114,21 @@ def test_head_model_is_deterministic_and_a_copy():
     pop = population(10, seed=0, resolution=8)
     spread = lambda x: (x - x.mean(0)).norm(dim=-1).mean()  # noqa: E731
     assert abs(float(spread(b.mean) - spread(pop.vertices.mean(0)))) < 1.0
+
+
+def test_info_reads_onnx_and_gives_units(tmp_path, capsys):
+    import torchcranio as tc
+    from torchcranio.synthetic import head_model
+
+    path = tmp_path / "m.safetensors"
+    tc.save(head_model(n=10, resolution=8, n_components=3), path)
+    assert main(["info", str(path)]) == 0
+    assert "stddev (mm, over all vertices): first" in capsys.readouterr().out
+    assert main(["export", str(path), str(tmp_path / "m.onnx")]) == 0
+    capsys.readouterr()
+    assert main(["info", str(tmp_path / "m.onnx")]) == 0
+    out = capsys.readouterr().out
+    assert "format: onnx" in out and "input coeffs: (batch, 3)" in out
+    (tmp_path / "bad.onnx").write_bytes(b"not a graph")
+    assert main(["info", str(tmp_path / "bad.onnx")]) == 2
+    assert "not an ONNX model" in capsys.readouterr().err

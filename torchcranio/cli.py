@@ -46,7 +46,9 @@ def _build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
     demo.add_argument("--quiet", action="store_true", help="no progress display")
 
-    info = sub.add_parser("info", help="print a summary of a model file (.mat, .h5, .safetensors)")
+    info = sub.add_parser(
+        "info", help="print a summary of a model file (.mat, .h5, .safetensors, .onnx)"
+    )
     info.add_argument("path", help="model file")
 
     export = sub.add_parser("export", help="export a model file to ONNX")
@@ -259,6 +261,34 @@ def _read_report_items(args: argparse.Namespace, overrides: dict) -> list[dict]:
         return []
 
 
+def _describe_onnx(path: str) -> str:
+    """Inputs, outputs and metadata of an exported ONNX graph."""
+    from pathlib import Path
+
+    import onnx
+
+    from torchcranio.errors import FileFormatError
+
+    if not Path(path).is_file():
+        raise FileFormatError(f"{path}: no such file")
+    try:
+        graph = onnx.load(path, load_external_data=False)
+    except Exception as exc:  # onnx raises DecodeError and friends for damaged files
+        raise FileFormatError(f"{path}: not an ONNX model ({exc})") from exc
+
+    def dims(value) -> str:
+        shape = value.type.tensor_type.shape.dim
+        return "(" + ", ".join(d.dim_param or str(d.dim_value) for d in shape) + ")"
+
+    opsets = ", ".join(f"{o.domain or 'ai.onnx'} {o.version}" for o in graph.opset_import)
+    lines = [path, "  format: onnx", f"  opset: {opsets}"]
+    lines += [f"  input {v.name}: {dims(v)}" for v in graph.graph.input]
+    lines += [f"  output {v.name}: {dims(v)}" for v in graph.graph.output]
+    for prop in graph.metadata_props:
+        lines.append(f"  {prop.key}: {prop.value[:120]}")
+    return "\n".join(lines)
+
+
 def _run_synth_scans(args: argparse.Namespace) -> None:
     from torchcranio.pipeline.synth_scans import write_synthetic_scans
 
@@ -285,9 +315,12 @@ def main(argv: list[str] | None = None) -> int:
 
             run_demo(out=args.out, n=args.n, seed=args.seed, progress=_progress(args.quiet))
         elif args.command == "info":
-            from torchcranio.io import describe
+            if str(args.path).lower().endswith(".onnx"):
+                print(_describe_onnx(args.path))
+            else:
+                from torchcranio.io import describe
 
-            print(describe(args.path))
+                print(describe(args.path))
         elif args.command == "export":
             from torchcranio.export.onnx import export_model_file
 

@@ -367,7 +367,13 @@ def describe(path: str | os.PathLike) -> str:
             + (", weighted" if getattr(sub, "weights", None) is not None else "")
         )
         sd = sub.stddev.detach()
-        lines.append(f"    stddev: first {float(sd[0]):.4g}, last {float(sd[-1]):.4g}")
+        # Coefficients are in SDs; an SD is the length of the mode's displacement over all
+        # vertices (mm for shape, RGB in [0, 1] for texture; area-weighted when weighted).
+        unit = "RGB units" if label == "texture" else "mm"
+        lines.append(
+            f"    stddev ({unit}, over all vertices): first {float(sd[0]):.4g}, "
+            f"last {float(sd[-1]):.4g}"
+        )
         lines.append(f"    cumulative variance: {marks}")
         tri = getattr(sub, "triangles", None)
         if tri is not None:
