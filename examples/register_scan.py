@@ -23,7 +23,6 @@ from torchcranio.metrics import true_correspondence_error
 from torchcranio.registration.register import register
 from torchcranio.synthetic import head_template, population, scan
 
-
 # Median true correspondence error (mm) in the README's registration benchmark.
 README_TCE_MM = {"cpd_lb": 2.15, "icpd": 1.70, "sacpd_lb": 1.64}
 

@@ -124,7 +124,7 @@ def test_signals_cancel_pending_items_and_keep_finished_ones(scans, tmp_path, ho
         assert job.returncode == (143 if how == "sigterm" else 130), err.decode()
         assert "interrupted" in err.decode() and "Traceback" not in err.decode()
         assert re.search(
-            r"interrupted: \d+ of %d scans saved; rerun the same command to resume" % N_SCANS,
+            rf"interrupted: \d+ of {N_SCANS} scans saved; rerun the same command to resume",
             err.decode(),
         ), err.decode()
         alive = _none_alive(kids, within=5.0)
