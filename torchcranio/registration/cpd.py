@@ -489,8 +489,8 @@ def rigid(
         :class:`RigidResult` with ``points ≈ s · source @ Rᵀ + t`` on the target.
 
     Example:
-        >>> res = rigid(v, scan_points)
-        >>> moved = res.transform(v[:10])             # any points, by the same motion
+        >>> res = rigid(v[::8], scan_points[::8])      # a subsample is enough for a rigid motion
+        >>> moved = res.transform(v)                  # any points, by the same motion
     """
     opts = _options(w, max_iter, tol, sigma2, sigma2_min, prior_weight)
     pairs, batched, ys = _prepare(source, target, source_mask, target_mask, prior, 0)

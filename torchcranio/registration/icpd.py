@@ -104,7 +104,7 @@ def icpd(
         :class:`ICPDResult`.
 
     Example:
-        >>> res = icpd(v, scan.vertices, beta=0.5, lam=1.0, max_loops=2)
+        >>> res = icpd(v, scan.vertices, beta=0.5, lam=1.0)  # minutes on a CPU  # doctest: +SKIP
     """
     from torchcranio.geometry import NearestNeighbourIndex
     from torchcranio.registration import cpd

@@ -340,7 +340,7 @@ def sacpd(
         rounding level) and ``points @ R.T + t`` on the target.
 
     Example:
-        >>> res = sacpd(tpl.vertices, scan_points, tpl.sym)
+        >>> res = sacpd(tpl.vertices, scan_points, tpl.sym, max_iter=2, max_points=500)
         >>> fitted = res.on_target()
     """
     y, batched = check_points(template, "template", dims=(3,), min_points=4)
