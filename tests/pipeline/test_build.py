@@ -246,9 +246,12 @@ def test_yaml_config_and_cli(first_run, scans, tmp_path, capsys):
     path.write_text(yaml.safe_dump(_config(folder, out)))
     cfg = load_config(path)
     assert cfg.output == out and cfg.registration["options"] == {"max_points": 2000}
-    assert main(["build", str(path)]) == 0  # everything but the corrupt scan is resumed
-    text = capsys.readouterr().out
-    assert "model.safetensors" in text and "failed 1" in text
+    # Everything but the corrupt scan is resumed; the corrupt one is named, status 3.
+    assert main(["build", str(path)]) == 3
+    captured = capsys.readouterr()
+    assert "model.safetensors" in captured.out and "failed 1" in captured.out
+    assert "failed: broken: FileFormatError" in captured.err
+    assert main(["build", str(path), "--allow-failures"]) == 0
     assert os.path.getsize(out / "report.md") > 0
 
 
