@@ -23,6 +23,7 @@ from torchcranio.synthetic.ears import (
     mirror_ear,
     to_canonical_right,
 )
+from torchcranio.synthetic.models import head_model
 from torchcranio.synthetic.population import (
     MODE_SD_MM,
     ClinicalPair,
@@ -40,6 +41,7 @@ from torchcranio.synthetic.template import LANDMARK_NAMES, REGION_NAMES, HeadTem
 __all__ = [
     "HeadTemplate",
     "head_template",
+    "head_model",
     "LANDMARK_NAMES",
     "REGION_NAMES",
     "Population",
