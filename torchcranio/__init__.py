@@ -21,6 +21,7 @@ from torchcranio.errors import (
     ParameterError,
     ShapeError,
     TorchcranioError,
+    UnitsError,
 )
 from torchcranio.models.registry import MODEL_CLASSES
 from torchcranio.structures import Mesh, TextureAtlas, as_mesh
@@ -45,6 +46,8 @@ _LAZY: dict[str, str] = {
     "fit_dense": "torchcranio.fitting.dense",
     "register": "torchcranio.registration.register",
     "build_from_scans": "torchcranio.pipeline.build",
+    "build_ear_model": "torchcranio.pipeline.ear",
+    "merge_ear_model": "torchcranio.pipeline.ear",
 }
 _SUBMODULES = {
     "analysis",
@@ -103,4 +106,5 @@ __all__ = [
     "ConvergenceError",
     "DependencyError",
     "OutputError",
+    "UnitsError",
 ]

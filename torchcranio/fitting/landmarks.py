@@ -169,7 +169,7 @@ def _check_inputs(
         raise ParameterError(f"prior: expected a number ≥ 0, got {prior!r}") from exc
     if not math.isfinite(lam) or lam < 0:
         raise ParameterError(f"prior: expected a finite number ≥ 0, got {prior!r}")
-    n_obs = (w > 0).sum(-1).expand(b) if w is not None else torch.full((b,), n_lm)
+    n_obs = (w > 0).sum(-1).expand(b) if w is not None else torch.full((b,), n_lm, device=x.device)
     need = 4 if dim == 2 else 3
     if bool((n_obs < need).any()):
         raise DegenerateInputError(
@@ -349,9 +349,12 @@ def fit_landmarks_2d(
             more unknowns than equations with ``prior=0``.
 
     Example:
-        >>> fit = fit_landmarks_2d(model, landmarks_2d, model.landmark_indices(names))
+        >>> ids = model.landmark_indices()                    # (L,) vertex indices
+        >>> heads = model(torch.randn(3, model.n_components))  # (3, N, 3)
+        >>> landmarks_2d = 2.0 * heads[:, ids, :2] + 100.0    # frontal views, 2 px per mm
+        >>> fit = fit_landmarks_2d(model, landmarks_2d, ids)
         >>> fit.coeffs.shape, fit.R.shape, fit.reprojection_error.shape
-        (torch.Size([B, K]), torch.Size([B, 3, 3]), torch.Size([B]))
+        (torch.Size([3, 10]), torch.Size([3, 3, 3]), torch.Size([3]))
     """
     x, ids, w, k, lam, batched = _check_inputs(
         model, landmarks, vertex_ids, weights, n_components, prior, dim=2

@@ -10,14 +10,20 @@ from torchcranio.synthetic.cohorts import SURGICAL_CORRECTIONS, scaphocephaly_co
 from torchcranio.synthetic.ears import (
     EAR_LANDMARK_NAMES,
     EAR_PARAMETERS,
+    EAR_TO_HEAD,
+    EarCollection,
     EarLandmarks2D,
     EarPopulation,
     EarTemplate,
+    ear_collection,
     ear_landmarks_2d,
     ear_population,
     ear_template,
-    scaled_orthographic,
+    from_canonical_right,
+    mirror_ear,
+    to_canonical_right,
 )
+from torchcranio.synthetic.models import head_model
 from torchcranio.synthetic.population import (
     MODE_SD_MM,
     ClinicalPair,
@@ -35,6 +41,7 @@ from torchcranio.synthetic.template import LANDMARK_NAMES, REGION_NAMES, HeadTem
 __all__ = [
     "HeadTemplate",
     "head_template",
+    "head_model",
     "LANDMARK_NAMES",
     "REGION_NAMES",
     "Population",
@@ -59,7 +66,12 @@ __all__ = [
     "ear_population",
     "EarLandmarks2D",
     "ear_landmarks_2d",
-    "scaled_orthographic",
+    "EarCollection",
+    "ear_collection",
+    "EAR_TO_HEAD",
+    "mirror_ear",
+    "to_canonical_right",
+    "from_canonical_right",
     "EAR_LANDMARK_NAMES",
     "EAR_PARAMETERS",
 ]
