@@ -173,6 +173,13 @@ def _choice(*allowed: Any):
     return check
 
 
+def _adapt(name: str, value: Any) -> None:
+    if value not in (None, "lb", "posterior") and not isinstance(value, bool):
+        raise ParameterError(
+            f"{name}: expected true, false, null, 'lb' or 'posterior', got {value!r}"
+        )
+
+
 def _parts(name: str, value: Any) -> None:
     if value is None:
         return
@@ -236,11 +243,22 @@ def _qc_limits(name: str, value: Any) -> None:
         _number(0.0, closed=True)(f"{name}.{key}", limit)
 
 
+def _fine(name: str, value: Any) -> None:
+    if isinstance(value, bool) or (
+        isinstance(value, Mapping) and all(isinstance(k, str) for k in value)
+    ):
+        return
+    raise ParameterError(
+        f"{name}: expected true, false or a mapping of fine-stage options, got {value!r}"
+    )
+
+
 # Keyword option → check(name, value); the pipeline checks a configuration's options against
 # it before any scan is registered. Options of register() missing here are passed through and
 # checked when register() runs: a new option joins by adding a line.
 OPTION_CHECKS: dict[str, Callable[[str, Any], None]] = {
-    "adapt": _flag,
+    "adapt": _adapt,
+    "gp_fit": _flag,
     "parts": _parts,
     "beta": _number(0.0, none=True),
     "lam": _number(0.0, none=True),
@@ -262,6 +280,7 @@ OPTION_CHECKS: dict[str, Callable[[str, Any], None]] = {
     "model": _linear_model,
     "landmark_weight": _number(0.0, closed=True, none=True),
     "qc_limits": _qc_limits,
+    "fine": _fine,
     "units": _choice(None, "mm", "cm", "m"),
 }
 

@@ -280,8 +280,8 @@ def rigid(
         :class:`RigidResult` with ``points ≈ s · source @ Rᵀ + t`` on the target.
 
     Example:
-        >>> res = rigid(source, target)
-        >>> moved = res.transform(other_points)
+        >>> res = rigid(v[::8], scan_points[::8])      # a subsample is enough for a rigid motion
+        >>> moved = res.transform(v)                  # any points, by the same motion
     """
     opts = options(w, max_iter, tol, sigma2, sigma2_min, prior_weight)
     bt = prepare(source, target, source_mask, target_mask, prior, 0)

@@ -272,11 +272,16 @@ def _register_one(
     clock.lap("align")
 
     if method == "icpd":
-        from torchcranio.registration.adaptive_template import adaptive_template, part_landmarks
+        from torchcranio.registration.adaptive_template import (
+            adaptive_template,
+            part_landmarks,
+            posterior_template,
+        )
+        from torchcranio.registration.gpmm import gp_fit, template_basis
         from torchcranio.registration.icpd import icpd
 
         start = aligned
-        if opts["adapt"] and lm_ids is not None and template.regions:
+        if opts["adapt"] == "lb" and lm_ids is not None and template.regions:
             if lm_names is not None:
                 parts = part_landmarks(lm_names, opts["parts"])
             else:  # names unknown: a part is placed by the landmarks lying in its region
@@ -296,6 +301,15 @@ def _register_one(
             ).vertices
             stages["adapted"] = start
             clock.lap("adapt")
+        if opts["adapt"] == "posterior" and lm_ids is not None:  # eq. 4.2-4.3
+            start = posterior_template(aligned, lm_ids, lm_pos, template.regions).vertices
+            stages["adapted"] = start
+            clock.lap("adapt")
+        if opts["gp_fit"]:  # GP coefficients fitted to the scan, before ICPD and LB
+            basis = template_basis(v0, template.regions)
+            start = gp_fit(start, x, basis, lm_ids, lm_pos).vertices
+            stages["gp_fit"] = start
+            clock.lap("gp_fit")
         res = icpd(
             start if fit is None else start[fit],
             x,
@@ -413,6 +427,15 @@ def _register_one(
                 fixed_weight=fixed_weight,
             ).vertices  # fmt: skip
     clock.lap("lb_projection")
+    if opts["fine"]:  # the final non-rigid ICP stage (torchcranio.registration.fine)
+        from torchcranio.registration.fine import fine_stage
+
+        fine_v, fine_qc = fine_stage(
+            proj.vertices, template, x, scan.triangles, lm_ids, lm_pos, stages, opts["fine"]
+        )
+        proj = proj._replace(vertices=fine_v)
+        qc.update(fine_qc)
+        clock.lap("fine")
 
     from torchcranio.metrics.correspondence import landmark_error, nearest_point_error
 
@@ -528,7 +551,8 @@ def register(
     scan_landmarks: Any = None,
     method: str = "icpd",
     *,
-    adapt: bool = True,
+    adapt: bool | str = True,
+    gp_fit: bool = False,
     parts: Mapping[str, Sequence[str]] | None = None,
     beta: float | None = None,
     lam: float | None = None,
@@ -550,6 +574,7 @@ def register(
     model: Any = None,
     landmark_weight: float | None = None,
     qc_limits: Mapping[str, float] | None = None,
+    fine: bool | Mapping[str, Any] = False,
     units: str | None = None,
 ) -> RegistrationResult | RegistrationBatch:
     """Register a template to one scan or several (thesis §4.3, §5.2, Appendix B).
@@ -566,7 +591,12 @@ def register(
         scan_landmarks: (L, 3) float tensor, millimetres (or name → (3,)); for a batch, (B, L, 3)
             or a list.
         method: "icpd", "cpd_lb" or "sacpd_lb".
-        adapt: use the adaptive template (method "icpd"; needs landmarks and ``.regions``).
+        adapt: the adaptive template of method "icpd" (needs landmarks): "lb" (or True) LB
+            mesh editing of the parts (eq. 4.1; needs ``.regions``), "posterior" the GP
+            posterior mean given the landmarks (eq. 4.2-4.3), False or None none.
+        gp_fit: method "icpd" first fits a GP deformation of the (adapted) template to the scan
+            (robust closest points, coefficients regularised by the GP prior; see
+            :func:`torchcranio.registration.gpmm.gp_fit`) and starts ICPD from it.
         parts: part name → landmark names for the adaptive template (default
             :data:`torchcranio.registration.adaptive_template.DEFAULT_PARTS`).
         beta, lam: CPD-nonrigid kernel width and regularisation (CPD's normalised units;
@@ -615,6 +645,11 @@ def register(
             constrained, as before landmarks were enforced).
         qc_limits: overrides of :data:`torchcranio.registration.qc.QC_LIMITS` for the
             ``passed`` / ``failures`` verdict in ``res.qc``.
+        fine: run the final fine stage after the LB projection (non-rigid ICP with decreasing
+            stiffness, :func:`torchcranio.registration.fine.fine_fit`): True, False, or a
+            mapping of its options (``schedule``, ``iterations``, ...). It halves the median
+            true correspondence error on fresh synthetic subjects
+            (``benchmarks/registration_accuracy.py``) at a few seconds a scan.
         units: the scans' length unit, "mm", "cm" or "m"; None reads it from each scan's size
             against the template's (:func:`~torchcranio.registration.placement.unit_factor`).
             Scans and their landmarks are converted to millimetres, and so is the result
@@ -624,12 +659,19 @@ def register(
         A :class:`RegistrationResult` for one scan, a :class:`RegistrationBatch` for several.
 
     Example:
-        >>> tpl = torchcranio.synthetic.head_template(resolution=16)
+        >>> tpl = torchcranio.synthetic.head_template(resolution=12)
         >>> res = register(tpl, scan)                 # landmarks from tpl / scan .landmarks
-        >>> res.vertices.shape, res.timings, res.qc["nearest_point_error"]
+        >>> res.vertices.shape, "nearest_point_error" in res.qc   # and res.timings (s)
+        (torch.Size([1423, 3]), True)
     """
+    from torchcranio.registration._preflight import OPTION_CHECKS
+
     if method not in METHODS:
         raise ParameterError(f"method: expected one of {METHODS}, got {method!r}")
+    from torchcranio.registration.adaptive_template import adapt_method
+
+    if gp_fit and method != "icpd":
+        raise ParameterError(f"gp_fit: available with method='icpd', got method={method!r}")
     if not 0 <= w < 1:
         raise ParameterError(f"w: expected a weight in [0, 1), got {w}")
     for name, value in (("lb_stiffness", lb_stiffness), ("adapt_stiffness", adapt_stiffness)):
@@ -641,8 +683,6 @@ def register(
         )
     if max_points is not None and max_points < 10:
         raise ParameterError(f"max_points: expected None or at least 10, got {max_points}")
-    from torchcranio.registration._preflight import OPTION_CHECKS
-
     for key, value in (
         ("template_region", template_region),
         ("fill", fill),
@@ -653,6 +693,7 @@ def register(
         OPTION_CHECKS[key](key, value)
     if fill == "model" and model is None:
         raise ParameterError("fill='model' needs model= (a LinearModel on the template topology)")
+    OPTION_CHECKS["fine"]("fine", fine)
     tpl = as_mesh(_faces_first(template), "template")
     if model is not None and model.mean.reshape(-1, 3).shape[0] != tpl.n_vertices:
         raise ShapeError(
@@ -661,7 +702,8 @@ def register(
         )
     defaults = _DEFAULTS[method]
     opts = {
-        "adapt": adapt,
+        "adapt": adapt_method(adapt),
+        "gp_fit": gp_fit,
         "parts": parts,
         "beta": defaults["beta"] if beta is None else beta,
         "lam": defaults["lam"] if lam is None else lam,
@@ -683,6 +725,7 @@ def register(
         "model": model,
         "landmark_weight": landmark_weight,
         "qc_limits": qc_limits,
+        "fine": fine,
     }
     if opts["parts"] is None:
         from torchcranio.registration.adaptive_template import DEFAULT_PARTS
