@@ -93,7 +93,11 @@ def test_nonrigid_batched_equal_per_pair(options: dict) -> None:
         alone = cpd.nonrigid(y, x, **kw)
         assert int(batched.iterations[i]) == int(alone.iterations)
         assert _max_diff(batched.points[i][smask[i]], alone.points) < 1e-10
-        assert _max_diff(batched.transform(PROBE)[i], alone.transform(PROBE)) < 1e-10
+        # The probe lies away from the data, where the kernel sum is an extrapolation of
+        # magnitude ~100 mm: compare it relative to that size (CG rounds differently per batch).
+        probe = alone.transform(PROBE)
+        scale = max(1.0, float(probe.abs().max()))
+        assert _max_diff(batched.transform(PROBE)[i], probe) < 1e-10 * scale
         assert abs(float(batched.sigma2[i] - alone.sigma2)) < 1e-10
         if "low_rank" not in options:
             # Full kernel: one coefficient per source row, zero on the padding.

@@ -400,10 +400,18 @@ class CoordinateLeastSquares:
         backend: as :class:`SparseLeastSquares`.
 
     Example:
-        >>> ids = landmark_ids
+        >>> from torchcranio.geometry import cotangent_laplacian
+        >>> L = cotangent_laplacian(v, f)
+        >>> names = list(scan.landmarks)
+        >>> ids = torch.tensor([tpl.landmarks[n] for n in names])
+        >>> V, M = v.shape[0], ids.numel()
         >>> anchor = selection_matrix(ids[None].expand(1, -1), V, torch.full((1, M), 1 / M))
         >>> solver = CoordinateLeastSquares(L, [ids, ids, anchor], lam=0.1)
-        >>> X = solver.solve(X0, [targets[..., 0], targets[..., 1], mean_z])  # (B, V, 3)
+        >>> targets = torch.stack([scan.landmarks[n] for n in names])[None]  # (B, M, 3), B = 1
+        >>> mean_z = targets[..., 2].mean(-1, keepdim=True)  # (B, 1): the anchor's target
+        >>> X = solver.solve(v[None], [targets[..., 0], targets[..., 1], mean_z])  # (B, V, 3)
+        >>> X.shape
+        torch.Size([1, 1423, 3])
     """
 
     def __init__(

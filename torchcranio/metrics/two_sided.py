@@ -109,8 +109,11 @@ def scan_to_surface_error(
         :class:`ScanToSurfaceError` ``(distance, counted, triangle, barycentric)``.
 
     Example:
-        >>> err = scan_to_surface_error(scan.vertices, res.vertices, res.triangles, res.observed)
-        >>> err.distance[err.counted].quantile(0.95)  # doctest: +SKIP
+        >>> err = scan_to_surface_error(scan.vertices, v, f)  # the scan against the template
+        >>> err.distance.shape, bool(err.counted.any())
+        (torch.Size([3403]), True)
+        >>> round(float(err.distance[err.counted].quantile(0.95)), 1)
+        7.0
     """
     from torchcranio.geometry import point_to_surface
 
@@ -185,8 +188,9 @@ def two_sided_error(
         (millimetres; NaN when nothing is counted). ``"regions"`` is empty without regions.
 
     Example:
-        >>> e = two_sided_error(scan.vertices, res.vertices, res.triangles, scan.triangles)
-        >>> e["scan_to_template"]["p95"]  # doctest: +SKIP
+        >>> e = two_sided_error(scan.vertices, v, f, scan.triangles)
+        >>> sorted(e), round(e["scan_to_template"]["p95"], 1)
+        (['regions', 'scan_to_template', 'template_to_scan'], 7.0)
     """
     from torchcranio.metrics.correspondence import nearest_point_error
 

@@ -103,8 +103,12 @@ def gaussian_process_model(
         A float64 :class:`LinearModel` with mean = the template's vertices.
 
     Example:
-        >>> gpmm = gaussian_process_model(head_template(16), rank=50)
-        >>> heads = gpmm.sample(4)
+        >>> from torchcranio.synthetic import head_template
+        >>> gpmm = gaussian_process_model(head_template(10), rank=10, n_inducing=100)
+        >>> gpmm
+        LinearModel(n_vertices=990, dim=3, n_components=30)
+        >>> gpmm.sample(4).shape
+        torch.Size([4, 990, 3])
     """
     kernel = DeformationKernel() if kernel is None else kernel
     if hasattr(template, "vertices"):
@@ -141,8 +145,14 @@ def posterior_model(
         eq. 4.3), components and standard deviations = the posterior covariance's eigenpairs.
 
     Example:
+        >>> gpmm = gaussian_process_model(tpl, rank=10, n_inducing=100)
+        >>> names = list(scan.landmarks)
+        >>> lm_ids = torch.tensor([tpl.landmarks[n] for n in names])
+        >>> scan_landmarks = torch.stack([scan.landmarks[n] for n in names])
         >>> post = posterior_model(gpmm, lm_ids, scan_landmarks, noise=1.0)
         >>> adapted = post.mean
+        >>> adapted.shape
+        torch.Size([1423, 3])
     """
     basis = basis_of(model)
     mean = model.mean.detach().to(torch.float64)

@@ -42,9 +42,12 @@ def build_ear_model(
         :class:`~torchcranio.LinearModel`, ``metadata["landmark_ids"]``) and ``.history``.
 
     Example:
-        >>> c = torchcranio.synthetic.ear_collection(0, spacing=1.2)
-        >>> res = build_ear_model(c.meshes, c.train_landmarks_2d, c.triangles, c.landmark_ids)
+        >>> c = torchcranio.synthetic.ear_collection(0, n_subjects=4, n_train=8, n_test=2,
+        ...                                          n_pairs=1, spacing=2.0)
+        >>> res = build_ear_model(c.meshes, c.train_landmarks_2d, c.triangles, c.landmark_ids,
+        ...                       max_rounds=1, n_components=3)
         >>> res.model.metadata["landmark_ids"][:3], len(res.history)
+        ([77, 106, 138], 1)
     """
     return augment_ear_model(
         meshes,

@@ -218,7 +218,12 @@ def posterior_template(
         :class:`AdaptedTemplate` (no part transforms; ``parts`` is empty).
 
     Example:
+        >>> names = list(scan.landmarks)
+        >>> ids = torch.tensor([tpl.landmarks[n] for n in names])
+        >>> scan_lm = torch.stack([scan.landmarks[n] for n in names])
         >>> adapted = posterior_template(v, ids, scan_lm, regions=tpl.regions)
+        >>> adapted.vertices.shape, adapted.parts
+        (torch.Size([1423, 3]), {})
     """
     from torchcranio.registration.gpmm import gp_regression
 

@@ -214,9 +214,13 @@ def fine_fit(
         ShapeError / ParameterError: inputs of the wrong shape, a bad schedule or weight.
 
     Example:
-        >>> out = fine_fit(res.vertices, tpl.triangles, scan.vertices, scan.triangles,
-        ...                ids, scan_landmarks, reference=res.stages["aligned"])
+        >>> names = list(scan.landmarks)
+        >>> ids = torch.tensor([tpl.landmarks[n] for n in names])
+        >>> scan_landmarks = torch.stack([scan.landmarks[n] for n in names])
+        >>> out = fine_fit(v, tpl.triangles, scan.vertices, scan.triangles,
+        ...                ids, scan_landmarks, reference=v)
         >>> out.vertices.shape, int(out.flipped.sum())
+        (torch.Size([1423, 3]), 0)
     """
     from torchcranio.geometry import (
         SparseLeastSquares,

@@ -91,7 +91,9 @@ class DeformationKernel:
 
     Example:
         >>> k = DeformationKernel(scales=(80.0, 30.0), amplitudes=(10.0, 3.0), region_weights={})
-        >>> a = k.vertex_amplitudes(vertices)                  # (2, V)
+        >>> a = k.vertex_amplitudes(v)                         # (2, V)
+        >>> a.shape
+        torch.Size([2, 1423])
     """
 
     scales: tuple[float, ...] = (80.0, 40.0, 20.0)
@@ -311,9 +313,10 @@ def kl_basis(
         :class:`KLBasis` with r eigenpairs (fewer if the kernel's numerical rank is lower).
 
     Example:
-        >>> basis = kl_basis(tpl.vertices, DeformationKernel(), rank=100, regions=tpl.regions)
+        >>> basis = kl_basis(tpl.vertices, DeformationKernel(), rank=10, regions=tpl.regions,
+        ...                  n_inducing=100)
         >>> basis.eigenvectors.shape
-        torch.Size([V, 100])
+        torch.Size([1423, 10])
     """
     v = _as_points(vertices, "vertices").double()
     nv = v.shape[0]
@@ -434,8 +437,14 @@ def gp_posterior(
         :class:`GPPosterior`.
 
     Example:
+        >>> basis = kl_basis(v, DeformationKernel(), rank=10, regions=tpl.regions, n_inducing=100)
+        >>> names = list(scan.landmarks)
+        >>> ids = torch.tensor([tpl.landmarks[n] for n in names])
+        >>> targets = torch.stack([scan.landmarks[n] for n in names])
         >>> post = gp_posterior(basis.eigenvectors, basis.eigenvalues, ids, targets - v[ids])
         >>> adapted = v + post.mean
+        >>> adapted.shape
+        torch.Size([1423, 3])
     """
     phi = as_tensor(eigenvectors, "eigenvectors")
     phi = phi if phi.is_floating_point() else phi.double()
@@ -492,7 +501,12 @@ def gp_regression(
         (V, 3) posterior mean deformation, millimetres (exactly 0 far from every observation).
 
     Example:
+        >>> names = list(scan.landmarks)
+        >>> lm_ids = torch.tensor([tpl.landmarks[n] for n in names])
+        >>> scan_lm = torch.stack([scan.landmarks[n] for n in names])
         >>> adapted = v + gp_regression(v, lm_ids, scan_lm - v[lm_ids], regions=tpl.regions)
+        >>> adapted.shape
+        torch.Size([1423, 3])
     """
     v = _as_points(vertices, "vertices")
     kernel = DeformationKernel() if kernel is None else kernel

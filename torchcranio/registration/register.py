@@ -430,10 +430,9 @@ def _register_one(
     if opts["fine"]:  # the final non-rigid ICP stage (torchcranio.registration.fine)
         from torchcranio.registration.fine import fine_stage
 
-        fine_v, fine_qc = fine_stage(
-            proj.vertices, template, x, scan.triangles, lm_ids, lm_pos, stages, opts["fine"]
+        vertices, fine_qc = fine_stage(
+            vertices, template, x, scan.triangles, lm_ids, lm_pos, stages, opts["fine"]
         )
-        proj = proj._replace(vertices=fine_v)
         qc.update(fine_qc)
         clock.lap("fine")
 
