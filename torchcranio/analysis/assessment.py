@@ -297,7 +297,7 @@ def register_to_model(
     *,
     method: str = "cpd_lb",
     options: Mapping[str, Any] | None = None,
-) -> tuple[torch.Tensor, dict[str, float]]:
+) -> tuple[torch.Tensor, dict[str, Any]]:
     """Bring a raw scan into correspondence with a model: register its mean to the scan.
 
     The model's mean (with its triangles and landmarks) is the template of
@@ -337,4 +337,6 @@ def register_to_model(
         method=method,
         **dict(options or {}),
     )
-    return res.vertices.detach(), {k: float(v) for k, v in res.qc.items()}
+    # Numbers as floats (for JSON and printing); the verdict keeps its bool and reasons.
+    qc = {k: v if isinstance(v, (bool, list, str)) else float(v) for k, v in res.qc.items()}
+    return res.vertices.detach(), qc
