@@ -19,8 +19,8 @@ from typing import Any, NamedTuple
 
 import torch
 
-from torchcranio._checks import as_tensor, check_points
-from torchcranio.errors import ParameterError, ShapeError
+from torchcranio._checks import as_tensor, check_points, check_triangles
+from torchcranio.errors import ShapeError
 
 __all__ = [
     "ScanToSurfaceError",
@@ -51,16 +51,9 @@ class ScanToSurfaceError(NamedTuple):
 
 
 def _check_triangles(triangles: Any, n: int, name: str) -> torch.Tensor:
-    f = as_tensor(triangles, name)
-    if f.is_floating_point() or f.dim() != 2 or f.shape[1] != 3:
-        raise ShapeError(f"{name}: expected (F, 3) integer indices, got {tuple(f.shape)}")
-    f = f.long()
-    if f.shape[0] == 0:
+    f = check_triangles(triangles, n, name)
+    if f.shape[0] == 0:  # a surface is needed to measure distances to
         raise ShapeError(f"{name}: expected at least one triangle")
-    if int(f.min()) < 0 or int(f.max()) >= n:
-        raise ParameterError(
-            f"{name}: indices must lie in [0, {n}), got [{int(f.min())}, {int(f.max())}]"
-        )
     return f
 
 

@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from torchcranio._checks import as_tensor, check_indices, check_points
+from torchcranio._checks import as_tensor, check_indices, check_point_set
 from torchcranio.errors import ParameterError, ShapeError
 from torchcranio.registration.lb_projection import laplacian_editing
 
@@ -135,10 +135,7 @@ def adaptive_template(
         >>> idx = part_landmarks(names)
         >>> adapted = adaptive_template(v, f, tpl.regions, ids, scan_lm, idx, stiffness=1.0)
     """
-    v, batched = check_points(vertices, "vertices", dims=(3,))
-    if batched:
-        raise ShapeError(f"vertices: expected one mesh (V, 3), got shape {tuple(v.shape)}")
-    v = v[0]
+    v = check_point_set(vertices, "vertices", dims=(3,))
     ids = check_indices(landmark_ids, v.shape[0], "landmark_ids")
     lm = as_tensor(scan_landmarks, "scan_landmarks", dtype=v.dtype)
     if lm.shape != (ids.numel(), 3):
@@ -227,10 +224,7 @@ def posterior_template(
     """
     from torchcranio.registration.gpmm import gp_regression
 
-    v, batched = check_points(vertices, "vertices", dims=(3,))
-    if batched:
-        raise ShapeError(f"vertices: expected one mesh (V, 3), got shape {tuple(v.shape)}")
-    v = v[0]
+    v = check_point_set(vertices, "vertices", dims=(3,))
     ids = check_indices(landmark_ids, v.shape[0], "landmark_ids")
     lm = as_tensor(scan_landmarks, "scan_landmarks", dtype=v.dtype)
     if lm.shape != (ids.numel(), 3):

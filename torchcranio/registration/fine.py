@@ -40,7 +40,14 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from torchcranio._checks import as_tensor, check_finite, check_indices, check_points
+from torchcranio._checks import (
+    as_tensor,
+    check_finite,
+    check_indices,
+    check_point_set,
+    check_points,
+    check_triangles,
+)
 from torchcranio.errors import ParameterError, ShapeError
 
 __all__ = ["DEFAULT_SCHEDULE", "FineFit", "fine_fit", "fine_stage", "flipped_triangles"]
@@ -229,20 +236,20 @@ def fine_fit(
         point_to_surface,
         to_scipy_sparse,
     )
-    from torchcranio.registration.lb_projection import _triangles
 
     start = time.perf_counter()
-    v, batched = check_points(vertices, "vertices", dims=(3,))
-    if batched:
-        raise ShapeError(f"vertices: expected one mesh (V, 3), got shape {tuple(v.shape)}")
-    v = v[0].double()
+    v = check_point_set(vertices, "vertices", dims=(3,)).double()
     n_v = v.shape[0]
-    f = _triangles(triangles, n_v)
+    f = check_triangles(triangles, n_v)
     x, xb = check_points(target_points, "target_points", dims=(3,), dtype=torch.float64)
     if xb:
         raise ShapeError(f"target_points: expected (N, 3), got shape {tuple(x.shape)}")
     x = x[0]
-    ft = None if target_triangles is None else _triangles(target_triangles, x.shape[0])
+    ft = (
+        None
+        if target_triangles is None
+        else check_triangles(target_triangles, x.shape[0], "target_triangles")
+    )
     if ft is not None and ft.numel() == 0:
         ft = None
     ref = v if reference is None else as_tensor(reference, "reference", dtype=torch.float64)

@@ -24,7 +24,13 @@ from typing import Any, NamedTuple
 
 import torch
 
-from torchcranio._checks import as_tensor, check_indices, check_points
+from torchcranio._checks import (
+    as_tensor,
+    check_indices,
+    check_point_set,
+    check_points,
+    check_triangles,
+)
 from torchcranio.errors import ParameterError, ShapeError
 
 __all__ = ["LBProjection", "laplacian_editing", "lb_projection"]
@@ -47,18 +53,6 @@ def _check_stiffness(stiffness: float) -> float:
     if not s > 0 or s == float("inf"):
         raise ParameterError(f"stiffness: expected a positive finite number, got {stiffness}")
     return s
-
-
-def _triangles(triangles: Any, n: int) -> torch.Tensor:
-    f = as_tensor(triangles, "triangles")
-    if f.is_floating_point() or f.dim() != 2 or f.shape[1] != 3:
-        raise ShapeError(f"triangles: expected (F, 3) integer indices, got {tuple(f.shape)}")
-    f = f.long()
-    if f.numel() and (int(f.min()) < 0 or int(f.max()) >= n):
-        raise ParameterError(
-            f"triangles: indices must lie in [0, {n}), got [{int(f.min())}, {int(f.max())}]"
-        )
-    return f
 
 
 def _edit(
@@ -100,11 +94,8 @@ def laplacian_editing(
     """
     from torchcranio.geometry import cotangent_laplacian
 
-    v, batched = check_points(vertices, "vertices", dims=(3,))
-    if batched:
-        raise ShapeError(f"vertices: expected one mesh (V, 3), got shape {tuple(v.shape)}")
-    v = v[0]
-    f = _triangles(triangles, v.shape[0])
+    v = check_point_set(vertices, "vertices", dims=(3,))
+    f = check_triangles(triangles, v.shape[0])
     ids = check_indices(constraint_ids, v.shape[0], "constraint_ids")
     pos = as_tensor(constraint_positions, "constraint_positions", dtype=v.dtype)
     if pos.shape != (ids.numel(), 3):
@@ -174,9 +165,13 @@ def lb_projection(
         raise ShapeError(
             f"vertices and target: batch sizes differ, got {tuple(v.shape)} and {tuple(x.shape)}"
         )
-    f = _triangles(triangles, v.shape[1])
+    f = check_triangles(triangles, v.shape[1])
     lam = _check_stiffness(stiffness)
-    ft = None if target_triangles is None else _triangles(target_triangles, x.shape[1])
+    ft = (
+        None
+        if target_triangles is None
+        else check_triangles(target_triangles, x.shape[1], "target_triangles")
+    )
     outs, masks = [], []
     for b in range(max(v.shape[0], x.shape[0])):
         vb = v[min(b, v.shape[0] - 1)].double()
