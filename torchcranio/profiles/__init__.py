@@ -15,70 +15,28 @@ models and sit with the analysis layer. The submodules ``profiles.extraction``,
 
 from __future__ import annotations
 
-from torchcranio.outlines import (
-    PROFILE_LANDMARKS,
-    SIDE_CHAIN,
-    VIEWS,
-    ECNResult,
-    ProfileLayout,
-    align_profiles,
-    disc_operator,
-    ecn_align,
-    extract_profiles,
-    fit_ellipse,
-    flatten_ears,
-    landmark_positions,
-    neck_plane,
-    outline_normals,
-    profile_landmarks,
-    profile_layout,
-    resample_profile,
-    view_coordinates,
-)
+from torchcranio import outlines as _outlines
 
-# The correspondence tools import the registration layer, the clinical ones the models: both are
-# imported on first use so that ``import torchcranio.profiles`` stays light.
-_LAZY = {
-    "tps_correspondence": "torchcranio.outlines.correspondence",
-    "cpd_correspondence": "torchcranio.outlines.correspondence",
-    "ProfileDistance": "torchcranio.profiles.clinical",
-    "profile_distance": "torchcranio.profiles.clinical",
-    "plot_profile_overlay": "torchcranio.profiles.clinical",
-}
+# Every outline name is outlines' own object, looked up on first use; the clinical tools use the
+# models and are imported on first use too, so that ``import torchcranio.profiles`` stays light.
+_CLINICAL = ("ProfileDistance", "profile_distance", "plot_profile_overlay")
 
 
 def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
+    if name in _CLINICAL:
+        from torchcranio.profiles import clinical
 
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'torchcranio.profiles' has no attribute {name!r}")
+        value = getattr(clinical, name)
+    elif name in _outlines.__all__:
+        value = getattr(_outlines, name)
+    else:
+        raise AttributeError(f"module 'torchcranio.profiles' has no attribute {name!r}")
+    globals()[name] = value
+    return value
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_LAZY))
+    return sorted(set(globals()) | set(__all__))
 
 
-__all__ = [
-    "VIEWS",
-    "PROFILE_LANDMARKS",
-    "SIDE_CHAIN",
-    "ProfileLayout",
-    "ECNResult",
-    "extract_profiles",
-    "flatten_ears",
-    "landmark_positions",
-    "neck_plane",
-    "view_coordinates",
-    "disc_operator",
-    "profile_landmarks",
-    "fit_ellipse",
-    "profile_layout",
-    "resample_profile",
-    "ecn_align",
-    "align_profiles",
-    "outline_normals",
-    *_LAZY,
-]
+__all__ = [*_outlines.__all__, *_CLINICAL]
