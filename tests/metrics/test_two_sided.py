@@ -85,6 +85,17 @@ def test_observed_mask_and_regions():
     assert set(full["regions"]) == {"left", "right"}
     total = sum(r["scan_to_template"]["count"] for r in full["regions"].values())
     assert total == full["scan_to_template"]["count"]
+    # Distances the caller already has are used as given, not measured again.
+    given = two_sided_error(
+        torch.from_numpy(q), torch.from_numpy(v), torch.from_numpy(f), torch.from_numpy(f),
+        regions=regions, template_to_scan=torch.from_numpy(d_t2s),
+    )  # fmt: skip
+    assert given["scan_to_template"] == full["scan_to_template"]
+    assert given["template_to_scan"]["mean"] == pytest.approx(d_t2s.mean(), rel=1e-12)
+    assert given["template_to_scan"]["count"] == full["template_to_scan"]["count"]
+    with pytest.raises(ShapeError, match="template_to_scan"):
+        two_sided_error(torch.from_numpy(q), torch.from_numpy(v), torch.from_numpy(f),
+                        template_to_scan=torch.zeros(3))  # fmt: skip
 
 
 def test_bad_inputs():

@@ -159,6 +159,7 @@ def two_sided_error(
     scan_triangles: Any = None,
     observed: Any = None,
     regions: Mapping[str, Any] | None = None,
+    template_to_scan: Any = None,
 ) -> dict[str, Any]:
     """Both directions of the surface error of a registration, summarised.
 
@@ -174,6 +175,9 @@ def two_sided_error(
         regions: optional template region name → (R,) vertex ids; each scan point belongs to
             the region of the template vertex nearest to its closest point (largest
             barycentric coordinate).
+        template_to_scan: optional (V,) distances of the vertices to the scan, when the caller
+            has them already (:func:`~torchcranio.metrics.correspondence.nearest_point_error`
+            with ``reduction="none"``); None measures them.
 
     Returns:
         ``{"template_to_scan": s, "scan_to_template": s, "regions": {name: {"template_to_scan":
@@ -191,7 +195,14 @@ def two_sided_error(
     v = as_tensor(vertices, "vertices")
     f = as_tensor(triangles, "triangles").long()
     x = as_tensor(scan_points, "scan_points")
-    t2s = nearest_point_error(v.to(x.dtype), x, scan_triangles, reduction="none")
+    if template_to_scan is None:
+        t2s = nearest_point_error(v.to(x.dtype), x, scan_triangles, reduction="none")
+    else:
+        t2s = as_tensor(template_to_scan, "template_to_scan")
+        if t2s.shape != (v.shape[0],):
+            raise ShapeError(
+                f"template_to_scan: expected ({v.shape[0]},) distances, got {tuple(t2s.shape)}"
+            )
     keep = torch.ones(v.shape[0], dtype=torch.bool)
     if observed is not None:
         keep = as_tensor(observed, "observed").bool()

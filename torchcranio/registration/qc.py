@@ -96,6 +96,7 @@ def quality_checks(
     scan_triangles: torch.Tensor | None,
     lm_ids: torch.Tensor | None = None,
     lm_pos: torch.Tensor | None = None,
+    template_to_scan: torch.Tensor | None = None,
 ) -> dict[str, float]:
     """The facts of a registration (see the module's docstring).
 
@@ -107,6 +108,8 @@ def quality_checks(
         scan_points: (N, 3) and ``scan_triangles`` (F', 3) or None: the scan.
         lm_ids: optional (L,) template vertex ids of given landmarks; ``lm_pos`` (L, 3) their
             scan positions.
+        template_to_scan: optional (V,) distances of the vertices to the scan, when already
+            measured (the registration's per-vertex error).
 
     Returns:
         name → float.
@@ -135,7 +138,9 @@ def quality_checks(
     n0 = face_normals(t0, f) @ rotation.double().T
     facts["flipped_fraction"] = float(((face_normals(v, f) * n0).sum(1) < 0).double().mean())
     facts["supported_fraction"] = float(observed.double().mean())
-    err = two_sided_error(scan_points.double(), v, f, scan_triangles, observed)
+    err = two_sided_error(
+        scan_points.double(), v, f, scan_triangles, observed, template_to_scan=template_to_scan
+    )
     for side, key in (
         ("scan_to_template", "scan_to_surface"),
         ("template_to_scan", "template_to_scan"),

@@ -449,7 +449,18 @@ def _register_one(
     from torchcranio.registration.qc import quality_checks, verdict
 
     qc.update(
-        quality_checks(template, vertices, R, float(s), observed, x, scan.triangles, lm_ids, lm_pos)
+        quality_checks(
+            template,
+            vertices,
+            R,
+            float(s),
+            observed,
+            x,
+            scan.triangles,
+            lm_ids,
+            lm_pos,
+            template_to_scan=per_vertex,  # measured above: not again
+        )
     )
     limits = dict(opts["qc_limits"] or {})
     if opts["landmark_weight"] == 0:  # landmarks only placed the template: no residual to meet
