@@ -315,6 +315,7 @@ def register_to_model(
     Returns:
         ``(vertices (N, 3) in the scan's frame, qc)`` where qc are the registration's numbers.
     """
+    from torchcranio.registration.options import split_options
     from torchcranio.registration.register import register
     from torchcranio.structures import Mesh
 
@@ -329,13 +330,14 @@ def register_to_model(
         if len(shared) >= 3:
             tpl_ids = {n: int(lin.landmarks[n]) for n in shared}
             scan_pos = {n: torch.as_tensor(np.asarray(marks[n], float)).reshape(3) for n in shared}
+    method_opts, stage_options = split_options(method, options or {})
     res = register(
         template,
         scan,
         template_landmarks=tpl_ids,
         scan_landmarks=scan_pos,
-        method=method,
-        **dict(options or {}),
+        method=method_opts,
+        **stage_options,
     )
     # Numbers as floats (for JSON and printing); the verdict keeps its bool and reasons.
     qc = {k: v if isinstance(v, (bool, list, str)) else float(v) for k, v in res.qc.items()}

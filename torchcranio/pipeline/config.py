@@ -17,7 +17,14 @@ from typing import Any
 
 from torchcranio.errors import FileFormatError, ParameterError
 
-__all__ = ["BuildConfig", "DEFAULTS", "EXECUTORS", "SECTION_CHECKS", "load_config"]
+__all__ = [
+    "BuildConfig",
+    "DEFAULTS",
+    "EXECUTORS",
+    "SECTION_CHECKS",
+    "load_config",
+    "registration_options",
+]
 
 EXECUTORS = ("serial", "processes", "dask")
 # texture.mode: no colour model, per-vertex colours, or UV texture maps (thesis §4.5).
@@ -99,6 +106,13 @@ class BuildConfig:
     raw: dict[str, Any] = field(default_factory=dict)
     metadata: Path | None = None
     submodels: list[Any] = field(default_factory=list)
+
+    @property
+    def registration_method(self) -> Any:
+        """The registration method's options dataclass (:class:`~torchcranio.registration.
+        options.ICPD`, :class:`~torchcranio.registration.options.CPDLB` or
+        :class:`~torchcranio.registration.options.SACPDLB`) the section maps onto."""
+        return registration_options(self.registration)[0]
 
     def summary(self) -> dict[str, Any]:
         """The JSON-serialisable part of the configuration (for the report)."""
@@ -327,9 +341,12 @@ def _template(value: Any, base: Path | None) -> dict[str, Any]:
 
 
 def _registration(section: Mapping[str, Any]) -> dict[str, Any]:
+    """The registration section: a method name and flat options that map onto the method's
+    dataclass (:mod:`torchcranio.registration.options`) and register()'s stage keywords."""
     import inspect
 
     from torchcranio.registration._preflight import check_register_options
+    from torchcranio.registration.options import METHOD_KEYWORDS, split_options
     from torchcranio.registration.register import METHODS, register
 
     if section["method"] not in METHODS:
@@ -341,7 +358,7 @@ def _registration(section: Mapping[str, Any]) -> dict[str, Any]:
         options = {}
     if not isinstance(options, Mapping):
         raise ParameterError(f"config.registration.options: expected a mapping, got {options!r}")
-    allowed = {
+    allowed = METHOD_KEYWORDS | {
         n
         for n, p in inspect.signature(register).parameters.items()
         if p.kind is inspect.Parameter.KEYWORD_ONLY
@@ -353,7 +370,27 @@ def _registration(section: Mapping[str, Any]) -> dict[str, Any]:
             f"{sorted(allowed)}"
         )
     check_register_options(options, "config.registration.options")
+    split_options(section["method"], options, "config.registration.options")  # checks the rest
     return {"method": section["method"], "options": dict(options)}
+
+
+def registration_options(registration: Mapping[str, Any]) -> tuple[Any, dict[str, Any]]:
+    """A checked registration section as register()'s arguments.
+
+    Args:
+        registration: ``{"method": name, "options": flat mapping}`` (:attr:`BuildConfig.
+            registration`, or a job's task).
+
+    Returns:
+        ``(method, stage_options)``: the method's options dataclass
+        (:class:`~torchcranio.registration.options.ICPD`, ...) for ``register(method=...)`` and
+        the keywords of the stages every method shares.
+    """
+    from torchcranio.registration.options import split_options
+
+    return split_options(
+        registration["method"], registration.get("options") or {}, "registration.options"
+    )
 
 
 def _qc(section: Mapping[str, Any]) -> dict[str, Any]:

@@ -374,6 +374,7 @@ def register_item(task: Mapping[str, Any]) -> dict[str, Any]:
         "fingerprint": task.get("fingerprint"),
     }
     try:
+        from torchcranio.pipeline.config import registration_options
         from torchcranio.registration.register import register
 
         with _torch_threads(task.get("threads")):
@@ -395,13 +396,14 @@ def register_item(task: Mapping[str, Any]) -> dict[str, Any]:
                     )
                 tpl_lms = {n: int(tpl.landmarks[n]) for n in shared}
                 lms = {n: lms[n] for n in shared}
+            method, stage_options = registration_options(task)
             result = register(
                 tpl,
                 scan,
                 template_landmarks=tpl_lms,
                 scan_landmarks=lms,
-                method=task["method"],
-                **dict(task.get("options") or {}),
+                method=method,
+                **stage_options,
             )
         vertices = result.vertices.detach().double()
         if not bool(torch.isfinite(vertices).all()):

@@ -20,7 +20,7 @@ each mesh.
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,6 +31,7 @@ from torchcranio._checks import as_tensor, check_finite, check_indices
 from torchcranio.errors import DegenerateInputError, MeshError, ParameterError, ShapeError
 from torchcranio.registration._fit import facing_subset, random_subset
 from torchcranio.registration._preflight import check_landmark_mapping, check_scan_and_landmarks
+from torchcranio.registration.options import MethodOptions, resolve_method
 from torchcranio.registration.placement import unit_factor
 from torchcranio.structures import Mesh, as_mesh
 
@@ -44,14 +45,6 @@ _HARD_LANDMARK_WEIGHT = 1e6
 # only the neck rim and small holes unsupported) runs the coarse stage on every vertex, whose
 # outlier term covers the small gaps; the LB projection still constrains supported vertices only.
 _WHOLE_SCAN_SUPPORT = 0.95
-
-# Defaults measured on the synthetic population (tests/registration/test_register.py); CPD's
-# beta and lam are in its normalised units (data scaled to unit size).
-_DEFAULTS: dict[str, dict[str, Any]] = {
-    "icpd": {"beta": 2.0, "lam": 3.0},
-    "cpd_lb": {"beta": 2.0, "lam": 3.0},
-    "sacpd_lb": {"beta": 2.0, "lam": 3.0},
-}
 
 
 @dataclass
@@ -559,26 +552,11 @@ def register(
     scan: Any,
     template_landmarks: Any = None,
     scan_landmarks: Any = None,
-    method: str = "icpd",
+    method: str | MethodOptions = "icpd",
     *,
-    adapt: bool | str = True,
-    gp_fit: bool = False,
-    parts: Mapping[str, Sequence[str]] | None = None,
-    beta: float | None = None,
-    lam: float | None = None,
-    w: float = 0.0,
     lb_stiffness: float = 1.0,
-    adapt_stiffness: float = 1.0,
-    cpd_nonrigid: bool = True,
-    max_loops: int = 20,
-    icpd_tol: float = 1e-3,
-    icpd_hysteresis: float = 0.2,
-    trim: float | None = 3.0,
     max_distance: float | None = None,
     project_onto: str = "surface",
-    max_points: int | None = 1000,
-    low_rank: int | None = 30,
-    seed: int = 0,
     template_region: Any = None,
     fill: str | None = "template",
     model: Any = None,
@@ -586,6 +564,7 @@ def register(
     qc_limits: Mapping[str, float] | None = None,
     fine: bool | Mapping[str, Any] = False,
     units: str | None = None,
+    **method_keywords: Any,
 ) -> RegistrationResult | RegistrationBatch:
     """Register a template to one scan or several (thesis §4.3, §5.2, Appendix B).
 
@@ -600,42 +579,16 @@ def register(
             ``.landmarks`` with the names they share.
         scan_landmarks: (L, 3) float tensor, millimetres (or name → (3,)); for a batch, (B, L, 3)
             or a list.
-        method: "icpd", "cpd_lb" or "sacpd_lb".
-        adapt: the adaptive template of method "icpd" (needs landmarks): "lb" (or True) LB
-            mesh editing of the parts (eq. 4.1; needs ``.regions``), "posterior" the GP
-            posterior mean given the landmarks (eq. 4.2-4.3), False or None none.
-        gp_fit: method "icpd" first fits a GP deformation of the (adapted) template to the scan
-            (robust closest points, coefficients regularised by the GP prior; see
-            :func:`torchcranio.registration.gpmm.gp_fit`) and starts ICPD from it.
-        parts: part name → landmark names for the adaptive template (default
-            :data:`torchcranio.registration.adaptive_template.DEFAULT_PARTS`).
-        beta, lam: CPD-nonrigid kernel width and regularisation (CPD's normalised units;
-            defaults per method).
-        w: CPD's uniform outlier weight in [0, 1) (raise it for scans with many outliers).
+        method: the method and its options: an :class:`~torchcranio.registration.options.ICPD`,
+            :class:`~torchcranio.registration.options.CPDLB` or
+            :class:`~torchcranio.registration.options.SACPDLB` instance (each holds its
+            method's defaults), or the name "icpd", "cpd_lb" or "sacpd_lb" (that method with its
+            defaults).
         lb_stiffness: λ of the LB-regularised projection (eq. 4.4).
-        adapt_stiffness: λ of the adaptive template's LB editing (eq. 4.1).
-        cpd_nonrigid: method "cpd_lb" runs CPD-nonrigid after CPD-affine (Appendix B, steps 1,
-            5 and 6 without the parts split); False stops at CPD-affine.
-        max_loops: cap on ICPD loops.
-        icpd_tol: ICPD stops when fewer than this fraction of the template's nearest-neighbour
-            selections change in a loop (the thesis' 0.1 %).
-        icpd_hysteresis: a vertex keeps its previous scan point unless the nearest one is closer
-            by more than this fraction. Without it, near-tied neighbours flip from loop to loop
-            and the changed fraction levels off at 1-2.5 % on the synthetic scans, never
-            reaching 0.1 %; 0 gives the plain nearest neighbour of Algorithm 1.
-        trim: ICPD leaves out nearest-neighbour pairs longer than ``trim`` × their median (holes,
-            outliers); None keeps every pair as in the thesis.
         max_distance: optional cut-off, millimetres, on the LB projection's constraints.
         project_onto: "surface" pulls the constrained vertices onto the closest point of the
             scan's surface (scans with triangles; bare point clouds fall back to their points),
             "vertices" onto the scan's points as in eq. 4.4.
-        max_points: CPD runs on at most this many template vertices (and the scan points
-            nearest to them) and its transformation is then applied to every vertex (speed);
-            None uses all points.
-        low_rank: rank of CPD-nonrigid's kernel approximation (its leading eigenpairs; the
-            kernel is smooth at these widths, so a few tens of pairs lose nothing visible and
-            make each M-step cheap); None uses the full kernel.
-        seed: seed of that subsampling.
         template_region: the template vertices the scan covers, given rather than detected:
             region names of ``template.regions`` (e.g. ``["face", "eyes", "nose", "mouth"]``) or
             vertex ids / a (V,) bool mask. None detects them after the similarity alignment and
@@ -664,6 +617,11 @@ def register(
             against the template's (:func:`~torchcranio.registration.placement.unit_factor`).
             Scans and their landmarks are converted to millimetres, and so is the result
             (``qc["scan_to_mm"]`` is the factor).
+        method_keywords: deprecated: the method's options as flat keywords (``beta``,
+            ``lam``, ``w``, ``max_points``, ``low_rank``, ``seed``, ``adapt``, ``gp_fit``,
+            ``parts``, ``adapt_stiffness``, ``max_loops``, ``icpd_tol``, ``icpd_hysteresis``,
+            ``trim``, ``cpd_nonrigid``) beside a method name; they warn (DeprecationWarning) and
+            give the same result as the dataclass. Keywords another method takes are ignored.
 
     Returns:
         A :class:`RegistrationResult` for one scan, a :class:`RegistrationBatch` for several.
@@ -676,23 +634,15 @@ def register(
     """
     from torchcranio.registration._preflight import OPTION_CHECKS
 
-    if method not in METHODS:
-        raise ParameterError(f"method: expected one of {METHODS}, got {method!r}")
-    from torchcranio.registration.adaptive_template import adapt_method
-
-    if gp_fit and method != "icpd":
-        raise ParameterError(f"gp_fit: available with method='icpd', got method={method!r}")
-    if not 0 <= w < 1:
-        raise ParameterError(f"w: expected a weight in [0, 1), got {w}")
-    for name, value in (("lb_stiffness", lb_stiffness), ("adapt_stiffness", adapt_stiffness)):
-        if not value > 0:
-            raise ParameterError(f"{name}: expected a positive number, got {value}")
+    # The method and its options as one checked instance (flat keywords warn).
+    method_opts = resolve_method(method, method_keywords)
+    method = method_opts.name
+    if not lb_stiffness > 0:
+        raise ParameterError(f"lb_stiffness: expected a positive number, got {lb_stiffness}")
     if project_onto not in ("surface", "vertices"):
         raise ParameterError(
             f"project_onto: expected 'surface' or 'vertices', got {project_onto!r}"
         )
-    if max_points is not None and max_points < 10:
-        raise ParameterError(f"max_points: expected None or at least 10, got {max_points}")
     for key, value in (
         ("template_region", template_region),
         ("fill", fill),
@@ -710,26 +660,11 @@ def register(
             f"model: {model.mean.reshape(-1, 3).shape[0]} vertices, the template has "
             f"{tpl.n_vertices} (fill='model' needs the template's topology)"
         )
-    defaults = _DEFAULTS[method]
     opts = {
-        "adapt": adapt_method(adapt),
-        "gp_fit": gp_fit,
-        "parts": parts,
-        "beta": defaults["beta"] if beta is None else beta,
-        "lam": defaults["lam"] if lam is None else lam,
-        "w": w,
+        **method_opts.register_options(),
         "lb_stiffness": lb_stiffness,
-        "adapt_stiffness": adapt_stiffness,
-        "cpd_nonrigid": cpd_nonrigid,
-        "max_loops": max_loops,
-        "icpd_tol": icpd_tol,
-        "icpd_hysteresis": icpd_hysteresis,
-        "trim": trim,
         "max_distance": max_distance,
         "project_onto": project_onto,
-        "max_points": max_points,
-        "low_rank": low_rank,
-        "seed": seed,
         "template_region": template_region,
         "fill": fill,
         "model": model,
@@ -737,10 +672,6 @@ def register(
         "qc_limits": qc_limits,
         "fine": fine,
     }
-    if opts["parts"] is None:
-        from torchcranio.registration.adaptive_template import DEFAULT_PARTS
-
-        opts["parts"] = DEFAULT_PARTS
 
     single = _is_single_scan(scan)
     scans = [scan] if single else list(scan)
