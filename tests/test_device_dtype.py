@@ -155,7 +155,7 @@ def test_fit_landmarks_2d(device, dtype):
     t = torch.tensor([[300.0, 250.0], [320.0, 240.0]], dtype=F64)
     X = (mean + torch.einsum("bk,knd->bnd", c * sd, comps))[:, ids]
     x = s[:, None, None] * (X @ axis_angle_to_matrix(aa).transpose(1, 2))[..., :2] + t[:, None]
-    fit = fit_landmarks_2d(model, x.to(device, dtype), ids.to(device), prior=0.0, n_iter=10)
+    fit = fit_landmarks_2d(model, x.to(device, dtype), ids.to(device), prior=0.0, max_iter=10)
     for field in (fit.coeffs, fit.R, fit.s, fit.t, fit.reprojection_error, fit.points):
         _same_place(field, device, dtype)
     _same_place(fit.converged, device, torch.bool)

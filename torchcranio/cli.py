@@ -137,14 +137,14 @@ def _run_assess(args: argparse.Namespace) -> None:
 
     from torchcranio.analysis.scan_assessment import assess_scans
     from torchcranio.errors import ParameterError
-    from torchcranio.pipeline.config import _landmark_file_for, load_config
+    from torchcranio.pipeline.config import landmark_file_for, load_config
 
     scans = [Path(args.scan)] + ([Path(args.scan2)] if args.scan2 else [])
     if args.landmarks is not None and len(args.landmarks) != len(scans):
         raise ParameterError(
             f"--landmarks: expected {len(scans)} file(s), one per scan, got {len(args.landmarks)}"
         )
-    marks = args.landmarks or [_landmark_file_for(s) for s in scans]
+    marks = args.landmarks or [landmark_file_for(s) for s in scans]
     out = Path(args.out) if args.out else Path(f"assess-{scans[0].stem}")
     # The pipeline's own checks of the registration section (method and register() options).
     section = {}

@@ -50,7 +50,7 @@ def test_extreme_yaw(make_model, make_2d, yaw: float) -> None:
     model = make_model()
     angles = torch.tensor([[0.1, math.radians(yaw), -0.05], [-0.1, math.radians(yaw), 0.1]])
     x, c, R, s, t = make_2d(model, IDS, 2, angles=angles)
-    fit = fit_landmarks_2d(model, x, IDS, prior=0.0, n_iter=10)
+    fit = fit_landmarks_2d(model, x, IDS, prior=0.0, max_iter=10)
     torch.testing.assert_close(fit.coeffs, c, atol=1e-4, rtol=0)
     torch.testing.assert_close(fit.R, R, atol=1e-4, rtol=0)
 
@@ -90,15 +90,15 @@ def test_missing_landmarks_equal_dropping_them(make_model, make_2d) -> None:
     g = torch.Generator().manual_seed(9)
     w = (torch.rand(3, len(IDS), generator=g) > 0.3).double()
     x_nan = torch.where(w[..., None] > 0, x, torch.full_like(x, float("nan")))
-    fit = fit_landmarks_2d(model, x_nan, IDS, weights=w, prior=2.0, n_iter=10)
+    fit = fit_landmarks_2d(model, x_nan, IDS, weights=w, prior=2.0, max_iter=10)
     _check_convention(model, fit, x_nan, IDS, w)
     for i in range(3):
         keep = w[i] > 0
-        ref = fit_landmarks_2d(model, x[i, keep], IDS[keep], prior=2.0, n_iter=10)
+        ref = fit_landmarks_2d(model, x[i, keep], IDS[keep], prior=2.0, max_iter=10)
         torch.testing.assert_close(fit.coeffs[i], ref.coeffs, atol=1e-6, rtol=0)
         torch.testing.assert_close(fit.R[i], ref.R, atol=1e-8, rtol=0)
     # Shared (L,) weights take the precomputed-Gram path: same answer as (B, L) weights.
-    shared = fit_landmarks_2d(model, x_nan[:1], IDS, weights=w[0], prior=2.0, n_iter=10)
+    shared = fit_landmarks_2d(model, x_nan[:1], IDS, weights=w[0], prior=2.0, max_iter=10)
     torch.testing.assert_close(shared.coeffs[0], fit.coeffs[0], atol=1e-6, rtol=0)
 
 
@@ -155,7 +155,7 @@ def test_linear_stage_matches_eos(make_model, make_2d, n_alt: int) -> None:
     eos, pca = _eos_model(model)
     x, *_ = make_2d(model, IDS, 3, noise=2.0)
     lam = 4.0
-    fit = fit_landmarks_2d(model, x, IDS, prior=lam, n_iter=0, n_alternations=n_alt)
+    fit = fit_landmarks_2d(model, x, IDS, prior=lam, max_iter=0, n_alternations=n_alt)
     for i in range(3):
         c, R, s, t, _ = _eos_fit(eos, pca, model, x[i].numpy(), IDS.numpy(), lam, n_alt)
         # eos computes in float32: agreement to its precision.
@@ -188,14 +188,16 @@ def test_gradients_through_the_iterations(make_model, make_2d) -> None:
     def f(pts):
         # Few iterations, so that no step sits at rounding level where finite differences
         # would flip its acceptance (the unrolled function is piecewise smooth).
-        fit = fit_landmarks_2d(model, pts, ids, prior=1.0, n_iter=3, n_alternations=1, ftol=0.0)
+        fit = fit_landmarks_2d(model, pts, ids, prior=1.0, max_iter=3, n_alternations=1, ftol=0.0)
         return fit.coeffs, fit.s, fit.t
 
     assert torch.autograd.gradcheck(f, (x,), atol=1e-5, rtol=1e-4, fast_mode=True)
     pts3 = (model.mean[ids] + 0.1 * torch.randn(10, 3, dtype=torch.float64)).requires_grad_(True)
     assert torch.autograd.gradcheck(
         lambda p: (
-            fit_landmarks_3d(model, p, ids, prior=1.0, n_iter=2, n_alternations=1, ftol=0.0).coeffs
+            fit_landmarks_3d(
+                model, p, ids, prior=1.0, max_iter=2, n_alternations=1, ftol=0.0
+            ).coeffs
         ),
         (pts3,),
         atol=1e-5,
@@ -208,9 +210,9 @@ def test_errors(make_model, make_2d) -> None:
     x, *_ = make_2d(model, IDS, 2)
     with pytest.raises(ShapeError, match="landmarks"):
         fit_landmarks_2d(model, x[..., :1], IDS)
-    with pytest.raises(ShapeError, match="vertex_ids"):
+    with pytest.raises(ShapeError, match="landmark_ids"):
         fit_landmarks_2d(model, x, IDS[:-1])
-    with pytest.raises(ParameterError, match="vertex_ids"):
+    with pytest.raises(ParameterError, match="landmark_ids"):
         fit_landmarks_2d(model, x, IDS + 1000)
     with pytest.raises(ShapeError, match="weights"):
         fit_landmarks_2d(model, x, IDS, weights=torch.ones(3))
@@ -222,13 +224,29 @@ def test_errors(make_model, make_2d) -> None:
         fit_landmarks_2d(model, x, IDS, prior=-1.0)
     with pytest.raises(ParameterError, match="n_components"):
         fit_landmarks_2d(model, x, IDS, n_components=model.n_components + 1)
-    with pytest.raises(ParameterError, match="n_iter"):
-        fit_landmarks_2d(model, x, IDS, n_iter=-1)
+    with pytest.raises(ParameterError, match="max_iter"):
+        fit_landmarks_2d(model, x, IDS, max_iter=-1)
     with pytest.raises(DegenerateInputError, match="at least 4"):
         fit_landmarks_2d(model, x[:, :3], IDS[:3])
     with pytest.raises(DegenerateInputError, match="prior > 0"):
         fit_landmarks_2d(model, x[:, :8], IDS[:8], prior=0.0)
     with pytest.raises(ModelError):
         fit_landmarks_2d(object(), x, IDS)
-    with pytest.raises(ShapeError, match="points"):
+    with pytest.raises(ShapeError, match="landmarks"):
         fit_landmarks_3d(model, x, IDS)
+
+
+def test_old_argument_names_warn_and_give_the_same_fit(make_model, make_2d) -> None:
+    model = make_model()
+    x, *_ = make_2d(model, IDS, 2)
+    new = fit_landmarks_2d(model, x, landmark_ids=IDS, max_iter=3)
+    with pytest.warns(DeprecationWarning, match="use landmark_ids"):
+        old = fit_landmarks_2d(model, x, vertex_ids=IDS, n_iter=3)
+    torch.testing.assert_close(old.coeffs, new.coeffs, rtol=0, atol=0)
+    pts = model(torch.zeros(1, model.n_components))[:, IDS]
+    new3 = fit_landmarks_3d(model, landmarks=pts, landmark_ids=IDS, max_iter=2)
+    with pytest.warns(DeprecationWarning, match="use landmarks"):
+        old3 = fit_landmarks_3d(model, points=pts, vertex_ids=IDS, n_iter=2)
+    torch.testing.assert_close(old3.coeffs, new3.coeffs, rtol=0, atol=0)
+    with pytest.raises(TypeError, match="deprecated name"):
+        fit_landmarks_3d(model, pts, IDS, n_iter=2, max_iter=2)

@@ -24,7 +24,7 @@ def test_icpd_undoes_an_affine_misalignment(setting):
     tpl, sc = setting
     B = torch.tensor([[1.04, 0.02, 0.0], [0.0, 0.97, 0.03], [0.01, 0.0, 1.02]]).double()
     start = tpl.vertices @ B.T + torch.tensor([2.0, -1.5, 1.0]).double()
-    res = icpd(start, sc.vertices, max_loops=6, tol=0.01, low_rank=30)
+    res = icpd(start, sc.vertices, max_iter=6, tol=0.01, low_rank=30)
     before = nearest_point_error(start, sc.vertices, sc.triangles)
     after = nearest_point_error(res.points, sc.vertices, sc.triangles)
     assert float(after) < 0.5 * float(before)
@@ -41,8 +41,8 @@ def test_icpd_undoes_an_affine_misalignment(setting):
 
 def test_icpd_validates_input(setting):
     tpl, sc = setting
-    with pytest.raises(ParameterError, match="max_loops"):
-        icpd(tpl.vertices, sc.vertices, max_loops=0)
+    with pytest.raises(ParameterError, match="max_iter"):
+        icpd(tpl.vertices, sc.vertices, max_iter=0)
     with pytest.raises(ParameterError, match="trim"):
         icpd(tpl.vertices, sc.vertices, trim=0.5)
     with pytest.raises(ShapeError, match="unbatched"):
@@ -63,7 +63,7 @@ def test_hysteresis_lets_the_selection_settle():
     ids = torch.tensor([tpl.landmarks[n] for n in names])
     R, s, t = procrustes(tpl.vertices[ids], torch.stack([sc.landmarks[n] for n in names]))
     start = s * tpl.vertices @ R.T + t
-    kw = {"max_loops": 12, "tol": 1e-3, "beta": 2.0, "lam": 3.0, "trim": 3.0}
+    kw = {"max_iter": 12, "tol": 1e-3, "beta": 2.0, "lam": 3.0, "trim": 3.0}
     kw |= {"max_points": 1000, "low_rank": 30}
     plain = icpd(start, sc.vertices, **kw)
     settled = icpd(start, sc.vertices, hysteresis=0.2, **kw)

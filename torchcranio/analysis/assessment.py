@@ -205,7 +205,7 @@ def plot_assessment(
     from matplotlib.figure import Figure
     from matplotlib.patches import Ellipse
 
-    from torchcranio.models._chi import chi_cdf
+    from torchcranio.models.chi import chi_cdf
 
     lin = as_linear_model(model)
     if lin.n_components < 2:

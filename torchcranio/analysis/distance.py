@@ -19,7 +19,7 @@ import torch
 from torchcranio._checks import as_tensor
 from torchcranio.errors import ModelError, ParameterError, ShapeError
 from torchcranio.geometry.procrustes import procrustes_align
-from torchcranio.models._chi import chi_cdf, chi_sf
+from torchcranio.models.chi import chi_cdf, chi_sf
 
 __all__ = [
     "DEFAULT_COMPONENTS",

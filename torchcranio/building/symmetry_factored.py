@@ -21,9 +21,9 @@ from torchcranio._checks import as_tensor, check_finite
 from torchcranio.building.pca import pca
 from torchcranio.errors import DegenerateInputError, ParameterError, ShapeError
 from torchcranio.models.symmetry_factored import SymmetryFactoredModel, allocate_by_variance
-from torchcranio.symmetry.plane import _align_symmetry_plane
-from torchcranio.symmetry.sagpa import _sa_gpa, rotation_x
-from torchcranio.symmetry.symmetrise import _symmetrise
+from torchcranio.symmetry.plane import align_symmetry_plane_unchecked
+from torchcranio.symmetry.sagpa import rotation_x, sa_gpa_unchecked
+from torchcranio.symmetry.symmetrise import symmetrise_unchecked
 from torchcranio.symmetry.topology import (
     SymmetricTopology,
     from_reduced,
@@ -105,12 +105,12 @@ def prepare_symmetry_factored(
         raise ParameterError(f"laplacian: expected 'subject' or 'mean', got {laplacian!r}")
     # The input was validated once above; the steps below skip their own validation passes.
     if align_plane:
-        x = _align_symmetry_plane(x, topo)[0]
+        x = align_symmetry_plane_unchecked(x, topo)[0]
     if symmetrisation == "laplacian":
-        symm = _symmetrise(x, topo, triangles, smoothness, True, laplacian)
+        symm = symmetrise_unchecked(x, topo, triangles, smoothness, True, laplacian)
     else:
         symm = symmetrise_average(x, topo)
-    res = _sa_gpa(symm, scale, None)
+    res = sa_gpa_unchecked(symm, scale, None)
     # Apply the symmetric meshes' motion to the originals too, so that x − T x_sym is the
     # asymmetry in the common frame.
     rot = rotation_x(res.theta).to(x.dtype) * res.scale[:, None, None].to(x.dtype)

@@ -23,6 +23,8 @@ __all__ = [
     "estimate_affine_camera",
     "nearest_scaled_orthographic",
     "estimate_scaled_orthographic",
+    "affine_camera_unchecked",
+    "nearest_sop_unchecked",
 ]
 
 
@@ -37,7 +39,7 @@ class ScaledOrthographic(NamedTuple):
     t: torch.Tensor
 
 
-def _affine(
+def affine_camera_unchecked(
     x: torch.Tensor, X: torch.Tensor, w: torch.Tensor | None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Trusted weighted affine fit: x (B, L, 2), X (B, L, 3), w (B, L) or None.
@@ -66,7 +68,7 @@ def _affine(
     return M, t, torch.linalg.det(C)
 
 
-def _nearest_sop(M: torch.Tensor, t: torch.Tensor) -> ScaledOrthographic:
+def nearest_sop_unchecked(M: torch.Tensor, t: torch.Tensor) -> ScaledOrthographic:
     """Trusted: nearest SOP camera (R (B, 3, 3), s (B,), t (B, 2)) to affine rows M (B, 2, 3)."""
     tiny = torch.finfo(M.dtype).tiny
     n1, n2 = M[:, 0].norm(dim=-1), M[:, 1].norm(dim=-1)
@@ -137,7 +139,7 @@ def estimate_affine_camera(
         True
     """
     x, X, w, batched = _check_pairs(image_points, model_points, weights)
-    M, t, det = _affine(x, X, w)
+    M, t, det = affine_camera_unchecked(x, X, w)
     _check_spread(X, det)
     return (M, t) if batched else (M[0], t[0])
 
@@ -177,7 +179,7 @@ def nearest_scaled_orthographic(M: Any, t: Any) -> ScaledOrthographic:
     check_shape(m, "M", (None, 2, 3))
     tt = as_tensor(t, "t").to(m).reshape(-1, 2).expand(m.shape[0], 2)
     check_finite(tt, "t")
-    res = _nearest_sop(m, tt)
+    res = nearest_sop_unchecked(m, tt)
     return res if batched else ScaledOrthographic(res.R[0], res.s[0], res.t[0])
 
 
@@ -205,7 +207,7 @@ def estimate_scaled_orthographic(
         3.0
     """
     x, X, w, batched = _check_pairs(image_points, model_points, weights)
-    M, t, det = _affine(x, X, w)
+    M, t, det = affine_camera_unchecked(x, X, w)
     _check_spread(X, det)
-    res = _nearest_sop(M, t)
+    res = nearest_sop_unchecked(M, t)
     return res if batched else ScaledOrthographic(res.R[0], res.s[0], res.t[0])

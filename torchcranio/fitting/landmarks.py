@@ -35,7 +35,8 @@ from typing import Any, NamedTuple
 import torch
 
 from torchcranio._checks import as_tensor, check_indices
-from torchcranio.camera.estimation import _affine, _nearest_sop
+from torchcranio._deprecation import renamed_arguments
+from torchcranio.camera.estimation import affine_camera_unchecked, nearest_sop_unchecked
 from torchcranio.errors import (
     DegenerateInputError,
     ModelError,
@@ -124,7 +125,7 @@ def _check_inputs(
     """Validate the public arguments; returns trusted (B, L, dim) points, ids, weights, k, λ."""
     _check_model(model)
     dtype, device = model.mean.dtype, model.mean.device
-    name = "landmarks" if dim == 2 else "points"
+    name = "landmarks"
     x = as_tensor(points, name)
     if not x.is_floating_point():
         x = x.to(dtype)
@@ -135,10 +136,10 @@ def _check_inputs(
     b, n_lm = x.shape[:2]
     if b == 0 or n_lm == 0:
         raise ShapeError(f"{name}: expected at least one landmark set, got {tuple(x.shape)}")
-    ids = check_indices(vertex_ids, model.mean.shape[0], "vertex_ids").to(device)
+    ids = check_indices(vertex_ids, model.mean.shape[0], "landmark_ids").to(device)
     if ids.shape != (n_lm,):
         raise ShapeError(
-            f"vertex_ids: expected one vertex index per landmark, shape ({n_lm},), got "
+            f"landmark_ids: expected one vertex index per landmark, shape ({n_lm},), got "
             f"{tuple(ids.shape)}"
         )
     w = None
@@ -244,7 +245,7 @@ def _landmark_problem(
     m_centre, m_radius = _spread(lm, torch.ones(1, n_lm, dtype=torch.bool, device=lm.device))
     if not float(m_radius[0]) > float(tiny * lm.abs().max()):
         raise DegenerateInputError(
-            "vertex_ids: the model's landmark vertices lie at one place; no pose is defined"
+            "landmark_ids: the model's landmark vertices lie at one place; no pose is defined"
         )
     scale = float(radius.square().mean().sqrt())
     model_scale = scale if common_scale else float(m_radius[0])
@@ -305,19 +306,20 @@ def _finish(
 
 def _camera_2d(p: _solver.Problem, X: torch.Tensor) -> Pose:
     w = None if p.weights is None else p.weights.expand(X.shape[:2])
-    M, t, _ = _affine(p.targets, X, w)
-    cam = _nearest_sop(M, t)
+    M, t, _ = affine_camera_unchecked(p.targets, X, w)
+    cam = nearest_sop_unchecked(M, t)
     return Pose(cam.R, cam.s, cam.t)
 
 
+@renamed_arguments(vertex_ids="landmark_ids", n_iter="max_iter")
 def fit_landmarks_2d(
     model: Any,
     landmarks: Any,
-    vertex_ids: Any,
+    landmark_ids: Any,
     weights: Any = None,
     n_components: int | None = None,
     prior: float = 1.0,
-    n_iter: int = 5,
+    max_iter: int = 5,
     n_alternations: int = 1,
     ftol: float = 1e-6,
 ) -> LandmarkFit:
@@ -327,20 +329,21 @@ def fit_landmarks_2d(
         model: a 3D :class:`~torchcranio.LinearModel` (N vertices, K components).
         landmarks: (B, L, 2) or (L, 2) float tensor, image units (pixels). Missing landmarks
             may be NaN if their weight is 0.
-        vertex_ids: (L,) int, the model vertex of each landmark.
+        landmark_ids: (L,) int, the model vertex of each landmark (``vertex_ids`` before;
+            deprecated alias).
         weights: None, (L,) or (B, L) non-negative weights; 0 marks a missing landmark.
         n_components: number k ≤ K of leading components fitted (default all).
         prior: variance of the landmark noise in image units² (weight of ``||c||²``); 0 for
             plain least squares.
-        n_iter: maximum Levenberg-Marquardt iterations (0: the linear start only); fits
-            usually converge in 2-4.
+        max_iter: maximum Levenberg-Marquardt iterations (0: the linear start only); fits
+            usually converge in 2-4 (``n_iter`` before; deprecated alias).
         n_alternations: camera / shape alternations of the linear start (≥ 1). One is enough
             to start the refinement; more reproduce eos's alternation (and its result, with
-            ``n_iter=0``).
+            ``max_iter=0``).
         ftol: relative energy decrease below which an element counts as converged.
 
     Returns:
-        :class:`LandmarkFit` with ``landmarks ≈ s · (model(coeffs)[:, vertex_ids] @ R.T)[..., :2]
+        :class:`LandmarkFit` with ``landmarks ≈ s · (model(coeffs)[:, landmark_ids] @ R.T)[..., :2]
         + t``.
 
     Raises:
@@ -357,14 +360,15 @@ def fit_landmarks_2d(
         (torch.Size([3, 10]), torch.Size([3, 3, 3]), torch.Size([3]))
     """
     x, ids, w, k, lam, batched = _check_inputs(
-        model, landmarks, vertex_ids, weights, n_components, prior, dim=2
+        model, landmarks, landmark_ids, weights, n_components, prior, dim=2
     )
-    n_iter = _int_param(n_iter, "n_iter", 0)
+    n_iter = _int_param(max_iter, "max_iter", 0)
     n_alternations = _int_param(n_alternations, "n_alternations", 1)
     p, frame = _landmark_problem(model, ids, k, x, w, lam, "landmarks")
     if _flat(p, p.mean[None]):
         raise DegenerateInputError(
-            "vertex_ids: the model's landmarks lie on a plane or a line; the camera is undetermined"
+            "landmark_ids: the model's landmarks lie on a plane or a line; the camera is "
+            "undetermined"
         )
     fit = _chunked(p, True, lambda q: _fit_2d(q, n_iter, n_alternations, float(ftol)))
     return _unbatched(_to_caller(fit, frame), batched)
@@ -442,14 +446,15 @@ def _flat(p: _solver.Problem, X: torch.Tensor) -> bool:
     return bool(sv[2] <= 1e-6 * sv[0])
 
 
+@renamed_arguments(points="landmarks", vertex_ids="landmark_ids", n_iter="max_iter")
 def fit_landmarks_3d(
     model: Any,
-    points: Any,
-    vertex_ids: Any,
+    landmarks: Any,
+    landmark_ids: Any,
     weights: Any = None,
     n_components: int | None = None,
     prior: float = 1.0,
-    n_iter: int = 5,
+    max_iter: int = 5,
     n_alternations: int = 2,
     scale: bool = True,
     ftol: float = 1e-6,
@@ -462,27 +467,29 @@ def fit_landmarks_3d(
 
     Args:
         model: a 3D :class:`~torchcranio.LinearModel`.
-        points: (B, L, 3) or (L, 3) float tensor, model units (millimetres); missing points may
-            be NaN if their weight is 0.
-        vertex_ids: (L,) model vertex of each point.
+        landmarks: (B, L, 3) or (L, 3) float tensor, model units (millimetres); missing ones
+            may be NaN if their weight is 0 (``points`` before; deprecated alias).
+        landmark_ids: (L,) model vertex of each landmark (``vertex_ids`` before; deprecated
+            alias).
         weights: None, (L,) or (B, L) non-negative weights (0 = missing).
         n_components: number of leading components fitted (default all).
         prior: variance of the point noise, model units²; 0 for plain least squares.
-        n_iter: maximum refinement iterations. n_alternations: linear-start alternations.
+        max_iter: maximum refinement iterations (``n_iter`` before; deprecated alias).
+        n_alternations: linear-start alternations.
         scale: fit a similarity (True) or a rigid motion (False, s = 1).
         ftol: relative energy decrease that counts as converged.
 
     Returns:
-        :class:`LandmarkFit` with ``points ≈ s · model(coeffs)[:, vertex_ids] @ R.T + t``;
+        :class:`LandmarkFit` with ``landmarks ≈ s · model(coeffs)[:, landmark_ids] @ R.T + t``;
         ``reprojection_error`` (alias ``rms_error``) is the RMS 3D distance.
     """
     x, ids, w, k, lam, batched = _check_inputs(
-        model, points, vertex_ids, weights, n_components, prior, dim=3
+        model, landmarks, landmark_ids, weights, n_components, prior, dim=3
     )
-    n_iter = _int_param(n_iter, "n_iter", 0)
+    n_iter = _int_param(max_iter, "max_iter", 0)
     n_alternations = _int_param(n_alternations, "n_alternations", 1)
     # A rigid fit keeps s = 1: both sides then share one length unit.
-    p, frame = _landmark_problem(model, ids, k, x, w, lam, "points", common_scale=not scale)
+    p, frame = _landmark_problem(model, ids, k, x, w, lam, "landmarks", common_scale=not scale)
     fit = _chunked(p, True, lambda q: _fit_3d(q, n_iter, n_alternations, bool(scale), float(ftol)))
     return _unbatched(_to_caller(fit, frame), batched)
 

@@ -15,6 +15,7 @@ from typing import Any, NamedTuple
 import torch
 
 from torchcranio._checks import as_tensor, check_finite, check_points
+from torchcranio._deprecation import renamed_arguments
 from torchcranio.errors import ConvergenceError, ParameterError, ShapeError
 from torchcranio.geometry.procrustes import _similarity
 
@@ -47,8 +48,9 @@ def _centroid_size(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     return ((x - c).square().sum(-1) * w).sum(-1).sqrt()
 
 
+@renamed_arguments(shapes="meshes")
 def generalized_procrustes(
-    shapes: Any,
+    meshes: Any,
     scale: bool = False,
     weights: Any = None,
     max_iter: int = 100,
@@ -58,7 +60,8 @@ def generalized_procrustes(
     """Align shapes (S, N, D) to their common mean by rigid or similarity motions.
 
     Args:
-        shapes: (S, N, D) vertex sets in correspondence, S ≥ 1, D ≥ 2 (millimetres).
+        meshes: (S, N, D) vertex sets in correspondence, S ≥ 1, D ≥ 2 (millimetres;
+            ``shapes`` before, a deprecated alias).
         scale: also normalise size (similarity GPA); False keeps each shape's size.
         weights: (N,) non-negative per-vertex weights (e.g. the triangle-area mass), or None.
         max_iter: maximum number of iterations.
@@ -73,10 +76,10 @@ def generalized_procrustes(
         >>> res.aligned.shape, res.mean.shape
         (torch.Size([5, 20, 3]), torch.Size([20, 3]))
     """
-    x = as_tensor(shapes, "shapes")
+    x = as_tensor(meshes, "meshes")
     if x.dim() != 3:
-        raise ShapeError(f"shapes: expected shape (S, N, D), got {tuple(x.shape)}")
-    x, _ = check_points(x, "shapes", dims=range(2, 16))
+        raise ShapeError(f"meshes: expected shape (S, N, D), got {tuple(x.shape)}")
+    x, _ = check_points(x, "meshes", dims=range(2, 16))
     if int(max_iter) < 1 or not tol > 0:
         raise ParameterError(f"max_iter, tol: expected ≥ 1 and > 0, got {max_iter}, {tol}")
     s_count, n, _ = x.shape

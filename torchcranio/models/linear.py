@@ -459,7 +459,7 @@ class LinearModel(nn.Module):
         ``100 · P(χ_k ≤ D)``: 50 for a median member, 95 for a shape farther out than 95 % of the
         population. Same inputs as :meth:`mahalanobis`; (B,) or a scalar.
         """
-        from torchcranio.models._chi import chi_cdf
+        from torchcranio.models.chi import chi_cdf
 
         c, batched = self._leading_coeffs(coeffs_or_points, n_components)
         p = 100.0 * chi_cdf(c.norm(dim=-1), c.shape[-1])

@@ -22,6 +22,7 @@ __all__ = [
     "DEFAULTS",
     "EXECUTORS",
     "SECTION_CHECKS",
+    "landmark_file_for",
     "load_config",
     "registration_options",
 ]
@@ -191,7 +192,7 @@ def _path(value: Any, name: str, base: Path | None) -> Path:
     return p if p.is_absolute() or base is None else base / p
 
 
-def _landmark_file_for(mesh_path: Path) -> Path | None:
+def landmark_file_for(mesh_path: Path) -> Path | None:
     """The landmark file that goes with a scan: ``<stem>.json``, ``<stem>.pp`` or
     ``<stem>_landmarks.json`` next to it."""
     for candidate in (
@@ -219,7 +220,7 @@ def _scan_items(value: Any, base: Path | None) -> list[tuple[str, Any, Any]]:
             raise ParameterError(
                 f"config.scans: no mesh files ({', '.join(MESH_SUFFIXES)}) in {folder}"
             )
-        items = [(p.stem, p, _landmark_file_for(p)) for p in files]
+        items = [(p.stem, p, landmark_file_for(p)) for p in files]
         _check_names(items, [str(p) for p in files])
         return items
     if isinstance(value, Mapping):
@@ -235,7 +236,7 @@ def _scan_items(value: Any, base: Path | None) -> list[tuple[str, Any, Any]]:
         where = f"scans[{i}]"
         if isinstance(entry, (str, os.PathLike)):
             p = _path(entry, where, base)
-            items.append((p.stem, p, _landmark_file_for(p)))
+            items.append((p.stem, p, landmark_file_for(p)))
             sources[-1] = str(p)
         elif isinstance(entry, Mapping) and "mesh" in entry:
             extra = sorted(set(entry) - {"name", "mesh", "landmarks"}, key=str)
@@ -248,7 +249,7 @@ def _scan_items(value: Any, base: Path | None) -> list[tuple[str, Any, Any]]:
             if isinstance(mesh, (str, os.PathLike)):
                 mesh = _path(mesh, f"{where}.mesh", base)
                 if lms is None:
-                    lms = _landmark_file_for(mesh)
+                    lms = landmark_file_for(mesh)
             elif not hasattr(mesh, "vertices"):
                 raise ParameterError(
                     f"config.{where}.mesh: expected a path or a mesh, got {type(mesh).__name__}"
@@ -345,7 +346,6 @@ def _registration(section: Mapping[str, Any]) -> dict[str, Any]:
     dataclass (:mod:`torchcranio.registration.options`) and register()'s stage keywords."""
     import inspect
 
-    from torchcranio.registration._preflight import check_register_options
     from torchcranio.registration.options import METHOD_KEYWORDS, split_options
     from torchcranio.registration.register import METHODS, register
 
@@ -369,8 +369,8 @@ def _registration(section: Mapping[str, Any]) -> dict[str, Any]:
             f"config.registration.options: unknown option(s) {extra}; register() takes "
             f"{sorted(allowed)}"
         )
-    check_register_options(options, "config.registration.options")
-    split_options(section["method"], options, "config.registration.options")  # checks the rest
+    # Every value checked against the option table, the method's options by its dataclass.
+    split_options(section["method"], options, "config.registration.options")
     return {"method": section["method"], "options": dict(options)}
 
 

@@ -71,7 +71,7 @@ def _prepare(model: ProfileModel, profile: Any, landmarks: Any, resampled: bool 
 def _distance(model: Any, aligned: torch.Tensor, k: int | None) -> ProfileDistance:
     if k is not None:
         model = model.truncate(min(int(k), model.n_components))
-    from torchcranio.models._chi import chi_cdf, chi_sf
+    from torchcranio.models.chi import chi_cdf, chi_sf
 
     coeffs = model.project(aligned)
     recon = model(coeffs)

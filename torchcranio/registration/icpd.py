@@ -29,6 +29,7 @@ from typing import Any
 import torch
 
 from torchcranio._checks import check_points
+from torchcranio._deprecation import renamed_arguments
 from torchcranio.errors import ParameterError, ShapeError
 from torchcranio.registration._fit import fit_affine, random_subset
 
@@ -59,11 +60,12 @@ def _inliers(dist: torch.Tensor, trim: float | None) -> torch.Tensor | None:
     return keep if int(keep.sum()) >= 4 else None
 
 
+@renamed_arguments(scan="target", max_loops="max_iter")
 def icpd(
     template: Any,
-    scan: Any,
+    target: Any,
     *,
-    max_loops: int = 20,
+    max_iter: int = 20,
     tol: float = 1e-3,
     beta: float = 2.0,
     lam: float = 2.0,
@@ -81,8 +83,9 @@ def icpd(
     Args:
         template: (M, 3) float tensor, millimetres: the template already in the scan's frame
             (after the landmark similarity and, usually, the adaptive template).
-        scan: (N, 3) float tensor, millimetres, the scan's points.
-        max_loops: cap on ICPD loops.
+        target: (N, 3) float tensor, millimetres, the scan's points (``scan`` before; deprecated
+            alias).
+        max_iter: cap on ICPD loops (``max_loops`` before; deprecated alias).
         tol: stop when fewer than ``tol × M`` nearest-neighbour selections change in a loop
             (the thesis' 0.1 %).
         beta, lam: CPD-nonrigid kernel width and regularisation weight (CPD's normalised units,
@@ -110,14 +113,14 @@ def icpd(
     from torchcranio.registration import cpd
 
     y, batched = check_points(template, "template", dims=(3,), min_points=4)
-    x, xb = check_points(scan, "scan", dims=(3,), dtype=y.dtype, min_points=4)
+    x, xb = check_points(target, "target", dims=(3,), dtype=y.dtype, min_points=4)
     if batched or xb:
         raise ShapeError(
-            f"template and scan: expected unbatched (M, 3) and (N, 3) point sets, got "
+            f"template and target: expected unbatched (M, 3) and (N, 3) point sets, got "
             f"{tuple(y.shape)} and {tuple(x.shape)} (use register() for several scans)"
         )
-    if max_loops < 1:
-        raise ParameterError(f"max_loops: expected at least 1, got {max_loops}")
+    if max_iter < 1:
+        raise ParameterError(f"max_iter: expected at least 1, got {max_iter}")
     if not 0 <= tol < 1:
         raise ParameterError(f"tol: expected a fraction in [0, 1), got {tol}")
     if not hysteresis >= 0:
@@ -145,7 +148,7 @@ def icpd(
         )
 
     nn = select(y, None)
-    while loops < max_loops:
+    while loops < max_iter:
         loops += 1
         s_old = nn.index
         # Steps 6-8: affine update against the current nearest neighbours.

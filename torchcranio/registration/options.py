@@ -31,7 +31,13 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from torchcranio.errors import ParameterError
-from torchcranio.registration._preflight import OPTION_CHECKS, _flag, _integer, _number
+from torchcranio.registration._preflight import (
+    OPTION_CHECKS,
+    _flag,
+    _integer,
+    _number,
+    check_register_options,
+)
 from torchcranio.registration.adaptive_template import DEFAULT_PARTS, adapt_method
 
 __all__ = [
@@ -337,8 +343,10 @@ def split_options(
         keywords of the stages every method shares (``fill``, ``fine``, ...).
 
     Raises:
-        ParameterError: an unknown method or a bad method option value, named under ``where``.
+        ParameterError: an unknown method or a bad option value (of the method or of a stage
+            option with a check in the option table), named under ``where``.
     """
+    check_register_options(options, where)
     flat = METHOD_KEYWORDS
     mine = {k: v for k, v in options.items() if k in flat}
     rest = {k: v for k, v in options.items() if k not in flat}

@@ -306,7 +306,7 @@ def _register_one(
         res = icpd(
             start if fit is None else start[fit],
             x,
-            max_loops=opts["max_loops"],
+            max_iter=opts["max_loops"],
             tol=opts["icpd_tol"],
             hysteresis=opts["icpd_hysteresis"],
             beta=opts["beta"],

@@ -24,7 +24,12 @@ from torchcranio._checks import as_tensor, check_points
 from torchcranio.errors import DegenerateInputError, ShapeError
 from torchcranio.symmetry.topology import SymmetricTopology, symmetric_topology
 
-__all__ = ["symmetry_plane", "plane_alignment", "align_symmetry_plane"]
+__all__ = [
+    "symmetry_plane",
+    "plane_alignment",
+    "align_symmetry_plane",
+    "align_symmetry_plane_unchecked",
+]
 
 
 def _check_weights(weights: Any, n: int, like: torch.Tensor) -> torch.Tensor | None:
@@ -159,11 +164,11 @@ def align_symmetry_plane(
     if topo.n_vertices != v.shape[1]:
         raise ShapeError(f"sym: has {topo.n_vertices} entries but the mesh has {v.shape[1]}")
     w = _check_weights(weights, v.shape[1], v)
-    aligned, r, t = _align_symmetry_plane(v, topo, w)
+    aligned, r, t = align_symmetry_plane_unchecked(v, topo, w)
     return (aligned, r, t) if batched else (aligned[0], r[0], t[0])
 
 
-def _align_symmetry_plane(
+def align_symmetry_plane_unchecked(
     v: torch.Tensor, topo: SymmetricTopology, w: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`align_symmetry_plane` on validated (B, N, 3) input (no re-validation pass)."""

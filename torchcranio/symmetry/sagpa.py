@@ -15,10 +15,11 @@ from typing import Any
 import torch
 
 from torchcranio._checks import check_points
+from torchcranio._deprecation import renamed_arguments
 from torchcranio.errors import ConvergenceError, ParameterError, ShapeError
 from torchcranio.symmetry.plane import _check_weights
 
-__all__ = ["SAGPAResult", "rotation_x", "x_rotation_angle", "sa_gpa"]
+__all__ = ["SAGPAResult", "rotation_x", "x_rotation_angle", "sa_gpa", "sa_gpa_unchecked"]
 
 
 @dataclass
@@ -123,8 +124,9 @@ def _fit_to_mean(
     return theta, num / size2
 
 
+@renamed_arguments(shapes="meshes")
 def sa_gpa(
-    shapes: Any,
+    meshes: Any,
     scale: bool = False,
     weights: Any = None,
     max_iter: int = 100,
@@ -139,8 +141,9 @@ def sa_gpa(
     rotation about x and, with ``scale=True``, its size) is pinned to the first mesh.
 
     Args:
-        shapes: (S, N, 3) meshes in correspondence, millimetres, symmetry planes at x = 0 (see
-            :func:`torchcranio.symmetry.plane.align_symmetry_plane`).
+        meshes: (S, N, 3) vertex sets in correspondence, millimetres, symmetry planes at x = 0
+            (see :func:`torchcranio.symmetry.plane.align_symmetry_plane`; ``shapes`` before, a
+            deprecated alias).
         scale: also solve for a uniform scale per mesh.
         weights: optional (N,) non-negative per-vertex weights.
         max_iter: maximum number of mean updates.
@@ -156,9 +159,9 @@ def sa_gpa(
         >>> res.aligned.shape
         torch.Size([12, 1423, 3])
     """
-    x, batched = check_points(shapes, "shapes", dims=(3,))
+    x, batched = check_points(meshes, "meshes", dims=(3,))
     if not batched:
-        raise ShapeError(f"shapes: expected a batch (S, N, 3), got shape {tuple(x.shape[1:])}")
+        raise ShapeError(f"meshes: expected a batch (S, N, 3), got shape {tuple(x.shape[1:])}")
     if max_iter < 1:
         raise ParameterError(f"max_iter: expected a positive integer, got {max_iter}")
     if tol is None:
@@ -166,10 +169,10 @@ def sa_gpa(
     if not tol > 0:
         raise ParameterError(f"tol: expected a positive tolerance, got {tol}")
     w = _check_weights(weights, x.shape[1], x)
-    return _sa_gpa(x, scale, w, max_iter, tol, strict)
+    return sa_gpa_unchecked(x, scale, w, max_iter, tol, strict)
 
 
-def _sa_gpa(
+def sa_gpa_unchecked(
     x: torch.Tensor,
     scale: bool,
     w: torch.Tensor | None,

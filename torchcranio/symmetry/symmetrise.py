@@ -49,7 +49,12 @@ from torchcranio.symmetry.topology import (
     symmetrise_average,
 )
 
-__all__ = ["symmetrise", "reduced_coordinate_operators", "rotate_between_normals"]
+__all__ = [
+    "symmetrise",
+    "symmetrise_unchecked",
+    "reduced_coordinate_operators",
+    "rotate_between_normals",
+]
 
 # Meshes per block when one Laplacian serves the whole batch: bounds the (F, 3, K) face work.
 _CHUNK = 128
@@ -236,11 +241,11 @@ def symmetrise(
         raise ParameterError(f"smoothness: expected λ >= 0, got {smoothness}")
     if laplacian not in ("subject", "mean"):
         raise ParameterError(f"laplacian: expected 'subject' or 'mean', got {laplacian!r}")
-    out = _symmetrise(v, topo, triangles, smoothness, rotation_invariant, laplacian)
+    out = symmetrise_unchecked(v, topo, triangles, smoothness, rotation_invariant, laplacian)
     return out if batched else out[0]
 
 
-def _symmetrise(
+def symmetrise_unchecked(
     v: torch.Tensor,
     topo: SymmetricTopology,
     triangles: Any,
