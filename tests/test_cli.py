@@ -1,5 +1,8 @@
-"""The command line reports: failed scans named with exit status 3, unknown landmark names with
-their closest known names, resumed runs reuse the stored metrics, synth-scans feeds build."""
+"""The command line reports what went wrong and reuses finished work.
+
+Failed scans are named with exit status 3, unknown landmark names with their closest known names,
+resumed runs reuse the stored metrics, synth-scans feeds build.
+"""
 
 from __future__ import annotations
 

@@ -1,6 +1,8 @@
-"""Imports run one way, down the layers of ``torchcranio._layers.LAYERS``, with no cycle between
-parts; read statically (ast) from every module of the package, including imports inside
-functions and module names handed to lazy loaders as strings."""
+"""Imports run one way, down the layers of ``torchcranio._layers.LAYERS``, with no cycle.
+
+Read statically (ast) from every module of the package, including imports inside functions and
+module names handed to lazy loaders as strings.
+"""
 
 from __future__ import annotations
 

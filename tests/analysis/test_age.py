@@ -1,5 +1,8 @@
-"""Age regression: a known linear growth recovered, the spline basis against scipy, the synthetic
-population's growth law recovered, and age from shape."""
+"""Age regression: known linear growth, the spline basis, the population's growth law.
+
+A known linear growth recovered, the spline basis against scipy, the synthetic population's growth
+law recovered, and age from shape.
+"""
 
 from __future__ import annotations
 

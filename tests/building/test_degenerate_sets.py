@@ -1,5 +1,8 @@
-"""Training sets without shape variation: rigidly moved copies of one mesh used to give a model
-of components at 1e-12 mm; they are now refused, and residue components are dropped."""
+"""Training sets without shape variation.
+
+Rigidly moved copies of one mesh used to give a model of components at 1e-12 mm; they are now
+refused, and residue components are dropped.
+"""
 
 from __future__ import annotations
 

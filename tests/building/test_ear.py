@@ -1,5 +1,8 @@
-"""The ear augmentation loop (thesis §6.1): eq. 6.5 against a dense least-squares reference and
-its λ → 0 limit, and augmentation lowering the test landmark error against Initial-v1/-v2."""
+"""The ear augmentation loop (thesis §6.1).
+
+Eq. 6.5 against a dense least-squares reference and its λ → 0 limit, and augmentation lowering the
+test landmark error against Initial-v1/-v2.
+"""
 
 from __future__ import annotations
 

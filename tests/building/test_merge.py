@@ -1,6 +1,8 @@
-"""Merging the ear model into the head model (thesis §6.2): the joint template (watertight where
-the head was, consistent winding, exactly symmetric), the seam gap after eq. 6.7, and the
-merged linear model's native files and ONNX export."""
+"""Merging the ear model into the head model (thesis §6.2).
+
+The joint template (watertight where the head was, consistent winding, exactly symmetric), the seam
+gap after eq. 6.7, and the merged linear model's native files and ONNX export.
+"""
 
 from __future__ import annotations
 

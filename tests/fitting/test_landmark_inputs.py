@@ -1,5 +1,8 @@
-"""Landmark fits on degenerate landmarks (used to return s = 0) and at extreme coordinate
-scales (used to lose accuracy at 1e8): normalised internally, the fit is scale-equivariant."""
+"""Landmark fits on degenerate landmarks and at extreme coordinate scales.
+
+Degenerate landmarks used to return s = 0 and extreme scales used to lose accuracy at 1e8:
+normalised internally, the fit is scale-equivariant.
+"""
 
 from __future__ import annotations
 

@@ -116,7 +116,7 @@ def _eos_model(model):
 
 
 def _eos_fit(eos, pca, model, x, ids, lam: float, n_alt: int):
-    """eos's linear pipeline: camera from the current shape, then the linear shape, n_alt times."""
+    """Run eos's linear pipeline: camera from the current shape, then linear shape, n_alt times."""
     img = [np.asarray(p, dtype=np.float32).reshape(2, 1) for p in x]
     c = np.zeros(model.n_components)
     mean = model.mean.detach().numpy()[ids]

@@ -1,7 +1,9 @@
-"""Fuzzing the pipeline configuration: every key of every section set to random JSON values,
-unknown keys, sections replaced by other types, overrides, and random YAML text. load_config
-must return a checked configuration or raise a typed error naming ``config.<key>`` (or the
-file); never another exception."""
+"""Fuzzing the pipeline configuration.
+
+Every key of every section set to random JSON values, unknown keys, sections replaced by other
+types, overrides, and random YAML text. load_config must return a checked configuration or raise a
+typed error naming ``config.<key>`` (or the file); never another exception.
+"""
 
 from __future__ import annotations
 

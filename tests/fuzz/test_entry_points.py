@@ -1,7 +1,9 @@
-"""Fuzzing the public entry points with arrays of random shapes, dtypes and values (degenerate
-sets, extreme scales, NaN where it is not allowed): LinearModel (construction, decoding,
-projection), build_model, CPD (rigid, affine, non-rigid), register, the landmark fits and
-OnnxModel. Every outcome is a result without NaN or a typed error naming an argument."""
+"""Fuzzing the public entry points with arrays of random shapes, dtypes and values.
+
+Degenerate sets, extreme scales, NaN where it is not allowed: LinearModel (construction, decoding,
+projection), build_model, CPD (rigid, affine, non-rigid), register, the landmark fits and OnnxModel.
+Every outcome is a result without NaN or a typed error naming an argument.
+"""
 
 from __future__ import annotations
 

@@ -1,7 +1,10 @@
-"""Fuzzing the file readers: native ``.safetensors``, LYHM ``.mat`` (v5 and v7.3), statismo
-``.h5``, mesh files and landmark files, each from damaged bytes of a valid file and from arrays or
-documents of random shapes, types and values. Every outcome must be a model / mesh / landmark
-set without NaN, or a typed error naming the file."""
+"""Fuzzing the file readers from damaged bytes and from random arrays or documents.
+
+Native ``.safetensors``, LYHM ``.mat`` (v5 and v7.3), statismo ``.h5``, mesh files and landmark
+files, each from damaged bytes of a valid file and from arrays or documents of random shapes, types
+and values. Every outcome must be a model / mesh / landmark set without NaN, or a typed error naming
+the file.
+"""
 
 from __future__ import annotations
 

@@ -7,8 +7,10 @@ import trimesh
 
 
 def grid_mesh(nx: int = 8, ny: int = 6, shear: float = 0.0, seed: int | None = None):
-    """An open triangulated grid in the z = 0 plane (a boundary all round), optionally sheared
-    (shear > ~1 makes every triangle obtuse) and randomly lifted in z."""
+    """An open triangulated grid in the z = 0 plane (a boundary all round).
+
+    Optionally sheared (shear > ~1 makes every triangle obtuse) and randomly lifted in z.
+    """
     xs, ys = np.meshgrid(np.arange(nx, dtype=float), np.arange(ny, dtype=float), indexing="ij")
     v = np.stack([xs.ravel() + shear * ys.ravel(), ys.ravel(), np.zeros(nx * ny)], axis=1)
     if seed is not None:

@@ -1,5 +1,7 @@
-"""Regression tests for files that used to load wrongly or fail with untyped errors: each is now
-a typed error that names the file and the field."""
+"""Regression tests for files that used to load wrongly or fail with untyped errors.
+
+Each is now a typed error that names the file and the field.
+"""
 
 from __future__ import annotations
 
@@ -35,8 +37,10 @@ def _expect(exc_type, path: Path, match: str, **kwargs):
 
 
 def _edit_header(path: Path, edit) -> None:
-    """Rewrite a safetensors header (JSON after an 8-byte length) with ``edit(dict)``, keeping
-    its length so the tensor bytes stay where they are."""
+    """Rewrite a safetensors header (JSON after an 8-byte length) with ``edit(dict)``.
+
+    The header keeps its length so the tensor bytes stay where they are.
+    """
     raw = path.read_bytes()
     n = struct.unpack("<Q", raw[:8])[0]
     header = json.loads(raw[8 : 8 + n])

@@ -1,5 +1,8 @@
-"""GPMMs as LinearModels of deformations (thesis §4.3.1): the KL basis as a model, and the
-posterior model against the LinearModel's own Gaussian-conditioning reconstruction."""
+"""GPMMs as LinearModels of deformations (thesis §4.3.1).
+
+The KL basis as a model, and the posterior model against the LinearModel's own Gaussian-conditioning
+reconstruction.
+"""
 
 from __future__ import annotations
 

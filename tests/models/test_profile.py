@@ -16,7 +16,7 @@ from torchcranio.profiles import profile_layout, resample_profile
 
 
 def _blobs(n: int, points: int, seed: int, sx: float = 75.0, sy: float = 95.0) -> torch.Tensor:
-    """n smooth closed outlines (ellipses with random low-order wobble), resampled by rays."""
+    """Make n smooth closed outlines (ellipses with random low-order wobble), resampled by rays."""
     g = torch.Generator().manual_seed(seed)
     t = torch.linspace(0, 2 * math.pi, 801, dtype=torch.float64)[:-1]
     out = []

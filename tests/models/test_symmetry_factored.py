@@ -162,8 +162,10 @@ def test_onnx_export_with_two_inputs(model, tmp_path):
 
 
 def _complete_aligned(subject, half, reconstruct, start, iterations=4):
-    """Alternate a rigid fit of the observed half with the completion (the subject's pose is
-    unknown); returns (completion, the whole subject in the completion's frame)."""
+    """Alternate a rigid fit of the observed half with the completion (the pose is unknown).
+
+    Returns (completion, the whole subject in the completion's frame).
+    """
     from torchcranio.geometry.procrustes import procrustes
 
     current = start
@@ -175,9 +177,12 @@ def _complete_aligned(subject, half, reconstruct, start, iterations=4):
 
 
 def test_half_head_completion_from_one_side():
-    """Thesis §5.5.5 / Fig. 5.18: train on half the population, complete the other half from
-    its x > 0 side and midline; compared with mirroring the half (the usual completion) and with
-    a plain PCA model's reconstruct_partial at the same total number of components."""
+    """Thesis §5.5.5 / Fig. 5.18.
+
+    Train on half the population, complete the other half from its x > 0 side and midline; compared
+    with mirroring the half (the usual completion) and with a plain PCA model's reconstruct_partial
+    at the same total number of components.
+    """
     pop = faces.make_faces(80, seed=3, noise=0.1)
     train, test = pop.vertices[:40], pop.vertices[40:]
     k = 10

@@ -1,5 +1,7 @@
-"""The model-building job on scans without landmark files, in any pose and unit: each is placed
-by the landmark-free placement and registered."""
+"""The model-building job on scans without landmark files, in any pose and unit.
+
+Each is placed by the landmark-free placement and registered.
+"""
 
 from __future__ import annotations
 

@@ -1,5 +1,8 @@
-"""The model-building job on small synthetic scans written as files: model, report, per-scan
-outputs, a corrupt scan reported and skipped, resume without recomputation, Dask executor."""
+"""The model-building job on small synthetic scans written as files.
+
+Model, report, per-scan outputs, a corrupt scan reported and skipped, resume without recomputation,
+Dask executor.
+"""
 
 from __future__ import annotations
 

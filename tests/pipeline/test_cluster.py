@@ -1,7 +1,10 @@
-"""The Dask executor on a real cluster: a scheduler and two workers started as separate processes
-on loopback (``dask scheduler``, ``dask worker tcp://127.0.0.1:PORT``), the job pointed at it with
-``execution.address``. The model equals the serial one; a worker killed by PID mid-job costs
-nothing: the job finishes with every scan present once."""
+"""The Dask executor on a real cluster.
+
+A scheduler and two workers started as separate processes on loopback (``dask scheduler``, ``dask
+worker tcp://127.0.0.1:PORT``), the job pointed at it with ``execution.address``. The model equals
+the serial one; a worker killed by PID mid-job costs nothing: the job finishes with every scan
+present once.
+"""
 
 from __future__ import annotations
 

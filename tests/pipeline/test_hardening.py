@@ -1,5 +1,7 @@
-"""The model-building job on bad configurations and damaged outputs: each is refused before any
-work, or fails its item alone with the report written."""
+"""The model-building job on bad configurations and damaged outputs.
+
+Each is refused before any work, or fails its item alone with the report written.
+"""
 
 from __future__ import annotations
 

@@ -1,5 +1,8 @@
-"""The model-building job with face-only scans: the observed mask per scan, a template restricted
-to regions, and the refusal to build from vertices no scan supports without a fill."""
+"""The model-building job with face-only scans.
+
+The observed mask per scan, a template restricted to regions, and the refusal to build from vertices
+no scan supports without a fill.
+"""
 
 from __future__ import annotations
 

@@ -1,6 +1,8 @@
-"""Worker lifecycle of the ``processes`` executor, with the command line as users run it: the
-job killed by PID leaves no worker behind (within 5 s), and SIGTERM or a terminal's Ctrl-C
-cancels the pending scans, keeps the finished ones and writes the report."""
+"""Worker lifecycle of the ``processes`` executor, with the command line as users run it.
+
+The job killed by PID leaves no worker behind (within 5 s), and SIGTERM or a terminal's Ctrl-C
+cancels the pending scans, keeps the finished ones and writes the report.
+"""
 
 from __future__ import annotations
 

@@ -164,8 +164,11 @@ def test_bad_inputs(ellipsoid):
 
 
 def test_simulated_scan_gives_the_same_outlines(heads):
-    """A re-triangulated, noisy scan with holes behind the ears and landmark positions (not
-    indices), brought back into the head frame, has the outlines of the head it scans."""
+    """A noisy re-triangulated scan with holes has the outlines of the head it scans.
+
+    The scan has holes behind the ears and landmark positions (not indices), and is brought back
+    into the head frame.
+    """
     from scipy.spatial import cKDTree
 
     from torchcranio.synthetic import scan

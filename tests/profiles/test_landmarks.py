@@ -20,8 +20,10 @@ def _circle(radius: float, n: int = 1000, clockwise: bool = False) -> torch.Tens
 
 
 def _alpha_circle(big: float, r: float) -> float:
-    """Exact α for a disc of radius r centred on a circle of radius big: outside minus inside
-    area over the disc area, with the inside a circle-circle lens."""
+    """Exact α for a disc of radius r centred on a circle of radius big.
+
+    Outside minus inside area over the disc area, with the inside a circle-circle lens.
+    """
     d = big
     lens = (
         r * r * math.acos((d * d + r * r - big * big) / (2 * d * r))

@@ -1,5 +1,8 @@
-"""The fine non-rigid ICP stage: synthetic ground truth on small spheres, trimesh's nricp_amberg
-as the peer, and its place in register()."""
+"""The fine non-rigid ICP stage.
+
+Synthetic ground truth on small spheres, trimesh's nricp_amberg as the peer, and its place in
+register().
+"""
 
 from __future__ import annotations
 

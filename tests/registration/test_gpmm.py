@@ -1,5 +1,7 @@
-"""The GP deformation model (thesis §4.3.1, eq. 4.2-4.3): kernel, KL basis against scipy's dense
-eigendecomposition, posterior against closed-form Gaussian conditioning, GP fit, adapt='posterior'.
+"""The GP deformation model (thesis §4.3.1, eq. 4.2-4.3).
+
+Kernel, KL basis against scipy's dense eigendecomposition, posterior against closed-form Gaussian
+conditioning, GP fit, adapt='posterior'.
 """
 
 from __future__ import annotations

@@ -2,7 +2,8 @@
 
 Face-only scans come from ``synthetic.scan(..., partial="face")`` with the five landmarks a face
 scanner's software gives (the eye corners and the nose tip); head sizes are compared with the
-subject's own in the head frame."""
+subject's own in the head frame.
+"""
 
 from __future__ import annotations
 

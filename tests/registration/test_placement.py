@@ -25,8 +25,10 @@ def tpl():
 
 
 def _posed(tpl, seed: int, partial=None):
-    """A scan of the template head, turned by a uniformly random rotation and shifted: points,
-    true landmarks, template landmark ids, the rotation from the template's frame."""
+    """A scan of the template head, turned by a uniformly random rotation and shifted.
+
+    Points, true landmarks, template landmark ids, the rotation from the template's frame.
+    """
     from torchcranio.synthetic.scan import scan
 
     sc = scan(tpl.vertices, seed=seed, partial=partial, template=tpl, atlas_size=0)

@@ -1,6 +1,8 @@
-"""Inputs that used to register without a word and leave landmark errors of 100 mm (collinear
-landmarks, triangles all [0, 0, 0], a 5-point scan), unmatched landmark names, and CPD on valid
-float32 data far from the origin or at tiny scales."""
+"""Inputs that used to register without a word and leave landmark errors of 100 mm.
+
+Collinear landmarks, triangles all [0, 0, 0], a 5-point scan, unmatched landmark names, and CPD on
+valid float32 data far from the origin or at tiny scales.
+"""
 
 from __future__ import annotations
 

@@ -1,5 +1,8 @@
-"""True correspondence error on real faces (the facefuns composites in ../shared, one vertex
-layout): the fine stage must bring the face template closer to the known correspondence."""
+"""True correspondence error on real faces (the facefuns composites in ../shared).
+
+The composites share one vertex layout: the fine stage must bring the face template closer to the
+known correspondence.
+"""
 
 from __future__ import annotations
 

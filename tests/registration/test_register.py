@@ -1,5 +1,8 @@
-"""register(): input forms, batches, errors, and the acceptance checks of the correspondence issue
-on the synthetic population (fixed seeds, a small template)."""
+"""register(): input forms, batches, errors, and the acceptance checks.
+
+The acceptance checks of the correspondence issue run on the synthetic population (fixed seeds, a
+small template).
+"""
 
 from __future__ import annotations
 

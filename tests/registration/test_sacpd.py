@@ -1,5 +1,8 @@
-"""SA-CPD (thesis §5.2): the symmetric split of an affine map, motion symmetrisation, and the full
-iteration on a synthetic head with known correspondence."""
+"""SA-CPD (thesis §5.2): affine split, motion symmetrisation and the full iteration.
+
+The symmetric split of an affine map, motion symmetrisation, and the full iteration on a synthetic
+head with known correspondence.
+"""
 
 from __future__ import annotations
 

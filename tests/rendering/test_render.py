@@ -1,5 +1,7 @@
-"""Software renderer: coverage against an independent point-in-polygon test, z-buffer order,
-views, colours, PNG output and the figure helpers."""
+"""Software renderer: coverage, z-buffer order, views, colours, PNG and figures.
+
+Coverage is checked against an independent point-in-polygon test.
+"""
 
 from __future__ import annotations
 

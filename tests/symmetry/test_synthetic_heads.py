@@ -1,5 +1,6 @@
-"""The symmetry-factored pipeline on the synthetic head population (thesis §5.5), whose
-asymmetric generating fields are known (head roll, yaw, nose bend, plagiocephaly).
+"""The symmetry-factored pipeline on the synthetic head population (thesis §5.5).
+
+Its asymmetric generating fields are known (head roll, yaw, nose bend, plagiocephaly).
 
 Low template resolutions (990 and 1 423 vertices) keep the whole module to a few seconds.
 """
@@ -37,9 +38,11 @@ def head_model(heads):
 
 
 def _plane_motions(p: torch.Tensor) -> torch.Tensor:
-    """(3, 3N) orthonormal basis of the infinitesimal motions that move a symmetry plane at
-    the mesh ``p``: translation along x and rotations about y and z. Plane alignment removes
-    them, so neither the model nor the comparison should contain them."""
+    """(3, 3N) orthonormal basis of the motions that move a symmetry plane at the mesh ``p``.
+
+    The infinitesimal translation along x and rotations about y and z. Plane alignment removes them,
+    so neither the model nor the comparison should contain them.
+    """
     zero, one = torch.zeros_like(p[:, 0]), torch.ones_like(p[:, 0])
     rigid = torch.stack(
         [
@@ -76,9 +79,11 @@ def test_symmetric_part_decodes_exactly_symmetric_heads(head_model):
 
 
 def test_leading_asymmetric_modes_span_the_generating_fields(heads, head_model):
-    """Principal angles between the leading four asymmetric modes and the four generating
-    asymmetric fields, both without the plane motions (plane alignment removes the rigid part of
-    the head roll and yaw; what is left of the roll is the neck bend, a weak field).
+    """Principal angles between the leading asymmetric modes and the generating fields.
+
+    The leading four asymmetric modes against the four generating asymmetric fields, both without
+    the plane motions (plane alignment removes the rigid part of the head roll and yaw; what is left
+    of the roll is the neck bend, a weak field).
 
     Measured (seed 0, 60 heads): 0.9°, 4.0°, 5.2°, 18.5°. The largest angle is not sampling
     noise: rotating a head to align its plane also rotates its symmetric deviations from the
@@ -114,8 +119,10 @@ def test_symmetrising_a_symmetric_head_changes_nothing():
 
 
 def _bend(v: torch.Tensor, pivot: torch.Tensor, tip: torch.Tensor, phi: float) -> torch.Tensor:
-    """Turn the nose sideways: rotation about the vertical axis through ``pivot`` by an angle
-    fading with distance from ``tip`` (σ = 18 mm)."""
+    """Turn the nose sideways by a rotation about the vertical axis through ``pivot``.
+
+    The angle fades with distance from ``tip`` (σ = 18 mm).
+    """
     d = v - pivot
     a = phi * torch.exp(-((v - tip) ** 2).sum(-1) / (2 * 18.0**2))
     c, s = torch.cos(a), torch.sin(a)
@@ -167,10 +174,11 @@ def test_bent_nose_symmetrisation_on_a_synthetic_head():
 
 
 def test_half_head_completion_on_held_out_heads():
-    """§5.5.5 / Fig. 5.18 on synthetic heads: train on 30, complete the other 30 from their
-    x > 0 half and midline (pose unknown: alternate a rigid fit of the half with the
-    completion), against LinearModel.reconstruct_partial of plain PCA from the same half, at
-    equal totals (5 + 5 vs 10 components).
+    """§5.5.5 / Fig. 5.18 on synthetic heads.
+
+    Train on 30, complete the other 30 from their x > 0 half and midline (pose unknown: alternate a
+    rigid fit of the half with the completion), against LinearModel.reconstruct_partial of plain PCA
+    from the same half, at equal totals (5 + 5 vs 10 components).
 
     Measured (seed 2): factored 2.50 mm, PCA 2.01 mm, the mean head 5.61 mm. Here plain PCA
     completes better: the population's symmetric variation dominates and 5 symmetric modes

@@ -1,5 +1,8 @@
-"""Synthetic ears: template in the head frame, mirroring, population in correspondence, 2D
-landmark sets under SOP cameras and the ear collection."""
+"""Synthetic ears: template, mirroring, population, 2D landmarks and the collection.
+
+The template in the head frame, mirroring, the population in correspondence, 2D landmark sets under
+SOP cameras and the ear collection.
+"""
 
 from __future__ import annotations
 

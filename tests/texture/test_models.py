@@ -1,5 +1,7 @@
-"""Texture PCA round trips (native, LYHM .mat, ONNX with two outputs), textured rendering and
-the synthetic albedo."""
+"""Texture PCA round trips, textured rendering and the synthetic albedo.
+
+The round trips go through native, LYHM .mat and ONNX (two outputs) files.
+"""
 
 from __future__ import annotations
 

@@ -1,5 +1,8 @@
-"""Colour transfer against the synthetic truth, eq. 4.13 on a crafted two-view case, the UV map
-re-rendered against the scan, the LSCM against libigl."""
+"""Colour transfer against the synthetic truth, and the UV map and LSCM against references.
+
+Eq. 4.13 on a crafted two-view case, the UV map re-rendered against the scan, the LSCM against
+libigl.
+"""
 
 from __future__ import annotations
 
