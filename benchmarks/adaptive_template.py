@@ -61,8 +61,10 @@ def _tce(v: torch.Tensor, tpl, sc, mask: torch.Tensor | None = None) -> float:
 
 
 def _without_icpd(tpl, sc, t_lm, lms, adapt: str, gp_fit: bool = False):
-    """The similarity alignment, the adaptive template and the LB projection of register()
-    without the ICPD loops between them (same functions, same defaults)."""
+    """Run register()'s similarity alignment, adaptive template and LB projection, no ICPD loops.
+
+    The same functions with the same defaults, without the ICPD loops between them.
+    """
     from torchcranio.geometry.procrustes import procrustes
     from torchcranio.registration.adaptive_template import (
         adaptive_template,

@@ -1,5 +1,6 @@
-"""Age regression, growth measurements and age from shape on the synthetic population
-(thesis §4.8.1 and §4.8.3, Fig. 4.28, eq. 4.14).
+"""Age regression, growth measurements and age from shape on the synthetic population.
+
+Thesis §4.8.1 and §4.8.3, Fig. 4.28, eq. 4.14.
 
     python benchmarks/age_growth.py          # 600 heads per population, 5 fresh populations
     python benchmarks/age_growth.py --quick
@@ -88,8 +89,10 @@ def curve_errors(reg: AgeRegression, template) -> float:
 
 
 def real_faces() -> None:
-    """The 12 real composite faces of ../shared/data/real (by sex and age group 18-66): age from
-    shape and the distance percentiles, leave one face out. Skipped without ../shared."""
+    """The 12 real composite faces of ../shared/data/real (by sex and age group 18-66).
+
+    Age from shape and the distance percentiles, leave one face out. Skipped without ../shared.
+    """
     path = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
     path = path / "facefuns_composites.npz"
     if not path.is_file():

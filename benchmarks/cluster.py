@@ -1,6 +1,7 @@
-"""Throughput of the model-building job on a real Dask cluster: scans registered per minute with
-one and with two workers, each a separate ``dask worker`` process on loopback, against the serial
-loop in the same run.
+"""Throughput of the model-building job on a real Dask cluster.
+
+Scans registered per minute with one and with two workers, each a separate ``dask worker`` process
+on loopback, against the serial loop in the same run.
 
     python benchmarks/cluster.py [--scans 12] [--resolution 12] [--repeats 2]
 

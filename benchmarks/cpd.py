@@ -32,8 +32,10 @@ from torchcranio.registration import cpd
 
 
 def surface_pair(n: int, seed: int = 0, move: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """Two independent samplings of a bumpy closed surface (~100 mm), the second one deformed
-    (and rotated and shifted when ``move``), with 0.5 mm noise."""
+    """Sample a bumpy closed surface (~100 mm) twice, independently, with 0.5 mm noise.
+
+    The second sampling is deformed (and rotated and shifted when ``move``).
+    """
     g = np.random.default_rng(seed)
 
     def sample(k: int) -> np.ndarray:

@@ -35,7 +35,7 @@ from torchcranio.synthetic import ear_collection
 
 
 def _aligned(src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
-    """src (B, N, 3) similarity-aligned onto dst (B, N, 3) (images carry no scale)."""
+    """Align src (B, N, 3) by a similarity onto dst (B, N, 3) (images carry no scale)."""
     R, s, t = procrustes(src, dst, scale=True)
     return s[:, None, None] * src @ R.transpose(1, 2) + t[:, None]
 

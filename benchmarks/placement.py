@@ -1,5 +1,6 @@
-"""Landmark-free placement in any pose: success rate and time over fresh synthetic scans, and the
-recovered rotation on real faces.
+"""Landmark-free placement in any pose.
+
+Success rate and time over fresh synthetic scans, and the recovered rotation on real faces.
 
     python benchmarks/placement.py                 # 200 full heads + 200 face-only scans
     python benchmarks/placement.py --n 20          # fewer scans

@@ -31,7 +31,7 @@ FACE_REGIONS = ("face", "eyes", "nose", "mouth")
 
 
 def load_faces(path: Path = DATA / "facefuns_composites.npz") -> dict[str, torch.Tensor]:
-    """name → (30204, 3) float64 vertices, plus ``"triangles"`` (59697, 3) int64."""
+    """Map name → (30204, 3) float64 vertices, plus ``"triangles"`` (59697, 3) int64."""
     data = np.load(path, allow_pickle=False)
     out = {
         str(n): torch.from_numpy(v.astype(np.float64))
@@ -42,8 +42,11 @@ def load_faces(path: Path = DATA / "facefuns_composites.npz") -> dict[str, torch
 
 
 def face_template(resolution: int = 24):
-    """The face regions of the synthetic template: ((V', 3) vertices, (F', 3) triangles, the
-    (V',) ids of its pronasale... as a dict name → sub-vertex id for the landmarks inside)."""
+    """The face regions of the synthetic template.
+
+    ((V', 3) vertices, (F', 3) triangles, the (V',) ids of its pronasale... as a dict name →
+    sub-vertex id for the landmarks inside).
+    """
     from torchcranio.synthetic import head_template
 
     tpl = head_template(resolution)
@@ -80,8 +83,10 @@ def register_face(vertices, triangles, tip, scan_v, scan_f, method, crop, fine=T
 
 
 def carried_error(on_a: torch.Tensor, on_b: torch.Tensor, face_a, face_b, triangles):
-    """Per template vertex: |position on B − its A position carried to B|, and the mask of
-    vertices that landed on A (within 1 mm)."""
+    """Per template vertex: |position on B − its A position carried to B|.
+
+    Also returns the mask of vertices that landed on A (within 1 mm).
+    """
     from torchcranio.geometry import point_to_surface
 
     proj = point_to_surface(on_a, face_a, triangles)

@@ -33,7 +33,7 @@ def _errors(vertices: torch.Tensor, triangles: torch.Tensor, sc) -> tuple[float,
 
 
 def _peer(tpl, sc) -> tuple[float, torch.Tensor]:
-    """trimesh's NICP from the landmark-aligned template, landmarks as constraints."""
+    """Run trimesh's NICP from the landmark-aligned template, landmarks as constraints."""
     import trimesh
     from trimesh.registration import nricp_amberg
 

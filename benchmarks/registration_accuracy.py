@@ -56,7 +56,7 @@ def _errors(vertices: torch.Tensor, tpl, sc, label: torch.Tensor) -> dict[str, f
 
 
 def _peer(tpl, sc, ids: torch.Tensor, lm: torch.Tensor) -> tuple[float, torch.Tensor]:
-    """trimesh's NICP from the landmark-aligned template, the landmarks as constraints."""
+    """Run trimesh's NICP from the landmark-aligned template, the landmarks as constraints."""
     import trimesh
     from trimesh.registration import nricp_amberg
 

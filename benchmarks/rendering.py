@@ -1,6 +1,8 @@
-"""Rendering benchmark: torchcranio's vectorised z-buffer renderer against matplotlib's Agg
-painter (Poly3DCollection with per-face shading), the usual headless way to picture a mesh in
-Python, on template heads of increasing size. Prints one table: case | ours | peer | ratio.
+"""Rendering benchmark: torchcranio's z-buffer renderer against matplotlib's Agg painter.
+
+The peer is Poly3DCollection with per-face shading, the usual headless way to picture a mesh in
+Python; the meshes are template heads of increasing size. Prints one table: case | ours | peer |
+ratio.
 
     python benchmarks/rendering.py [--quick]
 """

@@ -95,8 +95,11 @@ def _heads(n: int, seed: int):
 
 
 def bench_generalisation(n_subjects: int, folds: int, ks: list[int]) -> None:
-    """Leave-one-out generalisation (thesis Fig. 5.15): mean vertex error of the best fit of
-    a left-out head, at equal totals of components (k/2 + k/2 vs k)."""
+    """Leave-one-out generalisation (thesis Fig. 5.15).
+
+    Mean vertex error of the best fit of a left-out head, at equal totals of components (k/2 + k/2
+    vs k).
+    """
     pop = _heads(n_subjects, seed=1)
     x = pop.vertices
     topo = symmetric_topology(pop.sym, pop.template.vertices)

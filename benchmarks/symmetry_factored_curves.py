@@ -1,5 +1,7 @@
-"""Where does the symmetry-factored model win? Generalisation and half-head completion against
-training-set size and the population's asymmetry (thesis §5.5.3, §5.5.5).
+"""Where does the symmetry-factored model win?
+
+Generalisation and half-head completion against training-set size and the population's asymmetry
+(thesis §5.5.3, §5.5.5).
 
     python benchmarks/symmetry_factored_curves.py          # sizes 10-300, asymmetry 1/5/10 %
     python benchmarks/symmetry_factored_curves.py --quick  # sizes 10, 20, 50; fewer folds
