@@ -58,7 +58,7 @@ REQUIRED_LANDMARKS: tuple[str, ...] = (
 
 
 def _landmark_points(landmarks: Mapping[str, Any], v: torch.Tensor) -> dict[str, torch.Tensor]:
-    """name → (B, 3) positions; vertex indices look up ``v`` (B, N, 3)."""
+    """Map name → (B, 3) positions; vertex indices look up ``v`` (B, N, 3)."""
     missing = [k for k in REQUIRED_LANDMARKS if k not in landmarks]
     if missing:
         raise ParameterError(

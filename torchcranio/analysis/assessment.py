@@ -63,8 +63,10 @@ class Assessment:
 
     @property
     def change(self) -> torch.Tensor | None:
-        """(B,) per-patient improvement ``(D_pre − D_post) / D_pre`` in percent (None without
-        post-operative shapes)."""
+        """(B,) per-patient improvement ``(D_pre − D_post) / D_pre`` in percent.
+
+        None without post-operative shapes.
+        """
         if self.post is None:
             return None
         return 100.0 * (self.pre.distance - self.post.distance) / self.pre.distance.clamp_min(1e-12)

@@ -219,8 +219,11 @@ class MetadataTable:
         return evaluate_expression(expr, self.columns)
 
     def reindex(self, names: Sequence[str]) -> MetadataTable:
-        """The rows for ``names`` in that order; a name missing from the table gets empty cells
-        (NaN / ""), so it matches no condition on those columns."""
+        """The rows for ``names`` in that order.
+
+        A name missing from the table gets empty cells (NaN / ""), so it matches no condition on
+        those columns.
+        """
         pos = {n: i for i, n in enumerate(self.names)}
         cols: dict[str, np.ndarray] = {}
         for key, col in self.columns.items():
