@@ -100,10 +100,13 @@ class EarRound:
 
 @dataclass
 class EarModelResult:
-    """Result of :func:`augment_ear_model`: ``model`` (the ear :class:`LinearModel`, the 55
-    landmark vertex ids in ``metadata["landmark_ids"]``), ``history`` (one :class:`EarRound` per
-    round), ``initial`` (the model of the meshes alone) and ``augmented`` ((B, N, 3) the last
-    round's edited meshes, model frame)."""
+    """Result of :func:`augment_ear_model`.
+
+    ``model`` (the ear :class:`LinearModel`, the 55 landmark vertex ids in
+    ``metadata["landmark_ids"]``), ``history`` (one :class:`EarRound` per round), ``initial`` (the
+    model of the meshes alone) and ``augmented`` ((B, N, 3) the last round's edited meshes, model
+    frame).
+    """
 
     model: LinearModel
     history: list[EarRound]
@@ -181,8 +184,11 @@ def _check_meshes(
 
 
 def pose_meshes(X: torch.Tensor, R: torch.Tensor, s: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """(B, N, 3) meshes in the image frame of their SOP cameras: ``s · X @ R.T + (t, 0)``, so
-    that the first two coordinates are the projections (eq. 6.3) and z is the scaled depth."""
+    """(B, N, 3) meshes in the image frame of their SOP cameras.
+
+    ``s · X @ R.T + (t, 0)``, so that the first two coordinates are the projections (eq. 6.3) and z
+    is the scaled depth.
+    """
     t3 = torch.cat([t, t.new_zeros(t.shape[0], 1)], -1)
     return s[:, None, None] * (X @ R.transpose(1, 2)) + t3[:, None]
 
@@ -198,8 +204,11 @@ def unpose_meshes(
 def _nystrom_basis(
     y: torch.Tensor, beta: float, n_landmarks: int, seed: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Eigenpairs (N, k), (k,) of a Nyström approximation of the Gaussian kernel
-    ``exp(−|y_i − y_j|² / (2β²))`` on the points (N, 3), from ``n_landmarks`` random points."""
+    """Eigenpairs (N, k), (k,) of a Nyström approximation of the Gaussian kernel.
+
+    The kernel ``exp(−|y_i − y_j|² / (2β²))`` on the points (N, 3), approximated from
+    ``n_landmarks`` random points.
+    """
     n = y.shape[0]
     g = torch.Generator().manual_seed(seed)
     m = min(n, n_landmarks)
@@ -228,8 +237,9 @@ def denoise_ears(
     n_landmarks: int = 400,
     seed: int = 0,
 ) -> torch.Tensor:
-    """Step (B), §6.1.2: CPD (non-rigid, known correspondence) from ``mean`` to every fitted
-    mesh, then the LB-regularised projection.
+    """Step (B), §6.1.2: CPD from ``mean`` to every fitted mesh, then the LB projection.
+
+    The CPD is non-rigid with known correspondence; the projection is LB-regularised.
 
     Args:
         mean: (N, 3) the model mean Y, millimetres. fitted: (B, N, 3) the fitted meshes X.

@@ -125,8 +125,10 @@ def _rms(x: np.ndarray) -> float:
 def _place_ear(
     ear: np.ndarray, region: np.ndarray, scale: float | None
 ) -> tuple[float, np.ndarray, np.ndarray]:
-    """Similarity (s, R, t) placing the ear's boundary ``ear`` on the hole's loop ``region``:
-    scale normalised (or the given ``scale``), centroids matched, then trimmed ICP."""
+    """Similarity (s, R, t) placing the ear's boundary ``ear`` on the hole's loop ``region``.
+
+    Scale normalised (or the given ``scale``), centroids matched, then trimmed ICP.
+    """
     s = _rms(region) / _rms(ear) if scale is None else scale
     moved = s * (ear - ear.mean(0)) + region.mean(0)
     R, t = _point_icp(moved, region)
@@ -158,8 +160,11 @@ def _zipper(a: list[int], h: list[int], pos: np.ndarray) -> list[tuple[int, int,
 
 
 def _orient(tris: list[tuple[int, int, int]], owned: set[tuple[int, int]]) -> np.ndarray:
-    """Orient each strip triangle so that the boundary edge it closes runs against the
-    existing face's direction (``owned``: directed boundary edges of the existing faces)."""
+    """Orient each strip triangle against the existing face along the boundary edge it closes.
+
+    The closed boundary edge runs against the existing face's direction (``owned``: directed
+    boundary edges of the existing faces).
+    """
     out = []
     for t in tris:
         a, b, c = t
@@ -174,8 +179,11 @@ def _orient(tris: list[tuple[int, int, int]], owned: set[tuple[int, int]]) -> np
 def _cut(
     hf: np.ndarray, reg_r: np.ndarray, sym: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]:
-    """Cut the right region and its mirror image out of the head: the kept faces, the kept
-    vertices, the old → new vertex index and the right hole's boundary loop."""
+    """Cut the right region and its mirror image out of the head.
+
+    The kept faces, the kept vertices, the old → new vertex index and the right hole's boundary
+    loop.
+    """
     n = len(sym)
     reg_l = np.unique(sym[reg_r])
     if np.intersect1d(reg_r, reg_l).size:
@@ -196,8 +204,10 @@ def _cut(
 
 
 def _footprint(hv: np.ndarray, loop: np.ndarray, margin: float) -> np.ndarray:
-    """Head vertices whose projection on the ear's plane falls inside the ear's boundary
-    ``loop`` (scaled by ``margin`` about its centroid) and that lie near that plane."""
+    """Head vertices that project inside the ear's boundary ``loop`` and lie near its plane.
+
+    The projection is on the ear's plane; the loop is scaled by ``margin`` about its centroid.
+    """
     from matplotlib.path import Path as _Path
 
     c = loop.mean(0)
@@ -416,12 +426,14 @@ class Merger:
         self.A_fc = A[free][:, fixed]
 
     def place(self, ears: np.ndarray, heads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Rigid alignment (§6.2.2) of canonical right ears (B, Ne, 3) to the right ear holes
-        of heads (B, Vh, 3). The hole's seam ring is in correspondence with the template's, so
-        the similarity from the template ring to the sample's is closed-form (Umeyama; the
-        trimmed ICP of :func:`joint_template` is needed once, for the template); the ear is
-        scale-normalised to its template size and moved with it. Returns the ear parts
-        (B, Ne + R, 3), ring included, and their ring targets (B, R, 3)."""
+        """Align canonical right ears (B, Ne, 3) to the right ear holes of heads (B, Vh, 3).
+
+        The rigid alignment of §6.2.2. The hole's seam ring is in correspondence with the
+        template's, so the similarity from the template ring to the sample's is closed-form
+        (Umeyama; the trimmed ICP of :func:`joint_template` is needed once, for the template); the
+        ear is scale-normalised to its template size and moved with it. Returns the ear parts (B, Ne
+        + R, 3), ring included, and their ring targets (B, R, 3).
+        """
         j = self.joint
         s0, R0, t0 = j.placement["right"]
         loop = j.ear_loop
@@ -442,8 +454,10 @@ class Merger:
         return np.stack(parts), np.stack(targets)
 
     def merge(self, heads: np.ndarray, ears: np.ndarray) -> dict[str, np.ndarray]:
-        """Merged joint vertex sets (B, V, 3) of heads (B, Vh, 3) and canonical right ears
-        (B, Ne, 3), with the intermediate stages for measurements."""
+        """Merge heads (B, Vh, 3) and canonical right ears (B, Ne, 3) into joint sets (B, V, 3).
+
+        The intermediate stages are returned too, for measurements.
+        """
         b = heads.shape[0]
         mirrored = _mirror(heads[:, self.head_sym])  # left side seen as a right side
         parts, targets = self.place(np.concatenate([ears, ears]), np.concatenate([heads, mirrored]))
@@ -468,8 +482,10 @@ class Merger:
         }
 
     def fair(self, x: np.ndarray) -> np.ndarray:
-        """Implicit fairing (Desbrun et al. 1999) of (B, V, 3) joint vertex sets on the seam
-        band: ``(I − λ dt L) X' = X`` for the band's vertices, the others fixed."""
+        """Implicit fairing (Desbrun et al. 1999) of (B, V, 3) joint vertex sets on the seam band.
+
+        ``(I − λ dt L) X' = X`` for the band's vertices, the others fixed.
+        """
         b, n = x.shape[:2]
         cols = x.transpose(1, 0, 2).reshape(n, -1)
         out = cols.copy()
@@ -505,8 +521,7 @@ class MergeReport:
 
 
 def dihedral_angles(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Angles (degrees) between the normals of the two faces of every interior edge, and the
-    (E, 2) edges."""
+    """Angles (degrees) between the face normals at every interior edge, and the (E, 2) edges."""
     v0, v1, v2 = (vertices[triangles[:, k]] for k in range(3))
     n = np.cross(v1 - v0, v2 - v0)
     n /= np.linalg.norm(n, axis=1, keepdims=True).clip(1e-300)

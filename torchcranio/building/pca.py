@@ -49,8 +49,10 @@ class PCAResult(NamedTuple):
 
 
 def normalise_mass(weights: torch.Tensor) -> torch.Tensor:
-    """Per-vertex mass scaled to mean 1, so that uniform mass gives plain PCA and standard
-    deviations keep the data's units."""
+    """Per-vertex mass scaled to mean 1.
+
+    Uniform mass then gives plain PCA, and standard deviations keep the data's units.
+    """
     return weights / weights.mean()
 
 
@@ -246,8 +248,11 @@ def _randomized_route(
     n_iter: int,
     generator: torch.Generator | None,
 ):
-    """Leading eigenpairs of ``Y M Yᵀ`` by a randomized range finder (Halko et al. 2011, alg.
-    4.4), each product ``Y M Yᵀ Q`` one blockwise float64 pass over the data."""
+    """Leading eigenpairs of ``Y M Yᵀ`` by a randomized range finder.
+
+    Halko et al. 2011, alg. 4.4; each product ``Y M Yᵀ Q`` is one blockwise float64 pass over the
+    data.
+    """
     s, p = flat.shape
     width = min(s, k + 10)  # oversampling
     sum_sq = 0.0

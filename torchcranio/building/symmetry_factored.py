@@ -131,8 +131,11 @@ def _coordinate_weights(topo: SymmetricTopology, dtype: torch.dtype) -> torch.Te
 def _uncentred_pca(
     data: torch.Tensor, n_components: int | None, rtol: float = 1e-10
 ) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """PCA without a mean (eq. 5.32): (S, N, 3) displacements → basis (K, N, 3), stddev (K,),
-    total variance; variances are the second moments ``λ / S``."""
+    """PCA without a mean (eq. 5.32).
+
+    (S, N, 3) displacements → basis (K, N, 3), stddev (K,), total variance; variances are the second
+    moments ``λ / S``.
+    """
     s = data.shape[0]
     flat = data.reshape(s, -1)
     gram = torch.zeros(s, s, dtype=torch.float64)
