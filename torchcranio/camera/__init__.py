@@ -1,6 +1,9 @@
-"""Cameras: scaled orthographic (thesis §6.1.1, eq. 6.2-6.3) and pinhole projections as batched
-differentiable functions and layers, rotation conversions (through kornia) and the linear
-camera estimates that start landmark fitting."""
+"""Cameras: scaled orthographic and pinhole projections, rotations and camera estimates.
+
+Scaled orthographic (thesis §6.1.1, eq. 6.2-6.3) and pinhole projections as batched differentiable
+functions and layers, rotation conversions (through kornia) and the linear camera estimates that
+start landmark fitting.
+"""
 
 from torchcranio.camera.estimation import (
     ScaledOrthographic,

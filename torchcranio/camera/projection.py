@@ -29,8 +29,10 @@ __all__ = [
 
 
 def _tensor(x: Any, name: str) -> torch.Tensor:
-    """``as_tensor`` that keeps a Python number 0-dimensional (numpy's ``ascontiguousarray``
-    would make it (1,), which reads as a batch of one)."""
+    """``as_tensor`` that keeps a Python number 0-dimensional.
+
+    Numpy's ``ascontiguousarray`` would make it (1,), which reads as a batch of one.
+    """
     if isinstance(x, (int, float)) and not isinstance(x, bool):
         return torch.tensor(float(x))
     return as_tensor(x, name)
