@@ -187,9 +187,11 @@ def _check_inputs(
 
 
 class _Frame(NamedTuple):
-    """The normalisation of a landmark problem (float64 constants, no gradient): targets
-    ``(x − centre) / scale`` per batch element, model points ``(X − model_centre) /
-    model_scale`` (``model_centre`` is zero today; kept so the inverse stays general)."""
+    """The normalisation of a landmark problem (float64 constants, no gradient).
+
+    Targets ``(x − centre) / scale`` per batch element, model points ``(X − model_centre) /
+    model_scale`` (``model_centre`` is zero today; kept so the inverse stays general).
+    """
 
     centre: torch.Tensor  # (B, q)
     scale: float
