@@ -1,5 +1,8 @@
-"""Mesh operators and point-set geometry: Laplacians, mass matrices, neighbours, distances,
-normals, subdivision, mesh checks and the factorised sparse least-squares solver."""
+"""Mesh operators and point-set geometry.
+
+Laplacians, mass matrices, neighbours, distances, normals, subdivision, mesh checks and the
+factorised sparse least-squares solver.
+"""
 
 from torchcranio.geometry._common import from_scipy_sparse, to_scipy_sparse
 from torchcranio.geometry.cleaning import MeshReport, check_mesh

@@ -1,5 +1,7 @@
-"""Helpers shared by the mesh operators: vertex validation (triangles go through
-:func:`torchcranio._checks.check_triangles`) and torch <-> scipy sparse conversion.
+"""Helpers shared by the mesh operators.
+
+Vertex validation (triangles go through :func:`torchcranio._checks.check_triangles`) and torch <->
+scipy sparse conversion.
 
 The operators in this package return ``torch`` sparse COO tensors; the direct solvers they feed
 (scipy SuperLU, cholespy) work on scipy CSC/CSR matrices, so the two conversions live here once.

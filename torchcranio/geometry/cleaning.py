@@ -1,5 +1,7 @@
-"""Mesh checks and cleaning: duplicate and unreferenced vertices, degenerate, duplicate and
-flipped triangles, non-manifold edges.
+"""Mesh checks and cleaning.
+
+Duplicate and unreferenced vertices, degenerate, duplicate and flipped triangles, non-manifold
+edges.
 
 :func:`check_mesh` inspects a mesh and returns a :class:`MeshReport`; with ``fix=True`` the
 report also carries the repaired mesh and the maps from old to new vertex and triangle indices

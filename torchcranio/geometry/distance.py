@@ -181,8 +181,9 @@ def _have_igl() -> bool:
 def point_to_surface(
     points: Any, vertices: Any, triangles: Any, method: str = "auto"
 ) -> SurfaceProjection:
-    """Closest point on a triangle mesh to each query point, with distance, triangle and
-    barycentric coordinates.
+    """Find the closest point on a triangle mesh to each query point.
+
+    With its distance, triangle and barycentric coordinates.
 
     Args:
         points: (P, 3) or (B, P, 3) float tensor, millimetres.

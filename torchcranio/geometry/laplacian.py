@@ -40,7 +40,7 @@ def _corner_geometry(v: torch.Tensor, f: torch.Tensor) -> tuple[torch.Tensor, to
 
 
 def _cotangents(sq: torch.Tensor, double_area: torch.Tensor) -> torch.Tensor:
-    """cot of each corner angle (F, 3): cot θ_k = (l_i² + l_j² − l_k²) / (4 · area).
+    """Cotangent of each corner angle (F, 3): cot θ_k = (l_i² + l_j² − l_k²) / (4 · area).
 
     Zero-area triangles get cotangents of 0 (they contribute nothing) instead of inf/NaN.
     """

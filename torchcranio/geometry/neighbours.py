@@ -203,8 +203,10 @@ class NearestNeighbourIndex:
 def mutual_nearest_neighbours(
     a: Any, b: Any, max_distance: float | None = None, method: str = "auto"
 ) -> MutualNeighbours:
-    """Pairs ``(i, j)`` where ``b[j]`` is the nearest point to ``a[i]`` and ``a[i]`` the nearest
-    point to ``b[j]`` (thesis §4.3.3, the position constraints of eq. 4.4).
+    """Mutual nearest-neighbour pairs ``(i, j)`` of ``a`` and ``b``.
+
+    ``b[j]`` is the nearest point to ``a[i]`` and ``a[i]`` the nearest point to ``b[j]`` (thesis
+    §4.3.3, the position constraints of eq. 4.4).
 
     Args:
         a: (M, D) or (B, M, D) float tensor (e.g. the deformed template's vertices).
