@@ -24,8 +24,10 @@ _READER_ERRORS = (OSError, RuntimeError, KeyError, ValueError, TypeError, IndexE
 
 @contextmanager
 def corrupt_content(path: Path, what: str) -> Iterator[None]:
-    """Turn a reader's own exceptions inside the block into FileFormatError naming the file;
-    the library's errors pass through."""
+    """Turn a reader's own exceptions inside the block into FileFormatError naming the file.
+
+    The library's errors pass through.
+    """
     try:
         yield
     except TorchcranioError:

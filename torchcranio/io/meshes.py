@@ -110,8 +110,10 @@ def load_mesh(
 
 
 def _parse_obj(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Vertices (V, 3), triangles (F, 3) and per-corner UVs (F, 3, 2) (None without ``vt``
-    references) of an OBJ file; polygons are fanned into triangles, as trimesh does."""
+    """Vertices (V, 3), triangles (F, 3) and per-corner UVs (F, 3, 2) of an OBJ file.
+
+    The UVs are None without ``vt`` references; polygons are fanned into triangles, as trimesh does.
+    """
     v: list[list[float]] = []
     vt: list[list[float]] = []
     faces: list[int] = []
@@ -149,8 +151,10 @@ def _parse_obj(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
 
 
 def _obj_atlas(path: Path, loaded: Any) -> tuple[TextureAtlas | None, Any]:
-    """The texture of an OBJ (trimesh's material image, the file's per-corner UVs), and the
-    file's own (vertices, triangles) when trimesh's differ from them."""
+    """The texture of an OBJ (trimesh's material image, the file's per-corner UVs).
+
+    Also the file's own (vertices, triangles) when trimesh's differ from them.
+    """
     material = getattr(getattr(loaded, "visual", None), "material", None)
     image = getattr(material, "image", None)
     if image is None:

@@ -168,9 +168,11 @@ def _linear_parts(model: Any) -> Iterator[tuple[str, float, Any]]:
 
 
 def _check_bases(model: Any, recorded: Any, reorthonormalise: bool) -> None:
-    """Every linear part of a loaded model must be as orthonormal (in its mass metric) as when
-    it was written (files without that record: within ORTHONORMAL_TOL), so that a tampered or
-    mis-typed file shows up here rather than as wrong shapes later."""
+    """Check that every linear part of a loaded model is as orthonormal as when written.
+
+    Orthonormal in its mass metric (files without that record: within ORTHONORMAL_TOL), so that a
+    tampered or mis-typed file shows up here rather than as wrong shapes later.
+    """
     recorded = recorded if isinstance(recorded, dict) else {}
     for where, err, part in _linear_parts(model):
         before = recorded.get(where)
