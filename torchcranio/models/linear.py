@@ -175,8 +175,10 @@ def _solve_coefficients(
 
 
 def _tracing() -> bool:
-    """True under ONNX export, TorchScript tracing or torch.compile, where checks that read
-    tensor values cannot run."""
+    """True under ONNX export, TorchScript tracing or torch.compile.
+
+    There, checks that read tensor values cannot run.
+    """
     return bool(
         torch.jit.is_tracing() or torch.onnx.is_in_onnx_export() or torch.compiler.is_compiling()
     )
@@ -707,8 +709,10 @@ class LinearModel(nn.Module):
 
     @staticmethod
     def _require_basis(tensors: Mapping[str, torch.Tensor]) -> None:
-        """Raise ModelError unless a native file's tensors hold the mean, components and stddev,
-        with floating values (and integer triangles / symmetry map)."""
+        """Raise ModelError unless a native file's tensors hold the mean, components, stddev.
+
+        The values must be floating (and the triangles / symmetry map integer).
+        """
         for name in ("mean", "components", "stddev"):
             if name not in tensors:
                 raise ModelError(f"missing tensor {name!r}")

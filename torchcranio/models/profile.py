@@ -378,8 +378,11 @@ class JointProfileModel(LinearModel):
         ).to(self.device)
 
     def align_profiles(self, profiles: Mapping[str, Any]) -> torch.Tensor:
-        """Place resampled outlines (view → (B, P_v, 2) or (P_v, 2)) in 3D and fit them to the
-        mean by a rigid or similarity Procrustes motion; returns (B, N, 3) or (N, 3)."""
+        """Place resampled outlines in 3D and fit them to the mean by a Procrustes motion.
+
+        The outlines map view → (B, P_v, 2) or (P_v, 2); the motion is rigid or a similarity.
+        Returns (B, N, 3) or (N, 3).
+        """
         missing = [v for v in self.views if v not in profiles]
         if missing:
             raise ParameterError(f"profiles: the joint model needs views {missing} as well")

@@ -54,8 +54,10 @@ def registered_model_classes() -> dict[str, type]:
 
 
 def model_class(name: str, module: str | None = None) -> type | None:
-    """The class registered under ``name``, importing a built-in (or the library module a file
-    names) on first use; None when there is none."""
+    """The class registered under ``name``; None when there is none.
+
+    A built-in (or the library module a file names) is imported on first use.
+    """
     if name in _REGISTRY:
         return _REGISTRY[name]
     for mod in (MODEL_CLASSES.get(name), module):

@@ -105,8 +105,10 @@ class TextureMapModel(LinearModel):
         return self.to_image(self(coeffs))
 
     def component_images(self, scale: bool = True) -> torch.Tensor:
-        """(K, H, W, 3) the components as images, times their standard deviations when
-        ``scale`` (a picture of one SD along each mode)."""
+        """(K, H, W, 3) the components as images, times their standard deviations when ``scale``.
+
+        A picture of one SD along each mode.
+        """
         comps = self.components.detach()
         if scale:
             comps = comps * self.stddev.detach()[:, None, None]
