@@ -1,6 +1,7 @@
-"""Closed 2D outlines of 3D heads (thesis ch. 3): extraction in the side, top and front views,
-outline landmarks, resampling into correspondence, alignment (GPA / ECN), outline normals and
-correspondence by template deformation (TPS, 2D CPD).
+"""Closed 2D outlines of 3D heads (thesis ch. 3).
+
+Extraction in the side, top and front views, outline landmarks, resampling into correspondence,
+alignment (GPA / ECN), outline normals and correspondence by template deformation (TPS, 2D CPD).
 
 This is the geometry under the profile models (:mod:`torchcranio.models.profile`); the clinical
 tools on those models live in :mod:`torchcranio.profiles`, which also re-exports these names.

@@ -35,8 +35,11 @@ __all__ = ["control_indices", "tps_correspondence", "cpd_correspondence"]
 
 
 def control_indices(layout: ProfileLayout, n_anchors: int = 4) -> np.ndarray:
-    """Indices of the control points: the layout's landmarks and ``n_anchors`` cranial rays at
-    evenly spread positions of the ray sweep."""
+    """Indices of the control points.
+
+    The layout's landmarks and ``n_anchors`` cranial rays at evenly spread positions of the ray
+    sweep.
+    """
     cranial = np.asarray(layout.cranial)
     picks = np.linspace(0, len(cranial), n_anchors + 2)[1:-1].round().astype(int)
     ids = set(layout.landmarks.values()) | {int(cranial[min(p, len(cranial) - 1)]) for p in picks}
@@ -71,8 +74,10 @@ def _align_template(
     landmarks: Mapping[str, Any] | None,
     n_anchors: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The template's control indices (C,), their subdivided targets (C, 2) on the outline and
-    the (N, 2) template moved onto those targets by the best similarity."""
+    """The template's control indices (C,) and their subdivided targets (C, 2) on the outline.
+
+    Also the (N, 2) template moved onto those targets by the best similarity.
+    """
     ctrl = control_indices(layout, n_anchors)
     target = resample_profile(pts, landmarks, view=layout.view, layout=layout)
     dst = target.detach().cpu().double().numpy()[ctrl]

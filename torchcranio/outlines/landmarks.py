@@ -149,9 +149,11 @@ def _best_sequence(
     gap: float,
     first_limit: float,
 ) -> list[int] | None:
-    """Indices i_1 < ... < i_m into the extrema with ``kind[i_k] == pattern[k]``, positions at
-    least ``gap`` apart and the first within ``first_limit``, maximising the summed ``strength``
-    (dynamic programming over the extrema)."""
+    """Indices i_1 < ... < i_m into the extrema that match ``pattern``, by dynamic programming.
+
+    ``kind[i_k] == pattern[k]``, positions at least ``gap`` apart and the first within
+    ``first_limit``, maximising the summed ``strength``.
+    """
     n, m = len(pos), len(pattern)
     best = np.full((m, n), -np.inf)
     back = np.full((m, n), -1)

@@ -233,8 +233,11 @@ class _ClosedCurve:
         return int(np.argmin(np.linalg.norm(self.points - p, axis=1)))
 
     def walk(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Samples from i to j counter-clockwise (both included): (indices, spline parameter,
-        arc length from sample i), the last two unwrapped past the curve's start."""
+        """Samples from i to j counter-clockwise (both included).
+
+        (indices, spline parameter, arc length from sample i), the last two unwrapped past the
+        curve's start.
+        """
         m = len(self.t)
         k = i + np.arange((j - i) % m + 1)
         lap = k // m
@@ -246,8 +249,10 @@ class _ClosedCurve:
         )
 
     def rays(self, centre: np.ndarray, i: int, j: int, angles: np.ndarray) -> np.ndarray:
-        """Points where rays from ``centre`` at ``angles`` (radians counter-clockwise from the
-        direction of sample i, increasing) first cross the curve on its arc from i to j."""
+        """Points where rays from ``centre`` at ``angles`` first cross the curve on its arc i → j.
+
+        Angles are in radians counter-clockwise from the direction of sample i, increasing.
+        """
         idx, t, _ = self.walk(i, j)
         d = self.points[idx] - centre
         phi = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
