@@ -1,5 +1,7 @@
-"""The model-building job: scans with landmarks → registered template → GPA → (W)PCA → model file
-and a quality report (thesis §4.2-§4.4 and §4.7.3, the LYHM pipeline end to end).
+"""The model-building job: scans with landmarks to a model file and a quality report.
+
+Scans with landmarks → registered template → GPA → (W)PCA → model file and a quality report (thesis
+§4.2-§4.4 and §4.7.3, the LYHM pipeline end to end).
 
 Each scan is registered on its own (:func:`torchcranio.pipeline.jobs.register_item`: landmark
 similarity, then dense correspondence by :func:`torchcranio.registration.register`) and its
@@ -158,8 +160,11 @@ def _tasks(cfg: BuildConfig) -> list[dict[str, Any]]:
 
 
 def _finished(task: Mapping[str, Any], n_vertices: int) -> tuple[dict[str, Any] | None, str]:
-    """The stored record of an item finished by an earlier run with the same fingerprint, or
-    None and why it is computed again (no file, other settings, a file failing verification)."""
+    """The stored record of an item finished by an earlier run with the same fingerprint.
+
+    Or None and the reason it is computed again (no file, other settings, a file failing
+    verification).
+    """
     path = registered_path(task["output"], task["name"])
     if not path.is_file():
         return None, ""
@@ -383,8 +388,10 @@ def build_from_scans(
 
 
 def _check_coverage(items: list[dict[str, Any]], cfg: BuildConfig, n_vertices: int) -> None:
-    """Without a fill, a vertex that few scans support was pulled onto scans that do not hold
-    it: refuse the model rather than build one from folded heads."""
+    """Without a fill, a vertex that few scans support was pulled onto scans that do not hold it.
+
+    Refuse the model rather than build one from folded heads.
+    """
     from torchcranio.errors import CoverageError
     from torchcranio.pipeline.jobs import observed_mask
 
@@ -434,8 +441,11 @@ def _prepare_output(output: Path, model_file: str) -> None:
 def _resume(
     tasks: list[dict[str, Any]], cfg: BuildConfig, n_vertices: int
 ) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]]:
-    """Records of the items already settled (invalid input, verified earlier results) and the
-    tasks left to run; a stored result that fails verification is run again, with a note."""
+    """Records of the items already settled, and the tasks left to run.
+
+    Settled items are invalid input and verified earlier results; a stored result that fails
+    verification is run again, with a note.
+    """
     records: dict[str, dict[str, Any]] = {}
     pending = []
     for task in tasks:
@@ -485,8 +495,10 @@ def _cancelled(task: Mapping[str, Any]) -> dict[str, Any]:
 def _read_accepted(
     items: list[dict[str, Any]], n_vertices: int
 ) -> tuple[torch.Tensor | None, list[dict[str, Any]]]:
-    """The vertex sets of the accepted items, read back and verified; an item whose file fails
-    (damaged, wrong size, NaN) fails alone, named in the report."""
+    """The vertex sets of the accepted items, read back and verified.
+
+    An item whose file fails (damaged, wrong size, NaN) fails alone, named in the report.
+    """
     rows: list[torch.Tensor] = []
     out = []
     for r in items:
@@ -572,8 +584,10 @@ def _model_step(
 
 
 def _model_fingerprint(x: torch.Tensor, cfg: BuildConfig) -> str:
-    """A hash of what the model and its metrics depend on: the training vertex sets and the
-    model, metrics, texture and sub-model settings."""
+    """A hash of what the model and its metrics depend on.
+
+    The training vertex sets and the model, metrics, texture and sub-model settings.
+    """
     h = hashlib.sha256(x.detach().to(torch.float64).contiguous().numpy().tobytes())
     settings = {k: getattr(cfg, k, None) for k in ("model", "metrics", "texture", "submodels")}
     h.update(json.dumps(settings, sort_keys=True, default=str).encode())
@@ -581,8 +595,10 @@ def _model_fingerprint(x: torch.Tensor, cfg: BuildConfig) -> str:
 
 
 def _stored_metrics(cfg: BuildConfig, fp: str) -> dict[str, Any] | None:
-    """The metrics of the previous report in the output folder when its model fingerprint is
-    ``fp``; None when there is none, it differs, or the report cannot be read."""
+    """The metrics of the previous report in the output folder when its model fingerprint is ``fp``.
+
+    None when there is none, it differs, or the report cannot be read.
+    """
     try:
         old = json.loads((cfg.output / REPORT_JSON).read_text(encoding="utf-8"))
     except (OSError, ValueError):

@@ -178,8 +178,10 @@ def _path(value: Any, name: str, base: Path | None) -> Path:
 
 
 def _landmark_file_for(mesh_path: Path) -> Path | None:
-    """The landmark file that goes with a scan: ``<stem>.json``, ``<stem>.pp`` or
-    ``<stem>_landmarks.json`` next to it."""
+    """The landmark file that goes with a scan.
+
+    ``<stem>.json``, ``<stem>.pp`` or ``<stem>_landmarks.json`` next to it.
+    """
     for candidate in (
         mesh_path.with_suffix(".json"),
         mesh_path.with_suffix(".pp"),
@@ -257,9 +259,11 @@ def _scan_items(value: Any, base: Path | None) -> list[tuple[str, Any, Any]]:
 
 
 def _check_names(items: list[tuple[str, Any, Any]], sources: list[str]) -> None:
-    """Scan names become file names under ``registered/``: each must be a plain name, and no two
-    may be equal, even in case (``a.ply`` and ``A.obj`` would share one file on macOS and
-    Windows). A clash lists every file involved."""
+    """Scan names become file names under ``registered/``.
+
+    Each must be a plain name, and no two may be equal, even in case (``a.ply`` and ``A.obj`` would
+    share one file on macOS and Windows). A clash lists every file involved.
+    """
     names = [n for n, _, _ in items]
     bad = [n for n in names if not n or any(c in n for c in '/\\:*?"<>|') or n.startswith(".")]
     if bad:

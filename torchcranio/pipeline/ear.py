@@ -1,6 +1,9 @@
-"""The ear model job (thesis §6.1-6.2): :func:`build_ear_model` wires the batched SOP landmark
-fit (fitting layer) into the augmentation loop of :mod:`torchcranio.building.ear`, and
-:func:`merge_ear_model` re-exports the merge of :mod:`torchcranio.building.merge`."""
+"""The ear model job (thesis §6.1-6.2).
+
+:func:`build_ear_model` wires the batched SOP landmark fit (fitting layer) into the augmentation
+loop of :mod:`torchcranio.building.ear`, and :func:`merge_ear_model` re-exports the merge of
+:mod:`torchcranio.building.merge`.
+"""
 
 from __future__ import annotations
 

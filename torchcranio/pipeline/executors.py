@@ -38,8 +38,10 @@ class JobCancelled(KeyboardInterrupt):
 
 @contextlib.contextmanager
 def cancel_on_sigterm() -> Iterator[None]:
-    """Turn SIGTERM into :class:`JobCancelled` in the main thread while the job runs, so that
-    ``kill PID`` stops it the way Ctrl-C does (pending items cancelled, report written)."""
+    """Turn SIGTERM into :class:`JobCancelled` in the main thread while the job runs.
+
+    Then ``kill PID`` stops it the way Ctrl-C does (pending items cancelled, report written).
+    """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -81,8 +83,11 @@ def run_serial(
 
 # -- process pool ------------------------------------------------------------------------------
 def _watch_parent(lifeline: Any) -> None:
-    """Block on the read end of a pipe whose only write end the job holds: it reports EOF the
-    moment the job closes it (stop) or dies, even by SIGKILL; then this worker exits at once."""
+    """Block on the read end of a pipe whose only write end the job holds.
+
+    It reports EOF the moment the job closes it (stop) or dies, even by SIGKILL; then this worker
+    exits at once.
+    """
     try:
         while True:
             lifeline.recv_bytes()
@@ -145,10 +150,12 @@ def run_processes(
 def run_dask(
     tasks: list[dict[str, Any]], cfg: Any, client: Any, item: Item
 ) -> Iterator[dict[str, Any]]:
-    """Items as Dask tasks, on ``client``, on the scheduler at ``execution.address`` or on a
-    LocalCluster. A worker lost mid-item is survived: the scheduler runs its items again
-    elsewhere, and since each result lands in one file by an atomic rename, each scan is
-    present once."""
+    """Run items as Dask tasks.
+
+    On ``client``, on the scheduler at ``execution.address`` or on a LocalCluster. A worker lost
+    mid-item is survived: the scheduler runs its items again elsewhere, and since each result lands
+    in one file by an atomic rename, each scan is present once.
+    """
     try:
         from dask.distributed import Client, LocalCluster, as_completed
     except ImportError as exc:

@@ -49,8 +49,11 @@ def registered_path(output: str | os.PathLike, name: str) -> Path:
 
 
 def load_template(spec: Mapping[str, Any]) -> Mesh:
-    """The template mesh of a template section (``synthetic: RES`` or ``mesh:`` + ``landmarks:``),
-    with ``.landmarks`` as name → vertex index; cached per process."""
+    """The template mesh of a template section; cached per process.
+
+    The section is ``synthetic: RES`` or ``mesh:`` + ``landmarks:``; the mesh has ``.landmarks`` as
+    name → vertex index.
+    """
     key = json.dumps(dict(spec), sort_keys=True, default=str)
     if key in _TEMPLATES:
         return _TEMPLATES[key]
@@ -86,8 +89,9 @@ def observed_mask(runs: Sequence[Sequence[int]], n_vertices: int) -> torch.Tenso
 
 
 def restrict_template(template: Mesh, regions: Sequence[str]) -> Mesh:
-    """The part of a template made of the named regions (``template: {regions: [...]}``): its
-    vertices, the triangles with all three corners in it, and the landmarks, regions and mirror
+    """The part of a template made of the named regions (``template: {regions: [...]}``).
+
+    Its vertices, the triangles with all three corners in it, and the landmarks, regions and mirror
     pairs that fall inside it, renumbered.
 
     Raises:
@@ -137,8 +141,10 @@ def _as_indices(landmarks: Mapping[str, Any], mesh: Mesh, where: Any) -> dict[st
 
 
 def _check_landmark_names(scan: str, names: Any, known: Mapping[str, Any]) -> None:
-    """A landmark name the template does not know is a typo until shown otherwise: refuse it,
-    with the closest known names, rather than drop it."""
+    """A landmark name the template does not know is a typo until shown otherwise.
+
+    Refuse it, with the closest known names, rather than drop it.
+    """
     import difflib
 
     unknown = [str(n) for n in names if n not in known]
@@ -198,9 +204,11 @@ def _hash_update(h: Any, obj: Any) -> None:
 
 
 def fingerprint(task: Mapping[str, Any]) -> str:
-    """A hash of what an item's result depends on: the scan and landmark data (file contents, not
-    names or dates), the template and the registration settings. A rerun reuses a result only
-    when its fingerprint matches."""
+    """A hash of what an item's result depends on.
+
+    The scan and landmark data (file contents, not names or dates), the template and the
+    registration settings. A rerun reuses a result only when its fingerprint matches.
+    """
     h = hashlib.sha256()
     keys = ("mesh", "landmarks", "template", "method", "options", "require_landmarks")
     for key in keys + (("texture", "colour") if task.get("texture", {}).get("mode") else ()):
@@ -210,9 +218,11 @@ def fingerprint(task: Mapping[str, Any]) -> str:
 
 
 def checksum(vertices: torch.Tensor) -> str:
-    """SHA-256 of a registered result: its shape and float64 bytes. Stored in the record and
-    verified whenever the file is read back, so a result edited or damaged after it was written
-    is never trusted (the fingerprint covers the inputs only)."""
+    """SHA-256 of a registered result: its shape and float64 bytes.
+
+    Stored in the record and verified whenever the file is read back, so a result edited or damaged
+    after it was written is never trusted (the fingerprint covers the inputs only).
+    """
     arr = np.ascontiguousarray(vertices.detach().double().cpu().numpy())
     h = hashlib.sha256(repr(arr.shape).encode())
     h.update(arr.tobytes())

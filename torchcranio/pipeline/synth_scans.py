@@ -1,5 +1,6 @@
-"""Synthetic scans on disk, laid out as :func:`~torchcranio.pipeline.build_from_scans` reads
-them: ``<out>/scan_000.ply`` with ``scan_000.json`` (or MeshLab ``.pp``) landmarks beside it, and
+"""Synthetic scans on disk, laid out as :func:`~torchcranio.pipeline.build_from_scans` reads them.
+
+``<out>/scan_000.ply`` with ``scan_000.json`` (or MeshLab ``.pp``) landmarks beside it, and
 ``metadata.csv`` (scan, sex, age) for sub-models. ``torchcranio synth-scans`` runs it.
 """
 
