@@ -1,5 +1,6 @@
-"""Orthogonal craniofacial profiles (thesis ch. 3): the public names of the profile pipeline and
-the clinical tools on profile models.
+"""Orthogonal craniofacial profiles (thesis ch. 3).
+
+The public names of the profile pipeline and the clinical tools on profile models.
 
 Pipeline: :func:`extract_profiles` (3D head → closed outlines) → :func:`profile_landmarks`
 (disc operator) → :func:`resample_profile` (corresponding points) → alignment (GPA / ECN) and
