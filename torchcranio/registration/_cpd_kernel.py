@@ -163,8 +163,10 @@ class LowRankKernel:
         return self.q @ (self.lam[..., :, None] * (self.q.transpose(-1, -2) @ v))
 
     def field_coefficients(self, displacement: torch.Tensor) -> torch.Tensor:
-        """Coefficients c (S, D) on ``support`` whose field ``g(z, support) c`` is the low-rank
-        field with the given (M, D) displacement ``Q Λ Qᵀ W`` of the source points.
+        """Coefficients c (S, D) on ``support`` that reproduce the low-rank field.
+
+        The field ``g(z, support) c`` is the low-rank field with the given (M, D) displacement ``Q Λ
+        Qᵀ W`` of the source points.
 
         Taking the displacement rather than W avoids multiplying W's rounding by Λ.
         """

@@ -1,5 +1,6 @@
-"""Checks :func:`torchcranio.registration.register` runs before any work, and the table of its
-keyword options that the pipeline checks a whole configuration against.
+"""Checks :func:`torchcranio.registration.register` runs before any work.
+
+Also the table of its keyword options that the pipeline checks a whole configuration against.
 
 A registration to a scan of five points, to a scan whose triangles all have zero area, or from
 collinear landmarks does not fail by itself: it returns a template collapsed onto a line or a
@@ -37,8 +38,11 @@ _PLANAR_RTOL = 1e-3
 
 
 def check_landmark_mapping(template_landmarks: Any, scan_landmarks: Any, name: str) -> None:
-    """Name → value landmark mappings must share at least one name, and each scan position must
-    be three finite numbers (other forms are checked where they are read)."""
+    """Check the landmark mappings share a name and scan positions are finite 3-vectors.
+
+    Name → value mappings must share at least one name, and each scan position must be three finite
+    numbers (other forms are checked where they are read).
+    """
     if not isinstance(scan_landmarks, Mapping) or not isinstance(template_landmarks, Mapping):
         return
     shared = [n for n in template_landmarks if n in scan_landmarks]
@@ -286,8 +290,10 @@ OPTION_CHECKS: dict[str, Callable[[str, Any], None]] = {
 
 
 def check_register_options(options: Mapping[str, Any], where: str = "options") -> None:
-    """Check keyword options of :func:`~torchcranio.registration.register` without any data;
-    raises :class:`ParameterError` naming ``where.<option>``."""
+    """Check keyword options of :func:`~torchcranio.registration.register` without any data.
+
+    Raises :class:`ParameterError` naming ``where.<option>``.
+    """
     for key, value in options.items():
         check = OPTION_CHECKS.get(key)
         if check is not None:

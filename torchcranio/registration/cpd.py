@@ -376,8 +376,11 @@ def _chunked(beta: float) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor]
 
 
 def _nonrigid_kernel(fr: _Frames, bt: Batch, beta: float, low_rank, low_rank_method, solver):
-    """The kernel (dense, low-rank or None for chunked products), the solver and the CG
-    preconditioner, one choice for the whole batch (by its largest pair)."""
+    """Choose the kernel, the solver and the CG preconditioner, once for the whole batch.
+
+    The kernel is dense, low-rank or None for chunked products; the choice is made by the batch's
+    largest pair.
+    """
     yn, ym = fr.yn, bt.y_mask
     n_batch, m_pad, _ = yn.shape
     counts = ym.sum(1).tolist()

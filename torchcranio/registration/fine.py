@@ -439,9 +439,11 @@ class _Assembly:
         w: float,
         mu: float,
     ) -> None:
-        """Points Σ weight·x_vertex (now at ``now``) towards ``target`` along ``normal``, plus
-        ``mu`` of point-to-point. Without ``plane``, the plane is replaced by the target
-        projected on it along the normal from the current point (a normal-projection step)."""
+        """Points Σ weight·x_vertex (now at ``now``) towards ``target`` along ``normal``.
+
+        Plus ``mu`` of point-to-point. Without ``plane``, the plane is replaced by the target
+        projected on it along the normal from the current point (a normal-projection step).
+        """
         if vertex.shape[0] == 0:
             return
         rows = _blend(vertex, weight, self.n)
@@ -550,8 +552,10 @@ def _boundary_vertices(triangles: np.ndarray, n: int) -> np.ndarray:
 
 
 def _on_boundary(bary: np.ndarray, tri: np.ndarray, boundary: np.ndarray) -> np.ndarray:
-    """(K,) bool: closest points on a boundary vertex or edge of the template (one barycentric
-    weight ~0 with the other corners on the boundary)."""
+    """(K,) bool: closest points on a boundary vertex or edge of the template.
+
+    One barycentric weight ~0 with the other corners on the boundary.
+    """
     zero = bary < 1e-9
     inner = ~boundary[tri]
     # The point lies on the face spanned by its nonzero corners; it is on the boundary when
@@ -569,10 +573,11 @@ def fine_stage(
     stages: dict[str, torch.Tensor],
     options: bool | Mapping[str, Any],
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """The fine stage as :func:`~torchcranio.registration.register` runs it after the LB
-    projection: the stiffness term keeps the deformation of the similarity-aligned template
-    (``stages["aligned"]``) smooth; ``options`` (True or a mapping of :func:`fine_fit`
-    keywords) override the defaults. Records the input as ``stages["projected"]``.
+    """The fine stage as :func:`~torchcranio.registration.register` runs it after the LB projection.
+
+    The stiffness term keeps the deformation of the similarity-aligned template
+    (``stages["aligned"]``) smooth; ``options`` (True or a mapping of :func:`fine_fit` keywords)
+    override the defaults. Records the input as ``stages["projected"]``.
 
     Returns:
         (V, 3) refined vertices and QC numbers (``fine_flipped``: triangles turned over).

@@ -169,15 +169,20 @@ class DeformationKernel:
 
 
 def _sqdist(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """(N, M) squared distances; the expanded form is several times faster than ``cdist`` and its
-    round-off (~1e-12 mm² at head sizes) is far below the kernels' widths."""
+    """(N, M) squared distances by the expanded form.
+
+    The expanded form is several times faster than ``cdist`` and its round-off (~1e-12 mm² at head
+    sizes) is far below the kernels' widths.
+    """
     d2 = x.square().sum(1)[:, None] + y.square().sum(1)[None, :] - 2.0 * (x @ y.T)
     return d2.clamp_min_(0.0)
 
 
 def farthest_points(points: torch.Tensor, k: int, start: int = 0) -> torch.Tensor:
-    """(k,) int64 ids of ``k`` evenly spread points of (N, 3) ``points`` (farthest-point
-    sampling from ``start``; deterministic)."""
+    """(k,) int64 ids of ``k`` evenly spread points of (N, 3) ``points``.
+
+    Farthest-point sampling from ``start``; deterministic.
+    """
     n = points.shape[0]
     k = min(k, n)
     ids = torch.empty(k, dtype=torch.long)
@@ -218,8 +223,9 @@ def scalar_kernel(x: Any, y: Any, scales: Any, ax: Any, ay: Any) -> torch.Tensor
 
 
 def kernel_matrix(x: Any, y: Any, scales: Any, ax: Any, ay: Any) -> torch.Tensor:
-    """The matrix-valued kernel between two point sets, flattened: entry ``(3i + c, 3j + d)`` is
-    ``k(x_i, y_j)[c, d]``.
+    """The matrix-valued kernel between two point sets, flattened.
+
+    Entry ``(3i + c, 3j + d)`` is ``k(x_i, y_j)[c, d]``.
 
     Args:
         as :func:`scalar_kernel`.
@@ -241,8 +247,10 @@ def _kernel_apply(
     vec: torch.Tensor,
     chunk: int = 2048,
 ) -> torch.Tensor:
-    """(N, k) product of the (N, M) scalar kernel with (M, k) ``vec``, ``chunk`` rows at a time
-    (fewer when M is large: a block holds at most ~4 M entries, 32 MB in float64)."""
+    """(N, k) product of the (N, M) scalar kernel with (M, k) ``vec``, ``chunk`` rows at a time.
+
+    Fewer when M is large: a block holds at most ~4 M entries, 32 MB in float64.
+    """
     chunk = max(1, min(chunk, 4_000_000 // max(y.shape[0], 1)))
     out = torch.empty(x.shape[0], vec.shape[1], dtype=x.dtype)
     for lo in range(0, x.shape[0], chunk):
@@ -552,8 +560,10 @@ def gp_fit(
     max_points: int | None = 5000,
     seed: int = 0,
 ) -> GPFit:
-    """Fit a GP deformation of ``start`` to a scan: regularised least squares on robust closest
-    points, iterated (in the manner of Scalismo's GPMM registration).
+    """Fit a GP deformation of ``start`` to a scan.
+
+    Regularised least squares on robust closest points, iterated (in the manner of Scalismo's GPMM
+    registration).
 
     Each iteration pairs every vertex with its nearest scan point and (a subsample of) the scan
     points with their nearest vertices, both ways so that tips and rims are reached; pairs longer
@@ -643,8 +653,10 @@ def template_basis(
     kernel: DeformationKernel | None = None,
     rank: int = 100,
 ) -> KLBasis:
-    """:func:`kl_basis` (Nyström) of a template, cached on the template's vertices, regions and
-    kernel: registering a batch of scans to one template computes it once."""
+    """:func:`kl_basis` (Nyström) of a template, cached on its vertices, regions and kernel.
+
+    Registering a batch of scans to one template computes it once.
+    """
     kernel = DeformationKernel() if kernel is None else kernel
     v = _as_points(vertices, "vertices").double().contiguous()
     reg = tuple(sorted((k, tuple(torch.as_tensor(i).tolist())) for k, i in (regions or {}).items()))

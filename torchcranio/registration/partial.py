@@ -147,8 +147,11 @@ def support_mask(
 
 
 def region_mask(template: Any, template_region: Any) -> torch.Tensor:
-    """(V,) bool mask of ``template_region``: region names of ``template.regions`` (a str or a
-    sequence of them) or vertex ids (a sequence / tensor of ints, or a (V,) bool mask)."""
+    """(V,) bool mask of ``template_region``.
+
+    Region names of ``template.regions`` (a str or a sequence of them) or vertex ids (a sequence /
+    tensor of ints, or a (V,) bool mask).
+    """
     n = template.n_vertices
     if isinstance(template_region, str):
         template_region = [template_region]

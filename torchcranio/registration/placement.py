@@ -118,9 +118,12 @@ def unit_factor(template: Any, scan: Any, units: str | None = None, name: str = 
 def _mirror_plane(
     p: torch.Tensor, tree: cKDTree, normal: torch.Tensor, iters: int
 ) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """Refine a mirror plane by ICP: reflect, pair each point with the nearest point to its
-    mirror image, fit the plane of those pairs in closed form (as in
-    :mod:`torchcranio.symmetry.plane`, eq. 5.25). Returns (normal, centre, median residual)."""
+    """Refine a mirror plane by ICP.
+
+    Reflect, pair each point with the nearest point to its mirror image, fit the plane of those
+    pairs in closed form (as in :mod:`torchcranio.symmetry.plane`, eq. 5.25). Returns (normal,
+    centre, median residual).
+    """
     n = normal / normal.norm()
     c = p.mean(0)
     for _ in range(iters + 1):
@@ -144,8 +147,10 @@ def _mirror_plane(
 def _candidate_frames(
     p: torch.Tensor, iters: int
 ) -> list[tuple[torch.Tensor, torch.Tensor, float]]:
-    """One frame per principal axis taken as the mirror normal (refined by mirror ICP), sorted
-    by mirror residual: ``(F, centre, residual)``."""
+    """One frame per principal axis taken as the mirror normal (refined by mirror ICP).
+
+    Sorted by mirror residual: ``(F, centre, residual)``.
+    """
     centred = p - p.mean(0)
     axes = torch.linalg.eigh(centred.T @ centred).eigenvectors  # ascending spread
     tree = cKDTree(p.numpy())
@@ -185,8 +190,10 @@ def _about_x(angle: float) -> torch.Tensor:
 
 
 def _starts(f_tpl: torch.Tensor, f_scan: torch.Tensor, turns: int) -> list[torch.Tensor]:
-    """Rotations taking the template's symmetry normal to ± the scan's, at ``turns`` angles about
-    it: ``F_scan · flip · Rx(θ) · F_tplᵀ``."""
+    """Rotations taking the template's symmetry normal to ± the scan's.
+
+    At ``turns`` angles about it: ``F_scan · flip · Rx(θ) · F_tplᵀ``.
+    """
     flip = torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))  # x → −x, det +1
     out = []
     for f in (torch.eye(3, dtype=torch.float64), flip):
@@ -196,9 +203,11 @@ def _starts(f_tpl: torch.Tensor, f_scan: torch.Tensor, turns: int) -> list[torch
 
 
 class _DistanceField:
-    """Distance from any point to the nearest template vertex, tabulated on a voxel grid (a
-    coarse search evaluates it at millions of points) and capped at ``cap``; the grid reaches
-    two caps beyond the template, so a point outside it reads the cap."""
+    """Distance from any point to the nearest template vertex, capped at ``cap``.
+
+    Tabulated on a voxel grid (a coarse search evaluates it at millions of points); the grid reaches
+    two caps beyond the template, so a point outside it reads the cap.
+    """
 
     def __init__(self, tpl: torch.Tensor, voxel: float, cap: float) -> None:
         from scipy.ndimage import distance_transform_edt
@@ -230,9 +239,11 @@ def _search(
     step: float,
     reach: float,
 ) -> list[tuple[float, torch.Tensor, torch.Tensor]]:
-    """Each rotation's best translation (s = 1) with the scan's symmetry plane on the
-    template's: the scan's plane centre slides over a grid in the template's plane (a part of a
-    head need not sit at the head's centre). Returns (score, R, t) per rotation."""
+    """Each rotation's best translation (s = 1) with the scan's symmetry plane on the template's.
+
+    The scan's plane centre slides over a grid in the template's plane (a part of a head need not
+    sit at the head's centre). Returns (score, R, t) per rotation.
+    """
     r = torch.arange(-reach, reach + step / 2, step, dtype=torch.float64)
     grid = torch.cartesian_prod(r, r)
     offsets = grid[:, :1] * f_tpl[:, 1] + grid[:, 1:] * f_tpl[:, 2]  # (G, 3) in the plane
@@ -276,9 +287,12 @@ def _icp(
     steps: int,
     keep: float = 0.8,
 ) -> tuple[torch.Tensor, float, torch.Tensor]:
-    """Trimmed similarity ICP, one-sided: each scan point is paired with its nearest template
-    vertex, the worst ``1 - keep`` of the pairs are dropped (parts of the scan the template does
-    not cover), and the similarity is refitted in closed form (Umeyama)."""
+    """Trimmed similarity ICP, one-sided.
+
+    Each scan point is paired with its nearest template vertex, the worst ``1 - keep`` of the pairs
+    are dropped (parts of the scan the template does not cover), and the similarity is refitted in
+    closed form (Umeyama).
+    """
     p, x = tpl.numpy(), scan.numpy()
     Rn, tn = R.numpy(), t.numpy()
     n_keep = max(3, int(keep * x.shape[0]))

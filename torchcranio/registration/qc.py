@@ -69,8 +69,10 @@ def _point(v: torch.Tensor, landmarks: Mapping[str, Any], key: Any) -> torch.Ten
 
 
 def head_sizes(vertices: torch.Tensor, landmarks: Mapping[str, Any]) -> dict[str, float]:
-    """Head length, breadth and height (millimetres) from template landmark vertex ids; the
-    measurements whose landmarks are missing are left out."""
+    """Head length, breadth and height (millimetres) from template landmark vertex ids.
+
+    The measurements whose landmarks are missing are left out.
+    """
     out = {}
     for name, (a, b) in _SIZES.items():
         keys = [a, *(b if isinstance(b, tuple) else (b,))]

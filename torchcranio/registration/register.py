@@ -104,8 +104,10 @@ class RegistrationResult:
 
 
 class RegistrationBatch(list):
-    """The results of registering several scans to one template (a list of
-    :class:`RegistrationResult`), with the vertices stacked as ``.vertices`` (B, V, 3)."""
+    """The results of registering several scans to one template.
+
+    A list of :class:`RegistrationResult`, with the vertices stacked as ``.vertices`` (B, V, 3).
+    """
 
     @property
     def vertices(self) -> torch.Tensor:
@@ -150,8 +152,10 @@ def _read_scan(obj: Any, name: str) -> _Scan:
 
 
 def _faces_first(obj: Any) -> Any:
-    """A ``trimesh.Trimesh`` as a (vertices, faces) tuple: its ``.triangles`` are (F, 3, 3)
-    corner coordinates, not indices."""
+    """A ``trimesh.Trimesh`` as a (vertices, faces) tuple.
+
+    Its ``.triangles`` are (F, 3, 3) corner coordinates, not indices.
+    """
     if not isinstance(obj, Mesh) and hasattr(obj, "faces") and hasattr(obj, "vertices"):
         return (obj.vertices, obj.faces)
     return obj
@@ -473,8 +477,10 @@ def _register_one(
 
 
 def _coarse_support(template: Mesh, aligned: torch.Tensor, scan: _Scan, opts: dict) -> torch.Tensor:
-    """(V,) bool: the vertices the scan supports after the similarity alignment (or the given
-    ``template_region``)."""
+    """(V,) bool: the vertices the scan supports after the similarity alignment.
+
+    When ``template_region`` is given, that region instead.
+    """
     from torchcranio.registration.partial import region_mask, support_mask
 
     if opts["template_region"] is not None:
@@ -497,9 +503,12 @@ def _fine_support(
     support: torch.Tensor,
     opts: dict,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The observed mask after the coarse stage, and the deformed template with the vertices
-    that lost their support continued again (fill given). Without a fill the mask is the coarse
-    stage's: after every vertex was pulled onto the scan, distance tells nothing."""
+    """The observed mask after the coarse stage, and the deformed template.
+
+    In the template, the vertices that lost their support are continued again (fill given). Without
+    a fill the mask is the coarse stage's: after every vertex was pulled onto the scan, distance
+    tells nothing.
+    """
     from torchcranio.registration.partial import support_mask
 
     if opts["fill"] is None:
@@ -526,9 +535,12 @@ def _continue(
     fit: torch.Tensor | None,
     full: bool = False,
 ) -> torch.Tensor:
-    """``moved`` (the fitted vertices only, or all when ``full``) with the vertices outside
-    ``fit`` continued smoothly from ``rest`` (:func:`~torchcranio.registration.partial.
-    continue_deformation`); ``moved`` itself when nothing was left out."""
+    """``moved`` with the vertices outside ``fit`` continued smoothly from ``rest``.
+
+    ``moved`` holds the fitted vertices only, or all when ``full``
+    (:func:`~torchcranio.registration.partial.continue_deformation`); ``moved`` itself when nothing
+    was left out.
+    """
     if fit is None:
         return moved
     from torchcranio.registration.partial import continue_deformation
@@ -543,8 +555,11 @@ def _continue(
 def _landmark_constraints(
     lm_ids: torch.Tensor | None, lm_pos: torch.Tensor | None, opts: dict
 ) -> tuple[torch.Tensor | None, torch.Tensor | None, float]:
-    """Given landmarks as constraints of the LB projection: hard by default (met to a small
-    fraction of a millimetre), soft with ``landmark_weight`` (0: not constrained)."""
+    """Given landmarks as constraints of the LB projection.
+
+    Hard by default (met to a small fraction of a millimetre), soft with ``landmark_weight`` (0: not
+    constrained).
+    """
     weight = opts["landmark_weight"]
     if lm_ids is None or lm_pos is None or weight == 0:
         return None, None, 0.0

@@ -147,8 +147,10 @@ def _symmetric_subset(
     areas: torch.Tensor | None,
     generator: torch.Generator,
 ) -> torch.Tensor | None:
-    """About ``k`` template indices made of whole mirror pairs plus self-symmetric vertices,
-    drawn with probability proportional to their areas when given (a uniform surface density)."""
+    """About ``k`` template indices made of whole mirror pairs plus self-symmetric vertices.
+
+    Drawn with probability proportional to their areas when given (a uniform surface density).
+    """
     n = topo.n_vertices
     if k is None or k >= n:
         return None
