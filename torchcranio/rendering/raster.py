@@ -273,8 +273,10 @@ def orthographic_pixels(
 
 @contextlib.contextmanager
 def _single_thread():
-    """Run the rasteriser's many small, memory-bound tensor operations on one intra-op thread:
-    on a busy machine, thread hand-offs cost far more than they save (measured 6x)."""
+    """Run the rasteriser's many small, memory-bound tensor operations on one intra-op thread.
+
+    On a busy machine, thread hand-offs cost far more than they save (measured 6x).
+    """
     previous = torch.get_num_threads()
     if previous > 1:
         torch.set_num_threads(1)
