@@ -1,5 +1,8 @@
-"""Bilateral symmetry: symmetric topology and the T operator, symmetry-plane alignment,
-point-set symmetrisation and symmetry-plane aware GPA (thesis §5.1, §5.4)."""
+"""Bilateral symmetry (thesis §5.1, §5.4).
+
+Symmetric topology and the T operator, symmetry-plane alignment, point-set symmetrisation and
+symmetry-plane aware GPA.
+"""
 
 from torchcranio.symmetry.plane import align_symmetry_plane, plane_alignment, symmetry_plane
 from torchcranio.symmetry.sagpa import SAGPAResult, rotation_x, sa_gpa, x_rotation_angle
