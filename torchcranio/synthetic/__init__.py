@@ -1,5 +1,7 @@
-"""Synthetic craniofacial data with known ground truth: a procedural template head, populations
-driven by age and sex, clinical shapes, simulated 3D scans and ears.
+"""Synthetic craniofacial data with known ground truth.
+
+A procedural template head, populations driven by age and sex, clinical shapes, simulated 3D scans
+and ears.
 
 Frame: millimetres, x towards the subject's left, y up, z forward, origin midway between the ear
 canals; the template is mirror-symmetric about x = 0.

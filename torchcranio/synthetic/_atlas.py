@@ -27,8 +27,10 @@ _FACE_VIEWS = ((0.0, 5.0), (50.0, 5.0), (-50.0, 5.0))
 
 
 def default_views(partial: Any) -> tuple[tuple[float, float], ...]:
-    """Camera views of the simulated scanner: three around the face for ``partial="face"``,
-    else five around the head plus one from above."""
+    """Camera views of the simulated scanner.
+
+    Three around the face for ``partial="face"``, else five around the head plus one from above.
+    """
     return _FACE_VIEWS if isinstance(partial, str) and partial == "face" else _HEAD_VIEWS
 
 

@@ -61,9 +61,11 @@ def _ridge(s: np.ndarray, centre: float, width: float) -> np.ndarray:
 
 
 def _ear(p: np.ndarray) -> np.ndarray:
-    """Left pinna (evaluated on |x|) as a solid whose outer face is a height field over the ear
-    plane: a leaf-shaped plate with a rolled helix rim, the helix root (crus), a Y-shaped
-    antihelix, a deep concha bowl, a tragus and a thick lobe."""
+    """Left pinna (evaluated on |x|) as a solid whose outer face is a height field.
+
+    The height field is over the ear plane: a leaf-shaped plate with a rolled helix rim, the helix
+    root (crus), a Y-shaped antihelix, a deep concha bowl, a tragus and a thick lobe.
+    """
     f = EAR_FRAME
     d = p - f["centre"]
     u, v, w = d @ f["up"], d @ f["back"], d @ f["out"]

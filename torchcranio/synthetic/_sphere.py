@@ -81,8 +81,11 @@ def mirror_pairs(points: np.ndarray, tol: float = 1e-6) -> np.ndarray:
 
 
 def symmetrise_exactly(points: np.ndarray, sym: np.ndarray) -> np.ndarray:
-    """Copy of ``points`` where right points are the exact mirror of their left partners and
-    self-symmetric points lie exactly on x = 0."""
+    """Copy of ``points`` made exactly mirror-symmetric.
+
+    Right points are the exact mirror of their left partners and self-symmetric points lie exactly
+    on x = 0.
+    """
     out = points.copy()
     idx = np.arange(len(points))
     self_ = sym == idx

@@ -187,7 +187,7 @@ def _surface_samples(
     n: int,
     rng: np.random.Generator,
 ) -> np.ndarray:
-    """n random points on the triangles, drawn with probability ``weight`` (areas, masked)."""
+    """Draw n random points on the triangles, drawn with probability ``weight`` (areas, masked)."""
     if n == 0 or weight.sum() <= 0:
         return np.zeros((0, 3))
     pick = rng.choice(len(triangles), size=n, p=weight / weight.sum())

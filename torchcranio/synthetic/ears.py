@@ -1,6 +1,8 @@
-"""Synthetic ears in the head frame: a parametric pinna, its population, the thesis' ear
-collection (20 meshes of 10 subjects and 600 2D landmark sets under scaled orthographic cameras,
-ch. 6) with the true 3D ear and camera behind every set.
+"""Synthetic ears in the head frame.
+
+A parametric pinna, its population, the thesis' ear collection (20 meshes of 10 subjects and 600 2D
+landmark sets under scaled orthographic cameras, ch. 6) with the true 3D ear and camera behind every
+set.
 
 The pinna is a height field over a fixed triangulated ellipse in normalised ear coordinates
 (a: up, b: backwards, both in [-1, 1] at the outline): a helix rim, the helix root (crus), a
@@ -237,9 +239,11 @@ def _side(side: str) -> str:
 
 
 def mirror_ear(points: torch.Tensor) -> torch.Tensor:
-    """The head's reflection x → −x of (..., N, 3) points: a left ear becomes a right ear and
-    back. Triangles of a mirrored mesh need their winding reversed (``triangles[:, [0, 2, 1]]``)
-    to keep their normals outwards."""
+    """The head's reflection x → −x of (..., N, 3) points: a left ear becomes a right ear and back.
+
+    Triangles of a mirrored mesh need their winding reversed (``triangles[:, [0, 2, 1]]``) to keep
+    their normals outwards.
+    """
     if points.shape[-1] != 3:
         raise ShapeError(f"points: expected (..., N, 3), got {tuple(points.shape)}")
     return points * points.new_tensor([-1.0, 1.0, 1.0])
@@ -263,10 +267,12 @@ def _place(local: np.ndarray, side: str) -> np.ndarray:
 
 @dataclass
 class EarTemplate(Mesh):
-    """The synthetic ear template (a :class:`torchcranio.Mesh` in the head frame, open: its
-    boundary is the scalp skirt). ``landmarks`` maps the 55 :data:`EAR_LANDMARK_NAMES` to vertex
-    indices; ``coordinates`` (V, 2) holds each vertex's normalised (a, b) ear coordinates;
-    ``side`` is "right" (canonical) or "left"."""
+    """The synthetic ear template (a :class:`torchcranio.Mesh` in the head frame).
+
+    Open: its boundary is the scalp skirt. ``landmarks`` maps the 55 :data:`EAR_LANDMARK_NAMES` to
+    vertex indices; ``coordinates`` (V, 2) holds each vertex's normalised (a, b) ear coordinates;
+    ``side`` is "right" (canonical) or "left".
+    """
 
     coordinates: torch.Tensor | None = None
     side: str = "right"
@@ -390,9 +396,11 @@ def ear_population(
     side: str = "right",
     dtype: torch.dtype = torch.float64,
 ) -> EarPopulation:
-    """``n`` random ears on ``side``: size, aspect, helix, antihelix, concha depth, lobe,
-    tragus, tilt and protrusion drawn independently (Gaussian, SDs in
-    :data:`EAR_PARAMETERS`)."""
+    """``n`` random ears on ``side``.
+
+    Size, aspect, helix, antihelix, concha depth, lobe, tragus, tilt and protrusion drawn
+    independently (Gaussian, SDs in :data:`EAR_PARAMETERS`).
+    """
     n = _count(n, "n")
     rng = np.random.default_rng(seed)
     coeffs = rng.standard_normal((n, len(EAR_PARAMETERS) + N_DETAIL))

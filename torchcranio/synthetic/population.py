@@ -339,8 +339,11 @@ def _age_quadrature(
 def _variance_parts(
     resolution: int, age_range: tuple[float, float], child_fraction: float, sex: int | None
 ) -> tuple[float, float]:
-    """Expected symmetric and asymmetric (per unit ``asymmetry``) total variance, mm², of a
-    population: growth of the template plus the modes, each scaled by the growth field."""
+    """Expected symmetric and asymmetric total variance, mm², of a population.
+
+    The asymmetric part per unit ``asymmetry``: growth of the template plus the modes, each scaled
+    by the growth field.
+    """
     t = head_template(resolution)
     names, d, symmetric = _cached_fields(resolution)
     weights = _cached_weights(resolution)
@@ -405,8 +408,10 @@ def asymmetric_fraction(
     child_fraction: float = 0.3,
     sex: int | None = None,
 ) -> float:
-    """The asymmetric modes' expected share of a population's variance (see
-    :func:`asymmetry_scale`, its inverse)."""
+    """The asymmetric modes' expected share of a population's variance.
+
+    See :func:`asymmetry_scale`, its inverse.
+    """
     sym_var, asym_var = _variance_parts(resolution, tuple(age_range), child_fraction, sex)
     a = float(asymmetry) ** 2 * asym_var
     return a / (sym_var + a)
@@ -519,8 +524,10 @@ def _cached_weights(resolution: int) -> dict[str, np.ndarray]:
 
 
 def scaphocephaly_field(template: HeadTemplate) -> np.ndarray:
-    """(V, 3) displacement of full-severity scaphocephaly (sagittal synostosis), millimetres:
-    a long, narrow vault with a sagittal keel and frontal and occipital bossing."""
+    """(V, 3) displacement of full-severity scaphocephaly (sagittal synostosis), millimetres.
+
+    A long, narrow vault with a sagittal keel and frontal and occipital bossing.
+    """
     v = template.vertices.numpy()
     n = _normals(v, template.triangles.numpy())
     w = _weights(v)

@@ -83,8 +83,10 @@ def _template_for(n_vertices: int, resolution: int | None) -> HeadTemplate:
 
 
 def _locate(points: np.ndarray, dirs: np.ndarray, faces: np.ndarray, k: int = 16):
-    """Containing triangle and barycentric coordinates of unit ``points`` on the spherical
-    triangulation (dirs, faces); triangle -1 where none contains the point."""
+    """Containing triangle and barycentric coordinates of unit ``points`` on the sphere mesh.
+
+    The spherical triangulation is (dirs, faces); triangle -1 where none contains the point.
+    """
     cent = dirs[faces].mean(1)
     cent /= np.linalg.norm(cent, axis=1, keepdims=True)
     _, cand = cKDTree(cent).query(points, k=k)
@@ -156,8 +158,9 @@ def _hole_mask(
 def _face_mask(
     surf: np.ndarray, normals: np.ndarray, src: np.ndarray, landmarks: dict[str, int]
 ) -> np.ndarray:
-    """Points (head frame, with unit normals) a frontal face scanner sees: the face from forehead
-    to chin and between the ears, without cranium, ears or neck.
+    """Points (head frame, with unit normals) a frontal face scanner sees.
+
+    The face from forehead to chin and between the ears, without cranium, ears or neck.
 
     The cut follows the subject's own landmarks, so children and adults are cut alike: the
     hairline lies 0.5 nasion-gnathion face heights above nasion (about 60 mm on an adult), the
@@ -369,8 +372,10 @@ def scan(
 
 
 def _colour_source(albedo: Any, t: HeadTemplate, tri: np.ndarray, bary: np.ndarray, faces):
-    """The true albedo of the scan: at its vertices (M, 3), and a function of (scan triangle,
-    barycentric) for the camera images."""
+    """The true albedo of the scan.
+
+    At its vertices (M, 3), and a function of (scan triangle, barycentric) for the camera images.
+    """
     tf = t.triangles.numpy()
     if albedo is not None and not callable(albedo):
         per_vertex = as_tensor(albedo, "albedo").detach().cpu().double()

@@ -132,8 +132,10 @@ class HeadTemplate(Mesh):
 
 
 def _warp(u: np.ndarray, axis: np.ndarray, strength: float, width: float) -> np.ndarray:
-    """Pull unit vectors towards ``axis`` (denser sampling there): the angle α to the axis becomes
-    α (1 - s exp(-(α/w)²)), monotone for s < 1."""
+    """Pull unit vectors towards ``axis`` (denser sampling there).
+
+    The angle α to the axis becomes α (1 - s exp(-(α/w)²)), monotone for s < 1.
+    """
     cos_a = np.clip(u @ axis, -1.0, 1.0)
     a = np.arccos(cos_a)
     a_new = a * (1.0 - strength * np.exp(-((a / width) ** 2)))
