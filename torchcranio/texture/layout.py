@@ -133,10 +133,12 @@ def lscm(vertices: Any, triangles: Any, pins: Sequence[int], pin_uv: Any) -> np.
 
 
 def _arap(v: np.ndarray, f: np.ndarray, uv: np.ndarray, iterations: int) -> np.ndarray:
-    """As-rigid-as-possible refinement of a parameterisation (Liu et al., "A local/global
-    approach to mesh parameterization", SGP 2008): alternately the closest rotation of each
-    triangle's map and a cotangent-Laplacian solve. Trades LSCM's area distortion for a
-    balance of area and angle distortion."""
+    """As-rigid-as-possible refinement of a parameterisation.
+
+    Liu et al., "A local/global approach to mesh parameterization", SGP 2008: alternately the
+    closest rotation of each triangle's map and a cotangent-Laplacian solve. Trades LSCM's area
+    distortion for a balance of area and angle distortion.
+    """
     n = len(v)
     local, _ = _local_frames(v, f)
     cot = np.zeros((len(f), 3))
@@ -190,8 +192,10 @@ def _far_pair(v: np.ndarray) -> tuple[int, int]:
 
 
 def _flatten(v: np.ndarray, f: np.ndarray, arap: int) -> np.ndarray:
-    """(F, 3, 2) per-corner UVs of one connected chart, area-true (mm) and counter-clockwise:
-    LSCM, then ``arap`` ARAP iterations when they leave no triangle flipped."""
+    """(F, 3, 2) per-corner UVs of one connected chart, area-true (mm) and counter-clockwise.
+
+    LSCM, then ``arap`` ARAP iterations when they leave no triangle flipped.
+    """
     used, local_f = np.unique(f, return_inverse=True)
     local_f = local_f.reshape(-1, 3)
     pv = v[used]

@@ -81,8 +81,10 @@ def _vertex_faces(faces: np.ndarray, n: int) -> np.ndarray:
 
 
 def _plane_barycentric(p: np.ndarray, corners: np.ndarray) -> np.ndarray:
-    """Barycentric coordinates (..., 3) of points p (..., 3) in the planes of triangles
-    (..., 3, 3), extrapolated outside them."""
+    """Barycentric coordinates (..., 3) of points p (..., 3) in triangle planes (..., 3, 3).
+
+    Extrapolated outside the triangles.
+    """
     a = corners[..., 0, :]
     e0, e1, d = corners[..., 1, :] - a, corners[..., 2, :] - a, p - a
     d00, d01, d11 = (e0 * e0).sum(-1), (e0 * e1).sum(-1), (e1 * e1).sum(-1)
@@ -236,8 +238,9 @@ def _refine(
 
 
 def rasterise_layout(layout: UVLayout, size: int) -> tuple[torch.Tensor, ...]:
-    """The template triangle and barycentric coordinates of every pixel inside the layout's
-    charts at ``size`` × ``size`` (cached on the layout).
+    """The template triangle and barycentric coordinates of every pixel inside the charts.
+
+    The layout's charts at ``size`` × ``size``; cached on the layout.
 
     Returns:
         pixels (P,) flat ids ``row * size + col`` (row 0 at the top, v = 1), triangles (P,),
@@ -257,8 +260,11 @@ def rasterise_layout(layout: UVLayout, size: int) -> tuple[torch.Tensor, ...]:
 
 
 def dilate(image: torch.Tensor, mask: torch.Tensor, pixels: int) -> torch.Tensor:
-    """Grow a masked image by ``pixels`` rings: each new pixel is the mean of its filled
-    3 × 3 neighbours (seam dilation; OpenCV box filters). image: (H, W, 3); mask: (H, W) bool."""
+    """Grow a masked image by ``pixels`` rings.
+
+    Each new pixel is the mean of its filled 3 × 3 neighbours (seam dilation; OpenCV box filters).
+    image: (H, W, 3); mask: (H, W) bool.
+    """
     import cv2
 
     filled = mask.numpy().astype(np.float32)
@@ -366,8 +372,11 @@ def _as_layout(uv: Any, registered: Any) -> UVLayout:
 def _scan_fallback(
     point: np.ndarray, tf: np.ndarray, choice: np.ndarray, cand_face: np.ndarray, mesh: Mesh
 ) -> np.ndarray:
-    """(F, 3, C, 2): each corner extended by the affine map of the scan triangle that gave the
-    first corner with a candidate in view c (used where no adjacent template triangle helps)."""
+    """(F, 3, C, 2): each corner extended by the affine map of one scan triangle.
+
+    The scan triangle that gave the first corner with a candidate in view c (used where no adjacent
+    template triangle helps).
+    """
     n_views = cand_face.shape[1]
     f = mesh.triangles.numpy()
     v = mesh.vertices.numpy()
