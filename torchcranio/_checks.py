@@ -155,8 +155,9 @@ def check_point_set(
     dtype: torch.dtype | None = None,
     min_points: int = 1,
 ) -> torch.Tensor:
-    """Validate one point set ``(N, D)`` (a mesh's vertices, an outline) where a batch is not
-    accepted; returns it as a floating ``(N, D)`` tensor.
+    """Validate one point set ``(N, D)`` (a mesh's vertices, an outline) where no batch is allowed.
+
+    Returns it as a floating ``(N, D)`` tensor.
 
     The same checks as :func:`check_points`; a ``(B, N, D)`` input raises :class:`ShapeError`.
     """
@@ -247,8 +248,11 @@ def check_orthonormal(
     error: _Error = NotOrthonormalError,
     hint: str = "",
 ) -> None:
-    """Raise :class:`NotOrthonormalError` unless the basis (K, N, D) is orthonormal in the metric
-    of the per-vertex ``weights`` (N,): ``max |Cᵀ W C − I| ≤ tol``, accumulated in float64."""
+    """Raise :class:`NotOrthonormalError` unless the basis (K, N, D) is orthonormal.
+
+    Orthonormal in the metric of the per-vertex ``weights`` (N,): ``max |Cᵀ W C − I| ≤ tol``,
+    accumulated in float64.
+    """
     k, _, d = components.shape
     flat = components.detach().reshape(k, -1).double()
     if weights is not None:
@@ -309,8 +313,11 @@ def check_spread(
 
 
 def check_mapping(value: Any, name: str, error: _Error = ParameterError) -> dict[str, Any]:
-    """``value`` as a dict (None gives ``{}``); raises ``error`` naming ``name`` for lists,
-    strings and other non-mappings (JSON metadata that is not an object, say)."""
+    """``value`` as a dict (None gives ``{}``).
+
+    Raises ``error`` naming ``name`` for lists, strings and other non-mappings (JSON metadata that
+    is not an object, say).
+    """
     if value is None:
         return {}
     if not isinstance(value, Mapping):

@@ -21,16 +21,19 @@ TEMPORARY_NAME = re.compile(r"^\.(?P<stem>.+)\.(?P<pid>\d+)\.tmp(\..+)?$")
 
 
 def temporary_path(path: str | os.PathLike) -> Path:
-    """The hidden sibling ``.<stem>.<pid>.tmp<suffix>`` of ``path`` that :func:`atomic_write`
-    writes first."""
+    """Return the hidden sibling ``.<stem>.<pid>.tmp<suffix>`` of ``path``.
+
+    :func:`atomic_write` writes this file first.
+    """
     p = Path(path)
     return p.with_name(f".{p.stem}.{os.getpid()}.tmp{p.suffix}")
 
 
 @contextmanager
 def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
-    """Give a temporary path to write in place of ``path``; rename it over ``path`` when the block
-    ends normally, delete it when the block raises.
+    """Give a temporary path to write in place of ``path``.
+
+    Rename it over ``path`` when the block ends normally, delete it when the block raises.
 
     The rename (``os.replace``) is atomic within one filesystem, which the sibling guarantees.
 

@@ -1,5 +1,7 @@
-"""The ``torchcranio`` command line: ``demo``, ``info MODEL``, ``export MODEL OUT.onnx``,
-``synth-scans OUT``, ``build CONFIG.yaml``, ``assess MODEL SCAN [SCAN2]``.
+"""The ``torchcranio`` command line.
+
+``demo``, ``info MODEL``, ``export MODEL OUT.onnx``, ``synth-scans OUT``, ``build CONFIG.yaml``,
+``assess MODEL SCAN [SCAN2]``.
 
 Exit status: 0 done; 2 bad input or a failed step (a typed :class:`TorchcranioError`); 3
 ``build`` made its model but some scans failed or were rejected (``--allow-failures`` gives 0);

@@ -87,5 +87,7 @@ class OutputError(TorchcranioError, OSError):
 
 
 class UnitsError(TorchcranioError, ValueError):
-    """A scan's size fits none of the length units it could be in (millimetres, centimetres,
-    metres), so its unit cannot be read from it."""
+    """A scan's size fits none of the length units it could be in (mm, cm, m).
+
+    Its unit therefore cannot be read from it.
+    """

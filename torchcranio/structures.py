@@ -140,8 +140,9 @@ class Mesh:
 
 
 def as_mesh(obj: Any, name: str = "mesh", dtype: torch.dtype | None = None) -> Mesh:
-    """Read a :class:`Mesh` from a Mesh, a ``trimesh.Trimesh``, a ``(vertices, triangles)`` tuple,
-    or any object with ``.vertices`` and ``.triangles`` (or ``.faces``).
+    """Read a :class:`Mesh` from a Mesh, a ``trimesh.Trimesh`` or a ``(vertices, triangles)``.
+
+    Or from any object with ``.vertices`` and ``.triangles`` (or ``.faces``).
 
     Validates shapes, finiteness and index range; raises :class:`MeshError` or
     :class:`ShapeError` naming ``name``.
