@@ -309,6 +309,7 @@ def _run_synth_scans(args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the ``torchcranio`` command line; returns the process exit status."""
     parser = _build_parser()
     args = parser.parse_args(argv)
     try:

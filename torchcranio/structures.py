@@ -47,6 +47,7 @@ class TextureAtlas:
 
     @property
     def n_views(self) -> int:
+        """Number of views C."""
         return int(self.images.shape[0])
 
     def tiled(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -108,10 +109,12 @@ class Mesh:
 
     @property
     def n_vertices(self) -> int:
+        """Number of vertices V."""
         return int(self.vertices.shape[0])
 
     @property
     def n_triangles(self) -> int:
+        """Number of triangles F."""
         return int(self.triangles.shape[0])
 
     def landmark_positions(self, names: list[str] | None = None) -> torch.Tensor:

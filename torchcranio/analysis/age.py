@@ -277,14 +277,17 @@ class AgeRegression:
 
     @property
     def knots_(self) -> np.ndarray | None:
+        """Knot positions of the fitted spline (years); None for the linear basis."""
         return self._require_fit().knots
 
     @property
     def residual_var_(self) -> np.ndarray:
+        """(K,) residual variance of each coefficient after the regression."""
         return self._require_fit().residual_var
 
     @property
     def n_coefficients(self) -> int:
+        """Number of regression coefficients per shape coefficient."""
         return int(self._require_fit().beta.shape[1])
 
     # -- prediction ----------------------------------------------------------------------------

@@ -59,6 +59,7 @@ class Assessment:
 
     @property
     def n_components(self) -> int:
+        """Number of model components the distances were measured with."""
         return self.pre.n_components
 
     @property

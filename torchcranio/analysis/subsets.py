@@ -212,6 +212,7 @@ class MetadataTable:
     source: Path | None = None
 
     def __len__(self) -> int:
+        """Return the number of scans in the table."""
         return len(self.names)
 
     def select(self, expr: str) -> np.ndarray:

@@ -144,6 +144,7 @@ class ScaledOrthographicCamera(_RotatedCamera):
         return _sop(pts, self.R, self.s, self.t)
 
     def extra_repr(self) -> str:
+        """Return the batch size for the module's printout."""
         return f"batch_size={self.batch_size}"
 
 
@@ -210,4 +211,5 @@ class PinholeCamera(_RotatedCamera):
         return _pinhole(pts, self.R, self.translation, self.focal, self.principal_point)
 
     def extra_repr(self) -> str:
+        """Return the batch size for the module's printout."""
         return f"batch_size={self.batch_size}"

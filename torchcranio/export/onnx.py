@@ -211,13 +211,16 @@ class OnnxModel:
 
     @property
     def input_names(self) -> list[str]:
+        """Names of the graph's inputs, in order."""
         return [i.name for i in self.inputs]
 
     def __repr__(self) -> str:
+        """Return the file name and the input and output signature."""
         sig = ", ".join(f"{i.name}{tuple(i.shape)}" for i in self.inputs)
         return f"OnnxModel({self.path.name}: {sig} -> {', '.join(self.output_names)})"
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        """Run the session on coefficients given positionally or by input name."""
         if len(args) > len(self.inputs):
             raise ShapeError(f"expected at most {len(self.inputs)} inputs, got {len(args)}")
         given: dict[str, Any] = dict(zip(self.input_names, args))

@@ -188,6 +188,7 @@ class NearestNeighbourIndex:
 
     @property
     def n_points(self) -> int:
+        """Number of indexed points N per set."""
         return int(self.points.shape[1])
 
     def query(self, query: Any, k: int = 1) -> Neighbours:

@@ -295,10 +295,12 @@ class SparseLeastSquares:
 
     @property
     def n_vertices(self) -> int:
+        """Number of vertices V of the factorised system."""
         return int(self._L.shape[0])
 
     @property
     def n_constraints(self) -> int:
+        """Number of constraint rows of the factorised system."""
         return int(self._S.shape[0])
 
     @property

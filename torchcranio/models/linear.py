@@ -282,22 +282,27 @@ class LinearModel(nn.Module):
     # -- sizes ---------------------------------------------------------------------------------
     @property
     def n_components(self) -> int:
+        """Number of components K."""
         return int(self.components.shape[0])
 
     @property
     def n_vertices(self) -> int:
+        """Number of vertices N."""
         return int(self.mean.shape[0])
 
     @property
     def dim(self) -> int:
+        """Dimension D of each vertex (3 for shapes)."""
         return int(self.mean.shape[1])
 
     @property
     def dtype(self) -> torch.dtype:
+        """Floating dtype of the parameters."""
         return self.mean.dtype
 
     @property
     def device(self) -> torch.device:
+        """Device of the parameters."""
         return self.mean.device
 
     @property
@@ -306,6 +311,7 @@ class LinearModel(nn.Module):
         return self.stddev.detach() ** 2
 
     def extra_repr(self) -> str:
+        """Return the sizes for the module's printout."""
         w = ", weighted" if self.weights is not None else ""
         return f"n_vertices={self.n_vertices}, dim={self.dim}, n_components={self.n_components}{w}"
 
@@ -784,6 +790,7 @@ class ShapeTextureModel(nn.Module):
 
     @property
     def n_vertices(self) -> int:
+        """Number of vertices N of the shape model."""
         return self.shape.n_vertices
 
     @property
@@ -793,19 +800,23 @@ class ShapeTextureModel(nn.Module):
 
     @property
     def triangles(self) -> torch.Tensor | None:
+        """(F, 3) triangles of the shape model, or None."""
         return self.shape.triangles
 
     @property
     def landmarks(self) -> dict[str, int]:
+        """Landmark name → vertex index of the shape model."""
         return self.shape.landmarks
 
     def onnx_inputs(self) -> dict[str, int]:
+        """Input name → coefficient count of the exported graph."""
         return {
             "shape_coeffs": self.shape.n_components,
             "texture_coeffs": self.texture.n_components,
         }
 
     def onnx_outputs(self) -> list[str]:
+        """Output names of the exported graph."""
         return ["vertices", "texture_pixels" if self.is_texture_map else "colours"]
 
     def forward(
@@ -829,6 +840,7 @@ class ShapeTextureModel(nn.Module):
         return vertices, colours
 
     def to_native(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+        """Return the tensors and metadata of both parts for the native file."""
         tensors: dict[str, torch.Tensor] = {}
         meta: dict[str, Any] = {}
         for part in ("shape", "texture"):
@@ -843,6 +855,7 @@ class ShapeTextureModel(nn.Module):
     def from_native(
         cls, tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, Any]
     ) -> ShapeTextureModel:
+        """Rebuild the model from the tensors and metadata of a native file."""
         parts = []
         metadata = check_mapping(metadata, "metadata", ModelError)
         for part in ("shape", "texture"):

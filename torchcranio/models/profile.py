@@ -115,6 +115,7 @@ class ProfileModel(LinearModel):
             }
 
     def extra_repr(self) -> str:
+        """Return the view, alignment and sizes for the module's printout."""
         return f"view={self.view_name!r}, align={self.align!r}, " + super().extra_repr()
 
     def align_profile(self, points: Any) -> torch.Tensor:
@@ -184,6 +185,7 @@ class ProfileModel(LinearModel):
         return ((self.stddev.detach()[:, None] * proj) ** 2).sum(0).sqrt()
 
     def to_native(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+        """Return the tensors and metadata (layout, alignment) for the native file."""
         tensors = self._basis_tensors()
         meta = {
             "metadata": self.metadata,
@@ -201,6 +203,7 @@ class ProfileModel(LinearModel):
     def from_native(
         cls, tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, Any]
     ) -> ProfileModel:
+        """Rebuild the model from the tensors and metadata of a native file."""
         info = metadata.get("profile")
         if not isinstance(info, Mapping):
             raise ModelError("a ProfileModel file needs its 'profile' metadata")
@@ -339,9 +342,11 @@ class JointProfileModel(LinearModel):
 
     @property
     def views(self) -> tuple[str, ...]:
+        """Views of the joint model, in the order of their blocks."""
         return tuple(self.layouts)
 
     def extra_repr(self) -> str:
+        """Return the views and sizes for the module's printout."""
         return f"views={self.views}, " + super().extra_repr()
 
     def split(self, points: Any) -> dict[str, torch.Tensor]:
@@ -410,6 +415,7 @@ class JointProfileModel(LinearModel):
         ).to(self.device)
 
     def to_native(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+        """Return the tensors and metadata (layouts, blocks) for the native file."""
         tensors = self._basis_tensors()
         meta = {
             "metadata": self.metadata,
@@ -424,6 +430,7 @@ class JointProfileModel(LinearModel):
     def from_native(
         cls, tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, Any]
     ) -> JointProfileModel:
+        """Rebuild the model from the tensors and metadata of a native file."""
         info = metadata.get("joint_profile")
         if not isinstance(info, Mapping) or "layouts" not in info:
             raise ModelError("a JointProfileModel file needs its 'joint_profile' metadata")

@@ -184,25 +184,31 @@ class SymmetryFactoredModel(nn.Module):
 
     @property
     def n_vertices(self) -> int:
+        """Number of vertices N."""
         return int(self.sym.numel())
 
     @property
     def n_symmetric(self) -> int:
+        """Number of symmetric components."""
         return int(self.stddev_sym.numel())
 
     @property
     def n_asymmetric(self) -> int:
+        """Number of asymmetric components."""
         return int(self.stddev_asym.numel())
 
     @property
     def n_components(self) -> int:
+        """Number of components, symmetric and asymmetric together."""
         return self.n_symmetric + self.n_asymmetric
 
     @property
     def dtype(self) -> torch.dtype:
+        """Floating dtype of the parameters."""
         return self.mean_sym.dtype
 
     def extra_repr(self) -> str:
+        """Return the sizes for the module's printout."""
         return (
             f"n_vertices={self.n_vertices}, n_symmetric={self.n_symmetric}, "
             f"n_asymmetric={self.n_asymmetric}"

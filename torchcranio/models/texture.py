@@ -73,6 +73,7 @@ class TextureMapModel(LinearModel):
         self.register_buffer("uv", layout)
 
     def extra_repr(self) -> str:
+        """Return the image size and sizes for the module's printout."""
         h, w = self.image_size
         return f"image_size=({h}, {w}), pixels={self.n_vertices}, n_components={self.n_components}"
 
@@ -129,9 +130,11 @@ class TextureMapModel(LinearModel):
         return TextureMapModel(**kw).to(self.device)
 
     def subset(self, vertex_ids: torch.Tensor) -> LinearModel:
+        """Raise ModelError: a texture map has no vertex subset (select pixels instead)."""
         raise ModelError("subset: not defined for texture-map models (select pixels instead)")
 
     def to_native(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+        """Return the tensors (with pixels and UVs) and metadata for the native file."""
         tensors = self._basis_tensors()
         tensors["pixels"] = self.pixels.detach()
         if self.uv is not None:
@@ -142,6 +145,7 @@ class TextureMapModel(LinearModel):
     def from_native(
         cls, tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, Any]
     ) -> TextureMapModel:
+        """Rebuild the model from the tensors and metadata of a native file."""
         cls._require_basis(tensors)
         if "pixels" not in tensors or "image_size" not in metadata:
             raise ModelError("a texture-map model needs 'pixels' and 'image_size'")

@@ -95,6 +95,7 @@ class ProfileLayout:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ProfileLayout:
+        """Rebuild a layout from :meth:`to_dict`'s output."""
         return cls(
             view=str(d["view"]),
             n_points=int(d["n_points"]),

@@ -83,6 +83,7 @@ class BuildResult:
 
     @property
     def n_failed(self) -> int:
+        """Number of scans whose registration failed."""
         return sum(r["status"] == "failed" for r in self.items)
 
 

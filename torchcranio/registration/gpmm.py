@@ -104,6 +104,7 @@ class DeformationKernel:
     blend: float = 0.5
 
     def __post_init__(self) -> None:
+        """Check the scales, amplitudes and region weights, and store them as floats."""
         object.__setattr__(self, "scales", tuple(float(s) for s in self.scales))
         object.__setattr__(self, "amplitudes", tuple(float(a) for a in self.amplitudes))
         n = len(self.scales)
@@ -127,6 +128,7 @@ class DeformationKernel:
 
     @property
     def n_scales(self) -> int:
+        """Number of kernel scales."""
         return len(self.scales)
 
     def vertex_amplitudes(

@@ -111,6 +111,7 @@ class RegistrationBatch(list):
 
     @property
     def vertices(self) -> torch.Tensor:
+        """(B, V, 3) the registered vertices of every scan, stacked."""
         return torch.stack([r.vertices for r in self])
 
     @property

@@ -270,6 +270,7 @@ class Population:
     albedo_fields: list[AlbedoField] | None = None
 
     def __len__(self) -> int:
+        """Return the number of subjects."""
         return int(self.vertices.shape[0])
 
     @property

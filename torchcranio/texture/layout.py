@@ -61,6 +61,7 @@ class UVLayout:
 
     @property
     def n_charts(self) -> int:
+        """Number of charts."""
         return len(self.chart_names)
 
 
