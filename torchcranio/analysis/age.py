@@ -404,9 +404,11 @@ def age_cross_validation(
     Args:
         model: the LinearModel.
         coeffs: (S, K) coefficients or (S, N, 3) vertex sets.
-        ages: (S,) years. sex: optional (S,).
+        ages: (S,) years.
+        sex: optional (S,).
         basis: "linear" or "spline".
-        folds: number of folds (≥ 2). seed: fold assignment.
+        folds: number of folds (≥ 2).
+        seed: fold assignment.
         groups: lower bounds of the age groups of ``by_group`` (thesis Table 5.3's by default).
         use_sex: give the estimate the held-out shapes' sex.
 

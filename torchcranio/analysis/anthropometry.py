@@ -129,7 +129,8 @@ def head_circumference(
     Args:
         vertices: (N, 3) float tensor, millimetres.
         triangles: (F, 3) int64.
-        glabella, opisthocranion: (3,) positions, millimetres.
+        glabella: (3,) position of the glabella, millimetres.
+        opisthocranion: (3,) position of the opisthocranion, millimetres.
         transverse: (3,) the left–right direction (e.g. eurion_l − eurion_r).
 
     Returns:

@@ -312,8 +312,8 @@ def register_to_model(
         model: a LinearModel with triangles.
         scan: a mesh (Mesh, trimesh, (vertices, triangles)) in millimetres, any frame.
         landmarks: optional name → (3,) scan landmark positions.
-        method, options: the registration method and keyword options (the pipeline's
-            ``registration:`` section).
+        method: the registration method (the pipeline's ``registration:`` section).
+        options: keyword options of the registration (the same section).
 
     Returns:
         ``(vertices (N, 3) in the scan's frame, qc)`` where qc are the registration's numbers.

@@ -59,7 +59,8 @@ def growth_table(
     Args:
         regression: a fitted :class:`AgeRegression` whose model has triangles and the landmarks
             :func:`measurements` needs.
-        start, end: ages in years.
+        start: first age, years.
+        end: last age, years.
         sex: the sex of the predicted heads (None: the training mix).
         reference: measure → reference ratio for the last column (default the thesis' 0 → 20
             figures when the ages are 0 and 20).

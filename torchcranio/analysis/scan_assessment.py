@@ -126,8 +126,8 @@ def assess_scans(
         landmarks: per scan, a landmark file, a name → (3,) mapping or None (then the
             registration starts without landmarks, unless the mesh carries ``.landmarks``).
         n_components: components of the distance (default 2, as in the thesis' clinical use).
-        method, options: registration method and keyword options (the pipeline's
-            ``registration:`` section).
+        method: registration method (the pipeline's ``registration:`` section).
+        options: keyword options of the registration (the same section).
         out: folder for ``assessment.json``, ``pc12.png`` and the deviation maps (None: write
             nothing).
         labels: names of the scans (default: file stems, or "pre" / "post").

@@ -167,8 +167,12 @@ def build_submodel(
         spec: the :class:`SubModelSpec`.
         metadata: a table whose rows are the S shapes, in order (needed for ``where``).
         regions: template region name → vertex indices (needed for ``region``).
-        triangles, landmarks: the template's; restricted to the region.
-        weighted, scale, n_components, dtype: as for :func:`torchcranio.build_model`.
+        triangles: the template's triangles; restricted to the region.
+        landmarks: the template's landmarks; restricted to the region.
+        weighted: as for :func:`torchcranio.build_model`.
+        scale: as for :func:`torchcranio.build_model`.
+        n_components: as for :func:`torchcranio.build_model`.
+        dtype: as for :func:`torchcranio.build_model`.
 
     Returns:
         :class:`SubModel` with its model; the model's metadata records the spec and members.
