@@ -154,7 +154,8 @@ def initial_ear_model(
 
     Args:
         meshes: (S, N, 3) ears in correspondence (canonical right ears), millimetres, S ≥ 2.
-        triangles: (F, 3) int64. landmark_ids: (55,) vertex of each landmark.
+        triangles: (F, 3) int64.
+        landmark_ids: (55,) vertex of each landmark.
         landmark_names: optional names of the landmarks (stored in ``model.landmarks``).
 
     Returns:
@@ -242,12 +243,15 @@ def denoise_ears(
     The CPD is non-rigid with known correspondence; the projection is LB-regularised.
 
     Args:
-        mean: (N, 3) the model mean Y, millimetres. fitted: (B, N, 3) the fitted meshes X.
+        mean: (N, 3) the model mean Y, millimetres.
+        fitted: (B, N, 3) the fitted meshes X.
         triangles: (F, 3).
-        beta: width of CPD's Gaussian kernel, millimetres. lam: CPD's λ (motion coherence).
+        beta: width of CPD's Gaussian kernel, millimetres.
+        lam: CPD's λ (motion coherence).
         stiffness: λ of the LB projection ``[λL; I] X = [λ L Y; T]``.
         n_iter: EM iterations (M-step and σ² update; the E-step is the identity).
         n_landmarks: Nyström points of the kernel approximation.
+        seed: seed of the Nyström points' sampling.
 
     Returns:
         (B, N, 3) denoised meshes.
@@ -287,7 +291,9 @@ def edit_to_landmarks(
 
     Args:
         posed: (B, N, 3) meshes in the image frame (:func:`pose_meshes`), pixels.
-        triangles: (F, 3). landmark_ids: (M,) distinct vertices. landmarks_2d: (B, M, 2) pixels.
+        triangles: (F, 3).
+        landmark_ids: (M,) distinct vertices.
+        landmarks_2d: (B, M, 2) pixels.
         stiffness: λ > 0.
         laplacian: optional (N, N) Laplacian (default: cotangent Laplacian of ``posed[0]``;
             cotangents are similarity invariant, so that of the model mean serves every pose).
@@ -342,7 +348,8 @@ def augment_ear_model(
     Args:
         meshes: (S, N, 3) ears in correspondence (canonical right ears), millimetres.
         landmarks_2d: (B, M, 2) landmark sets, pixels (other people's ears).
-        triangles: (F, 3). landmark_ids: (M,) vertex of each landmark.
+        triangles: (F, 3).
+        landmark_ids: (M,) vertex of each landmark.
         fit: the batched SOP landmark fit, called as ``fit(model, landmarks, ids,
             n_components=k, prior=prior)`` and returning ``coeffs, R, s, t`` fields
             (:func:`torchcranio.fitting.fit_landmarks_2d`).
@@ -352,7 +359,9 @@ def augment_ear_model(
         tol: stop when the training fit error changes by less than this fraction.
         prior: landmark noise variance of the fit, pixels².
         denoise: run step (B) (False: edit the fitted meshes directly).
-        denoise_beta, denoise_lam, denoise_stiffness: see :func:`denoise_ears`.
+        denoise_beta: see :func:`denoise_ears`.
+        denoise_lam: see :func:`denoise_ears`.
+        denoise_stiffness: see :func:`denoise_ears`.
         keep_originals: the S meshes stay in every augmented set (default True).
         landmark_names: optional names stored in the model's ``landmarks``.
 
@@ -440,11 +449,15 @@ def augment_landmark_sets(
 
     Args:
         model: the ear :class:`LinearModel` (triangles needed for (B) and (C)).
-        landmarks_2d: (B, M, 2) pixels. landmark_ids: (M,).
+        landmarks_2d: (B, M, 2) pixels.
+        landmark_ids: (M,).
         fit: the batched SOP fit (see :func:`augment_ear_model`).
-        n_components: K of (A). stiffness: λ of (C). prior: noise variance of (A), pixels².
-        denoise, edit: run (B), (C). denoise_args: ``(beta, lam, stiffness)`` of
-            :func:`denoise_ears`.
+        n_components: K of (A).
+        stiffness: λ of (C).
+        prior: noise variance of (A), pixels².
+        denoise: run step (B).
+        edit: run step (C).
+        denoise_args: ``(beta, lam, stiffness)`` of :func:`denoise_ears`.
 
     Returns:
         :class:`AugmentedSets`.

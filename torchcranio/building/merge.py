@@ -267,7 +267,8 @@ def joint_template(
 
     Args:
         head_vertices: (Vh, 3) head template (mean), head frame, millimetres.
-        head_triangles: (Fh, 3). head_sym: (Vh,) mirror partner permutation.
+        head_triangles: (Fh, 3).
+        head_sym: (Vh,) mirror partner permutation.
         ear_region: (Q,) head vertices of the **right** ear region (the left one is its mirror).
         ear_vertices: (Ne, 3) canonical right ear (ear model mean), head frame.
         ear_triangles: (Fe, 3), counter-clockwise from outside; the ear is a disc.
@@ -568,10 +569,15 @@ def merge_ear_model(
         n_samples: merged samples for the PCA; default: start at 4 (K_head + K_ear) and double
             until fresh samples are reconstructed within ``generalisation_tol`` mm of the
             training samples (at most ``max_samples``).
-        stiffness: λ of eq. 6.7. fairing: λ dt of the implicit fairing; band_rings: its band.
+        stiffness: λ of eq. 6.7.
+        fairing: λ dt of the implicit fairing.
+        band_rings: width, in rings of the seam, of the band that the fairing smooths.
         edit_rings: eq. 6.7 edits the ear within this many rings of the seam; the ear beyond is
             held at its rigid position (constraint rows of weight λ).
-        seed: random coefficient pairs. return_report: also return a :class:`MergeReport`.
+        max_samples: the cap on that doubling.
+        generalisation_tol: the reconstruction error (mm) that stops the doubling.
+        seed: random coefficient pairs.
+        return_report: also return a :class:`MergeReport`.
 
     Returns:
         The merged :class:`LinearModel` (joint triangles, ``sym``, head landmarks off the ears

@@ -165,7 +165,8 @@ def build_joint_profile_model(
         scale: normalise size in the 3D GPA.
         n_components: keep at most this many components.
         layouts: view → :class:`ProfileLayout` (default ``profile_layout(view, P_v)``).
-        metadata: extra provenance; dtype: the model's dtype.
+        metadata: extra provenance.
+        dtype: the model's dtype.
 
     Returns:
         A JointProfileModel over the outlines placed in 3D

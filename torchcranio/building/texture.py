@@ -35,7 +35,8 @@ def build_texture_model(
         mask: for texture maps, (H, W) bool pixels to model (default: all).
         n_components: keep at most this many components (default: all, ≤ S - 1).
         uv: for texture maps, the template's (F, 3, 2) UV layout, stored on the model.
-        metadata: extra provenance. dtype: the model's dtype.
+        metadata: extra provenance.
+        dtype: the model's dtype.
 
     Returns:
         A :class:`~torchcranio.LinearModel` over the vertices (per-vertex colours) or a
