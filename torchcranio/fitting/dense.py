@@ -144,12 +144,14 @@ def fit_dense(
         mask: (B, M) bool validity of the points of a (B, M, 3) tensor, or None.
         n_components: leading components fitted (default all).
         prior: noise variance in mm², weight of ``||c||²``.
-        n_iter: maximum ICP iterations. inner_iter: LM steps per correspondence update.
+        n_iter: maximum ICP iterations.
+        inner_iter: LM steps per correspondence update.
         trim: fraction in [0, 1) of each scan's pairs dropped as outliers (largest distances).
         scale: fit a similarity (True) or a rigid motion (False).
         landmarks: optional (B, L, 3) scan landmarks to start from (with ``landmark_ids``,
             the model vertices they mark): the start is :func:`fit_landmarks_3d`. Without
             them the start is the mean shape translated onto each scan's centroid.
+        landmark_ids: (L,) model vertices marked by ``landmarks``.
         tol: relative change of the RMS error that counts as converged.
 
     Returns:

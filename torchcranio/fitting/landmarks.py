@@ -470,7 +470,8 @@ def fit_landmarks_3d(
         weights: None, (L,) or (B, L) non-negative weights (0 = missing).
         n_components: number of leading components fitted (default all).
         prior: variance of the point noise, model units²; 0 for plain least squares.
-        n_iter: maximum refinement iterations. n_alternations: linear-start alternations.
+        n_iter: maximum refinement iterations.
+        n_alternations: linear-start alternations.
         scale: fit a similarity (True) or a rigid motion (False, s = 1).
         ftol: relative energy decrease that counts as converged.
 
