@@ -344,8 +344,11 @@ def tangential_error(
     as the nearest-point error cannot see (thesis §5.3.1).
 
     Args:
-        vertices, triangles, scan_points, source_triangle, source_barycentric: as in
-            :func:`true_correspondence_error`.
+        vertices: as in :func:`true_correspondence_error`.
+        triangles: as in :func:`true_correspondence_error`.
+        scan_points: as in :func:`true_correspondence_error`.
+        source_triangle: as in :func:`true_correspondence_error`.
+        source_barycentric: as in :func:`true_correspondence_error`.
         normals: optional (P, 3) unit normals at the scan points (e.g. the scan's vertex
             normals); by default the normals of the registered template's source triangles.
         reduction: "none", "mean" or "median".

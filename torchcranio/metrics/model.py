@@ -77,7 +77,10 @@ def generalisation(
     Args:
         meshes: (S, N, D) vertex sets in correspondence, S ≥ 3 (millimetres).
         max_components: k (default and maximum S - 2, the rank of a fold).
-        triangles, weighted, align, scale: as for :func:`torchcranio.build_model`.
+        triangles: as for :func:`torchcranio.build_model`.
+        weighted: as for :func:`torchcranio.build_model`.
+        align: as for :func:`torchcranio.build_model`.
+        scale: as for :func:`torchcranio.build_model`.
 
     Returns:
         (k,) errors in the data's units, in the input dtype.
@@ -213,7 +216,9 @@ def plot_model_metrics(
     """Plot the three curves (any subset) against the number of components.
 
     Args:
-        compactness, generalisation, specificity: (k,) curves (tensors or arrays), or None.
+        compactness: (k,) curve (tensor or array), or None.
+        generalisation: (k,) curve, or None.
+        specificity: (k,) curve, or None.
         path: save the figure there (PNG, PDF, SVG by suffix) when given.
         label: legend label, to overlay several models on one ``figure``.
         figure: a matplotlib Figure from an earlier call to draw into.
