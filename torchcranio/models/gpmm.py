@@ -38,7 +38,9 @@ def linear_model_from_basis(
     Args:
         mean: (V, 3) mean shape, millimetres.
         basis: :class:`KLBasis` with (V, r) eigenvectors and (r,) eigenvalues.
-        triangles, landmarks, metadata: passed to :class:`LinearModel`.
+        triangles: passed to :class:`LinearModel`.
+        landmarks: passed to :class:`LinearModel`.
+        metadata: passed to :class:`LinearModel`.
 
     Returns:
         A float64 :class:`LinearModel` with 3r components, ordered by standard deviation.
@@ -97,7 +99,8 @@ def gaussian_process_model(
             triangles and landmarks are kept) or a (V, 3) vertex tensor, millimetres.
         kernel: the :class:`DeformationKernel` (default one when None).
         rank: scalar eigenpairs kept; the model has 3·rank components.
-        method, n_inducing: as :func:`torchcranio.registration.gpmm.kl_basis`.
+        method: as :func:`torchcranio.registration.gpmm.kl_basis`.
+        n_inducing: as :func:`torchcranio.registration.gpmm.kl_basis`.
 
     Returns:
         A float64 :class:`LinearModel` with mean = the template's vertices.

@@ -273,7 +273,8 @@ class SymmetryFactoredModel(nn.Module):
         Args:
             n_components: K modes in all, split by :func:`allocate_by_variance` (the K modes of
                 largest variance across both parts).
-            n_symmetric, n_asymmetric: a fixed split instead (each defaults to all its modes).
+            n_symmetric: symmetric modes of a fixed split instead (default all of them).
+            n_asymmetric: asymmetric modes of a fixed split instead (default all of them).
 
         Returns:
             :class:`SymmetryFactoredModel` with the leading modes of each part.
