@@ -146,8 +146,12 @@ def cpd_correspondence(
     """The template profile moved onto a subject's outline by non-rigid 2D CPD (§3.1.2).
 
     Args:
-        outline, template, layout, landmarks: as for :func:`tps_correspondence`.
-        beta, lam: CPD kernel width (normalised units) and smoothness weight.
+        outline: as for :func:`tps_correspondence`.
+        template: as for :func:`tps_correspondence`.
+        layout: as for :func:`tps_correspondence`.
+        landmarks: as for :func:`tps_correspondence`.
+        beta: CPD kernel width (normalised units).
+        lam: CPD smoothness weight.
         n_anchors: cranial control points used, with the landmarks, for the initial similarity
             and as known correspondences.
         spacing: step (mm) of the densely sampled outline CPD fits.

@@ -329,7 +329,8 @@ def extract_profiles(
             in the top and front views.
         exclude: optional vertex indices (or a boolean (V,) mask) left out of every view, e.g. a
             template's ear regions.
-        crop_drop, crop_slope: the neck plane's drop (face sizes) and slope (degrees).
+        crop_drop: the neck plane's drop (face sizes).
+        crop_slope: the neck plane's slope (degrees).
 
     Returns:
         view → (P, 2) closed outline in the view's coordinates -- side (z, y), top (x, z), front
