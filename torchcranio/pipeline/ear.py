@@ -38,7 +38,14 @@ def build_ear_model(
     Args:
         meshes: (S, N, 3) ears in correspondence (canonical right ears), millimetres.
         landmarks_2d: (B, M, 2) landmark sets, pixels.
-        triangles: (F, 3). landmark_ids: (M,) vertex of each landmark.
+        triangles: (F, 3).
+        landmark_ids: (M,) vertex of each landmark.
+        max_rounds: bootstrap rounds (1: a single pass).
+        n_components: K per round (the last value repeats).
+        stiffness: λ of the editing per round (the last value repeats).
+        landmark_names: optional names stored in the model's ``landmarks``.
+        **options: further keyword options of
+            :func:`~torchcranio.building.ear.augment_ear_model`.
 
     Returns:
         :class:`~torchcranio.building.ear.EarModelResult` with ``.model`` (a
