@@ -169,7 +169,8 @@ def plot_profile_overlay(
             displacement (:meth:`ProfileModel.normal_stddev`).
         landmarks: label → landmark mapping for the resampling of side outlines (optional).
         title: figure title (default: the view and model size).
-        size, dpi: figure size in inches and resolution.
+        size: figure size in inches.
+        dpi: figure resolution.
 
     Returns:
         The matplotlib ``Figure`` (closed from pyplot's registry, so it does not leak).
