@@ -68,7 +68,8 @@ def initial_sigma2(
     Args:
         x: (N, D) or (B, N, D) target points.
         y: (M, D) or (B, M, D) source points.
-        x_mask, y_mask: optional (B, N) / (B, M) bool, True = real point.
+        x_mask: optional (B, N) bool, True = real target point.
+        y_mask: optional (B, M) bool, True = real source point.
 
     Returns:
         Scalar or (B,) tensor, squared units of the points.
@@ -128,7 +129,8 @@ def e_step_batched(
         ty: (B, M, D) transformed sources; padded rows finite.
         sigma2: (B,) variances (float64 keeps a float32 E-step's constants exact).
         w: uniform outlier weight in [0, 1), shared by the pairs.
-        x_mask, y_mask: (B, N) / (B, M) bool, True = real point (None: all real).
+        x_mask: (B, N) bool, True = real target point (None: all real).
+        y_mask: (B, M) bool, True = real source point (None: all real).
         block: elements of the reused (B, M, n) buffer.
 
     Returns:

@@ -65,7 +65,8 @@ def gaussian_kernel(a: torch.Tensor, b: torch.Tensor, beta: float | torch.Tensor
     """Dense Gaussian kernel ``exp(−‖a_i − b_j‖² / 2β²)``.
 
     Args:
-        a: (P, D) or (B, P, D) points. b: (M, D) or (B, M, D) points, same units and dtype.
+        a: (P, D) or (B, P, D) points.
+        b: (M, D) or (B, M, D) points, same units and dtype.
         beta: kernel width, same units (a number, or (B,) widths).
 
     Returns:
@@ -79,7 +80,9 @@ def masked_kernel(y: torch.Tensor, mask: torch.Tensor, beta: float, pad_diagonal
     """The (B, M, M) kernel of padded point sets, zero on padded rows and columns.
 
     Args:
-        y: (B, M, D) points. mask: (B, M) bool, True = real point. beta: kernel width.
+        y: (B, M, D) points.
+        mask: (B, M) bool, True = real point.
+        beta: kernel width.
         pad_diagonal: value on the diagonal of padded rows (−1 sorts their eigenvalues last).
 
     Returns:
@@ -98,7 +101,10 @@ def kernel_matmul(
     """``g(a, b) @ v`` without holding the (P, M) kernel: rows of ``a`` in blocks.
 
     Args:
-        a: (P, D) points. b: (M, D) kernel centres. v: (M, C) coefficients. beta: kernel width.
+        a: (P, D) points.
+        b: (M, D) kernel centres.
+        v: (M, C) coefficients.
+        beta: kernel width.
         block: elements of the reused kernel buffer.
 
     Returns:
@@ -119,7 +125,10 @@ def kernel_matmul_batched(
     Padded centres contribute nothing when their rows of ``v`` are zero.
 
     Args:
-        a: (B, P, D) points. b: (B, M, D) centres. v: (B, M, C). beta: width, or (B,) widths.
+        a: (B, P, D) points.
+        b: (B, M, D) centres.
+        v: (B, M, C).
+        beta: width, or (B,) widths.
         block: elements of the reused (B, rows, M) buffer.
 
     Returns:
@@ -206,7 +215,9 @@ def exact_eigenpairs_batched(
     faster for k ≪ M (measured at M = 1 000-2 000, k = 30).
 
     Args:
-        y: (B, M, D) points, padded rows zero. mask: (B, M) bool. beta: kernel width.
+        y: (B, M, D) points, padded rows zero.
+        mask: (B, M) bool.
+        beta: kernel width.
         k: eigenpairs per pair, below every pair's point count.
 
     Returns:
@@ -227,7 +238,9 @@ def lanczos_batched(y: torch.Tensor, mask: torch.Tensor, beta: float, k: int) ->
     in turn; each pair's eigenpairs are exactly those of a call with its real points alone.
 
     Args:
-        y: (B, M, D) points, padded rows zero. mask: (B, M) bool. beta: kernel width.
+        y: (B, M, D) points, padded rows zero.
+        mask: (B, M) bool.
+        beta: kernel width.
         k: eigenpairs per pair, below every pair's point count.
 
     Returns:
@@ -272,8 +285,12 @@ def nystrom_batched(
     landmark sets are solved together.
 
     Args:
-        y: (B, M, D) points, padded rows zero. mask: (B, M) bool. beta: kernel width.
-        k: (B,) eigenpairs per pair. landmarks: landmark count. seed: sampling seed.
+        y: (B, M, D) points, padded rows zero.
+        mask: (B, M) bool.
+        beta: kernel width.
+        k: (B,) eigenpairs per pair.
+        landmarks: landmark count.
+        seed: sampling seed.
 
     Returns:
         Batched :class:`LowRankKernel` with ``max(k)`` columns and the landmarks as support.
@@ -328,7 +345,8 @@ def low_rank_kernel(
     """The k leading eigenpairs of the Gaussian kernel on ``y`` (CPD §5.1).
 
     Args:
-        y: (M, D) points (normalised frame). beta: kernel width, same units.
+        y: (M, D) points (normalised frame).
+        beta: kernel width, same units.
         k: number of eigenpairs, 1 ≤ k < M.
         method: ``"lanczos"`` (ARPACK on exact kernel products), ``"nystrom"`` (random
             landmarks) or ``"auto"`` (Lanczos up to 2 000 points, else Nyström).

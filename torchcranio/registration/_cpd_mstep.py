@@ -58,8 +58,10 @@ def add_prior(
     passes ``weight = prior_weight · σ²``.
 
     Args:
-        post: posterior reductions (batched or not). x: (N, D) or (B, N, D) targets.
-        source_ids, target_ids: (K,) int64 pairs, the same for every batch element.
+        post: posterior reductions (batched or not).
+        x: (N, D) or (B, N, D) targets.
+        source_ids: (K,) int64 source index of each pair, the same for every batch element.
+        target_ids: (K,) int64 target index of each pair.
         weight: mass added per pair, a number or (B,).
 
     Returns:
@@ -108,7 +110,9 @@ def update_rigid(
     """Rigid or similarity M-step (CPD Fig. 2; Umeyama's reflection-free rotation).
 
     Args:
-        x: (N, D) or (B, N, D) targets. y: (M, D) or (B, M, D) sources. post: reductions.
+        x: (N, D) or (B, N, D) targets.
+        y: (M, D) or (B, M, D) sources.
+        post: reductions.
         scale: estimate the scale s (similarity); otherwise s = 1.
 
     Returns:
@@ -158,9 +162,12 @@ def conjugate_gradient(
     where it would end alone.
 
     Args:
-        matmul: ``V ↦ K V`` for V (M, C) or (B, M, C). diag: (M,) or (B, M) non-negative d.
-        rhs: (M, C) or (B, M, C). x0: warm start, as ``rhs``. tol: relative residual per
-            column. max_iter: CG iterations.
+        matmul: ``V ↦ K V`` for V (M, C) or (B, M, C).
+        diag: (M,) or (B, M) non-negative d.
+        rhs: (M, C) or (B, M, C).
+        x0: warm start, as ``rhs``.
+        tol: relative residual per column.
+        max_iter: CG iterations.
         precond: ``R ↦ approximately (K + diag(d))⁻¹ R``, symmetric positive definite.
 
     Returns:
@@ -242,14 +249,16 @@ def update_nonrigid(
     """Non-rigid M-step (CPD eq. 22): solve ``(diag(P1) G + λσ² I) W = P X − diag(P1) Y``.
 
     Args:
-        y: (M, D) or (B, M, D) source points (padded rows zero). post: posterior reductions.
+        y: (M, D) or (B, M, D) source points (padded rows zero).
+        post: posterior reductions.
         reg: ``λ σ²`` (λ the regularisation weight, pycpd's alpha), a number or (B,).
         kernel: the dense (M, M) / (B, M, M) kernel G (zero on padded rows and columns); a
             :class:`LowRankKernel` (Woodbury form); or a function ``V ↦ G V`` (chunked products
             for large M).
         w0: (M, D) warm start for CG (zeros when None).
         solver: ``"cg"`` or ``"direct"`` (dense G only; the paper's solve).
-        cg_tol, cg_max_iter: CG relative residual and iteration cap.
+        cg_tol: CG relative residual.
+        cg_max_iter: CG iteration cap.
         precond_kernel: a low-rank approximation of G used to precondition CG (the answer is
             still that of the full kernel).
 

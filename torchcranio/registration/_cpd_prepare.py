@@ -56,7 +56,9 @@ def normalise_batched(
     """:func:`normalise` for B padded sets, each over its real points.
 
     Args:
-        points: (B, N, D). mask: (B, N) bool, True = real point. name: for the error message.
+        points: (B, N, D).
+        mask: (B, N) bool, True = real point.
+        name: for the error message.
 
     Returns:
         ``(normalised (B, N, D) with padded rows zero, mean (B, D), scale (B,))``.

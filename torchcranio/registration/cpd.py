@@ -266,13 +266,15 @@ def rigid(
         target: (N, D) or (B, N, D) fixed points, same units.
         w: uniform outlier weight in [0, 1).
         scale: estimate a uniform scale as well (similarity).
-        max_iter: EM iteration cap. tol: objective change that stops EM (normalised frame).
+        max_iter: EM iteration cap.
+        tol: objective change that stops EM (normalised frame).
         sigma2: initial σ², caller's units squared (default: mean squared pair distance).
         sigma2_min: σ² floor, caller's units squared (default 1e-10 (float64) or 1e-6 (float32)
             of the target's squared scale).
         prior: known pairs ``(source_ids (K,), target_ids (K,))`` into the unpadded arrays.
         prior_weight: confidence of the pairs (pycpd's 1 / e_alpha, normalised frame).
-        source_mask, target_mask: (M,) / (B, M) and (N,) / (B, N) bool, True = real point.
+        source_mask: (M,) / (B, M) bool, True = real source point.
+        target_mask: (N,) / (B, N) bool, True = real target point.
         init: starting ``(R (D, D), s, t (D,))``, caller's units (e.g. from a previous run);
             each part may also carry a leading B axis (one start per pair).
 
@@ -328,8 +330,17 @@ def affine(
     """Affine CPD (Myronenko & Song 2010, Fig. 3).
 
     Args:
-        source, target, w, max_iter, tol, sigma2, sigma2_min, prior, prior_weight, source_mask,
-            target_mask: as for :func:`rigid`.
+        source: as for :func:`rigid`.
+        target: as for :func:`rigid`.
+        w: as for :func:`rigid`.
+        max_iter: as for :func:`rigid`.
+        tol: as for :func:`rigid`.
+        sigma2: as for :func:`rigid`.
+        sigma2_min: as for :func:`rigid`.
+        prior: as for :func:`rigid`.
+        prior_weight: as for :func:`rigid`.
+        source_mask: as for :func:`rigid`.
+        target_mask: as for :func:`rigid`.
         init: starting ``(B (D, D), t (D,))``, caller's units (optionally one per pair).
 
     Returns:
@@ -446,8 +457,16 @@ def nonrigid(
     ``"auto"`` choices below are made once, by the largest pair.
 
     Args:
-        source, target, w, max_iter, sigma2, sigma2_min, prior, prior_weight, source_mask,
-            target_mask: as for :func:`rigid`.
+        source: as for :func:`rigid`.
+        target: as for :func:`rigid`.
+        w: as for :func:`rigid`.
+        max_iter: as for :func:`rigid`.
+        sigma2: as for :func:`rigid`.
+        sigma2_min: as for :func:`rigid`.
+        prior: as for :func:`rigid`.
+        prior_weight: as for :func:`rigid`.
+        source_mask: as for :func:`rigid`.
+        target_mask: as for :func:`rigid`.
         beta: kernel width, in units of the normalised source (pycpd's beta).
         lam: regularisation weight (pycpd's alpha).
         low_rank: use the ``low_rank`` leading eigenpairs of G (None: the full kernel).

@@ -204,7 +204,8 @@ def scalar_kernel(x: Any, y: Any, scales: Any, ax: Any, ay: Any) -> torch.Tensor
         x: (N, 3) points, millimetres.
         y: (M, 3) points, millimetres.
         scales: (S,) widths σ_s, millimetres.
-        ax: (S, N) amplitudes at ``x``; ay: (S, M) amplitudes at ``y``.
+        ax: (S, N) amplitudes at ``x``.
+        ay: (S, M) amplitudes at ``y``.
 
     Returns:
         (N, M) kernel values, mm². Forms the whole (N, M) block: for small sets.
@@ -230,7 +231,11 @@ def kernel_matrix(x: Any, y: Any, scales: Any, ax: Any, ay: Any) -> torch.Tensor
     Entry ``(3i + c, 3j + d)`` is ``k(x_i, y_j)[c, d]``.
 
     Args:
-        as :func:`scalar_kernel`.
+        x: (N, 3) points, millimetres.
+        y: (M, 3) points, millimetres.
+        scales: (S,) widths σ_s, millimetres.
+        ax: (S, N) amplitudes at ``x``.
+        ay: (S, M) amplitudes at ``y``.
 
     Returns:
         (3N, 3M) kernel matrix, mm² (small sets only: it is formed in full).

@@ -85,10 +85,12 @@ def icpd(
         max_loops: cap on ICPD loops.
         tol: stop when fewer than ``tol × M`` nearest-neighbour selections change in a loop
             (the thesis' 0.1 %).
-        beta, lam: CPD-nonrigid kernel width and regularisation weight (CPD's normalised units,
-            see :func:`torchcranio.registration.cpd.nonrigid`).
+        beta: CPD-nonrigid kernel width (CPD's normalised units, see
+            :func:`torchcranio.registration.cpd.nonrigid`).
+        lam: CPD-nonrigid regularisation weight.
         w: CPD's uniform outlier weight in [0, 1).
-        cpd_max_iter, cpd_tol: EM iterations and tolerance of each CPD-nonrigid call.
+        cpd_max_iter: EM iterations of each CPD-nonrigid call.
+        cpd_tol: EM tolerance of each CPD-nonrigid call.
         low_rank: optional rank of CPD-nonrigid's kernel approximation.
         trim: when given, nearest-neighbour pairs longer than ``trim`` times the median pair are
             left out (robustness to holes and outliers); None keeps all pairs, as the thesis.

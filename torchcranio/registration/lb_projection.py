@@ -142,10 +142,12 @@ def lb_projection(
         candidates: optional (V,) bool, the only vertices that may be constrained (those the
             scan supports, :mod:`torchcranio.registration.partial`); the others follow the
             Laplacian of ``vertices``.
-        fixed_ids: optional (Q,) int64 vertices pulled to ``fixed_positions`` (Q, 3) with weight
-            ``fixed_weight`` (landmarks: the default weight makes them hard constraints, met to
-            a small fraction of a millimetre; a weight near 1 makes them as soft as the scan's
-            constraints). They replace any scan constraint on the same vertex.
+        fixed_ids: optional (Q,) int64 vertices pulled to ``fixed_positions`` with weight
+            ``fixed_weight``. They replace any scan constraint on the same vertex.
+        fixed_positions: (Q, 3) targets of ``fixed_ids``, millimetres.
+        fixed_weight: weight of those constraints (landmarks: the default weight makes them
+            hard constraints, met to a small fraction of a millimetre; a weight near 1 makes
+            them as soft as the scan's constraints).
 
     Returns:
         :class:`LBProjection` ``(vertices, constrained)``.

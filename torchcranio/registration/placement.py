@@ -329,7 +329,8 @@ def place(
         max_points: scan points (and template points for CPD) that the starts use.
         final_points: scan points the final refinement uses.
         iterations: EM iteration cap of each refined start's CPD.
-        icp_steps, final_steps: ICP steps per start, and per refined start.
+        icp_steps: ICP steps per start.
+        final_steps: ICP steps per refined start.
         w: CPD's uniform outlier weight in [0, 1): the share of scan points the template need not
             explain.
         seed: seed of the subsampling.

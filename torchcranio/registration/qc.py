@@ -105,11 +105,13 @@ def quality_checks(
     Args:
         template: the template :class:`~torchcranio.Mesh` (its vertices, triangles, landmarks).
         vertices: (V, 3) registered vertices in the scan's frame, millimetres.
-        rotation: (3, 3) and ``scale``: the similarity that aligned the template to the scan.
+        rotation: (3, 3) rotation of the similarity that aligned the template to the scan.
+        scale: scale of that similarity.
         observed: (V,) bool, the supported vertices.
-        scan_points: (N, 3) and ``scan_triangles`` (F', 3) or None: the scan.
-        lm_ids: optional (L,) template vertex ids of given landmarks; ``lm_pos`` (L, 3) their
-            scan positions.
+        scan_points: (N, 3) points of the scan.
+        scan_triangles: (F', 3) triangles of the scan, or None.
+        lm_ids: optional (L,) template vertex ids of given landmarks.
+        lm_pos: optional (L, 3) scan positions of those landmarks.
         template_to_scan: optional (V,) distances of the vertices to the scan, when already
             measured (the registration's per-vertex error).
 

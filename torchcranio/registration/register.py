@@ -625,8 +625,8 @@ def register(
             :func:`torchcranio.registration.gpmm.gp_fit`) and starts ICPD from it.
         parts: part name → landmark names for the adaptive template (default
             :data:`torchcranio.registration.adaptive_template.DEFAULT_PARTS`).
-        beta, lam: CPD-nonrigid kernel width and regularisation (CPD's normalised units;
-            defaults per method).
+        beta: CPD-nonrigid kernel width (CPD's normalised units; default per method).
+        lam: CPD-nonrigid regularisation (CPD's normalised units; default per method).
         w: CPD's uniform outlier weight in [0, 1) (raise it for scans with many outliers).
         lb_stiffness: λ of the LB-regularised projection (eq. 4.4).
         adapt_stiffness: λ of the adaptive template's LB editing (eq. 4.1).

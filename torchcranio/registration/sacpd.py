@@ -319,9 +319,11 @@ def sacpd(
         tol: stop when the template, seen in the target's frame, moves less than this fraction
             of its size (RMS) in one outer iteration.
         w: CPD's uniform outlier weight in [0, 1).
-        beta, lam: CPD-nonrigid kernel width and regularisation weight (in CPD's normalised
-            units, see :func:`torchcranio.registration.cpd.nonrigid`).
-        affine_max_iter, nonrigid_max_iter: EM iterations per CPD call; few non-rigid iterations
+        beta: CPD-nonrigid kernel width (in CPD's normalised units, see
+            :func:`torchcranio.registration.cpd.nonrigid`).
+        lam: CPD-nonrigid regularisation weight (same units).
+        affine_max_iter: EM iterations per CPD-affine call.
+        nonrigid_max_iter: EM iterations per CPD-nonrigid call; few non-rigid iterations
             between symmetrisations act as a regulariser (§5.2).
         cpd_tol: EM tolerance of each CPD call.
         low_rank: optional rank of CPD-nonrigid's kernel approximation.
@@ -331,10 +333,11 @@ def sacpd(
         trim: when given, template and target points whose nearest neighbour on the other set
             is further than ``trim`` times the median are left out of each CPD call (outliers,
             holes); None uses every point, as the thesis.
-        template_areas, target_areas: optional (M,) and (N,) surface areas per point (e.g.
-            barycentric vertex areas): the ``max_points`` subsets are then drawn with
-            probability proportional to area, i.e. with uniform density on the surface; by
-            default they are drawn uniformly over the points.
+        template_areas: optional (M,) surface area per template point (e.g. barycentric
+            vertex areas): the ``max_points`` subsets are then drawn with probability
+            proportional to area, i.e. with uniform density on the surface; by default they
+            are drawn uniformly over the points.
+        target_areas: optional (N,) surface area per target point, used in the same way.
         seed: seed of that subsampling.
 
     Returns:
