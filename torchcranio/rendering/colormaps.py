@@ -28,7 +28,8 @@ def scalar_colors(
 
     Args:
         values: (V,) floats (e.g. per-vertex error in millimetres).
-        vmin, vmax: the colour range (default: the values' minimum and maximum).
+        vmin: the bottom of the colour range (default: the values' minimum).
+        vmax: the top of the colour range (default: the values' maximum).
         cmap: a matplotlib colour map name.
 
     Returns:

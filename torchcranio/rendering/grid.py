@@ -137,8 +137,12 @@ def texture_mode_grid(
 
     Args:
         model: a :class:`torchcranio.ShapeTextureModel` (per-vertex colours or a texture map).
-        k: number of texture modes (rows). sd: standard deviations either side.
-        view, size, path, labels: as for :func:`mode_grid` (one view).
+        k: number of texture modes (rows).
+        sd: standard deviations either side.
+        view: as for :func:`mode_grid` (one view).
+        size: as for :func:`mode_grid` (one view).
+        path: as for :func:`mode_grid` (one view).
+        labels: as for :func:`mode_grid` (one view).
 
     Returns:
         (H, W, 3) uint8 image with ``k`` rows and 3 columns.

@@ -243,9 +243,12 @@ def orthographic_pixels(
 
     Args:
         vertices: (V, 3) float64 tensor, millimetres.
-        view, bounds, margin: as for :func:`render`; without ``bounds`` the extent of the
-            vertices used by ``triangles`` (all vertices when None) plus the margin is framed.
+        view: as for :func:`render`.
         size: (H, W).
+        bounds: as for :func:`render`; without ``bounds`` the extent of the vertices used by
+            ``triangles`` (all vertices when None) plus the margin is framed.
+        margin: as for :func:`render`.
+        triangles: optional (F, 3) triangles whose vertices set the framed extent.
 
     Returns:
         xy: (V, 2) pixel coordinates for :func:`rasterise`; cam: (V, 3) camera-frame
