@@ -40,7 +40,9 @@ def scaphocephaly_cohorts(
         n: patients per group, or group name → count (e.g. ``{"strong": 10, "mild": 7}``, the
             thesis' 10 BS and 7 TCR patients).
         seed: random seed (group k uses ``seed + 1000 k``).
-        resolution, age_range, dtype: as for :func:`scaphocephaly`.
+        resolution: as for :func:`scaphocephaly`.
+        age_range: as for :func:`scaphocephaly`.
+        dtype: as for :func:`scaphocephaly`.
         corrections: group name → (low, high) residual fraction (default
             :data:`SURGICAL_CORRECTIONS`: "strong" and "mild").
 

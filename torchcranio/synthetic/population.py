@@ -211,7 +211,8 @@ def growth_factors(age, sex) -> np.ndarray:
     """(n, 3) scale factors of the cranium, the upper/middle face and the lower face.
 
     Args:
-        age: (n,) years. sex: (n,) 1 for male, 0 for female.
+        age: (n,) years.
+        sex: (n,) 1 for male, 0 for female.
 
     Growth curves (thesis §4.8.3): the cranium reaches adult size fastest (time constant 4 years,
     newborn/adult length 1/1.19); the upper and middle face (time constant 7 years, 1/1.33) and the
@@ -393,7 +394,10 @@ def asymmetry_scale(
 
     Args:
         fraction: in [0, 1).
-        resolution, age_range, child_fraction, sex: as for :func:`population`.
+        resolution: as for :func:`population`.
+        age_range: as for :func:`population`.
+        child_fraction: as for :func:`population`.
+        sex: as for :func:`population`.
     """
     f = float(fraction)
     if not 0.0 <= f < 1.0:
