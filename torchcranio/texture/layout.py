@@ -88,8 +88,10 @@ def lscm(vertices: Any, triangles: Any, pins: Sequence[int], pin_uv: Any) -> np.
     linear map from a conformal (holomorphic) one, with the ``pins`` held at ``pin_uv``.
 
     Args:
-        vertices: (N, 3) float array. triangles: (F, 3) int array, every vertex used.
-        pins: at least two vertex indices; pin_uv: (len(pins), 2) their UVs.
+        vertices: (N, 3) float array.
+        triangles: (F, 3) int array, every vertex used.
+        pins: at least two vertex indices.
+        pin_uv: (len(pins), 2) their UVs.
 
     Returns:
         (N, 2) float64 UVs.

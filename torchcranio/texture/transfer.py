@@ -58,7 +58,9 @@ def sample_atlas(
     """Bilinear colours of an atlas at (view, UV) pairs.
 
     Args:
-        atlas: the texture atlas. view: (P,) int view ids. uv: (P, 2) UVs in those views.
+        atlas: the texture atlas.
+        view: (P,) int view ids.
+        uv: (P, 2) UVs in those views.
         backend: ``"torch"`` (``grid_sample``) or ``"opencv"`` (``cv2.remap``).
 
     Returns:

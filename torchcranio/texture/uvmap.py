@@ -151,7 +151,8 @@ def select_candidates(
     mixing views has a large area and one within a view the area of the triangle in it.
 
     Args:
-        uv: (P, C, 2) candidate UVs per vertex and view; ok: (P, C) which exist.
+        uv: (P, C, 2) candidate UVs per vertex and view.
+        ok: (P, C) which exist.
         triangles: (F, 3) vertex indices.
 
     Returns:
