@@ -118,7 +118,7 @@ def render_deviation(
         vertices: (N, 3) float tensor, millimetres, in correspondence with the model.
         path: also write a PNG there.
         units: "sd" (default) or "mm", see :func:`normal_deviation`.
-        limit: the value at the ends of the colour map (default 3 SD, or the largest |mm|).
+        limit: the value at the ends of the colour map (default 3 SD, or the largest ``|mm|``).
         view: a view of :func:`torchcranio.render`.
         size: image side in pixels.
         colorbar: append a labelled colour bar.

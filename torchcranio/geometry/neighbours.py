@@ -52,11 +52,13 @@ class Neighbours(NamedTuple):
 class MutualNeighbours(NamedTuple):
     """Mutual nearest neighbours from ``a`` to ``b``.
 
-    mask: (B, M) bool, True where ``a[i]`` and ``b[index[i]]`` are each other's nearest neighbour
-        (and closer than ``max_distance`` when one was given).
-    index: (B, M) int64, nearest point of ``b`` for every point of ``a``.
-    distance: (B, M) distance from ``a[i]`` to ``b[index[i]]``.
     Unbatched inputs give unbatched fields. Pairs: ``i = mask.nonzero()[:, 0]; j = index[i]``.
+
+    Attributes:
+        mask: (B, M) bool, True where ``a[i]`` and ``b[index[i]]`` are each other's nearest
+            neighbour (and closer than ``max_distance`` when one was given).
+        index: (B, M) int64, nearest point of ``b`` for every point of ``a``.
+        distance: (B, M) distance from ``a[i]`` to ``b[index[i]]``.
     """
 
     mask: torch.Tensor

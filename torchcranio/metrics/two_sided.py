@@ -37,11 +37,12 @@ _ON_EDGE = 1e-9
 class ScanToSurfaceError(NamedTuple):
     """Result of :func:`scan_to_surface_error`.
 
-    distance: (N,) distance of each scan point to the registered surface, millimetres.
-    counted: (N,) bool, the points whose closest point lies inside the observed surface (False:
-        on the boundary or on an unobserved part, left out of any summary).
-    triangle: (N,) int64, the registered triangle holding the closest point.
-    barycentric: (N, 3) its barycentric coordinates.
+    Attributes:
+        distance: (N,) distance of each scan point to the registered surface, millimetres.
+        counted: (N,) bool, the points whose closest point lies inside the observed surface
+            (False: on the boundary or on an unobserved part, left out of any summary).
+        triangle: (N,) int64, the registered triangle holding the closest point.
+        barycentric: (N, 3) its barycentric coordinates.
     """
 
     distance: torch.Tensor

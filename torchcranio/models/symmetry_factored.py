@@ -409,6 +409,7 @@ class SymmetryFactoredModel(nn.Module):
 
         (i) the closest symmetric head: least squares for ``b_sym`` on the observed vertices;
         (ii) the asymmetry: least squares for ``b_asym`` on what (i) leaves unexplained there.
+
         Then decode eq. 5.33 over all vertices.
 
         Args:

@@ -3,7 +3,7 @@
 The coarse stages (ICPD, CPD-LB, SA-CPD, each followed by the LB projection of thesis §4.3.3)
 leave the template on the scan but short of tips and rims (nose tip, alae, lips), and free to
 slide along smooth, featureless parts (cranium, neck). This stage refines the vertices X (V, 3)
-by a sequence of sparse least-squares problems, one per (stiffness, iteration) of a schedule:
+by a sequence of sparse least-squares problems, one per (stiffness, iteration) of a schedule::
 
     α² ‖L (X − R)‖²                      stiffness: the deformation from the reference R is
                                           smooth (L the cotangent Laplacian of R, Kronecker-
@@ -60,12 +60,14 @@ DEFAULT_SCHEDULE: tuple[float, ...] = (30.0, 10.0, 3.0, 1.0)
 class FineFit(NamedTuple):
     """Result of :func:`fine_fit`.
 
-    vertices: (V, 3) refined vertices, millimetres.
-    flipped: (F,) bool, triangles whose normal turned by more than 90° from the reference's.
-    history: one dict per solve: ``stiffness``, ``pairs`` (template → scan pairs kept),
-        ``reverse_pairs`` (scan → template), ``distance`` (mean template → scan distance of the
-        kept pairs, millimetres, before the solve), ``moved`` (mean vertex motion, millimetres).
-    seconds: wall-clock time of the whole fit.
+    Attributes:
+        vertices: (V, 3) refined vertices, millimetres.
+        flipped: (F,) bool, triangles whose normal turned by more than 90° from the reference's.
+        history: one dict per solve: ``stiffness``, ``pairs`` (template → scan pairs kept),
+            ``reverse_pairs`` (scan → template), ``distance`` (mean template → scan distance of
+            the kept pairs, millimetres, before the solve), ``moved`` (mean vertex motion,
+            millimetres).
+        seconds: wall-clock time of the whole fit.
     """
 
     vertices: torch.Tensor

@@ -39,9 +39,10 @@ __all__ = ["LBProjection", "laplacian_editing", "lb_projection"]
 class LBProjection(NamedTuple):
     """Result of :func:`lb_projection`.
 
-    vertices: (V, 3) (or (B, V, 3)) projected vertices, millimetres.
-    constrained: (V,) (or (B, V)) bool, the vertices that had a mutual nearest neighbour on the
-        target and were pulled onto it.
+    Attributes:
+        vertices: (V, 3) (or (B, V, 3)) projected vertices, millimetres.
+        constrained: (V,) (or (B, V)) bool, the vertices that had a mutual nearest neighbour on
+            the target and were pulled onto it.
     """
 
     vertices: torch.Tensor

@@ -116,7 +116,7 @@ def rotate_between_normals(
 ) -> torch.Tensor:
     """Rotate each vector by the smallest rotation taking its source normal to its target normal.
 
-    Rodrigues' formula with ``k = n_s × n_t`` (|k| = sin θ) and ``c = n_s · n_t``:
+    Rodrigues' formula with ``k = n_s × n_t`` (``|k| = sin θ``) and ``c = n_s · n_t``:
     ``R v = c v + k × v + (k · v) k / (1 + c)``. All arguments (..., 3); normals of unit length.
     """
     k = torch.linalg.cross(source_normals, target_normals, dim=-1)

@@ -135,10 +135,10 @@ def mode_fields(template: HeadTemplate | None = None) -> tuple[list[str], np.nda
     """The generating displacement fields on a template.
 
     Returns:
-        names: K mode names (see :data:`MODE_SD_MM`).
-        fields: (K, V, 3) float64 displacements in millimetres for a unit (1 SD) coefficient;
-            each field's largest vertex displacement equals ``MODE_SD_MM[name]``.
-        symmetric: (K,) bool, whether the field commutes with the mirror (``D[sym] = F D``).
+        ``(names, fields, symmetric)``: the K mode names (see :data:`MODE_SD_MM`); (K, V, 3)
+        float64 displacements in millimetres for a unit (1 SD) coefficient, each field's largest
+        vertex displacement equal to ``MODE_SD_MM[name]``; (K,) bool, whether the field commutes
+        with the mirror (``D[sym] = F D``).
     """
     t = head_template() if template is None else template
     v = t.vertices.numpy()

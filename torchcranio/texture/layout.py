@@ -84,7 +84,7 @@ def _local_frames(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 def lscm(vertices: Any, triangles: Any, pins: Sequence[int], pin_uv: Any) -> np.ndarray:
     """Least-squares conformal map of a disk-like mesh (Lévy et al. 2002).
 
-    Minimises Σ_T area_T |∂U/∂z̄|² over per-vertex U = u + i v, the deviation of each triangle's
+    Minimises ``Σ_T area_T |∂U/∂z̄|²`` over per-vertex U = u + i v, the deviation of each triangle's
     linear map from a conformal (holomorphic) one, with the ``pins`` held at ``pin_uv``.
 
     Args:
