@@ -243,9 +243,12 @@ def orthographic_pixels(
 
     Args:
         vertices: (V, 3) float64 tensor, millimetres.
-        view, bounds, margin: as for :func:`render`; without ``bounds`` the extent of the
-            vertices used by ``triangles`` (all vertices when None) plus the margin is framed.
+        view: as for :func:`render`.
         size: (H, W).
+        bounds: as for :func:`render`; without ``bounds`` the extent of the vertices used by
+            ``triangles`` (all vertices when None) plus the margin is framed.
+        margin: as for :func:`render`.
+        triangles: optional (F, 3) triangles whose vertices set the framed extent.
 
     Returns:
         xy: (V, 2) pixel coordinates for :func:`rasterise`; cam: (V, 3) camera-frame
@@ -273,8 +276,10 @@ def orthographic_pixels(
 
 @contextlib.contextmanager
 def _single_thread():
-    """Run the rasteriser's many small, memory-bound tensor operations on one intra-op thread:
-    on a busy machine, thread hand-offs cost far more than they save (measured 6x)."""
+    """Run the rasteriser's many small, memory-bound tensor operations on one intra-op thread.
+
+    On a busy machine, thread hand-offs cost far more than they save (measured 6x).
+    """
     previous = torch.get_num_threads()
     if previous > 1:
         torch.set_num_threads(1)

@@ -61,6 +61,7 @@ class UVLayout:
 
     @property
     def n_charts(self) -> int:
+        """Number of charts."""
         return len(self.chart_names)
 
 
@@ -83,12 +84,14 @@ def _local_frames(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 def lscm(vertices: Any, triangles: Any, pins: Sequence[int], pin_uv: Any) -> np.ndarray:
     """Least-squares conformal map of a disk-like mesh (Lévy et al. 2002).
 
-    Minimises Σ_T area_T |∂U/∂z̄|² over per-vertex U = u + i v, the deviation of each triangle's
+    Minimises ``Σ_T area_T |∂U/∂z̄|²`` over per-vertex U = u + i v, the deviation of each triangle's
     linear map from a conformal (holomorphic) one, with the ``pins`` held at ``pin_uv``.
 
     Args:
-        vertices: (N, 3) float array. triangles: (F, 3) int array, every vertex used.
-        pins: at least two vertex indices; pin_uv: (len(pins), 2) their UVs.
+        vertices: (N, 3) float array.
+        triangles: (F, 3) int array, every vertex used.
+        pins: at least two vertex indices.
+        pin_uv: (len(pins), 2) their UVs.
 
     Returns:
         (N, 2) float64 UVs.
@@ -133,10 +136,12 @@ def lscm(vertices: Any, triangles: Any, pins: Sequence[int], pin_uv: Any) -> np.
 
 
 def _arap(v: np.ndarray, f: np.ndarray, uv: np.ndarray, iterations: int) -> np.ndarray:
-    """As-rigid-as-possible refinement of a parameterisation (Liu et al., "A local/global
-    approach to mesh parameterization", SGP 2008): alternately the closest rotation of each
-    triangle's map and a cotangent-Laplacian solve. Trades LSCM's area distortion for a
-    balance of area and angle distortion."""
+    """As-rigid-as-possible refinement of a parameterisation.
+
+    Liu et al., "A local/global approach to mesh parameterization", SGP 2008: alternately the
+    closest rotation of each triangle's map and a cotangent-Laplacian solve. Trades LSCM's area
+    distortion for a balance of area and angle distortion.
+    """
     n = len(v)
     local, _ = _local_frames(v, f)
     cot = np.zeros((len(f), 3))
@@ -190,8 +195,10 @@ def _far_pair(v: np.ndarray) -> tuple[int, int]:
 
 
 def _flatten(v: np.ndarray, f: np.ndarray, arap: int) -> np.ndarray:
-    """(F, 3, 2) per-corner UVs of one connected chart, area-true (mm) and counter-clockwise:
-    LSCM, then ``arap`` ARAP iterations when they leave no triangle flipped."""
+    """(F, 3, 2) per-corner UVs of one connected chart, area-true (mm) and counter-clockwise.
+
+    LSCM, then ``arap`` ARAP iterations when they leave no triangle flipped.
+    """
     used, local_f = np.unique(f, return_inverse=True)
     local_f = local_f.reshape(-1, 3)
     pv = v[used]
