@@ -1,5 +1,7 @@
-"""Renamed public arguments: the old names still work for one release, warn, and give the same
-results as the new ones."""
+"""Renamed public arguments.
+
+The old names still work for one release, warn, and give the same results as the new ones.
+"""
 
 from __future__ import annotations
 

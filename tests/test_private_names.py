@@ -1,6 +1,8 @@
-"""No module imports a private name (or a private module) of another subpackage: what one part
-needs from another is public there. The package's own bottom-layer helpers (``torchcranio._checks``,
-``_files``, ...) are shared by every part and exempt."""
+"""No module imports a private name (or a private module) of another subpackage.
+
+What one part needs from another is public there. The package's own bottom-layer helpers
+(``torchcranio._checks``, ``_files``, ...) are shared by every part and exempt.
+"""
 
 from __future__ import annotations
 

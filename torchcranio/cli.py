@@ -1,5 +1,7 @@
-"""The ``torchcranio`` command line: ``demo``, ``info MODEL``, ``export MODEL OUT.onnx``,
-``synth-scans OUT``, ``build CONFIG.yaml``, ``assess MODEL SCAN [SCAN2]``.
+"""The ``torchcranio`` command line.
+
+``demo``, ``info MODEL``, ``export MODEL OUT.onnx``, ``synth-scans OUT``, ``build CONFIG.yaml``,
+``assess MODEL SCAN [SCAN2]``.
 
 Exit status: 0 done; 2 bad input or a failed step (a typed :class:`TorchcranioError`); 3
 ``build`` made its model but some scans failed or were rejected (``--allow-failures`` gives 0);
@@ -307,6 +309,7 @@ def _run_synth_scans(args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the ``torchcranio`` command line; returns the process exit status."""
     parser = _build_parser()
     args = parser.parse_args(argv)
     try:

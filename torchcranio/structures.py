@@ -47,6 +47,7 @@ class TextureAtlas:
 
     @property
     def n_views(self) -> int:
+        """Number of views C."""
         return int(self.images.shape[0])
 
     def tiled(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -108,10 +109,12 @@ class Mesh:
 
     @property
     def n_vertices(self) -> int:
+        """Number of vertices V."""
         return int(self.vertices.shape[0])
 
     @property
     def n_triangles(self) -> int:
+        """Number of triangles F."""
         return int(self.triangles.shape[0])
 
     def landmark_positions(self, names: list[str] | None = None) -> torch.Tensor:
@@ -140,8 +143,9 @@ class Mesh:
 
 
 def as_mesh(obj: Any, name: str = "mesh", dtype: torch.dtype | None = None) -> Mesh:
-    """Read a :class:`Mesh` from a Mesh, a ``trimesh.Trimesh``, a ``(vertices, triangles)`` tuple,
-    or any object with ``.vertices`` and ``.triangles`` (or ``.faces``).
+    """Read a :class:`Mesh` from a Mesh, a ``trimesh.Trimesh`` or a ``(vertices, triangles)``.
+
+    Or from any object with ``.vertices`` and ``.triangles`` (or ``.faces``).
 
     Validates shapes, finiteness and index range; raises :class:`MeshError` or
     :class:`ShapeError` naming ``name``.

@@ -1,5 +1,8 @@
-"""register()'s method options as types: the dataclasses, the old flat keywords (deprecated, same
-results), their checks, and the pipeline configuration that maps onto them."""
+"""register()'s method options as types.
+
+The dataclasses, the old flat keywords (deprecated, same results), their checks, and the pipeline
+configuration that maps onto them.
+"""
 
 from __future__ import annotations
 

@@ -277,14 +277,17 @@ class AgeRegression:
 
     @property
     def knots_(self) -> np.ndarray | None:
+        """Knot positions of the fitted spline (years); None for the linear basis."""
         return self._require_fit().knots
 
     @property
     def residual_var_(self) -> np.ndarray:
+        """(K,) residual variance of each coefficient after the regression."""
         return self._require_fit().residual_var
 
     @property
     def n_coefficients(self) -> int:
+        """Number of regression coefficients per shape coefficient."""
         return int(self._require_fit().beta.shape[1])
 
     # -- prediction ----------------------------------------------------------------------------
@@ -401,9 +404,11 @@ def age_cross_validation(
     Args:
         model: the LinearModel.
         coeffs: (S, K) coefficients or (S, N, 3) vertex sets.
-        ages: (S,) years. sex: optional (S,).
+        ages: (S,) years.
+        sex: optional (S,).
         basis: "linear" or "spline".
-        folds: number of folds (≥ 2). seed: fold assignment.
+        folds: number of folds (≥ 2).
+        seed: fold assignment.
         groups: lower bounds of the age groups of ``by_group`` (thesis Table 5.3's by default).
         use_sex: give the estimate the held-out shapes' sex.
 
@@ -463,7 +468,7 @@ def growth_sequence(
         (H, W, 3) uint8 image; all panels share one framing, so sizes compare across ages.
     """
     from torchcranio.rendering import render, save_png, view_rotation
-    from torchcranio.rendering.grid import _label, image_grid
+    from torchcranio.rendering.grid import image_grid, label_image
 
     reg = model if isinstance(model, AgeRegression) else regression
     if reg is None:
@@ -485,7 +490,9 @@ def growth_sequence(
         bounds = (lo[0] - pad, hi[0] + pad, lo[1] - pad, hi[1] + pad)
         rows.append(
             [
-                _label(render(h, lin.triangles, view=view, size=size, bounds=bounds), f"{x:g} y")
+                label_image(
+                    render(h, lin.triangles, view=view, size=size, bounds=bounds), f"{x:g} y"
+                )
                 for h, x in zip(heads, a)
             ]
         )

@@ -58,7 +58,7 @@ REQUIRED_LANDMARKS: tuple[str, ...] = (
 
 
 def _landmark_points(landmarks: Mapping[str, Any], v: torch.Tensor) -> dict[str, torch.Tensor]:
-    """name → (B, 3) positions; vertex indices look up ``v`` (B, N, 3)."""
+    """Map name → (B, 3) positions; vertex indices look up ``v`` (B, N, 3)."""
     missing = [k for k in REQUIRED_LANDMARKS if k not in landmarks]
     if missing:
         raise ParameterError(
@@ -129,7 +129,8 @@ def head_circumference(
     Args:
         vertices: (N, 3) float tensor, millimetres.
         triangles: (F, 3) int64.
-        glabella, opisthocranion: (3,) positions, millimetres.
+        glabella: (3,) position of the glabella, millimetres.
+        opisthocranion: (3,) position of the opisthocranion, millimetres.
         transverse: (3,) the left–right direction (e.g. eurion_l − eurion_r).
 
     Returns:

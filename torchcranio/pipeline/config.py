@@ -110,9 +110,12 @@ class BuildConfig:
 
     @property
     def registration_method(self) -> Any:
-        """The registration method's options dataclass (:class:`~torchcranio.registration.
-        options.ICPD`, :class:`~torchcranio.registration.options.CPDLB` or
-        :class:`~torchcranio.registration.options.SACPDLB`) the section maps onto."""
+        """The registration method's options dataclass that the section maps onto.
+
+        An :class:`~torchcranio.registration.options.ICPD`,
+        :class:`~torchcranio.registration.options.CPDLB` or
+        :class:`~torchcranio.registration.options.SACPDLB`.
+        """
         return registration_options(self.registration)[0]
 
     def summary(self) -> dict[str, Any]:
@@ -193,8 +196,10 @@ def _path(value: Any, name: str, base: Path | None) -> Path:
 
 
 def landmark_file_for(mesh_path: Path) -> Path | None:
-    """The landmark file that goes with a scan: ``<stem>.json``, ``<stem>.pp`` or
-    ``<stem>_landmarks.json`` next to it."""
+    """The landmark file that goes with a scan.
+
+    ``<stem>.json``, ``<stem>.pp`` or ``<stem>_landmarks.json`` next to it.
+    """
     for candidate in (
         mesh_path.with_suffix(".json"),
         mesh_path.with_suffix(".pp"),
@@ -272,9 +277,11 @@ def _scan_items(value: Any, base: Path | None) -> list[tuple[str, Any, Any]]:
 
 
 def _check_names(items: list[tuple[str, Any, Any]], sources: list[str]) -> None:
-    """Scan names become file names under ``registered/``: each must be a plain name, and no two
-    may be equal, even in case (``a.ply`` and ``A.obj`` would share one file on macOS and
-    Windows). A clash lists every file involved."""
+    """Scan names become file names under ``registered/``.
+
+    Each must be a plain name, and no two may be equal, even in case (``a.ply`` and ``A.obj`` would
+    share one file on macOS and Windows). A clash lists every file involved.
+    """
     names = [n for n, _, _ in items]
     bad = [n for n in names if not n or any(c in n for c in '/\\:*?"<>|') or n.startswith(".")]
     if bad:
@@ -342,8 +349,11 @@ def _template(value: Any, base: Path | None) -> dict[str, Any]:
 
 
 def _registration(section: Mapping[str, Any]) -> dict[str, Any]:
-    """The registration section: a method name and flat options that map onto the method's
-    dataclass (:mod:`torchcranio.registration.options`) and register()'s stage keywords."""
+    """Check the registration section.
+
+    A method name and flat options that map onto the method's dataclass
+    (:mod:`torchcranio.registration.options`) and register()'s stage keywords.
+    """
     import inspect
 
     from torchcranio.registration.options import METHOD_KEYWORDS, split_options
