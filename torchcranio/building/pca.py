@@ -97,38 +97,11 @@ def pca(
         >>> res.components.shape, res.stddev.shape
         (torch.Size([9, 50, 3]), torch.Size([9]))
     """
-    x = as_tensor(data, "data")
-    if x.dim() != 3 or x.shape[0] < 2 or x.shape[1] < 1:
-        raise ShapeError(f"data: expected shape (S, N, D) with S ≥ 2, got {tuple(x.shape)}")
-    if not x.is_floating_point():
-        x = x.to(torch.get_default_dtype())
+    x = _check_data(data)
     s, n, d = x.shape
-    # Blockwise finiteness check: a whole-array isfinite mask would cost a quarter of the data.
-    rows = max(1, _BLOCK_VALUES // (n * d))
-    for i in range(0, s, rows):
-        check_finite(x[i : i + rows], "data")
     p = n * d
-    w = None
-    if weights is not None:
-        w = as_tensor(weights, "weights").to(dtype=torch.float64, device=x.device)
-        if w.shape != (n,):
-            raise ShapeError(f"weights: expected shape ({n},), got {tuple(w.shape)}")
-        check_finite(w, "weights")
-        if bool((w <= 0).any()):
-            raise ParameterError("weights: expected a positive mass at every vertex")
-        w = normalise_mass(w)
-    if noise_rtol is None:
-        noise_rtol = max(1e-9, 64 * torch.finfo(x.dtype).eps)
-    elif not noise_rtol >= 0:
-        raise ParameterError(f"noise_rtol: expected a number ≥ 0, got {noise_rtol!r}")
-    if n_components is not None and int(n_components) < 1:
-        raise ParameterError(f"n_components: expected ≥ 1, got {n_components}")
-    if method not in ("auto", "gram", "covariance", "randomized"):
-        raise ParameterError(
-            f"method: expected 'auto', 'gram', 'covariance' or 'randomized', got {method!r}"
-        )
-    if method == "randomized" and n_components is None:
-        raise ParameterError("n_components: the randomized method needs the number to keep")
+    w = None if weights is None else _check_mass(weights, n, x.device)
+    noise_rtol = _check_options(x.dtype, n_components, method, noise_rtol)
 
     flat = x.reshape(s, p)
     wc = None if w is None else w.repeat_interleave(d)  # (P,) coordinate weights
@@ -165,6 +138,51 @@ def pca(
     comps = comps.reshape(keep, n, d)
     stddev = (evals / (s - 1)).sqrt().to(x.dtype)
     return PCAResult(mean.to(x.dtype).reshape(n, d), comps, stddev, total, s)
+
+
+def _check_data(data: Any) -> torch.Tensor:
+    """(S, N, D) floating data with S ≥ 2, checked finite block by block."""
+    x = as_tensor(data, "data")
+    if x.dim() != 3 or x.shape[0] < 2 or x.shape[1] < 1:
+        raise ShapeError(f"data: expected shape (S, N, D) with S ≥ 2, got {tuple(x.shape)}")
+    if not x.is_floating_point():
+        x = x.to(torch.get_default_dtype())
+    s, n, d = x.shape
+    # Blockwise finiteness check: a whole-array isfinite mask would cost a quarter of the data.
+    rows = max(1, _BLOCK_VALUES // (n * d))
+    for i in range(0, s, rows):
+        check_finite(x[i : i + rows], "data")
+    return x
+
+
+def _check_mass(weights: Any, n: int, device: torch.device) -> torch.Tensor:
+    """(N,) float64 positive mass scaled to mean 1."""
+    w = as_tensor(weights, "weights").to(dtype=torch.float64, device=device)
+    if w.shape != (n,):
+        raise ShapeError(f"weights: expected shape ({n},), got {tuple(w.shape)}")
+    check_finite(w, "weights")
+    if bool((w <= 0).any()):
+        raise ParameterError("weights: expected a positive mass at every vertex")
+    return normalise_mass(w)
+
+
+def _check_options(
+    dtype: torch.dtype, n_components: int | None, method: str, noise_rtol: float | None
+) -> float:
+    """Check pca's options; returns the noise floor (its default for the data's dtype)."""
+    if noise_rtol is None:
+        noise_rtol = max(1e-9, 64 * torch.finfo(dtype).eps)
+    elif not noise_rtol >= 0:
+        raise ParameterError(f"noise_rtol: expected a number ≥ 0, got {noise_rtol!r}")
+    if n_components is not None and int(n_components) < 1:
+        raise ParameterError(f"n_components: expected ≥ 1, got {n_components}")
+    if method not in ("auto", "gram", "covariance", "randomized"):
+        raise ParameterError(
+            f"method: expected 'auto', 'gram', 'covariance' or 'randomized', got {method!r}"
+        )
+    if method == "randomized" and n_components is None:
+        raise ParameterError("n_components: the randomized method needs the number to keep")
+    return noise_rtol
 
 
 def _above_noise_floor(

@@ -221,6 +221,21 @@ class OnnxModel:
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         """Run the session on coefficients given positionally or by input name."""
+        given = self._given(args, kwargs)
+        use_torch = any(isinstance(v, torch.Tensor) for v in given.values())
+        device = next((v.device for v in given.values() if isinstance(v, torch.Tensor)), None)
+        types = {spec.name: _DTYPES.get(spec.type, np.float32) for spec in self.inputs}
+        given = {k: _as_array(v, k, types[k]) for k, v in given.items()}
+        unbatched = all(v.ndim == 1 for v in given.values())
+        outs = self.session.run(self.output_names, self._feeds(given))
+        if unbatched:
+            outs = [o[0] for o in outs]
+        if use_torch:
+            outs = [torch.from_numpy(o).to(device) for o in outs]
+        return outs[0] if len(outs) == 1 else tuple(outs)
+
+    def _given(self, args: tuple[Any, ...], kwargs: dict[str, Any]) -> dict[str, Any]:
+        """Input name → value for the inputs given (positionally or by name, not None)."""
         if len(args) > len(self.inputs):
             raise ShapeError(f"expected at most {len(self.inputs)} inputs, got {len(args)}")
         given: dict[str, Any] = dict(zip(self.input_names, args))
@@ -233,34 +248,21 @@ class OnnxModel:
         given = {k: v for k, v in given.items() if v is not None}
         if not given:
             raise ShapeError("expected at least one input")
-        use_torch = any(isinstance(v, torch.Tensor) for v in given.values())
-        device = next((v.device for v in given.values() if isinstance(v, torch.Tensor)), None)
-        types = {spec.name: _DTYPES.get(spec.type, np.float32) for spec in self.inputs}
-        given = {k: _as_array(v, k, types[k]) for k, v in given.items()}
-        unbatched = all(v.ndim == 1 for v in given.values())
-        feeds: dict[str, np.ndarray] = {}
+        return given
+
+    def _feeds(self, given: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The session's feeds: given inputs as (B, width) arrays, the others zeros."""
+        feeds: dict[str, np.ndarray | None] = {}
         batch = None
         for spec in self.inputs:
-            width = spec.shape[1] if isinstance(spec.shape[1], int) else None
             if spec.name not in given:
                 feeds[spec.name] = None  # filled once the batch size is known
                 continue
-            arr = given[spec.name]
-            arr = arr[None] if arr.ndim == 1 else arr
-            if arr.ndim != 2:
-                raise ShapeError(f"{spec.name}: expected (B, k) or (k,), got {arr.shape}")
-            if not np.isfinite(arr).all():
-                raise NonFiniteError(f"{spec.name}: holds NaN or infinite values")
-            if width is not None and arr.shape[1] > width:
-                raise ShapeError(
-                    f"{spec.name}: {arr.shape[1]} coefficients given but the model has {width}"
-                )
-            if width is not None and arr.shape[1] < width:
-                arr = np.pad(arr, ((0, 0), (0, width - arr.shape[1])))
+            arr = _input_rows(given[spec.name], spec)
             if batch is not None and arr.shape[0] != batch:
                 raise ShapeError(f"{spec.name}: batch {arr.shape[0]} differs from {batch}")
             batch = arr.shape[0]
-            feeds[spec.name] = np.ascontiguousarray(arr)
+            feeds[spec.name] = arr
         for spec in self.inputs:
             if feeds[spec.name] is None:
                 if not isinstance(spec.shape[1], int):
@@ -268,12 +270,24 @@ class OnnxModel:
                 feeds[spec.name] = np.zeros(
                     (batch, spec.shape[1]), dtype=_DTYPES.get(spec.type, np.float32)
                 )
-        outs = self.session.run(self.output_names, feeds)
-        if unbatched:
-            outs = [o[0] for o in outs]
-        if use_torch:
-            outs = [torch.from_numpy(o).to(device) for o in outs]
-        return outs[0] if len(outs) == 1 else tuple(outs)
+        return feeds  # type: ignore[return-value]
+
+
+def _input_rows(arr: np.ndarray, spec: Any) -> np.ndarray:
+    """One input as checked (B, width) contiguous rows, zero-padded to the graph's width."""
+    width = spec.shape[1] if isinstance(spec.shape[1], int) else None
+    arr = arr[None] if arr.ndim == 1 else arr
+    if arr.ndim != 2:
+        raise ShapeError(f"{spec.name}: expected (B, k) or (k,), got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise NonFiniteError(f"{spec.name}: holds NaN or infinite values")
+    if width is not None and arr.shape[1] > width:
+        raise ShapeError(
+            f"{spec.name}: {arr.shape[1]} coefficients given but the model has {width}"
+        )
+    if width is not None and arr.shape[1] < width:
+        arr = np.pad(arr, ((0, 0), (0, width - arr.shape[1])))
+    return np.ascontiguousarray(arr)
 
 
 def _as_array(value: Any, name: str, dtype: Any) -> np.ndarray:

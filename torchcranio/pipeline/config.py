@@ -228,6 +228,35 @@ def _scan_items(value: Any, base: Path | None) -> list[tuple[str, Any, Any]]:
         items = [(p.stem, p, landmark_file_for(p)) for p in files]
         _check_names(items, [str(p) for p in files])
         return items
+    return _listed_scan_items(value, base)
+
+
+def _entry_item(entry: Mapping[str, Any], i: int, base: Path | None) -> tuple[str, Any, Any]:
+    """One ``{mesh, landmarks, name}`` entry of the scan list as an item."""
+    where = f"scans[{i}]"
+    extra = sorted(set(entry) - {"name", "mesh", "landmarks"}, key=str)
+    if extra:
+        raise ParameterError(
+            f"config.{where}: unknown key(s) {extra}; known: mesh, landmarks, name"
+        )
+    mesh = entry["mesh"]
+    lms = entry.get("landmarks")
+    if isinstance(mesh, (str, os.PathLike)):
+        mesh = _path(mesh, f"{where}.mesh", base)
+        if lms is None:
+            lms = landmark_file_for(mesh)
+    elif not hasattr(mesh, "vertices"):
+        raise ParameterError(
+            f"config.{where}.mesh: expected a path or a mesh, got {type(mesh).__name__}"
+        )
+    if isinstance(lms, (str, os.PathLike)):
+        lms = _path(lms, f"{where}.landmarks", base)
+    default = mesh.stem if isinstance(mesh, Path) else f"scan_{i:04d}"
+    return str(entry.get("name") or default), mesh, lms
+
+
+def _listed_scan_items(value: Any, base: Path | None) -> list[tuple[str, Any, Any]]:
+    """Items from a list of paths / entries / meshes, or a name → mesh mapping."""
     if isinstance(value, Mapping):
         value = [{"name": str(k), "mesh": v} for k, v in value.items()]
     if not isinstance(value, (list, tuple)) or not value:
@@ -244,25 +273,8 @@ def _scan_items(value: Any, base: Path | None) -> list[tuple[str, Any, Any]]:
             items.append((p.stem, p, landmark_file_for(p)))
             sources[-1] = str(p)
         elif isinstance(entry, Mapping) and "mesh" in entry:
-            extra = sorted(set(entry) - {"name", "mesh", "landmarks"}, key=str)
-            if extra:
-                raise ParameterError(
-                    f"config.{where}: unknown key(s) {extra}; known: mesh, landmarks, name"
-                )
-            mesh = entry["mesh"]
-            lms = entry.get("landmarks")
-            if isinstance(mesh, (str, os.PathLike)):
-                mesh = _path(mesh, f"{where}.mesh", base)
-                if lms is None:
-                    lms = landmark_file_for(mesh)
-            elif not hasattr(mesh, "vertices"):
-                raise ParameterError(
-                    f"config.{where}.mesh: expected a path or a mesh, got {type(mesh).__name__}"
-                )
-            if isinstance(lms, (str, os.PathLike)):
-                lms = _path(lms, f"{where}.landmarks", base)
-            default = mesh.stem if isinstance(mesh, Path) else f"scan_{i:04d}"
-            items.append((str(entry.get("name") or default), mesh, lms))
+            items.append(_entry_item(entry, i, base))
+            mesh = items[-1][1]
             if isinstance(mesh, Path):
                 sources[-1] = f"scans[{i}] ({mesh})"
         elif hasattr(entry, "vertices"):

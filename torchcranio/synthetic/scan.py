@@ -198,6 +198,26 @@ def _view_direction(partial: Any) -> np.ndarray | None:
     return d / np.linalg.norm(d)
 
 
+def _check_scan_arguments(
+    vertices: Any, noise: float, outliers: float, atlas_size: Any
+) -> torch.Tensor:
+    """The (V, 3) floating vertices of :func:`scan`, its noise, outlier and atlas arguments."""
+    x = as_tensor(vertices, "vertices")
+    if x.dim() != 2 or x.shape[1] != 3:
+        raise ShapeError(f"vertices: expected shape (V, 3), got {tuple(x.shape)}")
+    if not x.is_floating_point():
+        x = x.double()
+    check_finite(x, "vertices")
+    for name, val in (("noise", noise), ("outliers", outliers)):
+        if not (math.isfinite(float(val)) and float(val) >= 0):
+            raise ParameterError(f"{name}: expected a finite value >= 0, got {val!r}")
+    if isinstance(atlas_size, bool) or not isinstance(atlas_size, (int, np.integer)):
+        raise ParameterError(f"atlas_size: expected an integer, got {atlas_size!r}")
+    if atlas_size != 0 and not 8 <= atlas_size <= 8192:
+        raise ParameterError(f"atlas_size: expected 0 or an integer in [8, 8192], got {atlas_size}")
+    return x
+
+
 def scan(
     vertices: Any,
     seed: int = 0,
@@ -253,21 +273,9 @@ def scan(
         >>> s.vertices.shape[0] != 1 and s.source_barycentric.shape[1]
         3
     """
-    x = as_tensor(vertices, "vertices")
-    if x.dim() != 2 or x.shape[1] != 3:
-        raise ShapeError(f"vertices: expected shape (V, 3), got {tuple(x.shape)}")
-    if not x.is_floating_point():
-        x = x.double()
-    check_finite(x, "vertices")
-    for name, val in (("noise", noise), ("outliers", outliers)):
-        if not (math.isfinite(float(val)) and float(val) >= 0):
-            raise ParameterError(f"{name}: expected a finite value >= 0, got {val!r}")
+    x = _check_scan_arguments(vertices, noise, outliers, atlas_size)
     if isinstance(holes, str):
         holes = (holes,)
-    if isinstance(atlas_size, bool) or not isinstance(atlas_size, (int, np.integer)):
-        raise ParameterError(f"atlas_size: expected an integer, got {atlas_size!r}")
-    if atlas_size != 0 and not 8 <= atlas_size <= 8192:
-        raise ParameterError(f"atlas_size: expected 0 or an integer in [8, 8192], got {atlas_size}")
     view = _view_direction(partial)
     t = template if template is not None else _template_for(int(x.shape[0]), resolution)
     if t.n_vertices != x.shape[0]:
