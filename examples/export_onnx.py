@@ -1,7 +1,8 @@
 """Export a head model to ONNX and check onnxruntime against PyTorch.
 
 The model (coefficients in SD units → vertices) is exported with a dynamic batch axis by
-``torchcranio.export.to_onnx`` and run by ``torchcranio.export.OnnxModel`` (onnxruntime).
+``torchcranio.export.to_onnx`` and run by ``torchcranio.export.OnnxModel`` (onnxruntime); the
+export and its check are the demo's step (``torchcranio.demo.export_checked_onnx``).
 
     python examples/export_onnx.py --quick [--out model.onnx]
 """
@@ -16,7 +17,8 @@ from pathlib import Path
 import torch
 
 import torchcranio
-from torchcranio.export import OnnxModel, to_onnx
+from torchcranio.demo import export_checked_onnx
+from torchcranio.export import OnnxModel
 from torchcranio.synthetic import population
 
 
@@ -31,7 +33,7 @@ def main() -> int:
     model = torchcranio.build_model(pop.vertices, pop.triangles, n_components=10)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(args.out) if args.out else Path(tmp) / "head.onnx"
-        to_onnx(model, path)
+        parity = export_checked_onnx(model, path, seed=0, tol=1e-3)  # to_onnx, 8 probes compared
         runner = OnnxModel(path)
         coeffs = torch.randn(7, model.n_components, generator=torch.Generator().manual_seed(0))
         ours = model(coeffs)
@@ -39,7 +41,8 @@ def main() -> int:
         diff = float((ours - theirs).abs().max())
         print(f"wrote {path.name}: {path.stat().st_size / 1e3:.0f} kB, inputs {runner.input_names}")
     print(f"batch of 7: {tuple(theirs.shape)}, max |torch - onnxruntime| = {diff:.2e} mm")
-    ok = theirs.shape == ours.shape and diff < 1e-3
+    print(f"export check (8 probes): max |torch - onnxruntime| = {parity:.2e} mm")
+    ok = theirs.shape == ours.shape and diff < 1e-3 and parity < 1e-3
     print(f"check: export_onnx {'ok' if ok else 'FAILED'}")
     return 0 if ok else 1
 

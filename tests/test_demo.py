@@ -73,3 +73,33 @@ def test_demo_fails_loudly_when_onnx_parity_breaks(tmp_path, monkeypatch):
             metric_components=3,
             verbose=False,
         )
+
+
+def test_demo_steps_check_what_they_claim(tmp_path):
+    from torchcranio import NumericalError
+    from torchcranio.demo import (
+        align_population,
+        build_checked_model,
+        model_curves,
+        save_and_reload,
+        scattered_population,
+    )
+
+    pop, scattered = scattered_population(12, seed=2, resolution=8)
+    assert scattered.shape == pop.vertices.shape
+    # The motions are rigid: every head keeps its shape (pairwise distances).
+    d0, d1 = torch.cdist(pop.vertices[0], pop.vertices[0]), torch.cdist(scattered[0], scattered[0])
+    torch.testing.assert_close(d1, d0, atol=1e-9, rtol=0)
+    aligned, spread = align_population(scattered, pop.vertices)
+    assert spread["after"] < spread["before"]
+    with pytest.raises(NumericalError, match="gpa"):  # a "truth" tighter than GPA can reach
+        align_population(scattered, 0.5 * pop.vertices)
+    model = build_checked_model(aligned, pop.triangles, n_components=11)
+    assert model.n_components == 11
+    # Every component kept: each training head is reproduced (the step's own check is on one).
+    rec = model(model.project(aligned))
+    assert float((rec - aligned).norm(dim=-1).max()) < 0.05
+    comp, gen, spec = model_curves(model, aligned, 5)
+    assert comp.shape == gen.shape == spec.shape == (5,)
+    back = save_and_reload(model, tmp_path / "m.safetensors")
+    assert torch.equal(back.mean, model.mean)
