@@ -270,7 +270,7 @@ def write_figures(model: Any, albedo: torch.Tensor, folder: Path) -> dict[str, P
         NumericalError: a grid came out blank.
     """
     from torchcranio.building.texture import build_texture_model
-    from torchcranio.models.linear import ShapeTextureModel
+    from torchcranio.models.shape_texture import ShapeTextureModel
     from torchcranio.rendering import image_grid, mode_grid, render, save_png, texture_mode_grid
 
     k = model.n_components

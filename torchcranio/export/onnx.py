@@ -327,7 +327,7 @@ def export_model_file(
                 f"n_components: {path} has {max(counts)} component(s), cannot keep {k}"
             )
         if hasattr(model, "texture") and hasattr(model, "shape"):
-            from torchcranio.models.linear import ShapeTextureModel
+            from torchcranio.models.shape_texture import ShapeTextureModel
 
             model = ShapeTextureModel(
                 model.shape.truncate(min(k, model.shape.n_components)),

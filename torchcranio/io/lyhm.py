@@ -164,7 +164,7 @@ def load_lyhm(
     shape = _part_model(data, "shp", tri, p, reorthonormalise, dtype)
     if "tex" not in data:
         return shape
-    from torchcranio.models.linear import ShapeTextureModel
+    from torchcranio.models.shape_texture import ShapeTextureModel
 
     texture = _part_model(data, "tex", tri, p, reorthonormalise, dtype)
     return ShapeTextureModel(shape, texture)

@@ -153,7 +153,7 @@ def load_statismo(
         shape.landmarks = _landmarks(fh, shape.mean.detach())
         if "color/model" not in fh:
             return shape
-        from torchcranio.models.linear import ShapeTextureModel
+        from torchcranio.models.shape_texture import ShapeTextureModel
 
         colour = _read_part(fh, "color", p, reorthonormalise, dtype)
         if colour.triangles is None and shape.triangles is not None:

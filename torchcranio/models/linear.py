@@ -11,7 +11,8 @@ metric of the optional per-vertex mass ``weights`` (weighted PCA, thesis §4.4.1
 Decoding is one fused matrix product over the flattened basis, so a batch of a thousand heads
 costs about what a bare ``torch.matmul`` of the same shapes costs. The same function,
 :func:`decode`, runs under ONNX export, so the exported graph computes exactly this arithmetic.
-:class:`ShapeTextureModel` pairs a shape model with a per-vertex colour model on one topology.
+:class:`~torchcranio.models.shape_texture.ShapeTextureModel` pairs a shape model with a
+per-vertex colour model on one topology; the basis arithmetic is in :mod:`torchcranio.models.basis`.
 """
 
 from __future__ import annotations
@@ -33,11 +34,19 @@ from torchcranio._checks import (
     check_points,
     check_triangles,
 )
-from torchcranio.errors import ModelError, NumericalError, ParameterError, ShapeError
+from torchcranio.errors import ModelError, ParameterError, ShapeError
+from torchcranio.models.basis import (
+    _coord_weights,
+    _gram,
+    _tracing,
+    decode,
+    orthonormalise,
+    orthonormality_error,
+)
+from torchcranio.models.basis import solve_coefficients as _solve_coefficients
 
 __all__ = [
     "LinearModel",
-    "ShapeTextureModel",
     "FlexibilityModes",
     "decode",
     "orthonormality_error",
@@ -58,130 +67,6 @@ class FlexibilityModes(NamedTuple):
 
     modes: torch.Tensor
     magnitudes: torch.Tensor
-
-
-def decode(
-    coeffs: torch.Tensor, mean: torch.Tensor, components: torch.Tensor, stddev: torch.Tensor
-) -> torch.Tensor:
-    """Vertex sets of a linear model: ``mean + Σ_j coeffs_j · stddev_j · components_j``.
-
-    Args:
-        coeffs: (B, k) coefficients in standard deviations, k ≤ K; missing trailing ones are 0.
-        mean: (N, D) mean.
-        components: (K, N, D) basis.
-        stddev: (K,) standard deviations.
-
-    Returns:
-        (B, N, D) vertex sets. Inputs are trusted (validation happens in the callers).
-
-    Example:
-        >>> decode(torch.zeros(2, 3), torch.ones(4, 3), torch.randn(5, 4, 3), torch.ones(5)).shape
-        torch.Size([2, 4, 3])
-    """
-    k = coeffs.shape[-1]
-    n, d = mean.shape
-    # One fused GEMM with the mean as the bias: the (k, N·D) view of the leading components is
-    # contiguous, so no copy of the basis is made.
-    basis = components[:k].reshape(k, n * d)
-    flat = torch.addmm(mean.reshape(1, n * d), coeffs * stddev[:k], basis)
-    return flat.reshape(-1, n, d)
-
-
-def _coord_weights(weights: torch.Tensor | None, d: int) -> torch.Tensor | None:
-    """Per-vertex weights (..., N) repeated over the D coordinates: (..., N·D)."""
-    if weights is None:
-        return None
-    return weights.unsqueeze(-1).expand(*weights.shape, d).reshape(*weights.shape[:-1], -1)
-
-
-def _gram(flat: torch.Tensor, wc: torch.Tensor | None) -> torch.Tensor:
-    """(K, K) Gram matrix ``C W Cᵀ`` of a flattened basis (K, P) under coordinate weights (P,)."""
-    return (flat * wc) @ flat.T if wc is not None else flat @ flat.T
-
-
-def orthonormality_error(components: torch.Tensor, weights: torch.Tensor | None = None) -> float:
-    """Largest entry of ``|Cᵀ W C - I|`` for a basis (K, N, D) and optional mass weights (N,).
-
-    Zero for a basis orthonormal in the metric of ``weights`` (Euclidean when None).
-    Accumulates in float64.
-    """
-    k, _, d = components.shape
-    flat = components.detach().reshape(k, -1).double()
-    wc = _coord_weights(None if weights is None else weights.detach().double(), d)
-    g = _gram(flat, wc)
-    return float((g - torch.eye(k, dtype=g.dtype, device=g.device)).abs().max())
-
-
-def orthonormalise(
-    components: torch.Tensor,
-    stddev: torch.Tensor,
-    weights: torch.Tensor | None = None,
-    rtol: float = 1e-10,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Re-diagonalise the covariance ``Σ_j stddev_j² c_j c_jᵀ`` of a (nearly) orthonormal basis.
-
-    Returns ``(components (K', N, D), stddev (K',))``, orthonormal in the metric of ``weights``
-    (N,), with standard deviations in decreasing order and the same covariance; directions with
-    variance below ``rtol`` times the largest are dropped. Computed in float64, returned in the
-    input dtype.
-    """
-    k, n, d = components.shape
-    flat = components.double().reshape(k, n * d)
-    sd = stddev.double()
-    wc = _coord_weights(None if weights is None else weights.double(), d)
-    # Covariance in the weighted metric, expressed on the span of the given basis: its K x K
-    # representation is Σ (C W Cᵀ) Σ; its eigenvectors give the new basis.
-    g = sd[:, None] * _gram(flat, wc) * sd[None, :]
-    evals, evecs = torch.linalg.eigh(g)
-    evals, evecs = evals.flip(0), evecs.flip(1)
-    keep = evals > rtol * evals[0].clamp_min(torch.finfo(torch.float64).tiny)
-    evals, evecs = evals[keep], evecs[:, keep]
-    new = (evecs.T * sd[None, :]) @ flat / evals.sqrt()[:, None]
-    return new.reshape(-1, n, d).to(components.dtype), evals.sqrt().to(stddev.dtype)
-
-
-def _solve_coefficients(
-    gram: torch.Tensor, rhs: torch.Tensor, sd: torch.Tensor, prior: float, n_obs: int
-) -> torch.Tensor:
-    """Solve the normal equations of a (weighted, regularised) projection in float64.
-
-    With ``Φ = Ψ Σ`` the basis scaled by the standard deviations, the coefficients in SD units
-    minimise ``||r - Φ b||²_W + prior · ||b||²``, that is ``(Σ G Σ + prior I) b = Σ h`` where
-    ``G = Ψᵀ W Ψ`` (``gram``, (K, K) or (B, K, K)) and ``h = Ψᵀ W r`` (``rhs``, (B, K)).
-    Rank-deficient systems (fewer observed coordinates than components) without a prior get
-    the minimum-norm least-squares solution, the noise-free limit of Gaussian conditioning.
-    """
-    k = gram.shape[-1]
-    g = sd[:, None] * gram.double() * sd[None, :]
-    h = (rhs.double() * sd)[..., None]  # (B, K, 1)
-    eye = torch.eye(k, dtype=g.dtype, device=g.device)
-    if prior > 0:
-        chol, info = torch.linalg.cholesky_ex(g + prior * eye)
-        if bool((info == 0).all()):
-            return torch.cholesky_solve(h, chol).squeeze(-1)
-        raise NumericalError(  # pragma: no cover - an SPD matrix plus a positive ridge
-            "project: the regularised normal equations are not positive definite"
-        )
-    if n_obs >= k:
-        chol, info = torch.linalg.cholesky_ex(g)
-        if bool((info == 0).all()):
-            diag = torch.diagonal(chol, dim1=-2, dim2=-1)
-            scale = torch.diagonal(g, dim1=-2, dim2=-1).amax(-1).clamp_min(1e-300)
-            # A successful but near-singular factorisation would amplify noise: use the
-            # pseudo-inverse instead when the smallest pivot is at rounding level.
-            if bool(((diag.amin(-1) ** 2) > 1e-12 * scale).all()):
-                return torch.cholesky_solve(h, chol).squeeze(-1)
-    return (torch.linalg.pinv(g, hermitian=True) @ h).squeeze(-1)
-
-
-def _tracing() -> bool:
-    """True under ONNX export, TorchScript tracing or torch.compile.
-
-    There, checks that read tensor values cannot run.
-    """
-    return bool(
-        torch.jit.is_tracing() or torch.onnx.is_in_onnx_export() or torch.compiler.is_compiling()
-    )
 
 
 class LinearModel(nn.Module):
@@ -759,110 +644,10 @@ class LinearModel(nn.Module):
         )
 
 
-class ShapeTextureModel(nn.Module):
-    """A shape model and a colour model on one topology: per-vertex colours or a texture map.
+def __getattr__(name: str) -> Any:
+    """Forward ``ShapeTextureModel``, which moved to :mod:`torchcranio.models.shape_texture`."""
+    if name == "ShapeTextureModel":
+        from torchcranio.models.shape_texture import ShapeTextureModel
 
-    Args:
-        shape: LinearModel of vertex positions (N, 3), millimetres.
-        texture: LinearModel of per-vertex colours (N, 3), RGB in [0, 1], or a
-            :class:`~torchcranio.models.texture.TextureMapModel` of texture-map pixels (P, 3)
-            (with ``texture.uv`` the template's UV layout and ``texture.images`` the maps).
-
-    ``model(shape_coeffs, texture_coeffs)`` returns ``(vertices (B, N, 3), colours (B, N, 3))``,
-    or ``(vertices, pixels (B, P, 3))`` for a texture map.
-    """
-
-    def __init__(self, shape: LinearModel, texture: LinearModel) -> None:
-        super().__init__()
-        if not isinstance(shape, LinearModel) or not isinstance(texture, LinearModel):
-            raise ModelError(
-                f"shape, texture: expected two LinearModels, got {type(shape).__name__} and "
-                f"{type(texture).__name__}"
-            )
-        per_vertex = not hasattr(texture, "image_size")
-        if per_vertex and shape.n_vertices != texture.n_vertices:
-            raise ModelError(
-                f"texture: expected {shape.n_vertices} vertices to match the shape model, got "
-                f"{texture.n_vertices}"
-            )
-        self.shape = shape
-        self.texture = texture
-
-    @property
-    def n_vertices(self) -> int:
-        """Number of vertices N of the shape model."""
-        return self.shape.n_vertices
-
-    @property
-    def is_texture_map(self) -> bool:
-        """True when the colour model is a texture map (UV-space pixels), not per-vertex."""
-        return hasattr(self.texture, "image_size")
-
-    @property
-    def triangles(self) -> torch.Tensor | None:
-        """(F, 3) triangles of the shape model, or None."""
-        return self.shape.triangles
-
-    @property
-    def landmarks(self) -> dict[str, int]:
-        """Landmark name → vertex index of the shape model."""
-        return self.shape.landmarks
-
-    def onnx_inputs(self) -> dict[str, int]:
-        """Input name → coefficient count of the exported graph."""
-        return {
-            "shape_coeffs": self.shape.n_components,
-            "texture_coeffs": self.texture.n_components,
-        }
-
-    def onnx_outputs(self) -> list[str]:
-        """Output names of the exported graph."""
-        return ["vertices", "texture_pixels" if self.is_texture_map else "colours"]
-
-    def forward(
-        self, shape_coeffs: torch.Tensor, texture_coeffs: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Vertices and colours for shape coefficients (B, k_s) and texture ones (B, k_t).
-
-        ``texture_coeffs=None`` gives the mean colours.
-        """
-        vertices = self.shape(shape_coeffs)
-        if texture_coeffs is None:
-            lead = vertices.shape[:-2]
-            colours = self.texture.mean.expand(*lead, *self.texture.mean.shape)
-        else:
-            colours = self.texture(texture_coeffs)
-            if colours.shape[:-2] != vertices.shape[:-2]:
-                raise ShapeError(
-                    f"texture_coeffs: expected batch {tuple(vertices.shape[:-2])} to match "
-                    f"shape_coeffs, got {tuple(colours.shape[:-2])}"
-                )
-        return vertices, colours
-
-    def to_native(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-        """Return the tensors and metadata of both parts for the native file."""
-        tensors: dict[str, torch.Tensor] = {}
-        meta: dict[str, Any] = {}
-        for part in ("shape", "texture"):
-            t, m = getattr(self, part).to_native()
-            tensors.update({f"{part}.{k}": v for k, v in t.items()})
-            meta[part] = m
-        if self.is_texture_map:
-            meta["texture_class"] = "TextureMapModel"
-        return tensors, meta
-
-    @classmethod
-    def from_native(
-        cls, tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, Any]
-    ) -> ShapeTextureModel:
-        """Rebuild the model from the tensors and metadata of a native file."""
-        parts = []
-        metadata = check_mapping(metadata, "metadata", ModelError)
-        for part in ("shape", "texture"):
-            prefix = f"{part}."
-            sub = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
-            kind: Any = LinearModel
-            if part == "texture" and metadata.get("texture_class") == "TextureMapModel":
-                from torchcranio.models.texture import TextureMapModel as kind
-            parts.append(kind.from_native(sub, metadata.get(part) or {}))
-        return cls(*parts)
+        return ShapeTextureModel
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

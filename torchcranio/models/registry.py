@@ -23,7 +23,7 @@ __all__ = [
 # name -> module of the built-in model classes (every one round-trips through the native format).
 MODEL_CLASSES: dict[str, str] = {
     "LinearModel": "torchcranio.models.linear",
-    "ShapeTextureModel": "torchcranio.models.linear",
+    "ShapeTextureModel": "torchcranio.models.shape_texture",
     "TextureMapModel": "torchcranio.models.texture",
     "SymmetryFactoredModel": "torchcranio.models.symmetry_factored",
     "ProfileModel": "torchcranio.models.profile",

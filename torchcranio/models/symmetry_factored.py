@@ -32,7 +32,8 @@ from torchcranio._checks import (
     check_triangles,
 )
 from torchcranio.errors import ModelError, ParameterError, ShapeError
-from torchcranio.models.linear import LinearModel, _solve_coefficients
+from torchcranio.models.basis import solve_coefficients
+from torchcranio.models.linear import LinearModel
 from torchcranio.symmetry.topology import SymmetricTopology, check_symmetry, symmetric_topology
 
 __all__ = ["SymmetryFactoredModel", "allocate_by_variance"]
@@ -372,7 +373,7 @@ class SymmetryFactoredModel(nn.Module):
             return r.new_zeros(r.shape[0], 0)
         flat = basis.reshape(basis.shape[0], r.shape[1]).double()
         gram = flat @ flat.T
-        return _solve_coefficients(gram, r @ flat.T, sd.double(), prior, flat.shape[1])
+        return solve_coefficients(gram, r @ flat.T, sd.double(), prior, flat.shape[1])
 
     def project(
         self, points: Any, vertex_ids: Any = None, prior: float = 0.0

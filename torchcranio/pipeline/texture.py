@@ -128,7 +128,7 @@ def texture_model(
     """The ShapeTextureModel of the accepted scans and the texture model's quality curves."""
     from torchcranio.building.texture import build_texture_model
     from torchcranio.metrics import model as qm
-    from torchcranio.models.linear import ShapeTextureModel
+    from torchcranio.models.shape_texture import ShapeTextureModel
 
     x = torch.stack([_read_texture(r["texture_file"]) for r in records]).double()
     mask = uv = None
