@@ -31,8 +31,11 @@ registration:
   # icpd | cpd_lb | sacpd_lb (torchcranio.registration.register). The method and its options are
   # checked before any scan is read (e.g. beta: -1 is refused at once).
   method: cpd_lb
-  # Keyword options of register(): beta, lam, w, lb_stiffness, adapt, adapt_stiffness, max_loops,
-  # trim, max_distance, max_points, low_rank, seed.
+  # Options of register(): those of the method map onto its dataclass (ICPD, CPDLB, SACPDLB in
+  # torchcranio.registration.options: beta, lam, w, max_points, low_rank, seed; icpd: max_iter
+  # (or max_loops), tol, hysteresis, trim, adapt, adapt_stiffness, parts, gp_fit; cpd_lb:
+  # nonrigid (or cpd_nonrigid); sacpd_lb: trim), the rest are register()'s own keywords
+  # (lb_stiffness, max_distance, project_onto, fill, template_region, fine, units, ...).
   options: {}
 
 # Scans whose QC exceeds a limit (mm) are kept on disk but left out of the model (null: no limit).

@@ -11,8 +11,8 @@ data). Each public function:
   iterate, so each pair's result equals that of a call with its real points alone;
 - moves each set to zero mean and unit scale (the root mean squared distance to the centroid), so
   that ``beta``, ``lam`` and ``tol`` mean the same at any scale (pycpd issue 33);
-- runs EM with the chunked E-step of :mod:`._cpd_estep` (never an M×N matrix) and the M-steps of
-  :mod:`._cpd_mstep`;
+- runs EM with the chunked E-step of :mod:`.cpd_estep` (never an M×N matrix) and the M-steps of
+  :mod:`.cpd_mstep`;
 - returns a result in the caller's units whose ``transform`` applies the recovered motion, the
   non-rigid field included, to any other points (pycpd issue 86).
 
@@ -37,8 +37,8 @@ import torch
 
 from torchcranio._checks import as_tensor
 from torchcranio.errors import DegenerateInputError, ParameterError, ShapeError
-from torchcranio.registration._cpd_estep import Posterior, e_step, e_step_batched, initial_sigma2
-from torchcranio.registration._cpd_kernel import (
+from torchcranio.registration.cpd_estep import Posterior, e_step, e_step_batched, initial_sigma2
+from torchcranio.registration.cpd_kernel import (
     DENSE_KERNEL_BYTES,
     LANCZOS_AUTO_LIMIT,
     LowRankKernel,
@@ -51,14 +51,14 @@ from torchcranio.registration._cpd_kernel import (
     masked_kernel,
     nystrom_batched,
 )
-from torchcranio.registration._cpd_mstep import (
+from torchcranio.registration.cpd_mstep import (
     add_prior,
     residual_sum,
     update_affine,
     update_nonrigid,
     update_rigid,
 )
-from torchcranio.registration._cpd_prepare import (
+from torchcranio.registration.cpd_prepare import (
     Batch,
     Options,
     check_float,
@@ -67,7 +67,7 @@ from torchcranio.registration._cpd_prepare import (
     options,
     prepare,
 )
-from torchcranio.registration._cpd_results import AffineResult, NonrigidResult, RigidResult
+from torchcranio.registration.cpd_results import AffineResult, NonrigidResult, RigidResult
 
 __all__ = [
     "rigid",

@@ -22,8 +22,8 @@ from collections.abc import Callable
 
 import torch
 
-from torchcranio.registration._cpd_estep import Posterior
-from torchcranio.registration._cpd_kernel import LowRankKernel
+from torchcranio.registration.cpd_estep import Posterior
+from torchcranio.registration.cpd_kernel import LowRankKernel
 
 __all__ = [
     "add_prior",

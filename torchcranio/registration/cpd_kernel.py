@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from scipy.sparse.linalg import LinearOperator, eigsh
 
-from torchcranio.registration._cpd_estep import DEFAULT_BLOCK, exp_floor
+from torchcranio.registration.cpd_estep import DEFAULT_BLOCK, exp_floor
 
 __all__ = [
     "gaussian_kernel",

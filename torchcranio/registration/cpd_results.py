@@ -12,7 +12,7 @@ from typing import Any
 import torch
 
 from torchcranio._checks import check_points
-from torchcranio.registration._cpd_kernel import kernel_matmul_batched
+from torchcranio.registration.cpd_kernel import kernel_matmul_batched
 
 __all__ = ["RigidResult", "AffineResult", "NonrigidResult"]
 
