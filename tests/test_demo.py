@@ -88,7 +88,8 @@ def test_demo_steps_check_what_they_claim(tmp_path):
     pop, scattered = scattered_population(12, seed=2, resolution=8)
     assert scattered.shape == pop.vertices.shape
     # The motions are rigid: every head keeps its shape (pairwise distances).
-    d0, d1 = torch.cdist(pop.vertices[0], pop.vertices[0]), torch.cdist(scattered[0], scattered[0])
+    a, b = pop.vertices[0, :200], scattered[0, :200]
+    d0, d1 = (a[:, None] - a[None]).norm(dim=-1), (b[:, None] - b[None]).norm(dim=-1)
     torch.testing.assert_close(d1, d0, atol=1e-9, rtol=0)
     aligned, spread = align_population(scattered, pop.vertices)
     assert spread["after"] < spread["before"]

@@ -104,7 +104,9 @@ def test_entry_errors(small):
         (CPDLB, {"max_points": 5}, r"CPDLB\.max_points"),
         (CPDLB, {"nonrigid": 1}, r"CPDLB\.nonrigid"),
         (CPDLB, {"seed": -1}, r"CPDLB\.seed"),
-        (SACPDLB, {"trim": 0}, r"SACPDLB\.trim"),
+        (SACPDLB, {"trim": 1.0}, r"SACPDLB\.trim"),
+        (ICPD, {"trim": 0.5}, r"ICPD\.trim"),
+        (ICPD, {"tol": 1.0}, r"ICPD\.tol"),
         (SACPDLB, {"low_rank": 0}, r"SACPDLB\.low_rank"),
     ],
 )

@@ -154,8 +154,10 @@ def kernel_matmul_batched(
 class LowRankKernel:
     """k leading eigenpairs of the kernel on the source points, and their extension.
 
-    Attributes (batched kernels have a leading B axis on each; a pair whose rank is below k
-    has zero columns of ``q`` and ``extension`` with eigenvalue 1, which change no product):
+    Batched kernels have a leading B axis on each attribute; a pair whose rank is below k has
+    zero columns of ``q`` and ``extension`` with eigenvalue 1, which change no product.
+
+    Attributes:
         q: (M, k) orthonormal eigenvectors.
         lam: (k,) eigenvalues, descending.
         support: (S, D) kernel centres of the extension (the source points, or the landmarks).

@@ -120,17 +120,20 @@ class MethodOptions:
 class ICPD(MethodOptions):
     """Options of ``method="icpd"``: adaptive template, ICPD loops, LB projection (§4.3).
 
+    The fields shared by every method (``beta``, ``lam``, ``w``, ``max_points``, ``low_rank``,
+    ``seed``) are those of :class:`MethodOptions`.
+
     Attributes:
-        beta, lam, w, max_points, low_rank, seed: as in :class:`MethodOptions`.
         max_iter: cap on ICPD loops (flat keyword ``max_loops``). At least 1.
-        tol: ICPD stops when fewer than this fraction of the template's nearest-neighbour
-            selections change in a loop (the thesis' 0.1 %; flat keyword ``icpd_tol``).
+        tol: ICPD stops when fewer than this fraction (in [0, 1)) of the template's
+            nearest-neighbour selections change in a loop (the thesis' 0.1 %; flat keyword
+            ``icpd_tol``).
         hysteresis: a vertex keeps its previous scan point unless the nearest one is closer by
             more than this fraction (flat keyword ``icpd_hysteresis``). Without it near-tied
             neighbours flip from loop to loop and the changed fraction levels off at
             1-2.5 % on the synthetic scans; 0 gives the plain nearest neighbour of Algorithm 1.
-        trim: leave out nearest-neighbour pairs longer than ``trim`` × their median (holes,
-            outliers); None keeps every pair as in the thesis.
+        trim: leave out nearest-neighbour pairs longer than ``trim`` (> 1) × their median
+            (holes, outliers); None keeps every pair as in the thesis.
         adapt: the adaptive template (needs landmarks): "lb" (or True) LB mesh editing of the
             parts (eq. 4.1; needs the template's ``.regions``), "posterior" the GP posterior
             mean given the landmarks (eq. 4.2-4.3), None (or False) none. Stored as "lb",
@@ -169,9 +172,9 @@ class ICPD(MethodOptions):
         """Check every field and store ``adapt`` and ``parts`` in their canonical forms."""
         super().__post_init__()
         _integer(1)("ICPD.max_iter", self.max_iter)
-        _number(0.0, closed=True)("ICPD.tol", self.tol)
+        _number(0.0, 1.0, closed=True)("ICPD.tol", self.tol)
         _number(0.0, closed=True)("ICPD.hysteresis", self.hysteresis)
-        _number(0.0, none=True)("ICPD.trim", self.trim)
+        _number(1.0, none=True)("ICPD.trim", self.trim)
         OPTION_CHECKS["adapt"]("ICPD.adapt", self.adapt)
         _flag("ICPD.gp_fit", self.gp_fit)
         OPTION_CHECKS["parts"]("ICPD.parts", None if self.parts is None else _as_mapping(self))
@@ -186,8 +189,10 @@ class ICPD(MethodOptions):
 class CPDLB(MethodOptions):
     """Options of ``method="cpd_lb"``: CPD-affine, CPD-nonrigid, LB projection (Appendix B).
 
+    The fields shared by every method (``beta``, ``lam``, ``w``, ``max_points``, ``low_rank``,
+    ``seed``) are those of :class:`MethodOptions`.
+
     Attributes:
-        beta, lam, w, max_points, low_rank, seed: as in :class:`MethodOptions`.
         nonrigid: run CPD-nonrigid after CPD-affine (Appendix B, steps 1, 5 and 6 without the
             parts split); False stops at CPD-affine (flat keyword ``cpd_nonrigid``).
 
@@ -211,10 +216,12 @@ class CPDLB(MethodOptions):
 class SACPDLB(MethodOptions):
     """Options of ``method="sacpd_lb"``: symmetry-aware CPD, LB projection (§5.2, Fig. 5.5).
 
+    The fields shared by every method (``beta``, ``lam``, ``w``, ``max_points``, ``low_rank``,
+    ``seed``) are those of :class:`MethodOptions`.
+
     Attributes:
-        beta, lam, w, max_points, low_rank, seed: as in :class:`MethodOptions`.
-        trim: leave out closest-point pairs longer than ``trim`` × their median; None keeps
-            every pair.
+        trim: leave out closest-point pairs longer than ``trim`` (> 1) × their median; None
+            keeps every pair.
 
     Example:
         >>> SACPDLB(w=0.1).w
@@ -228,7 +235,7 @@ class SACPDLB(MethodOptions):
     def __post_init__(self) -> None:
         """Check every field."""
         super().__post_init__()
-        _number(0.0, none=True)("SACPDLB.trim", self.trim)
+        _number(1.0, none=True)("SACPDLB.trim", self.trim)
 
 
 # Method name → its options class.
