@@ -20,7 +20,7 @@ def test_identical_landmarks_are_an_error_naming_the_argument():
     m = random_model()
     with pytest.raises(DegenerateInputError, match="^landmarks: all 60 observed landmarks"):
         fit_landmarks_2d(m, torch.full((60, 2), 5.0), IDS)
-    with pytest.raises(DegenerateInputError, match="^points: all 60 observed landmarks"):
+    with pytest.raises(DegenerateInputError, match="^landmarks: all 60 observed landmarks"):
         fit_landmarks_3d(m, torch.full((60, 3), 5.0), IDS)
     x = torch.randn(2, 60, 2, dtype=torch.float64) * 50
     x[1] = 3.0
