@@ -39,6 +39,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
         "torchcranio._files",
         "torchcranio._linalg",
         "torchcranio._layers",
+        "torchcranio._progress",
     ),
     ("torchcranio.structures",),
     ("torchcranio.geometry", "torchcranio.camera", "torchcranio.rendering"),

@@ -24,6 +24,7 @@ from typing import Any, NamedTuple
 import torch
 
 from torchcranio._checks import as_tensor, check_finite
+from torchcranio._progress import progress_bar
 from torchcranio.errors import ParameterError, ShapeError
 from torchcranio.fitting import _solver
 from torchcranio.fitting._solver import Pose
@@ -134,6 +135,7 @@ def fit_dense(
     landmark_ids: Any = None,
     inner_iter: int = 2,
     tol: float = 1e-5,
+    progress: bool | None = None,
 ) -> DenseFit:
     """Fit a linear model to whole scans by trimmed ICP with a shape prior.
 
@@ -153,6 +155,8 @@ def fit_dense(
             them the start is the mean shape translated onto each scan's centroid.
         landmark_ids: (L,) model vertices marked by ``landmarks``.
         tol: relative change of the RMS error that counts as converged.
+        progress: a progress bar over the ICP iterations (tqdm on stderr): None shows it when
+            stderr is a terminal, False never.
 
     Returns:
         :class:`DenseFit`.
@@ -214,7 +218,9 @@ def fit_dense(
     keep = valid
     rms = pts.new_zeros(b)
     it = 0
+    bar = progress_bar(n_iter, "fit_dense", "iter", progress)
     for it in range(1, n_iter + 1):  # noqa: B007 - the count is returned
+        bar.update()
         verts = _instance(mean, basis_all, pose, c)
         idx = _nearest_vertex(pts, verts)
         paired = verts.gather(1, idx[..., None].expand(-1, -1, 3))
@@ -227,6 +233,7 @@ def fit_dense(
             if bool(converged.all()):
                 break
         rms_prev = rms.detach()
+        bar.set_postfix_str(f"rms {float(rms.detach().max()):.2f} mm")
         # Merge the pairs of each vertex into one weighted target.
         n = mean.shape[0]
         weight = wk.new_zeros(b, n).scatter_add(1, idx, wk)
@@ -239,6 +246,7 @@ def fit_dense(
         p = _solver.make_problem(mean[active], basis_all[active].contiguous(), ta, wa, lam)
         state = _solver.levenberg_marquardt(p, pose, c, inner_iter, ftol=0.0, fix_scale=not scale)
         pose, c = state.pose, state.coeffs
+    bar.close()
     verts = _instance(mean, basis_all, pose, c)
     return DenseFit(c, pose.R, pose.s, pose.t, verts, rms, keep, converged, it)
 

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from torchcranio._checks import as_tensor, check_finite, check_indices
+from torchcranio._progress import progress_bar
 from torchcranio.errors import DegenerateInputError, MeshError, ParameterError, ShapeError
 from torchcranio.registration._fit import facing_subset, random_subset
 from torchcranio.registration._preflight import check_landmark_mapping, check_scan_and_landmarks
@@ -602,6 +603,7 @@ def register(
     qc_limits: Mapping[str, float] | None = None,
     fine: bool | Mapping[str, Any] = False,
     units: str | None = None,
+    progress: bool | None = None,
 ) -> RegistrationResult | RegistrationBatch:
     """Register a template to one scan or several (thesis §4.3, §5.2, Appendix B).
 
@@ -680,6 +682,8 @@ def register(
             against the template's (:func:`~torchcranio.registration.placement.unit_factor`).
             Scans and their landmarks are converted to millimetres, and so is the result
             (``qc["scan_to_mm"]`` is the factor).
+        progress: a progress bar over the scans of a batch (tqdm on stderr): None shows it
+            when stderr is a terminal, False never.
 
     Returns:
         A :class:`RegistrationResult` for one scan, a :class:`RegistrationBatch` for several.
@@ -771,6 +775,7 @@ def register(
                 f"scan_landmarks: expected one entry per scan ({len(scans)}), got {len(lm_list)}"
             )
     out = RegistrationBatch()
+    bar = progress_bar(len(scans), "register", "scan", False if single else progress)
     for k, (obj, lm) in enumerate(zip(scans, lm_list)):
         clock = _Clock()
         name = "scan" if single else f"scan[{k}]"
@@ -783,4 +788,6 @@ def register(
         clock.lap("input")
         out.append(_register_one(tpl, sc, ids, pos, names, method, opts, clock))
         out[-1].qc["scan_to_mm"] = to_mm
+        bar.update()
+    bar.close()
     return out[0] if single else out
