@@ -140,6 +140,25 @@ def test_mode_grid_shape_and_content(head):
     assert image_grid([[cells[0], cells[1]]]).shape == (64 + 2 * pad, 2 * 64 + 3 * pad, 3)
 
 
+def test_mode_grid_headers_name_the_views(head):
+    from torchcranio.models.linear import LinearModel
+
+    v = head.vertices.float()
+    comp = torch.zeros(1, v.shape[0], 3)
+    comp[0, :, 0] = 1.0 / v.shape[0] ** 0.5
+    model = LinearModel(v, comp, torch.tensor([300.0]), triangles=head.triangles)
+    plain = mode_grid(model, k=1, size=64, view=["front", "side"], labels=False)
+    named = mode_grid(model, k=1, size=64, view=["front", "side"], labels=True)
+    pad, group = 4, 3 * (64 + 4)
+    top = named.shape[0] - plain.shape[0]
+    assert top > 8 and named.shape[1:] == plain.shape[1:]
+    strip = named[:top]
+    # Each group of three columns has its view's name above it, and the two names differ.
+    halves = [strip[:, pad + g * group : pad + (g + 1) * group - pad] for g in range(2)]
+    assert all((h < 128).any() for h in halves)
+    assert (halves[0] != halves[1]).any()
+
+
 def test_bad_inputs(head):
     with pytest.raises(ShapeError):
         render(head.vertices[:, :2], head.triangles)

@@ -32,6 +32,28 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
     return out
 
 
+def _view_name(view: Any) -> str:
+    """A header for a view: its name, or "view" for a rotation matrix."""
+    return view if isinstance(view, str) else "view"
+
+
+def _headers(grid: np.ndarray, names: Sequence[str], cell: int, pad: int) -> np.ndarray:
+    """Put a white strip above ``grid`` with each name centred over its group of 3 columns."""
+    import cv2
+
+    scale = max(0.4, cell / 400.0)
+    (_, th), base = cv2.getTextSize("front", cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    height = th + base + 2 * pad
+    strip = np.full((height, grid.shape[1], 3), 255, np.uint8)
+    group = 3 * (cell + pad)
+    for v, name in enumerate(names):
+        (tw, _), _ = cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        x = pad + v * group + max(0, (group - pad - tw) // 2)
+        org = (x, pad + th)
+        cv2.putText(strip, name, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (20, 20, 20), 1, cv2.LINE_AA)
+    return np.concatenate([strip, grid], axis=0)
+
+
 def image_grid(images: Sequence[Sequence[np.ndarray]], pad: int = 4) -> np.ndarray:
     """Tile rows of equally sized (H, W, 3) uint8 images into one image (white padding)."""
     rows = [list(r) for r in images]
@@ -71,10 +93,12 @@ def mode_grid(
         size: side of each cell in pixels.
         path: if given, the grid is also written there as a PNG.
         triangles: (F, 3) faces when the model carries none.
-        labels: write "mode j: -3 SD / mean / +3 SD" in each cell.
+        labels: write "mode j: -3 SD / mean / +3 SD" in each cell, and the name of each view
+            ("front", "side", ...) in a header strip above its three columns.
 
     Returns:
-        (H, W, 3) uint8 image with ``k`` rows and 3 × (number of views) columns.
+        (H, W, 3) uint8 image with ``k`` rows and 3 × (number of views) columns (below the
+        header strip when ``labels``).
     """
     n_comp = int(getattr(model, "n_components", 0))
     if n_comp < 1:
@@ -119,6 +143,8 @@ def mode_grid(
             block.append(row)
         rows.append(block)
     grid = image_grid([sum((rows[v][j] for v in range(len(views))), []) for j in range(k)])
+    if labels:
+        grid = _headers(grid, [_view_name(vw) for vw in views], size, pad=4)
     if path is not None:
         save_png(grid, path)
     return grid
@@ -142,7 +168,7 @@ def texture_mode_grid(
         view: as for :func:`mode_grid` (one view).
         size: as for :func:`mode_grid` (one view).
         path: as for :func:`mode_grid` (one view).
-        labels: as for :func:`mode_grid` (one view).
+        labels: write "mode j: -3 SD / mean / +3 SD" in each cell.
 
     Returns:
         (H, W, 3) uint8 image with ``k`` rows and 3 columns.
