@@ -21,6 +21,11 @@ from torchcranio.io import save_landmarks, save_mesh
 from torchcranio.pipeline import build_from_scans
 from torchcranio.synthetic import population, scan
 
+# README (Examples): with --quick, the largest nearest-point error of the 4 registrations (mm) and
+# the generalisation error at k = 2 (mm); the check allows 25 % above them.
+README_QUICK = {"max_nearest_point_mm": 0.67, "generalisation_mm": 3.99}
+MARGIN = 1.25
+
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -69,6 +74,16 @@ def main() -> int:
             and max(npe) < 1.5
             and (model.mean - result.model.mean).abs().max() < 1e-9
         )
+        gen = report["metrics"]["generalisation_mm"][-1]
+        if args.quick and args.n is None:
+            ok = ok and max(npe) <= MARGIN * README_QUICK["max_nearest_point_mm"]
+            ok = ok and gen <= MARGIN * README_QUICK["generalisation_mm"]
+            print(
+                f"README (--quick): nearest-point error ≤ {README_QUICK['max_nearest_point_mm']} "
+                f"mm, generalisation {README_QUICK['generalisation_mm']} mm (+25 % allowed)"
+            )
+        else:
+            print("README figures are for --quick; this run checks only the basic properties")
     print(f"check: build_model_from_synthetic {'ok' if ok else 'FAILED'}")
     return 0 if ok else 1
 

@@ -19,6 +19,10 @@ import torchcranio
 from torchcranio.export import OnnxModel, to_onnx
 from torchcranio.synthetic import population
 
+# README (Examples): onnxruntime equals torch within 1e-5 of the vertices' size (the tolerance of
+# tests/export/test_onnx.py; 0 mm was measured on the quick model).
+README_RELATIVE = 1e-5
+
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -39,7 +43,9 @@ def main() -> int:
         diff = float((ours - theirs).abs().max())
         print(f"wrote {path.name}: {path.stat().st_size / 1e3:.0f} kB, inputs {runner.input_names}")
     print(f"batch of 7: {tuple(theirs.shape)}, max |torch - onnxruntime| = {diff:.2e} mm")
-    ok = theirs.shape == ours.shape and diff < 1e-3
+    limit = README_RELATIVE * float(ours.abs().max())
+    print(f"README: within {README_RELATIVE:g} of the vertices' size ({limit:.1e} mm)")
+    ok = theirs.shape == ours.shape and diff <= limit
     print(f"check: export_onnx {'ok' if ok else 'FAILED'}")
     return 0 if ok else 1
 

@@ -19,6 +19,11 @@ import torchcranio
 from torchcranio.fitting import fit_landmarks_2d
 from torchcranio.synthetic import population
 
+# README (Examples): with --quick, the reprojection error (px) and the 3D error of the fitted
+# head (mm); the check allows 25 % above them.
+README_QUICK = {"reprojection_px": 1.41, "error_3d_mm": 3.49}
+MARGIN = 1.25
+
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -64,6 +69,15 @@ def main() -> int:
     # The fit must explain the held-out head better than the mean does and find the camera
     # (up to the small rotation between the population frame and the model's GPA frame).
     ok = err_fit < err_mean and abs(float(fit.s) - 3.0) < 0.15 and float(angle) < 5.0
+    if args.quick and args.noise == 0.5:
+        ok = ok and float(fit.reprojection_error) <= MARGIN * README_QUICK["reprojection_px"]
+        ok = ok and float(err_fit) <= MARGIN * README_QUICK["error_3d_mm"]
+        print(
+            f"README (--quick): reprojection {README_QUICK['reprojection_px']} px, 3D error "
+            f"{README_QUICK['error_3d_mm']} mm (+25 % allowed)"
+        )
+    else:
+        print("README figures are for --quick; this run checks only the basic properties")
     print(f"check: fit_landmarks {'ok' if ok else 'FAILED'}")
     return 0 if ok else 1
 

@@ -24,6 +24,11 @@ from torchcranio.profiles import (
 )
 from torchcranio.synthetic import population, scaphocephaly
 
+# README (Examples): with --quick, the median pre-operative distance of the patients and the
+# largest distance of the controls (SD); the check allows 25 % below / above them.
+README_QUICK = {"median_pre_sd": 8.5, "max_control_sd": 5.7}
+MARGIN = 1.25
+
 
 def _side(pop) -> list:
     return [
@@ -54,6 +59,15 @@ def main() -> int:
         print(f"patient {i}: {a:.1f} SD before correction, {b:.1f} SD after")
     print(f"controls: {', '.join(f'{d:.1f}' for d in ctrl)} SD")
     ok = all(b < a for a, b in zip(pre, post)) and statistics.median(pre) > max(ctrl)
+    if args.quick:
+        ok = ok and statistics.median(pre) >= README_QUICK["median_pre_sd"] / MARGIN
+        ok = ok and max(ctrl) <= README_QUICK["max_control_sd"] * MARGIN
+        print(
+            f"README (--quick): patients at a median {README_QUICK['median_pre_sd']} SD before "
+            f"correction, controls at most {README_QUICK['max_control_sd']} SD (25 % allowed)"
+        )
+    else:
+        print("README figures are for --quick; this run checks only the basic properties")
     print(f"check: profile_distance {'ok' if ok else 'FAILED'}")
     return 0 if ok else 1
 

@@ -18,6 +18,12 @@ import torchcranio
 from torchcranio.symmetry.topology import reflect
 from torchcranio.synthetic import population
 
+# README (Examples): with --quick, the asymmetric share of the variance (%) and the new head's
+# mean per-vertex asymmetry (mm); the check allows 25 % either way. Symmetric samples are their
+# own mirror image to round-off (1e-4 mm allowed).
+README_QUICK = {"asymmetric_share_pct": 6.5, "mean_asymmetry_mm": 7.09}
+MARGIN = 1.25
+
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -43,6 +49,19 @@ def main() -> int:
     print(f"symmetric samples: largest gap to their mirror image {mirror_gap:.1e} mm")
     print(f"new head: mean asymmetry {float(asym.mean()):.2f} mm, max {float(asym.max()):.2f} mm")
     ok = mirror_gap < 1e-4 and float(asym.mean()) > 0
+    if args.quick and "symmetric_variance" in meta:
+        share_pct = 100 * meta["asymmetric_variance"] / meta["total_variance"]
+        for value, ref in (
+            (share_pct, README_QUICK["asymmetric_share_pct"]),
+            (float(asym.mean()), README_QUICK["mean_asymmetry_mm"]),
+        ):
+            ok = ok and ref / MARGIN <= value <= ref * MARGIN
+        print(
+            f"README (--quick): asymmetric share {README_QUICK['asymmetric_share_pct']} %, mean "
+            f"asymmetry {README_QUICK['mean_asymmetry_mm']} mm (±25 % allowed)"
+        )
+    else:
+        print("README figures are for --quick; this run checks only the basic properties")
     print(f"check: symmetry_factored {'ok' if ok else 'FAILED'}")
     return 0 if ok else 1
 
