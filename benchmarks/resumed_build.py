@@ -5,7 +5,7 @@ the first, full build of the same scans and prints the ratio, and separates the 
 start (``python -c "import torchcranio.cli"``) from the resumed build itself (``main([...])`` in
 this process: reading the registered vertex sets, GPA, PCA, the cached metrics, the report).
 
-    python benchmarks/resumed_build.py [--n 10] [--resolution 30] [--repeats 3]
+    python benchmarks/resumed_build.py [--n 10] [--resolution 30] [--repeats 3] [--work DIR]
 
 ``--resolution`` is the synthetic template's (the shipped config uses 30); ``--n`` the number of
 synthetic scans written by ``torchcranio synth-scans``.
@@ -14,6 +14,8 @@ synthetic scans written by ``torchcranio synth-scans``.
 from __future__ import annotations
 
 import argparse
+import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -28,17 +30,31 @@ CONFIG = ROOT / "configs" / "build_model.yaml"
 CLI = "import sys; from torchcranio.cli import main; sys.exit(main(sys.argv[1:]))"
 
 
-def _run(args: list[str]) -> float:
-    """Wall seconds of one ``torchcranio`` command in a fresh interpreter (fails on exit != 0)."""
-    t0 = time.perf_counter()
+def _child_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _run(args: list[str]) -> tuple[float, float]:
+    """Wall and CPU seconds of one ``torchcranio`` command in a fresh interpreter."""
+    t0, c0 = time.perf_counter(), _child_cpu()
     subprocess.run([sys.executable, "-c", CLI, *args], check=True, cwd=ROOT)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, _child_cpu() - c0
 
 
-def _startup() -> float:
-    t0 = time.perf_counter()
+def _startup() -> tuple[float, float]:
+    t0, c0 = time.perf_counter(), _child_cpu()
     subprocess.run([sys.executable, "-c", "import torchcranio.cli"], check=True, cwd=ROOT)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, _child_cpu() - c0
+
+
+def _row(name: str, runs: list[tuple[float, float]]) -> str:
+    wall = [w for w, _ in runs]
+    cpu = [c for _, c in runs]
+    return (
+        f"| {name} | {statistics.median(wall):.2f} | {min(wall):.2f} | "
+        f"{statistics.median(cpu):.2f} |"
+    )
 
 
 def main() -> None:
@@ -46,8 +62,12 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=10)
     ap.add_argument("--resolution", type=int, default=30)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--work", default=None, help="keep the scans and the build in this folder")
     args = ap.parse_args()
 
+    if args.work:
+        _measure(Path(args.work), args)
+        return
     with tempfile.TemporaryDirectory(prefix="resumed_build_") as tmp:
         _measure(Path(tmp), args)
 
@@ -69,27 +89,23 @@ def _measure(work: Path, args: argparse.Namespace) -> None:
 
     in_process = []
     for _ in range(args.repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         assert cli_main(build) == 0
-        in_process.append(time.perf_counter() - t0)
+        in_process.append((time.perf_counter() - t0, time.process_time() - c0))
 
-    med = statistics.median(resumed)
+    med = statistics.median(w for w, _ in resumed)
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"\n{args.n} synthetic scans, template {args.resolution}, {args.repeats} repeats")
-    print("| run | median s | best s |")
-    print("|---|---|---|")
-    print(f"| full build (first run) | {full:.2f} | {full:.2f} |")
-    print(f"| resumed build, fresh interpreter | {med:.2f} | {min(resumed):.2f} |")
+    print(f"load average {load} on {os.cpu_count()} cores (wall times stretch under load)")
+    print("| run | median wall s | best wall s | median CPU s |")
+    print("|---|---|---|---|")
+    print(_row("full build (first run)", [full]))
+    print(_row("resumed build, fresh interpreter", resumed))
+    print(_row("interpreter start + import torchcranio.cli", startup))
+    print(_row("resumed build, main() in process", in_process))
     print(
-        f"| interpreter start + import torchcranio.cli | {statistics.median(startup):.2f} | "
-        f"{min(startup):.2f} |"
-    )
-    print(
-        f"| resumed build, main() in process | {statistics.median(in_process):.2f} | "
-        f"{min(in_process):.2f} |"
-    )
-    print(
-        f"full / resumed: {full / med:.1f}x; target < 3 s for the resumed run: "
-        f"{'met' if med < 3.0 else 'not met'} (median {med:.2f} s)"
+        f"full / resumed (wall): {full[0] / med:.1f}x; target < 3 s for the resumed run: "
+        f"{'met' if med < 3.0 else 'not met'} (median {med:.2f} s wall)"
     )
 
 
