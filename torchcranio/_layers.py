@@ -40,6 +40,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
         "torchcranio._linalg",
         "torchcranio._layers",
         "torchcranio._deprecation",
+        "torchcranio._progress",
     ),
     ("torchcranio.structures",),
     ("torchcranio.geometry", "torchcranio.camera", "torchcranio.rendering"),
