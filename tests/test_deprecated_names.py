@@ -34,8 +34,12 @@ def test_icpd_target_and_max_iter():
     y = torch.randn(60, 3, generator=g, dtype=torch.float64)
     x = y + 0.05 * torch.randn(60, 3, generator=g, dtype=torch.float64)
     new = icpd(y, target=x, max_iter=2, low_rank=10)
-    with pytest.warns(DeprecationWarning, match="use target"):
+    with pytest.warns(DeprecationWarning) as caught:
         old = icpd(y, scan=x, max_loops=2, low_rank=10)
+    assert {str(w.message).split(";")[1].strip() for w in caught} == {
+        "use target=...",
+        "use max_iter=...",
+    }
     assert torch.equal(old.points, new.points) and old.loops == new.loops
 
 

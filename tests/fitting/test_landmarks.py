@@ -240,13 +240,15 @@ def test_old_argument_names_warn_and_give_the_same_fit(make_model, make_2d) -> N
     model = make_model()
     x, *_ = make_2d(model, IDS, 2)
     new = fit_landmarks_2d(model, x, landmark_ids=IDS, max_iter=3)
-    with pytest.warns(DeprecationWarning, match="use landmark_ids"):
+    with pytest.warns(DeprecationWarning) as caught:
         old = fit_landmarks_2d(model, x, vertex_ids=IDS, n_iter=3)
+    assert len(caught) == 2 and "use landmark_ids" in str(caught[0].message)
     torch.testing.assert_close(old.coeffs, new.coeffs, rtol=0, atol=0)
     pts = model(torch.zeros(1, model.n_components))[:, IDS]
     new3 = fit_landmarks_3d(model, landmarks=pts, landmark_ids=IDS, max_iter=2)
-    with pytest.warns(DeprecationWarning, match="use landmarks"):
+    with pytest.warns(DeprecationWarning) as caught:
         old3 = fit_landmarks_3d(model, points=pts, vertex_ids=IDS, n_iter=2)
+    assert len(caught) == 3 and "use landmarks" in str(caught[0].message)
     torch.testing.assert_close(old3.coeffs, new3.coeffs, rtol=0, atol=0)
     with pytest.raises(TypeError, match="deprecated name"):
         fit_landmarks_3d(model, pts, IDS, n_iter=2, max_iter=2)
