@@ -11,10 +11,19 @@ import torch
 from torchcranio.errors import ModelError, ParameterError
 from torchcranio.rendering.raster import render, save_png, view_rotation
 
-__all__ = ["image_grid", "mode_grid", "texture_mode_grid"]
+__all__ = ["image_grid", "label_image", "mode_grid", "texture_mode_grid"]
 
 
-def _label(img: np.ndarray, text: str) -> np.ndarray:
+def label_image(img: np.ndarray, text: str) -> np.ndarray:
+    """Write a caption in the top-left corner of an image.
+
+    Args:
+        img: (H, W, 3) uint8 image (not changed).
+        text: the caption.
+
+    Returns:
+        (H, W, 3) uint8 copy with the caption, its size following the image height.
+    """
     import cv2
 
     out = np.ascontiguousarray(img.copy())
@@ -138,7 +147,7 @@ def mode_grid(
                 img = render(shapes[3 * j + c], faces, view=vw, size=size, bounds=bounds)
                 if labels:
                     text = "mean" if s == 0 else f"{s:+g} SD"
-                    img = _label(img, f"mode {j + 1}: {text}")
+                    img = label_image(img, f"mode {j + 1}: {text}")
                 row.append(img)
             block.append(row)
         rows.append(block)
@@ -203,7 +212,7 @@ def texture_mode_grid(
                 img = render(shape, faces, view=view, size=size, colors=col)
             if labels:
                 text = "mean" if s == 0 else f"{s:+g} SD"
-                img = _label(img, f"texture {j + 1}: {text}")
+                img = label_image(img, f"texture {j + 1}: {text}")
             row.append(img)
         rows.append(row)
     grid = image_grid(rows)
