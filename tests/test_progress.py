@@ -43,6 +43,7 @@ def test_fit_dense_bar_and_same_result(capsys):
 
 def test_batched_register_shows_one_step_per_scan(capsys, monkeypatch):
     import importlib
+    import time
     import types
 
     # The module (the package binds the name ``register`` to the function).
@@ -57,6 +58,8 @@ def test_batched_register_shows_one_step_per_scan(capsys, monkeypatch):
 
     def one(tpl, sc, *args):
         calls.append(sc)
+        # Longer than tqdm's 0.1 s refresh interval, so every step is drawn whatever the load.
+        time.sleep(0.15)
         return types.SimpleNamespace(qc={})
 
     monkeypatch.setattr(reg, "_register_one", one)
