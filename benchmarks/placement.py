@@ -37,10 +37,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from torchcranio.geometry.procrustes import procrustes
-from torchcranio.registration import cpd
+from torchcranio.registration import cpd, placement
 from torchcranio.registration.placement import place
 from torchcranio.synthetic import head_template, population
 from torchcranio.synthetic.scan import scan
@@ -65,7 +66,32 @@ def _peer(tpl: torch.Tensor, x: torch.Tensor, seed: int):
     return res.R.double(), res.s.double(), res.t.double()
 
 
-def synthetic(n: int, resolution: int, kinds: list[str], peer: int) -> None:
+def _refined_oracle(v, x, R0, s0, t0):
+    """The placement's own final refinement (trimmed ICP) started from the oracle similarity:
+    the pose the search should find, with the subject's shape difference left in."""
+    tree = cKDTree(v.numpy())
+    R, s, t = placement._icp(tree, v, x, R0.double(), float(s0), t0.double(), 40, keep=0.9)
+    return R, s, t
+
+
+def _angle(a: torch.Tensor, b: torch.Tensor) -> float:
+    cos = (float(torch.trace(a.T @ b)) - 1) / 2
+    return math.degrees(math.acos(max(-1.0, min(1.0, cos))))
+
+
+def _row(kind: str, method: str, r: dict[str, list[float]], oracle: list[float]) -> str:
+    lm, pose, basin = np.array(r["lm"]), np.array(r["pose"]), np.array(r["basin"])
+    gross = np.array(r["angle"]) > 15
+    return (f"| {kind} ({lm.size}) | {method} | {100 * (lm < 5).mean():.1f} % | "
+            f"{100 * (pose < 5).mean():.1f} % | {100 * (basin < 5).mean():.1f} % | "
+            f"{100 * gross.mean():.1f} % | {np.median(lm):.2f} / {np.percentile(lm, 95):.1f} | "
+            f"{np.median(oracle):.2f} ({100 * (np.array(oracle) < 5).mean():.0f} % < 5) | "
+            f"{np.median(pose):.2f} / {np.percentile(pose, 95):.1f} | "
+            f"{statistics.median(r['t']):.2f} |")  # fmt: skip
+
+
+def synthetic(n: int, resolution: int, kinds: list[str], peer: int, verbose: bool) -> None:
+    """Place the template on ``n`` fresh scans of each kind, print the success table."""
     tpl = head_template(resolution)
     v = tpl.vertices.double()
     names = list(tpl.landmarks)
@@ -73,13 +99,15 @@ def synthetic(n: int, resolution: int, kinds: list[str], peer: int) -> None:
     pop = population(n, seed=FRESH, resolution=resolution)
     print(f"template: {tpl.n_vertices} vertices; {n} fresh subjects (ages 1-90), each kind")
     print(
-        "| scans | method | success (landmark < 5 mm) | success (pose < 5 mm) | landmark error "
-        "median / p95 (mm) | oracle median (mm) | pose error median / p95 (mm) | s / scan |"
+        "| scans | method | landmark < 5 mm | pose < 5 mm | same basin as the oracle (< 5 mm) "
+        "| gross (rotation > 15°) | landmark error median / p95 (mm) | oracle landmark error "
+        "median (mm) | pose error median / p95 (mm) | s / scan |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for kind in kinds:
         rec: dict[str, dict[str, list[float]]] = {
-            m: {"lm": [], "pose": [], "t": []} for m in ("placement", "cpd from identity")
+            m: {"lm": [], "pose": [], "basin": [], "angle": [], "t": []}
+            for m in ("placement", "cpd from identity")
         }
         oracle = []
         for i in range(n):
@@ -92,31 +120,33 @@ def synthetic(n: int, resolution: int, kinds: list[str], peer: int) -> None:
             R0, s0, t0 = procrustes(v[ids], true, scale=True)
             best = s0 * v[ids] @ R0.T + t0
             oracle.append(float((best - true).norm(dim=1).mean()))
+            Rr, sr, tr = _refined_oracle(v, x, R0, s0, t0)
+            refined = sr * v[ids] @ Rr.T + tr
             for method in rec if i < peer else ["placement"]:
                 t_start = time.perf_counter()
-                R, s, t = place(v, x, seed=i)[:3] if method == "placement" else _peer(v, x, i)
+                if method == "placement":
+                    R, s, t = place(v, x, seed=i)[:3]
+                else:
+                    R, s, t = _peer(v, x, i)
                 rec[method]["t"].append(time.perf_counter() - t_start)
                 moved = s * v[ids] @ R.T + t
                 rec[method]["lm"].append(float((moved - true).norm(dim=1).mean()))
                 rec[method]["pose"].append(float((moved - best).norm(dim=1).mean()))
-            if (i + 1) % 25 == 0:
-                pose = np.array(rec["placement"]["pose"])
-                lm = np.array(rec["placement"]["lm"])
-                print(f"  {kind} {i + 1} scans: placement success "
-                      f"{100 * (lm < 5).mean():.1f} % (landmark), "
-                      f"{100 * (pose < 5).mean():.1f} % (pose)", flush=True)  # fmt: skip
+                rec[method]["basin"].append(float((moved - refined).norm(dim=1).mean()))
+                rec[method]["angle"].append(_angle(R, R0.double()))
+            if verbose:
+                r = rec["placement"]
+                print(f"  {kind} {i}: landmark {r['lm'][-1]:.1f} mm (oracle {oracle[-1]:.1f}), "
+                      f"pose {r['pose'][-1]:.1f}, basin {r['basin'][-1]:.1f}, "
+                      f"rotation {r['angle'][-1]:.1f} deg", flush=True)  # fmt: skip
         for method, r in rec.items():
-            lm, pose = np.array(r["lm"]), np.array(r["pose"])
-            kind_n = f"{kind} ({lm.size})"
-            print(f"| {kind_n} | {method} | {100 * (lm < 5).mean():.1f} % | "
-                  f"{100 * (pose < 5).mean():.1f} % | {np.median(lm):.2f} / "
-                  f"{np.percentile(lm, 95):.1f} | {np.median(oracle):.2f} | "
-                  f"{np.median(pose):.2f} / {np.percentile(pose, 95):.1f} | "
-                  f"{statistics.median(r['t']):.2f} |")  # fmt: skip
-        ratio = statistics.median(rec["placement"]["t"]) / statistics.median(
-            rec["cpd from identity"]["t"]
-        )
-        print(f"| {kind} | time ratio placement / cpd | | | | | | {ratio:.2f} |")
+            if r["t"]:
+                print(_row(kind, method, r, oracle))
+        if rec["cpd from identity"]["t"]:
+            ratio = statistics.median(rec["placement"]["t"]) / statistics.median(
+                rec["cpd from identity"]["t"]
+            )
+            print(f"| {kind} | time ratio placement / cpd | | | | | | | | {ratio:.2f} |")
 
 
 def real(rotations: int, resolution: int) -> None:
@@ -154,11 +184,12 @@ def main() -> None:
     ap.add_argument("--real", type=int, default=3, help="random rotations per real face")
     ap.add_argument("--kinds", default="full,face", help="scan kinds: full, face")
     ap.add_argument("--peer", type=int, default=50, help="scans of each kind the peer runs on")
+    ap.add_argument("--verbose", action="store_true", help="one line per scan")
     args = ap.parse_args()
     torch.set_num_threads(1)
     print("torch threads: 1 (the machine may be loaded: compare times within this run only)")
     if args.n:
-        synthetic(args.n, args.resolution, args.kinds.split(","), args.peer)
+        synthetic(args.n, args.resolution, args.kinds.split(","), args.peer, args.verbose)
     if args.real:
         real(args.real, args.resolution)
 

@@ -2,18 +2,20 @@
 
 The 12 composite faces share one vertex layout, so a point given by (triangle, barycentric
 coordinates) on face A is the same anatomical point on face B. The face part of the synthetic
-template (regions face, eyes, nose and mouth) is registered to A and to B; each template vertex
-registered on A is located on A's surface, carried to B through its barycentric coordinates,
-and compared with where the registration put that vertex on B. Vertices that did not land on
-A's surface (further than 1 mm) are left out and counted.
+template (regions face, eyes, nose and mouth) is registered to every face once; for a pair
+A → B each template vertex registered on A is located on A's surface, carried to B through its
+barycentric coordinates, and compared with where the registration put that vertex on B.
+Vertices that did not land on A's surface (further than 1 mm) are left out and counted.
 
-The faces carry no landmarks. They are in the head frame already, so the placement here is
-rough: the template's face is moved so that its nose tip meets the scan's most forward point
-(no rotation, no scale), the scan is cropped to the points within ``--crop`` mm of the placed
-template (a face mask reaches round to the ears; the template's face region does not), and
-``register`` runs without landmarks from there (its CPD-rigid start, then the method).
+The faces carry no landmarks. A face mask reaches round to the ears and under the chin, where
+the template's face region does not, so the scan is first cropped: the template's face is moved
+so that its nose tip meets the scan's most forward point (no rotation, no scale) and the scan
+keeps the points within ``--crop`` mm of it. ``register`` then runs without landmarks: the
+landmark-free placement (:func:`torchcranio.registration.placement.place`, any pose), the
+method, and the fine stage.
 
-    python benchmarks/real_faces.py [--pairs f18-m66,f46-m36,f66-m18] [--method cpd_lb]
+    python benchmarks/real_faces.py                       # every face, every ordered pair
+    python benchmarks/real_faces.py --faces f18,m66,f46,m36,f66,m18 --method cpd_lb
 """
 
 from __future__ import annotations
@@ -28,10 +30,11 @@ import torch
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"
 FACE_REGIONS = ("face", "eyes", "nose", "mouth")
+NAMED_PAIRS = ("f18-m66", "f46-m36", "f66-m18")
 
 
 def load_faces(path: Path = DATA / "facefuns_composites.npz") -> dict[str, torch.Tensor]:
-    """name → (30204, 3) float64 vertices, plus ``"triangles"`` (59697, 3) int64."""
+    """Read the composites: name → (30204, 3) float64 vertices, and ``"triangles"`` (59697, 3)."""
     data = np.load(path, allow_pickle=False)
     out = {
         str(n): torch.from_numpy(v.astype(np.float64))
@@ -42,8 +45,11 @@ def load_faces(path: Path = DATA / "facefuns_composites.npz") -> dict[str, torch
 
 
 def face_template(resolution: int = 24):
-    """The face regions of the synthetic template: ((V', 3) vertices, (F', 3) triangles, the
-    (V',) ids of its pronasale... as a dict name → sub-vertex id for the landmarks inside)."""
+    """Cut the face regions out of the synthetic template.
+
+    Returns:
+        ((V', 3) vertices, (F', 3) triangles, landmark name → sub-vertex id for those inside).
+    """
     from torchcranio.synthetic import head_template
 
     tpl = head_template(resolution)
@@ -66,16 +72,21 @@ def place(vertices: torch.Tensor, tip: int, scan: torch.Tensor, crop: float):
     return moved, d <= crop
 
 
-def register_face(vertices, triangles, tip, scan_v, scan_f, method, crop, fine=True):
-    """Register the face template to one face; returns (V', 3) vertices and seconds."""
-    from torchcranio.registration import register
-
-    start = time.perf_counter()
+def crop_scan(vertices, tip, scan_v, scan_f, crop):
+    """The scan's points within ``crop`` mm of the moved template, and their triangles."""
     moved, keep = place(vertices, tip, scan_v, crop)
     new = torch.full((scan_v.shape[0],), -1, dtype=torch.int64)
     new[keep] = torch.arange(int(keep.sum()))
-    tri = new[scan_f[keep[scan_f].all(1)]]
-    res = register((moved, triangles), (scan_v[keep], tri), method=method, fine=fine)
+    return moved, scan_v[keep], new[scan_f[keep[scan_f].all(1)]]
+
+
+def register_face(vertices, triangles, tip, scan_v, scan_f, method, crop, fine=True):
+    """Register the face template to one face (landmark-free); returns the result and seconds."""
+    from torchcranio.registration import register
+
+    start = time.perf_counter()
+    moved, pts, tri = crop_scan(vertices, tip, scan_v, scan_f, crop)
+    res = register((moved, triangles), (pts, tri), method=method, fine=fine)
     return res, time.perf_counter() - start
 
 
@@ -90,39 +101,69 @@ def carried_error(on_a: torch.Tensor, on_b: torch.Tensor, face_a, face_b, triang
     return (on_b - carried).norm(dim=1), proj.distance <= 1.0
 
 
+def _pair_rows(faces, reg, names, stage):
+    f = faces["triangles"]
+    rows = {}
+    for a in names:
+        for b in names:
+            if a == b:
+                continue
+            pa = reg[a].stages["projected"] if stage == "coarse" else reg[a].vertices
+            pb = reg[b].stages["projected"] if stage == "coarse" else reg[b].vertices
+            err, ok = carried_error(pa, pb, faces[a], faces[b], f)
+            e = err[ok]
+            on_a = float(ok.double().mean())
+            rows[f"{a}-{b}"] = (float(e.median()), float(e.quantile(0.9)), on_a)
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--pairs", default="f18-m66,f46-m36,f66-m18")
+    parser.add_argument("--faces", default="all", help="comma-separated names, or all")
     parser.add_argument("--method", default="cpd_lb")
     parser.add_argument("--resolution", type=int, default=24)
-    parser.add_argument("--crop", type=float, default=15.0, help="mm around the placed template")
+    parser.add_argument("--crop", type=float, default=15.0, help="mm around the moved template")
     args = parser.parse_args()
     if not DATA.exists():
         raise SystemExit(f"no real faces at {DATA}")
     torch.set_num_threads(2)
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     faces = load_faces()
-    f = faces["triangles"]
+    names = [n for n in faces if n != "triangles"] if args.faces == "all" else args.faces.split(",")
     v, t, lms = face_template(args.resolution)
     tip = lms["pronasale"]
-    print(f"face template {v.shape[0]} vertices; faces 30204 vertices; load average {load:.1f}")
-    print("| pair | stage | median (mm) | p90 (mm) | vertices on A | time A + B (s) |")
-    print("|---|---|---|---|---|---|")
-    for pair in args.pairs.split(","):
-        a, b = pair.split("-")
-        ra, ta = register_face(v, t, tip, faces[a], f, args.method, args.crop)
-        rb, tb = register_face(v, t, tip, faces[b], f, args.method, args.crop)
-        for stage in ("projected", "fine"):
-            pa = ra.stages["projected"] if stage == "projected" else ra.vertices
-            pb = rb.stages["projected"] if stage == "projected" else rb.vertices
-            err, ok = carried_error(pa, pb, faces[a], faces[b], f)
-            e = err[ok]
-            print(
-                f"| {a} → {b} | {args.method}{'+fine' if stage == 'fine' else ''} | "
-                f"{float(e.median()):.2f} | {float(e.quantile(0.9)):.2f} | "
-                f"{int(ok.sum())} / {ok.numel()} | {ta + tb:.1f} |",
-                flush=True,
-            )
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"face template {v.shape[0]} vertices; faces 30204 vertices; method {args.method} "
+          f"+ fine; load average {load:.1f} (times are pessimistic)")  # fmt: skip
+    reg, secs = {}, []
+    for n in names:
+        reg[n], dt = register_face(v, t, tip, faces[n], faces["triangles"], args.method, args.crop)
+        secs.append(dt)
+        qc = reg[n].qc
+        print(f"  {n}: {dt:.1f} s, two-sided p95 {qc['scan_to_surface_p95']:.2f} / "
+              f"{qc['template_to_scan_p95']:.2f} mm, QC passed {qc['passed']}",
+              flush=True)  # fmt: skip
+    print(f"registration: median {np.median(secs):.1f} s a face")
+    for stage in ("coarse", "fine"):
+        rows = _pair_rows(faces, reg, names, stage)
+        label = args.method + ("+fine" if stage == "fine" else "")
+        print(f"\n{label}: pairs {len(rows)}")
+        print("| pair | median (mm) | p90 (mm) | vertices on A |")
+        print("|---|---|---|---|")
+        for p in NAMED_PAIRS:
+            if p in rows:
+                med, p90, on = rows[p]
+                print(f"| {p.replace('-', ' → ')} | {med:.2f} | {p90:.2f} | {100 * on:.0f} % |")
+        med = np.array([r[0] for r in rows.values()])
+        p90 = np.array([r[1] for r in rows.values()])
+        worst = max(rows, key=lambda k: rows[k][0])
+        print(f"| all {len(rows)} ordered pairs: median of medians | {np.median(med):.2f} | "
+              f"{np.median(p90):.2f} | |")  # fmt: skip
+        print(f"| p90 over pairs | {np.percentile(med, 90):.2f} | {np.percentile(p90, 90):.2f} | |")
+        print(f"| worst pair ({worst.replace('-', ' → ')}) | {rows[worst][0]:.2f} | "
+              f"{rows[worst][1]:.2f} | |")  # fmt: skip
+        print(f"pairs meeting median ≤ 1.5 mm: {int((med <= 1.5).sum())} / {med.size}; "
+              f"p90 ≤ 3 mm: {int((p90 <= 3).sum())} / {p90.size}; "
+              f"both: {int(((med <= 1.5) & (p90 <= 3)).sum())} / {med.size}")
 
 
 if __name__ == "__main__":

@@ -47,6 +47,12 @@ _SIZE_RANGE = (0.3, 2.0)
 # Scan points farther from the placed template than this many template RMS radii are outliers
 # for the score (holes, stray points, the parts of the scan the template does not cover).
 _SCORE_CAP = 0.1
+# Scales a placement may take, template to scan (both in the same unit): a one-year-old's head is
+# about 0.75 of an adult template, a large adult's 1.15. Outside, ICP can shrink the template into
+# a corner of the scan or blow it up around it.
+_SCALE_RANGE = (0.6, 1.6)
+# Starts refined further must differ by at least this rotation (degrees).
+_MIN_ANGLE = 30.0
 
 
 class Placement(NamedTuple):
@@ -232,30 +238,64 @@ def _search(
 ) -> list[tuple[float, torch.Tensor, torch.Tensor]]:
     """Each rotation's best translation (s = 1) with the scan's symmetry plane on the
     template's: the scan's plane centre slides over a grid in the template's plane (a part of a
-    head need not sit at the head's centre). Returns (score, R, t) per rotation."""
-    r = torch.arange(-reach, reach + step / 2, step, dtype=torch.float64)
-    grid = torch.cartesian_prod(r, r)
-    offsets = grid[:, :1] * f_tpl[:, 1] + grid[:, 1:] * f_tpl[:, 2]  # (G, 3) in the plane
+    head need not sit at the head's centre), coarse first (spacing ``2 * step``), then finer
+    (``step / 2``) round each rotation's best coarse offset. Returns (score, R, t) per rotation.
+    """
+    a1, a2 = f_tpl[:, 1].numpy(), f_tpl[:, 2].numpy()
+
+    def plane(r: torch.Tensor) -> np.ndarray:
+        g = torch.cartesian_prod(r, r).numpy()
+        return g[:, :1] * a1 + g[:, 1:] * a2  # (G, 3) offsets in the template's plane
+
+    coarse = plane(torch.arange(-reach, reach + step, 2 * step, dtype=torch.float64))
+    fine = plane(torch.linspace(-step, step, 5, dtype=torch.float64))
     out = []
-    off = offsets.numpy()[:, None]
     for R in rotations:
         q = ((scan - c_scan) @ R + c_tpl).numpy()  # (P, 3): the scan in the template's frame
-        cost = field(q[None] + off).mean(1)  # (G,)
+        cost = field(q[None] + coarse[:, None]).mean(1)  # (G,)
+        around = coarse[int(cost.argmin())] + fine
+        cost = field(q[None] + around[:, None]).mean(1)
         k = int(cost.argmin())
-        out.append((float(cost[k]), R, c_scan - (c_tpl + offsets[k]) @ R.T))
+        t = c_scan - (c_tpl + torch.from_numpy(around[k])) @ R.T
+        out.append((float(cost[k]), R, t))
     return out
 
 
 def _score(
     tpl_tree: cKDTree, scan: torch.Tensor, R: torch.Tensor, s: float, t: torch.Tensor, cap: float
 ) -> float:
+    """Mean distance from the scan's points to the placed template, each capped at ``cap``.
+
+    The cap is in the scan's unit, the same for every candidate: a cap that shrank with the
+    template would reward a small template (every scan point beyond reach costs less).
+    """
     q = (scan - t) @ R / s
     d, _ = tpl_tree.query(q.numpy())
-    return float(torch.from_numpy(d).clamp(max=cap).mean()) * s
+    return float(np.minimum(d * s, cap).mean())
+
+
+def _angle(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Angle of the rotation between two rotations, in degrees."""
+    cos = (float(torch.trace(a.T @ b)) - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, cos))))
+
+
+def _diverse(cands: list, k: int, min_angle: float) -> list:
+    """The first ``k`` of the ranked candidates ``(score, R, ...)`` whose rotations lie at least
+    ``min_angle`` degrees from every earlier pick: the runners-up of one pose are near copies
+    of it, and a flipped pose must keep its chance to be refined."""
+    out: list = []
+    for c in cands:
+        if all(_angle(c[1], o[1]) >= min_angle for o in out):
+            out.append(c)
+            if len(out) == k:
+                break
+    return out
 
 
 def _umeyama(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
-    """Least-squares similarity ``b ≈ s a Rᵀ + t`` of paired (K, 3) points (Umeyama 1991)."""
+    """Least-squares similarity ``b ≈ s a Rᵀ + t`` of paired (K, 3) points (Umeyama 1991), with
+    the scale held in :data:`_SCALE_RANGE` (and the translation refitted for the held scale)."""
     ma, mb = a.mean(0), b.mean(0)
     ac, bc = a - ma, b - mb
     u, sv, vt = np.linalg.svd(bc.T @ ac)
@@ -263,6 +303,7 @@ def _umeyama(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float, np.ndarra
     d[2] = np.sign(np.linalg.det(u @ vt)) or 1.0
     R = (u * d) @ vt
     s = float((sv * d).sum() / max((ac * ac).sum(), 1e-300))
+    s = min(max(s, _SCALE_RANGE[0]), _SCALE_RANGE[1])
     return R, s, mb - s * ma @ R.T
 
 
@@ -359,25 +400,28 @@ def place(
 
     # Every start: its best translation on a coarse grid (distance field), then a short ICP, at
     # the template's own size — the scan is in the template's unit, and a size ratio misleads
-    # for part of a head.
-    tried = []
+    # for part of a head. Only distinct rotations go on: the best starts of one pose are its
+    # neighbours on the grid of turns, and the right pose may rank below a flipped one here.
     found = []
     for f_scan, c_scan, _ in scan_frames:
         found += _search(field, x_g, c_scan, f_tpl, c_tpl, _starts(f_tpl, f_scan, turns),
                          radius / 8, 1.2 * radius)  # fmt: skip
     found.sort(key=lambda c: c[0])
-    for _, R0, t0 in found[: 2 * keep]:
+    tried = []
+    for _, R0, t0 in _diverse(found, 3 * keep, _MIN_ANGLE):
         R, s, t = _icp(tree, tpl, x_s, R0, 1.0, t0, icp_steps)
         tried.append((_score(tree, x_s, R, s, t, cap), R, s, t))
     tried.sort(key=lambda c: c[0])
-    # The best few: ICP alone, and CPD then ICP (CPD's wider basin suits whole heads; on part of
-    # a head it drifts, and the ICP after it takes that back). The lowest score wins.
+    # The best few distinct poses: ICP alone, and CPD then ICP (CPD's wider basin suits whole
+    # heads; on part of a head it drifts, and the ICP after it takes that back), each scored on
+    # the final points. The lowest score wins.
     best = None
-    for _, R, s, t in tried[:keep]:
+    for _, R, s, t in _diverse(tried, keep, _MIN_ANGLE / 2):
         sigma2 = max(_score(tree, x_s, R, s, t, float("inf")) ** 2, (0.02 * radius) ** 2)
         res = cpd.rigid(tpl_s, x_s, w=w, scale=True, max_iter=iterations, sigma2=sigma2,
                         init=(R, s, t))  # fmt: skip
-        for R1, s1, t1 in ((R, s, t), (res.R.double(), float(res.s), res.t.double())):
+        s_cpd = min(max(float(res.s), _SCALE_RANGE[0]), _SCALE_RANGE[1])
+        for R1, s1, t1 in ((R, s, t), (res.R.double(), s_cpd, res.t.double())):
             R1, s1, t1 = _icp(tree, tpl, x_s, R1, s1, t1, final_steps)
             score = _score(tree, x_f, R1, s1, t1, cap)
             if best is None or score < best[0]:
