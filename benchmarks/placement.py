@@ -1,5 +1,6 @@
-"""Landmark-free placement in any pose: success rate and time over fresh synthetic scans, and the
-recovered rotation on real faces.
+"""Landmark-free placement in any pose: success rate, time, and the rotation on real faces.
+
+Success rate and time over fresh synthetic scans, and the recovered rotation on real faces.
 
     python benchmarks/placement.py                 # 200 full heads + 200 face-only scans
     python benchmarks/placement.py --n 20          # fewer scans
@@ -67,8 +68,10 @@ def _peer(tpl: torch.Tensor, x: torch.Tensor, seed: int):
 
 
 def _refined_oracle(v, x, R0, s0, t0):
-    """The placement's own final refinement (trimmed ICP) started from the oracle similarity:
-    the pose the search should find, with the subject's shape difference left in."""
+    """Run the placement's own final refinement (trimmed ICP) from the oracle similarity.
+
+    This is the pose the search should find, with the subject's shape difference left in.
+    """
     tree = cKDTree(v.numpy())
     R, s, t = placement._icp(tree, v, x, R0.double(), float(s0), t0.double(), 40, keep=0.9)
     return R, s, t
@@ -150,6 +153,7 @@ def synthetic(n: int, resolution: int, kinds: list[str], peer: int, verbose: boo
 
 
 def real(rotations: int, resolution: int) -> None:
+    """Place the template on each real face turned by random rotations; print the angle errors."""
     path = REAL / "facefuns_composites.npz"
     if not path.exists():
         print(f"real faces: {path} not found, skipped")
@@ -178,6 +182,7 @@ def real(rotations: int, resolution: int) -> None:
 
 
 def main() -> None:
+    """Run the benchmark."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=200, help="scans of each kind")
     ap.add_argument("--resolution", type=int, default=16, help="template resolution")

@@ -91,8 +91,10 @@ def register_face(vertices, triangles, tip, scan_v, scan_f, method, crop, fine=T
 
 
 def carried_error(on_a: torch.Tensor, on_b: torch.Tensor, face_a, face_b, triangles):
-    """Per template vertex: |position on B − its A position carried to B|, and the mask of
-    vertices that landed on A (within 1 mm)."""
+    """Measure per template vertex |position on B − its A position carried to B|.
+
+    Returns the (V',) errors and the (V',) mask of vertices that landed on A (within 1 mm).
+    """
     from torchcranio.geometry import point_to_surface
 
     proj = point_to_surface(on_a, face_a, triangles)
@@ -118,6 +120,7 @@ def _pair_rows(faces, reg, names, stage):
 
 
 def main() -> None:
+    """Run the benchmark."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--faces", default="all", help="comma-separated names, or all")
     parser.add_argument("--method", default="cpd_lb")

@@ -11,15 +11,21 @@ the right pose only when the scan is already roughly upright and facing the temp
 2. A start maps the template's frame onto the scan's with the normals matched (either sign) and a
    rotation about the normal (``turns`` steps): the normal fixes two rotational degrees of
    freedom, the steps sample the third, so the starts cover every orientation.
-3. Each start gets its best translation on a grid, with the two symmetry planes kept together
-   (a face-only scan sits at the template's face, not at its centre), scored by a tabulated
-   distance field of the template; the best starts are refined by a short one-sided similarity
-   ICP (scan → template, trimmed), the best of those by a similarity CPD
+3. Each start gets its best translation on a grid, coarse then finer, with the two symmetry
+   planes kept together (a face-only scan sits at the template's face, not at its centre),
+   scored by a tabulated distance field of the template. The best starts whose rotations differ
+   by at least 30° are refined by a short one-sided similarity ICP (scan → template, trimmed):
+   the runners-up of one pose are its neighbours on the grid of turns, and keeping only those
+   once dropped the right pose of a face that a flipped pose outranked before refinement. The
+   best distinct poses of those get a similarity CPD
    (:func:`torchcranio.registration.cpd.rigid`, the template as the mixture and the scan as the
-   data, with an outlier weight) and a longer ICP.
-4. Every refined start is scored by the robust mean distance from the scan's points to the placed
-   template — one-sided, so that template parts that the scan does not cover (the cranium of a
-   face-only scan) cost nothing — and the lowest score wins.
+   data, with an outlier weight) and a longer ICP, and a longer ICP alone.
+4. Every refined start is scored by the mean distance from the scan's points to the placed
+   template, each distance capped at a tenth of the template's RMS radius — one-sided, so that
+   template parts that the scan does not cover (the cranium of a face-only scan) cost nothing —
+   and the lowest score wins. The cap is in the scan's unit for every candidate, and the scale
+   is held in 0.6–1.6: a cap that shrank with the template, or a free scale, let a shrunken
+   template in a corner of the scan win.
 
 :func:`unit_factor` reads a scan's length unit from its size against the template's (both are
 heads: a scan in metres is a thousand times smaller) and returns the factor to millimetres.
@@ -61,7 +67,8 @@ class Placement(NamedTuple):
     Attributes:
         R: (3, 3) rotation (det +1). s: () scale. t: (3,) translation, scan units.
         score: robust mean distance from the scan's points to the placed template, scan units
-            (each distance capped at a tenth of the template's RMS radius); lower is better.
+            (each distance capped at a tenth of the template's RMS radius, in scan units);
+            lower is better.
     """
 
     R: torch.Tensor
@@ -124,9 +131,12 @@ def unit_factor(template: Any, scan: Any, units: str | None = None, name: str = 
 def _mirror_plane(
     p: torch.Tensor, tree: cKDTree, normal: torch.Tensor, iters: int
 ) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """Refine a mirror plane by ICP: reflect, pair each point with the nearest point to its
-    mirror image, fit the plane of those pairs in closed form (as in
-    :mod:`torchcranio.symmetry.plane`, eq. 5.25). Returns (normal, centre, median residual)."""
+    """Refine a mirror plane by ICP.
+
+    Reflect, pair each point with the nearest point to its mirror image, fit the plane of those
+    pairs in closed form (as in :mod:`torchcranio.symmetry.plane`, eq. 5.25). Returns (normal,
+    centre, median residual).
+    """
     n = normal / normal.norm()
     c = p.mean(0)
     for _ in range(iters + 1):
@@ -150,8 +160,10 @@ def _mirror_plane(
 def _candidate_frames(
     p: torch.Tensor, iters: int
 ) -> list[tuple[torch.Tensor, torch.Tensor, float]]:
-    """One frame per principal axis taken as the mirror normal (refined by mirror ICP), sorted
-    by mirror residual: ``(F, centre, residual)``."""
+    """Give one frame per principal axis taken as the mirror normal, best mirror first.
+
+    Each normal is refined by mirror ICP; returns ``(F, centre, residual)`` sorted by residual.
+    """
     centred = p - p.mean(0)
     axes = torch.linalg.eigh(centred.T @ centred).eigenvectors  # ascending spread
     tree = cKDTree(p.numpy())
@@ -191,8 +203,10 @@ def _about_x(angle: float) -> torch.Tensor:
 
 
 def _starts(f_tpl: torch.Tensor, f_scan: torch.Tensor, turns: int) -> list[torch.Tensor]:
-    """Rotations taking the template's symmetry normal to ± the scan's, at ``turns`` angles about
-    it: ``F_scan · flip · Rx(θ) · F_tplᵀ``."""
+    """Give the rotations taking the template's symmetry normal to ± the scan's.
+
+    ``turns`` angles about the normal each: ``F_scan · flip · Rx(θ) · F_tplᵀ``.
+    """
     flip = torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))  # x → −x, det +1
     out = []
     for f in (torch.eye(3, dtype=torch.float64), flip):
@@ -202,9 +216,11 @@ def _starts(f_tpl: torch.Tensor, f_scan: torch.Tensor, turns: int) -> list[torch
 
 
 class _DistanceField:
-    """Distance from any point to the nearest template vertex, tabulated on a voxel grid (a
-    coarse search evaluates it at millions of points) and capped at ``cap``; the grid reaches
-    two caps beyond the template, so a point outside it reads the cap."""
+    """Distance from any point to the nearest template vertex, tabulated on a voxel grid.
+
+    A coarse search evaluates it at millions of points. Distances are capped at ``cap``; the
+    grid reaches two caps beyond the template, so a point outside it reads the cap.
+    """
 
     def __init__(self, tpl: torch.Tensor, voxel: float, cap: float) -> None:
         from scipy.ndimage import distance_transform_edt
@@ -236,8 +252,9 @@ def _search(
     step: float,
     reach: float,
 ) -> list[tuple[float, torch.Tensor, torch.Tensor]]:
-    """Each rotation's best translation (s = 1) with the scan's symmetry plane on the
-    template's: the scan's plane centre slides over a grid in the template's plane (a part of a
+    """Find each rotation's best translation (s = 1), the scan's symmetry plane on the template's.
+
+    The scan's plane centre slides over a grid in the template's plane (a part of a
     head need not sit at the head's centre), coarse first (spacing ``2 * step``), then finer
     (``step / 2``) round each rotation's best coarse offset. Returns (score, R, t) per rotation.
     """
@@ -281,9 +298,11 @@ def _angle(a: torch.Tensor, b: torch.Tensor) -> float:
 
 
 def _diverse(cands: list, k: int, min_angle: float) -> list:
-    """The first ``k`` of the ranked candidates ``(score, R, ...)`` whose rotations lie at least
-    ``min_angle`` degrees from every earlier pick: the runners-up of one pose are near copies
-    of it, and a flipped pose must keep its chance to be refined."""
+    """Pick the first ``k`` ranked candidates ``(score, R, ...)`` with distinct rotations.
+
+    Each pick lies at least ``min_angle`` degrees from every earlier one: the runners-up of one
+    pose are near copies of it, and a flipped pose must keep its chance to be refined.
+    """
     out: list = []
     for c in cands:
         if all(_angle(c[1], o[1]) >= min_angle for o in out):
@@ -294,8 +313,11 @@ def _diverse(cands: list, k: int, min_angle: float) -> list:
 
 
 def _umeyama(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
-    """Least-squares similarity ``b ≈ s a Rᵀ + t`` of paired (K, 3) points (Umeyama 1991), with
-    the scale held in :data:`_SCALE_RANGE` (and the translation refitted for the held scale)."""
+    """Fit the least-squares similarity ``b ≈ s a Rᵀ + t`` of paired (K, 3) points.
+
+    Closed form (Umeyama 1991), with the scale held in :data:`_SCALE_RANGE` and the translation
+    refitted for the held scale.
+    """
     ma, mb = a.mean(0), b.mean(0)
     ac, bc = a - ma, b - mb
     u, sv, vt = np.linalg.svd(bc.T @ ac)
@@ -317,9 +339,12 @@ def _icp(
     steps: int,
     keep: float = 0.8,
 ) -> tuple[torch.Tensor, float, torch.Tensor]:
-    """Trimmed similarity ICP, one-sided: each scan point is paired with its nearest template
-    vertex, the worst ``1 - keep`` of the pairs are dropped (parts of the scan the template does
-    not cover), and the similarity is refitted in closed form (Umeyama)."""
+    """Refine a similarity by trimmed one-sided ICP.
+
+    Each scan point is paired with its nearest template vertex, the worst ``1 - keep`` of the
+    pairs are dropped (parts of the scan the template does not cover), and the similarity is
+    refitted in closed form (Umeyama).
+    """
     p, x = tpl.numpy(), scan.numpy()
     Rn, tn = R.numpy(), t.numpy()
     n_keep = max(3, int(keep * x.shape[0]))
@@ -356,7 +381,8 @@ def place(
         max_points: scan points (and template points for CPD) that the starts use.
         final_points: scan points the final refinement uses.
         iterations: EM iteration cap of each refined start's CPD.
-        icp_steps, final_steps: ICP steps per start, and per refined start.
+        icp_steps: ICP steps per start.
+        final_steps: ICP steps per refined start.
         w: CPD's uniform outlier weight in [0, 1): the share of scan points the template need not
             explain.
         seed: seed of the subsampling.
