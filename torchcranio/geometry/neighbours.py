@@ -52,11 +52,13 @@ class Neighbours(NamedTuple):
 class MutualNeighbours(NamedTuple):
     """Mutual nearest neighbours from ``a`` to ``b``.
 
-    mask: (B, M) bool, True where ``a[i]`` and ``b[index[i]]`` are each other's nearest neighbour
-        (and closer than ``max_distance`` when one was given).
-    index: (B, M) int64, nearest point of ``b`` for every point of ``a``.
-    distance: (B, M) distance from ``a[i]`` to ``b[index[i]]``.
     Unbatched inputs give unbatched fields. Pairs: ``i = mask.nonzero()[:, 0]; j = index[i]``.
+
+    Attributes:
+        mask: (B, M) bool, True where ``a[i]`` and ``b[index[i]]`` are each other's nearest
+            neighbour (and closer than ``max_distance`` when one was given).
+        index: (B, M) int64, nearest point of ``b`` for every point of ``a``.
+        distance: (B, M) distance from ``a[i]`` to ``b[index[i]]``.
     """
 
     mask: torch.Tensor
@@ -188,6 +190,7 @@ class NearestNeighbourIndex:
 
     @property
     def n_points(self) -> int:
+        """Number of indexed points N per set."""
         return int(self.points.shape[1])
 
     def query(self, query: Any, k: int = 1) -> Neighbours:
@@ -203,8 +206,10 @@ class NearestNeighbourIndex:
 def mutual_nearest_neighbours(
     a: Any, b: Any, max_distance: float | None = None, method: str = "auto"
 ) -> MutualNeighbours:
-    """Pairs ``(i, j)`` where ``b[j]`` is the nearest point to ``a[i]`` and ``a[i]`` the nearest
-    point to ``b[j]`` (thesis §4.3.3, the position constraints of eq. 4.4).
+    """Mutual nearest-neighbour pairs ``(i, j)`` of ``a`` and ``b``.
+
+    ``b[j]`` is the nearest point to ``a[i]`` and ``a[i]`` the nearest point to ``b[j]`` (thesis
+    §4.3.3, the position constraints of eq. 4.4).
 
     Args:
         a: (M, D) or (B, M, D) float tensor (e.g. the deformed template's vertices).
