@@ -93,8 +93,13 @@ def _row(kind: str, method: str, r: dict[str, list[float]], oracle: list[float])
             f"{statistics.median(r['t']):.2f} |")  # fmt: skip
 
 
-def synthetic(n: int, resolution: int, kinds: list[str], peer: int, verbose: bool) -> None:
-    """Place the template on ``n`` fresh scans of each kind, print the success table."""
+def synthetic(
+    n: int, resolution: int, kinds: list[str], peer: int, verbose: bool, budget: float
+) -> None:
+    """Place the template on ``n`` fresh scans of each kind, print the success table.
+
+    A kind stops early, with the table over the scans done, after ``budget`` seconds.
+    """
     tpl = head_template(resolution)
     v = tpl.vertices.double()
     names = list(tpl.landmarks)
@@ -113,7 +118,11 @@ def synthetic(n: int, resolution: int, kinds: list[str], peer: int, verbose: boo
             for m in ("placement", "cpd from identity")
         }
         oracle = []
+        start = time.perf_counter()
         for i in range(n):
+            if time.perf_counter() - start > budget:
+                print(f"  {kind}: time budget spent after {i} scans")
+                break
             sc = scan(pop.vertices[i], seed=FRESH + i, partial=None if kind == "full" else "face",
                       template=tpl, atlas_size=0)  # fmt: skip
             rot, shift = _pose(i)
@@ -190,11 +199,13 @@ def main() -> None:
     ap.add_argument("--kinds", default="full,face", help="scan kinds: full, face")
     ap.add_argument("--peer", type=int, default=50, help="scans of each kind the peer runs on")
     ap.add_argument("--verbose", action="store_true", help="one line per scan")
+    ap.add_argument("--budget", type=float, default=float("inf"), help="seconds per kind")
     args = ap.parse_args()
     torch.set_num_threads(1)
     print("torch threads: 1 (the machine may be loaded: compare times within this run only)")
     if args.n:
-        synthetic(args.n, args.resolution, args.kinds.split(","), args.peer, args.verbose)
+        synthetic(args.n, args.resolution, args.kinds.split(","), args.peer, args.verbose,
+                  args.budget)
     if args.real:
         real(args.real, args.resolution)
 

@@ -160,22 +160,34 @@ def _mirror_plane(
 def _candidate_frames(
     p: torch.Tensor, iters: int
 ) -> list[tuple[torch.Tensor, torch.Tensor, float]]:
-    """Give one frame per principal axis taken as the mirror normal, best mirror first.
+    """Give the three best distinct mirror planes as frames, best mirror first.
 
-    Each normal is refined by mirror ICP; returns ``(F, centre, residual)`` sorted by residual.
+    A symmetric shape's mirror normal is one of its principal axes, but when two axes have
+    nearly equal spread (a face-only scan can be as tall as it is wide) the computed axes mix
+    and the normal lies between them. So the candidate normals are the three principal axes and
+    the six diagonals between pairs of them, each refined by mirror ICP; the three refined
+    normals with the lowest residuals that differ by more than 15° are kept. Returns
+    ``(F, centre, residual)`` per plane, sorted by residual.
     """
     centred = p - p.mean(0)
     axes = torch.linalg.eigh(centred.T @ centred).eigenvectors  # ascending spread
     tree = cKDTree(p.numpy())
-    out = []
-    for k in range(3):
-        n, c, res = _mirror_plane(p, tree, axes[:, k], iters)
+    starts = [axes[:, k] for k in range(3)]
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        starts += [(axes[:, i] + sign * axes[:, j]) / math.sqrt(2) for sign in (1.0, -1.0)]
+    planes = sorted((_mirror_plane(p, tree, n0, iters) for n0 in starts), key=lambda f: f[2])
+    out: list[tuple[torch.Tensor, torch.Tensor, float]] = []
+    for n, c, res in planes:
+        if any(abs(float(n @ f[:, 0])) > math.cos(math.radians(15)) for f, _, _ in out):
+            continue
         inplane = centred - (centred @ n)[:, None] * n
         a2 = torch.linalg.eigh(inplane.T @ inplane).eigenvectors[:, -1]
         a2 = a2 - (a2 @ n) * n
         a2 = a2 / a2.norm()
         out.append((torch.stack([n, a2, torch.linalg.cross(n, a2)], dim=1), c, res))
-    return sorted(out, key=lambda f: f[2])
+        if len(out) == 3:
+            break
+    return out
 
 
 def symmetry_frame(points: Any, iters: int = 8) -> tuple[torch.Tensor, torch.Tensor, float]:
