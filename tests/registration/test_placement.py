@@ -111,3 +111,13 @@ def test_register_converts_a_scan_in_metres(tpl):
     kw["scan_landmarks"] = {n: torch.as_tensor(p) / 50 for n, p in sc.landmarks.items()}
     with pytest.raises(UnitsError, match="fits no unit"):
         register(tpl, sc.vertices / 50, template_landmarks=tpl_lms, **kw)
+
+
+@pytest.mark.parametrize("seed", [4, 9])
+def test_symmetry_frame_of_a_face_only_scan(tpl, seed):
+    # A face-only scan can be as tall as it is wide: its principal axes then mix and the mirror
+    # normal lies between two of them. The diagonal candidates still find it.
+    x, _, _, rot = _posed(tpl, seed, partial="face")
+    frame, _, residual = symmetry_frame(x)
+    assert abs(float(frame[:, 0] @ rot[:, 0])) > 0.99
+    assert residual < 3.0

@@ -129,36 +129,33 @@ def unit_factor(template: Any, scan: Any, units: str | None = None, name: str = 
 
 
 def _mirror_plane(
-    p: torch.Tensor, tree: cKDTree, normal: torch.Tensor, iters: int
-) -> tuple[torch.Tensor, torch.Tensor, float]:
+    p: np.ndarray, tree: cKDTree, normal: np.ndarray, iters: int
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Refine a mirror plane by ICP.
 
     Reflect, pair each point with the nearest point to its mirror image, fit the plane of those
     pairs in closed form (as in :mod:`torchcranio.symmetry.plane`, eq. 5.25). Returns (normal,
-    centre, median residual).
+    centre, median residual). In numpy: many tiny steps, which torch's thread pool slows down.
     """
-    n = normal / normal.norm()
+    n = normal / np.linalg.norm(normal)
     c = p.mean(0)
-    for _ in range(iters + 1):
+    for step in range(iters + 1):
         mirrored = p - 2.0 * ((p - c) @ n)[:, None] * n
-        dist, idx = tree.query(mirrored.numpy())
-        dist = torch.from_numpy(dist)
-        if _ == iters:
+        dist, idx = tree.query(mirrored)
+        if step == iters:
             break
-        keep = dist <= 2.5 * dist.median() + 1e-12
-        a, b = p[keep], p[torch.from_numpy(idx)[keep]]
+        keep = dist <= 2.5 * np.median(dist) + 1e-12
+        a, b = p[keep], p[idx[keep]]
         mid, diff = (a + b) / 2, a - b
         mid_c = mid - mid.mean(0)
-        diff_c = diff
-        m = 4 * mid_c.T @ mid_c - diff_c.T @ diff_c
-        new = torch.linalg.eigh(m).eigenvectors[:, 0]
+        new = np.linalg.eigh(4 * mid_c.T @ mid_c - diff.T @ diff)[1][:, 0]
         n = new if float(new @ n) >= 0 else -new
         c = mid.mean(0)
-    return n, c, float(dist.median())
+    return n, c, float(np.median(dist))
 
 
 def _candidate_frames(
-    p: torch.Tensor, iters: int
+    points: torch.Tensor, iters: int
 ) -> list[tuple[torch.Tensor, torch.Tensor, float]]:
     """Give the three best distinct mirror planes as frames, best mirror first.
 
@@ -169,22 +166,24 @@ def _candidate_frames(
     normals with the lowest residuals that differ by more than 15° are kept. Returns
     ``(F, centre, residual)`` per plane, sorted by residual.
     """
+    p = points.numpy()
     centred = p - p.mean(0)
-    axes = torch.linalg.eigh(centred.T @ centred).eigenvectors  # ascending spread
-    tree = cKDTree(p.numpy())
+    axes = np.linalg.eigh(centred.T @ centred)[1]  # ascending spread
+    tree = cKDTree(p)
     starts = [axes[:, k] for k in range(3)]
     for i, j in ((0, 1), (0, 2), (1, 2)):
         starts += [(axes[:, i] + sign * axes[:, j]) / math.sqrt(2) for sign in (1.0, -1.0)]
     planes = sorted((_mirror_plane(p, tree, n0, iters) for n0 in starts), key=lambda f: f[2])
     out: list[tuple[torch.Tensor, torch.Tensor, float]] = []
     for n, c, res in planes:
-        if any(abs(float(n @ f[:, 0])) > math.cos(math.radians(15)) for f, _, _ in out):
+        if any(abs(float(n @ f[:, 0].numpy())) > math.cos(math.radians(15)) for f, _, _ in out):
             continue
         inplane = centred - (centred @ n)[:, None] * n
-        a2 = torch.linalg.eigh(inplane.T @ inplane).eigenvectors[:, -1]
+        a2 = np.linalg.eigh(inplane.T @ inplane)[1][:, -1]
         a2 = a2 - (a2 @ n) * n
-        a2 = a2 / a2.norm()
-        out.append((torch.stack([n, a2, torch.linalg.cross(n, a2)], dim=1), c, res))
+        a2 = a2 / np.linalg.norm(a2)
+        frame = np.stack([n, a2, np.cross(n, a2)], axis=1)
+        out.append((torch.from_numpy(frame), torch.from_numpy(c), res))
         if len(out) == 3:
             break
     return out
