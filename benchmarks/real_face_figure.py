@@ -35,6 +35,7 @@ def main() -> None:
     parser.add_argument("--face", default="m18")
     parser.add_argument("--vmax", type=float, default=2.0, help="top of the colour scale, mm")
     parser.add_argument("--size", type=int, default=320)
+    parser.add_argument("--fill", default="template", help="register's fill: template or none")
     parser.add_argument("--out", default=str(HERE.parent / "docs/images/real_face_distance.png"))
     args = parser.parse_args()
     from _figures import save_small_png
@@ -45,12 +46,13 @@ def main() -> None:
     bench = _bench()
     if not bench.DATA.exists():
         raise SystemExit(f"no real faces at {bench.DATA}")
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)  # small solves: threads only contend on a loaded machine
     faces = bench.load_faces()
     v, t, lms = bench.face_template(24)
     tip = lms["pronasale"]
     scan_v, scan_f = faces[args.face], faces["triangles"]
-    res, seconds = bench.register_face(v, t, tip, scan_v, scan_f, "cpd_lb", 15.0)
+    fill = None if args.fill == "none" else args.fill
+    res, seconds = bench.register_face(v, t, tip, scan_v, scan_f, "cpd_lb", 15.0, fill=fill)
     _, pts, tri = bench.crop_scan(v, tip, scan_v, scan_f, 15.0)
     err = scan_to_surface_error(pts, res.vertices, t, observed=res.observed)
     d, ok = err.distance, err.counted

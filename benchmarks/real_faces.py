@@ -80,13 +80,19 @@ def crop_scan(vertices, tip, scan_v, scan_f, crop):
     return moved, scan_v[keep], new[scan_f[keep[scan_f].all(1)]]
 
 
-def register_face(vertices, triangles, tip, scan_v, scan_f, method, crop, fine=True):
-    """Register the face template to one face (landmark-free); returns the result and seconds."""
+def register_face(
+    vertices, triangles, tip, scan_v, scan_f, method, crop, fine=True, fill="template"
+):
+    """Register the face template to one face (landmark-free); returns the result and seconds.
+
+    ``fill=None`` fits every template vertex to the scan: the cropped scan covers the whole face
+    template, so no vertex needs the partial-scan fill.
+    """
     from torchcranio.registration import register
 
     start = time.perf_counter()
     moved, pts, tri = crop_scan(vertices, tip, scan_v, scan_f, crop)
-    res = register((moved, triangles), (pts, tri), method=method, fine=fine)
+    res = register((moved, triangles), (pts, tri), method=method, fine=fine, fill=fill)
     return res, time.perf_counter() - start
 
 
@@ -126,20 +132,23 @@ def main() -> None:
     parser.add_argument("--method", default="cpd_lb")
     parser.add_argument("--resolution", type=int, default=24)
     parser.add_argument("--crop", type=float, default=15.0, help="mm around the moved template")
+    parser.add_argument("--fill", default="template", help="register's fill: template or none")
     args = parser.parse_args()
+    fill = None if args.fill == "none" else args.fill
     if not DATA.exists():
         raise SystemExit(f"no real faces at {DATA}")
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)  # small solves: threads only contend on a loaded machine
     faces = load_faces()
     names = [n for n in faces if n != "triangles"] if args.faces == "all" else args.faces.split(",")
     v, t, lms = face_template(args.resolution)
     tip = lms["pronasale"]
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"face template {v.shape[0]} vertices; faces 30204 vertices; method {args.method} "
-          f"+ fine; load average {load:.1f} (times are pessimistic)")  # fmt: skip
+          f"+ fine, fill={fill}; load average {load:.1f} (times are pessimistic)")  # fmt: skip
     reg, secs = {}, []
     for n in names:
-        reg[n], dt = register_face(v, t, tip, faces[n], faces["triangles"], args.method, args.crop)
+        reg[n], dt = register_face(v, t, tip, faces[n], faces["triangles"], args.method, args.crop,
+                                   fill=fill)  # fmt: skip
         secs.append(dt)
         qc = reg[n].qc
         print(f"  {n}: {dt:.1f} s, two-sided p95 {qc['scan_to_surface_p95']:.2f} / "
