@@ -15,12 +15,14 @@ from pathlib import Path
 import pytest
 import torch
 
-BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "real_faces.py"
+ROOT = Path(__file__).resolve().parents[2]
+BENCH = ROOT / "benchmarks" / "real_faces.py"
+FACES = ROOT / ".." / "shared" / "data" / "real" / "facefuns_composites.npz"
 
 
 @pytest.fixture(scope="module")
-def bench(shared_dir):
-    path = shared_dir / "data" / "real" / "facefuns_composites.npz"
+def bench():
+    path = FACES
     if not path.exists():
         pytest.skip("no real faces in ../shared")
     spec = importlib.util.spec_from_file_location("real_faces", BENCH)
