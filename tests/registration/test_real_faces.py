@@ -63,8 +63,9 @@ def test_real_face_true_correspondence_error(bench):
     )
     fine, ok = mod.carried_error(ra.vertices, rb.vertices, faces["f66"], faces["m18"], f)
     assert float(ok.double().mean()) > 0.85  # measured 0.94
-    # Measured (f66 -> m18, resolution 24, landmark-free): median 2.21 -> 1.40 mm with the fine
-    # stage, p90 4.63 -> 2.47 mm: the targets of 1.5 / 3 mm are met on this pair.
+    # Measured (f66 -> m18, resolution 24, landmark-free): median 2.63 -> 1.41 mm with the fine
+    # stage, p90 5.02 -> 2.75 mm: the targets of 1.5 / 3 mm are met on this pair (on 27 of the
+    # 132 ordered pairs; benchmarks/real_faces.py).
     assert float(fine[ok].median()) <= 1.5
     assert float(fine[ok].quantile(0.9)) <= 3.0
     assert float(fine[ok].median()) < 0.8 * float(coarse[ok_c].median())
