@@ -11,15 +11,21 @@ the right pose only when the scan is already roughly upright and facing the temp
 2. A start maps the template's frame onto the scan's with the normals matched (either sign) and a
    rotation about the normal (``turns`` steps): the normal fixes two rotational degrees of
    freedom, the steps sample the third, so the starts cover every orientation.
-3. Each start gets its best translation on a grid, with the two symmetry planes kept together
-   (a face-only scan sits at the template's face, not at its centre), scored by a tabulated
-   distance field of the template; the best starts are refined by a short one-sided similarity
-   ICP (scan → template, trimmed), the best of those by a similarity CPD
+3. Each start gets its best translation on a grid, coarse then finer, with the two symmetry
+   planes kept together (a face-only scan sits at the template's face, not at its centre),
+   scored by a tabulated distance field of the template. The best starts whose rotations differ
+   by at least 30° are refined by a short one-sided similarity ICP (scan → template, trimmed):
+   the runners-up of one pose are its neighbours on the grid of turns, and keeping only those
+   once dropped the right pose of a face that a flipped pose outranked before refinement. The
+   best distinct poses of those get a similarity CPD
    (:func:`torchcranio.registration.cpd.rigid`, the template as the mixture and the scan as the
-   data, with an outlier weight) and a longer ICP.
-4. Every refined start is scored by the robust mean distance from the scan's points to the placed
-   template — one-sided, so that template parts that the scan does not cover (the cranium of a
-   face-only scan) cost nothing — and the lowest score wins.
+   data, with an outlier weight) and a longer ICP, and a longer ICP alone.
+4. Every refined start is scored by the mean distance from the scan's points to the placed
+   template, each distance capped at a tenth of the template's RMS radius — one-sided, so that
+   template parts that the scan does not cover (the cranium of a face-only scan) cost nothing —
+   and the lowest score wins. The cap is in the scan's unit for every candidate, and the scale
+   is held in 0.6–1.6: a cap that shrank with the template, or a free scale, let a shrunken
+   template in a corner of the scan win.
 
 :func:`unit_factor` reads a scan's length unit from its size against the template's (both are
 heads: a scan in metres is a thousand times smaller) and returns the factor to millimetres.
@@ -47,6 +53,12 @@ _SIZE_RANGE = (0.3, 2.0)
 # Scan points farther from the placed template than this many template RMS radii are outliers
 # for the score (holes, stray points, the parts of the scan the template does not cover).
 _SCORE_CAP = 0.1
+# Scales a placement may take, template to scan (both in the same unit): a one-year-old's head is
+# about 0.75 of an adult template, a large adult's 1.15. Outside, ICP can shrink the template into
+# a corner of the scan or blow it up around it.
+_SCALE_RANGE = (0.6, 1.6)
+# Starts refined further must differ by at least this rotation (degrees).
+_MIN_ANGLE = 30.0
 
 
 class Placement(NamedTuple):
@@ -55,7 +67,8 @@ class Placement(NamedTuple):
     Attributes:
         R: (3, 3) rotation (det +1). s: () scale. t: (3,) translation, scan units.
         score: robust mean distance from the scan's points to the placed template, scan units
-            (each distance capped at a tenth of the template's RMS radius); lower is better.
+            (each distance capped at a tenth of the template's RMS radius, in scan units);
+            lower is better.
     """
 
     R: torch.Tensor
@@ -116,53 +129,64 @@ def unit_factor(template: Any, scan: Any, units: str | None = None, name: str = 
 
 
 def _mirror_plane(
-    p: torch.Tensor, tree: cKDTree, normal: torch.Tensor, iters: int
-) -> tuple[torch.Tensor, torch.Tensor, float]:
+    p: np.ndarray, tree: cKDTree, normal: np.ndarray, iters: int
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Refine a mirror plane by ICP.
 
     Reflect, pair each point with the nearest point to its mirror image, fit the plane of those
     pairs in closed form (as in :mod:`torchcranio.symmetry.plane`, eq. 5.25). Returns (normal,
-    centre, median residual).
+    centre, median residual). In numpy: many tiny steps, which torch's thread pool slows down.
     """
-    n = normal / normal.norm()
+    n = normal / np.linalg.norm(normal)
     c = p.mean(0)
-    for _ in range(iters + 1):
+    for step in range(iters + 1):
         mirrored = p - 2.0 * ((p - c) @ n)[:, None] * n
-        dist, idx = tree.query(mirrored.numpy())
-        dist = torch.from_numpy(dist)
-        if _ == iters:
+        dist, idx = tree.query(mirrored)
+        if step == iters:
             break
-        keep = dist <= 2.5 * dist.median() + 1e-12
-        a, b = p[keep], p[torch.from_numpy(idx)[keep]]
+        keep = dist <= 2.5 * np.median(dist) + 1e-12
+        a, b = p[keep], p[idx[keep]]
         mid, diff = (a + b) / 2, a - b
         mid_c = mid - mid.mean(0)
-        diff_c = diff
-        m = 4 * mid_c.T @ mid_c - diff_c.T @ diff_c
-        new = torch.linalg.eigh(m).eigenvectors[:, 0]
+        new = np.linalg.eigh(4 * mid_c.T @ mid_c - diff.T @ diff)[1][:, 0]
         n = new if float(new @ n) >= 0 else -new
         c = mid.mean(0)
-    return n, c, float(dist.median())
+    return n, c, float(np.median(dist))
 
 
 def _candidate_frames(
-    p: torch.Tensor, iters: int
+    points: torch.Tensor, iters: int
 ) -> list[tuple[torch.Tensor, torch.Tensor, float]]:
-    """One frame per principal axis taken as the mirror normal (refined by mirror ICP).
+    """Give the three best distinct mirror planes as frames, best mirror first.
 
-    Sorted by mirror residual: ``(F, centre, residual)``.
+    A symmetric shape's mirror normal is one of its principal axes, but when two axes have
+    nearly equal spread (a face-only scan can be as tall as it is wide) the computed axes mix
+    and the normal lies between them. So the candidate normals are the three principal axes and
+    the six diagonals between pairs of them, each refined by mirror ICP; the three refined
+    normals with the lowest residuals that differ by more than 15° are kept. Returns
+    ``(F, centre, residual)`` per plane, sorted by residual.
     """
+    p = points.numpy()
     centred = p - p.mean(0)
-    axes = torch.linalg.eigh(centred.T @ centred).eigenvectors  # ascending spread
-    tree = cKDTree(p.numpy())
-    out = []
-    for k in range(3):
-        n, c, res = _mirror_plane(p, tree, axes[:, k], iters)
+    axes = np.linalg.eigh(centred.T @ centred)[1]  # ascending spread
+    tree = cKDTree(p)
+    starts = [axes[:, k] for k in range(3)]
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        starts += [(axes[:, i] + sign * axes[:, j]) / math.sqrt(2) for sign in (1.0, -1.0)]
+    planes = sorted((_mirror_plane(p, tree, n0, iters) for n0 in starts), key=lambda f: f[2])
+    out: list[tuple[torch.Tensor, torch.Tensor, float]] = []
+    for n, c, res in planes:
+        if any(abs(float(n @ f[:, 0].numpy())) > math.cos(math.radians(15)) for f, _, _ in out):
+            continue
         inplane = centred - (centred @ n)[:, None] * n
-        a2 = torch.linalg.eigh(inplane.T @ inplane).eigenvectors[:, -1]
+        a2 = np.linalg.eigh(inplane.T @ inplane)[1][:, -1]
         a2 = a2 - (a2 @ n) * n
-        a2 = a2 / a2.norm()
-        out.append((torch.stack([n, a2, torch.linalg.cross(n, a2)], dim=1), c, res))
-    return sorted(out, key=lambda f: f[2])
+        a2 = a2 / np.linalg.norm(a2)
+        frame = np.stack([n, a2, np.cross(n, a2)], axis=1)
+        out.append((torch.from_numpy(frame), torch.from_numpy(c), res))
+        if len(out) == 3:
+            break
+    return out
 
 
 def symmetry_frame(points: Any, iters: int = 8) -> tuple[torch.Tensor, torch.Tensor, float]:
@@ -190,9 +214,9 @@ def _about_x(angle: float) -> torch.Tensor:
 
 
 def _starts(f_tpl: torch.Tensor, f_scan: torch.Tensor, turns: int) -> list[torch.Tensor]:
-    """Rotations taking the template's symmetry normal to ± the scan's.
+    """Give the rotations taking the template's symmetry normal to ± the scan's.
 
-    At ``turns`` angles about it: ``F_scan · flip · Rx(θ) · F_tplᵀ``.
+    ``turns`` angles about the normal each: ``F_scan · flip · Rx(θ) · F_tplᵀ``.
     """
     flip = torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))  # x → −x, det +1
     out = []
@@ -203,10 +227,10 @@ def _starts(f_tpl: torch.Tensor, f_scan: torch.Tensor, turns: int) -> list[torch
 
 
 class _DistanceField:
-    """Distance from any point to the nearest template vertex, capped at ``cap``.
+    """Distance from any point to the nearest template vertex, tabulated on a voxel grid.
 
-    Tabulated on a voxel grid (a coarse search evaluates it at millions of points); the grid reaches
-    two caps beyond the template, so a point outside it reads the cap.
+    A coarse search evaluates it at millions of points. Distances are capped at ``cap``; the
+    grid reaches two caps beyond the template, so a point outside it reads the cap.
     """
 
     def __init__(self, tpl: torch.Tensor, voxel: float, cap: float) -> None:
@@ -239,34 +263,72 @@ def _search(
     step: float,
     reach: float,
 ) -> list[tuple[float, torch.Tensor, torch.Tensor]]:
-    """Each rotation's best translation (s = 1) with the scan's symmetry plane on the template's.
+    """Find each rotation's best translation (s = 1), the scan's symmetry plane on the template's.
 
-    The scan's plane centre slides over a grid in the template's plane (a part of a head need not
-    sit at the head's centre). Returns (score, R, t) per rotation.
+    The scan's plane centre slides over a grid in the template's plane (a part of a
+    head need not sit at the head's centre), coarse first (spacing ``2 * step``), then finer
+    (``step / 2``) round each rotation's best coarse offset. Returns (score, R, t) per rotation.
     """
-    r = torch.arange(-reach, reach + step / 2, step, dtype=torch.float64)
-    grid = torch.cartesian_prod(r, r)
-    offsets = grid[:, :1] * f_tpl[:, 1] + grid[:, 1:] * f_tpl[:, 2]  # (G, 3) in the plane
+    a1, a2 = f_tpl[:, 1].numpy(), f_tpl[:, 2].numpy()
+
+    def plane(r: torch.Tensor) -> np.ndarray:
+        g = torch.cartesian_prod(r, r).numpy()
+        return g[:, :1] * a1 + g[:, 1:] * a2  # (G, 3) offsets in the template's plane
+
+    coarse = plane(torch.arange(-reach, reach + step, 2 * step, dtype=torch.float64))
+    fine = plane(torch.linspace(-step, step, 5, dtype=torch.float64))
     out = []
-    off = offsets.numpy()[:, None]
     for R in rotations:
         q = ((scan - c_scan) @ R + c_tpl).numpy()  # (P, 3): the scan in the template's frame
-        cost = field(q[None] + off).mean(1)  # (G,)
+        cost = field(q[None] + coarse[:, None]).mean(1)  # (G,)
+        around = coarse[int(cost.argmin())] + fine
+        cost = field(q[None] + around[:, None]).mean(1)
         k = int(cost.argmin())
-        out.append((float(cost[k]), R, c_scan - (c_tpl + offsets[k]) @ R.T))
+        t = c_scan - (c_tpl + torch.from_numpy(around[k])) @ R.T
+        out.append((float(cost[k]), R, t))
     return out
 
 
 def _score(
     tpl_tree: cKDTree, scan: torch.Tensor, R: torch.Tensor, s: float, t: torch.Tensor, cap: float
 ) -> float:
+    """Mean distance from the scan's points to the placed template, each capped at ``cap``.
+
+    The cap is in the scan's unit, the same for every candidate: a cap that shrank with the
+    template would reward a small template (every scan point beyond reach costs less).
+    """
     q = (scan - t) @ R / s
     d, _ = tpl_tree.query(q.numpy())
-    return float(torch.from_numpy(d).clamp(max=cap).mean()) * s
+    return float(np.minimum(d * s, cap).mean())
+
+
+def _angle(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Angle of the rotation between two rotations, in degrees."""
+    cos = (float(torch.trace(a.T @ b)) - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, cos))))
+
+
+def _diverse(cands: list, k: int, min_angle: float) -> list:
+    """Pick the first ``k`` ranked candidates ``(score, R, ...)`` with distinct rotations.
+
+    Each pick lies at least ``min_angle`` degrees from every earlier one: the runners-up of one
+    pose are near copies of it, and a flipped pose must keep its chance to be refined.
+    """
+    out: list = []
+    for c in cands:
+        if all(_angle(c[1], o[1]) >= min_angle for o in out):
+            out.append(c)
+            if len(out) == k:
+                break
+    return out
 
 
 def _umeyama(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
-    """Least-squares similarity ``b ≈ s a Rᵀ + t`` of paired (K, 3) points (Umeyama 1991)."""
+    """Fit the least-squares similarity ``b ≈ s a Rᵀ + t`` of paired (K, 3) points.
+
+    Closed form (Umeyama 1991), with the scale held in :data:`_SCALE_RANGE` and the translation
+    refitted for the held scale.
+    """
     ma, mb = a.mean(0), b.mean(0)
     ac, bc = a - ma, b - mb
     u, sv, vt = np.linalg.svd(bc.T @ ac)
@@ -274,6 +336,7 @@ def _umeyama(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float, np.ndarra
     d[2] = np.sign(np.linalg.det(u @ vt)) or 1.0
     R = (u * d) @ vt
     s = float((sv * d).sum() / max((ac * ac).sum(), 1e-300))
+    s = min(max(s, _SCALE_RANGE[0]), _SCALE_RANGE[1])
     return R, s, mb - s * ma @ R.T
 
 
@@ -287,11 +350,11 @@ def _icp(
     steps: int,
     keep: float = 0.8,
 ) -> tuple[torch.Tensor, float, torch.Tensor]:
-    """Trimmed similarity ICP, one-sided.
+    """Refine a similarity by trimmed one-sided ICP.
 
-    Each scan point is paired with its nearest template vertex, the worst ``1 - keep`` of the pairs
-    are dropped (parts of the scan the template does not cover), and the similarity is refitted in
-    closed form (Umeyama).
+    Each scan point is paired with its nearest template vertex, the worst ``1 - keep`` of the
+    pairs are dropped (parts of the scan the template does not cover), and the similarity is
+    refitted in closed form (Umeyama).
     """
     p, x = tpl.numpy(), scan.numpy()
     Rn, tn = R.numpy(), t.numpy()
@@ -374,25 +437,28 @@ def place(
 
     # Every start: its best translation on a coarse grid (distance field), then a short ICP, at
     # the template's own size — the scan is in the template's unit, and a size ratio misleads
-    # for part of a head.
-    tried = []
+    # for part of a head. Only distinct rotations go on: the best starts of one pose are its
+    # neighbours on the grid of turns, and the right pose may rank below a flipped one here.
     found = []
     for f_scan, c_scan, _ in scan_frames:
         found += _search(field, x_g, c_scan, f_tpl, c_tpl, _starts(f_tpl, f_scan, turns),
                          radius / 8, 1.2 * radius)  # fmt: skip
     found.sort(key=lambda c: c[0])
-    for _, R0, t0 in found[: 2 * keep]:
+    tried = []
+    for _, R0, t0 in _diverse(found, 3 * keep, _MIN_ANGLE):
         R, s, t = _icp(tree, tpl, x_s, R0, 1.0, t0, icp_steps)
         tried.append((_score(tree, x_s, R, s, t, cap), R, s, t))
     tried.sort(key=lambda c: c[0])
-    # The best few: ICP alone, and CPD then ICP (CPD's wider basin suits whole heads; on part of
-    # a head it drifts, and the ICP after it takes that back). The lowest score wins.
+    # The best few distinct poses: ICP alone, and CPD then ICP (CPD's wider basin suits whole
+    # heads; on part of a head it drifts, and the ICP after it takes that back), each scored on
+    # the final points. The lowest score wins.
     best = None
-    for _, R, s, t in tried[:keep]:
+    for _, R, s, t in _diverse(tried, keep, _MIN_ANGLE / 2):
         sigma2 = max(_score(tree, x_s, R, s, t, float("inf")) ** 2, (0.02 * radius) ** 2)
         res = cpd.rigid(tpl_s, x_s, w=w, scale=True, max_iter=iterations, sigma2=sigma2,
                         init=(R, s, t))  # fmt: skip
-        for R1, s1, t1 in ((R, s, t), (res.R.double(), float(res.s), res.t.double())):
+        s_cpd = min(max(float(res.s), _SCALE_RANGE[0]), _SCALE_RANGE[1])
+        for R1, s1, t1 in ((R, s, t), (res.R.double(), s_cpd, res.t.double())):
             R1, s1, t1 = _icp(tree, tpl, x_s, R1, s1, t1, final_steps)
             score = _score(tree, x_f, R1, s1, t1, cap)
             if best is None or score < best[0]:
