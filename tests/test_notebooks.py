@@ -29,7 +29,7 @@ NOTEBOOKS = ROOT / "notebooks"
 CHECKS = {
     "quickstart": ["max |torch - onnxruntime|", "done 5"],
     "head_prior_network": ["fit_landmarks_2d", "max |onnxruntime - torch|"],
-    "clinical_assessment": ["closer to the norm", "cephalic"],
+    "clinical_assessment": ["mean D pre (SD)", "strong post"],
     "onnx_deployment": ["torch imported: False"],
     "building_from_scans": ["resumed: the same model"],
 }
