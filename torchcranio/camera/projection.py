@@ -86,15 +86,16 @@ def _camera_inputs(
             f"rotation: expected one rotation or a (B, ...) batch, got {tuple(R.shape)}"
         )
     vals = {}
-    sizes = {pts.shape[0]} if pts_batched else set()
+    # int(): under tracing (ONNX export) sizes are 0-dim tensors, which a set cannot compare.
+    sizes = {int(pts.shape[0])} if pts_batched else set()
     if R.dim() == 3:
-        sizes.add(R.shape[0])
+        sizes.add(int(R.shape[0]))
     for name, (value, bdim) in params.items():
         v = _tensor(value, name).to(dtype=pts.dtype, device=pts.device)
         check_finite(v, name)
         vals[name] = v
         if v.dim() == bdim:
-            sizes.add(v.shape[0])
+            sizes.add(int(v.shape[0]))
     sizes.discard(1)
     if len(sizes) > 1:
         raise ShapeError(f"points, rotation and camera parameters: batch sizes differ ({sizes})")
@@ -102,8 +103,13 @@ def _camera_inputs(
     b = sizes.pop() if sizes else 1
     if pts.shape[0] not in (1, b):
         raise ShapeError(f"points: expected batch 1 or {b}, got shape {tuple(pts.shape)}")
-    pts = pts.expand(b, -1, -1)
-    R = R.reshape(-1, 3, 3).expand(b, 3, 3)
+    # Expand only what is shared: expanding an already batched tensor would write its batch size
+    # into a traced graph as a constant.
+    if pts.shape[0] != b:
+        pts = pts.expand(b, -1, -1)
+    R = R.reshape(-1, 3, 3)
+    if R.shape[0] != b:
+        R = R.expand(b, 3, 3)
     return pts, R, vals, batched
 
 
