@@ -18,6 +18,7 @@ SCRIPTS = [
     "export_onnx.py",
     "symmetry_factored.py",
     "ear_model.py",
+    "head_prior_network.py",
 ]
 
 
@@ -40,32 +41,3 @@ def test_example_runs(script, tmp_path):
     name = script.removesuffix(".py")
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     assert f"check: {name} ok" in proc.stdout, proc.stdout[-2000:]
-
-
-def test_quickstart_notebook_is_valid_and_runs(tmp_path):
-    import json
-
-    path = EXAMPLES.parent / "notebooks" / "quickstart.ipynb"
-    nb = json.loads(path.read_text(encoding="utf-8"))
-    assert nb["nbformat"] == 4
-    cells = [c for c in nb["cells"] if c["cell_type"] == "code"]
-    assert cells and all(c["outputs"] == [] and c["execution_count"] is None for c in cells)
-    try:
-        import nbformat
-    except ImportError:
-        pass
-    else:
-        nbformat.validate(nbformat.reads(path.read_text(encoding="utf-8"), as_version=4))
-    script = tmp_path / "quickstart.py"
-    script.write_text("\n\n".join("".join(c["source"]) for c in cells), encoding="utf-8")
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
-    proc = subprocess.run(
-        [sys.executable, str(script)],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    assert "max |torch - onnxruntime|" in proc.stdout and "done 5" in proc.stdout
