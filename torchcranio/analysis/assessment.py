@@ -59,12 +59,15 @@ class Assessment:
 
     @property
     def n_components(self) -> int:
+        """Number of model components the distances were measured with."""
         return self.pre.n_components
 
     @property
     def change(self) -> torch.Tensor | None:
-        """(B,) per-patient improvement ``(D_pre − D_post) / D_pre`` in percent (None without
-        post-operative shapes)."""
+        """(B,) per-patient improvement ``(D_pre − D_post) / D_pre`` in percent.
+
+        None without post-operative shapes.
+        """
         if self.post is None:
             return None
         return 100.0 * (self.pre.distance - self.post.distance) / self.pre.distance.clamp_min(1e-12)
@@ -309,8 +312,8 @@ def register_to_model(
         model: a LinearModel with triangles.
         scan: a mesh (Mesh, trimesh, (vertices, triangles)) in millimetres, any frame.
         landmarks: optional name → (3,) scan landmark positions.
-        method, options: the registration method and keyword options (the pipeline's
-            ``registration:`` section).
+        method: the registration method (the pipeline's ``registration:`` section).
+        options: keyword options of the registration (the same section).
 
     Returns:
         ``(vertices (N, 3) in the scan's frame, qc)`` where qc are the registration's numbers.
