@@ -37,7 +37,7 @@ EXPECTED = list(CHECKS)
 TIMEOUT_S = 240  # per cell; the whole of a notebook takes seconds
 
 
-def _kernel_env(tmp: Path) -> dict[str, str]:
+def _kernel_env(tmp: Path, ci: bool) -> dict[str, str]:
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
     return {
         **os.environ,
@@ -50,15 +50,18 @@ def _kernel_env(tmp: Path) -> dict[str, str]:
         "MKL_NUM_THREADS": "1",
         "MPLBACKEND": "Agg",
         "PYDEVD_DISABLE_FILE_VALIDATION": "1",
+        # CI size: a notebook may skip a cell that costs tens of seconds (torch.compile).
+        "TORCHCRANIO_NOTEBOOK_CI": "1" if ci else "",
     }
 
 
-def execute(path: Path, tmp: Path):
+def execute(path: Path, tmp: Path, ci: bool = True):
     """Run the notebook at ``path`` in a fresh kernel whose temporary folder is ``tmp``.
 
     Args:
         path: an ``.ipynb`` file.
         tmp: an existing folder, the kernel's ``TMPDIR``.
+        ci: run at CI size (``TORCHCRANIO_NOTEBOOK_CI=1``); False for the saved copies.
 
     Returns:
         The executed notebook (an ``nbformat.NotebookNode``), its outputs filled in.
@@ -73,7 +76,7 @@ def execute(path: Path, tmp: Path):
         kernel_name="python3",
         resources={"metadata": {"path": str(path.parent)}},
     )
-    client.execute(env=_kernel_env(tmp))
+    client.execute(env=_kernel_env(tmp, ci))
     return nb
 
 
@@ -133,7 +136,7 @@ def _save(names: list[str]) -> None:
     for name in names or EXPECTED:
         path = NOTEBOOKS / f"{name}.ipynb"
         with tempfile.TemporaryDirectory() as tmp:
-            nb = execute(path, Path(tmp))
+            nb = execute(path, Path(tmp), ci=False)
             left = _left_behind(Path(tmp))
         if left:
             raise SystemExit(f"{name}: left behind {left}")
