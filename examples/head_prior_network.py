@@ -1,19 +1,21 @@
 """Train a small network end to end through the head model as a layer (the head prior in a network).
 
 A multilayer perceptron reads noisy, partly missing 2D landmarks and regresses the shape
-coefficients of a linear head model and a scaled orthographic camera (thesis §6.1.1, eq. 6.3).
-The model decodes the coefficients to vertices and the camera layer projects the model's
-landmark vertices back to the image; the loss compares the decoded vertices with the true head
-and the reprojected landmarks with the observed ones. Training data are drawn fresh at every step
-from a synthetic population model (30 components; the decoder keeps the first 10), so there is
-nothing to overfit.
+coefficients of a linear head model and a scaled orthographic camera (thesis §6.1.1, eq. 6.3),
+starting from a closed-form camera of the model's mean landmarks. The model decodes the
+coefficients to vertices and the scaled orthographic projection (the one the
+``ScaledOrthographicCamera`` layer applies; the layer renders the training views) puts the
+model's landmark vertices back into the image; the loss compares the decoded vertices with the
+true head and the reprojected landmarks with the observed ones. Training data are drawn fresh
+at every step from a synthetic population model (30 components; the decoder keeps the first
+10), so there is nothing to overfit.
 
 On a test set the network is compared with the optimisation-based ``fit_landmarks_2d`` (same
 model, same landmarks): vertex error in millimetres, landmark error in pixels (every landmark,
 missing ones included, against its noise-free position) and time per sample. Then it shows
 fine-tuning the decoder itself (``model.requires_grad_(True)``) against further training with a
 frozen decoder, ``torch.compile`` of the decoder and of the network (skipped by ``--quick``:
-its first compilation takes about a minute on two cores), and the export of network and decoder
+the first compilations take one to two minutes on two cores), and the export of network and decoder
 as one ONNX graph, checked in onnxruntime.
 
     python examples/head_prior_network.py --quick
