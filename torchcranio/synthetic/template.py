@@ -8,7 +8,8 @@ Construction (deterministic, no data files):
    the implicit head field (:mod:`torchcranio.synthetic._field`) along it gives the vertex
    ``c + r(u) u``. The mesh is therefore a radial graph over the sphere: a triangle's normal always
    has a positive component along its own rays, so no triangle can fold over.
-3. Faces below the neck cut are removed, leaving one boundary loop at the neck.
+3. The surface is clipped at a horizontal plane below the jaw, leaving one planar boundary loop
+   at the neck.
 4. The left half is computed and mirrored, so the reflection ``x → -x`` maps vertex ``i`` onto
    ``sym[i]`` exactly and self-symmetric vertices lie exactly on x = 0.
 
@@ -34,7 +35,8 @@ __all__ = ["HeadTemplate", "head_template", "LANDMARK_NAMES", "REGION_NAMES"]
 
 # Ray-casting centre, chosen so that every ray meets the head surface once (star-shaped).
 _CENTRE = np.array([0.0, -15.0, -5.0])
-_NECK_CUT = -138.0  # millimetres: faces with a vertex below this height are removed
+_NECK_CUT = -138.0  # millimetres: the surface is clipped at the plane y = _NECK_CUT
+_NECK_AXIS_Z = -18.0  # the neck tube's axis (synthetic/_field.py) runs through z = -18 mm
 _R_MAX = 300.0
 
 LANDMARK_NAMES: tuple[str, ...] = (
@@ -179,30 +181,94 @@ def _cast(directions: np.ndarray, step: float = 2.0, iterations: int = 30) -> np
     return out
 
 
+def _neck_radius(p: np.ndarray) -> np.ndarray:
+    """Points on the head surface in the neck plane, found along horizontal rays from the neck
+    axis through ``p`` (the neck is a vertical tube there, so this is where the surface meets the
+    plane)."""
+    axis = np.array([0.0, _NECK_CUT, _NECK_AXIS_Z])
+    h = p - axis
+    h[:, 1] = 0.0
+    h /= np.maximum(np.linalg.norm(h, axis=1, keepdims=True), 1e-12)
+    lo, hi = np.zeros(len(p)), np.full(len(p), 120.0)
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        inside = head_field(axis + mid[:, None] * h) < 0
+        lo, hi = np.where(inside, mid, lo), np.where(inside, hi, mid)
+    return axis + (0.5 * (lo + hi))[:, None] * h
+
+
 def _cut_neck(v: np.ndarray, f: np.ndarray, sym: np.ndarray):
-    """Drop faces below the neck cut and the vertices they leave unused; reindex everything."""
-    keep_v = v[:, 1] >= _NECK_CUT
-    keep_f = keep_v[f].all(1)
-    # Faces hanging on by one vertex only would make bow-tie vertices: drop them iteratively.
-    for _ in range(10):
-        ff = f[keep_f]
-        used = np.zeros(len(v), bool)
-        used[ff.ravel()] = True
-        edges = np.sort(ff[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-        _, inv, count = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
-        boundary_edges_per_face = (count[inv.reshape(-1, 3)] == 1).sum(1)
-        bad = np.zeros(len(f), bool)
-        bad[np.flatnonzero(keep_f)[boundary_edges_per_face >= 2]] = True
-        if not bad.any():
-            break
-        keep_f &= ~bad
-    f = f[keep_f]
+    """Clip the surface at the plane y = ``_NECK_CUT``: one planar boundary loop.
+
+    Vertices within a fraction of an edge of the plane are moved onto it (so that clipping makes
+    no slivers), faces that cross it are cut along it (new vertices on the crossing edges), faces
+    below it are dropped. The mirror pairing is carried to the new vertices, and a face that is
+    its own mirror image is cut with a midline vertex so that the triangle set stays symmetric.
+
+    Returns:
+        (vertices, triangles, sym) of the clipped mesh.
+    """
+    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    dy = np.abs(v[e[:, 0], 1] - v[e[:, 1], 1])
+    crossing = (v[e, 1] - _NECK_CUT).prod(1) < 0
+    snap = 0.3 * float(np.median(dy[crossing]))
+    v = v.copy()
+    near = np.abs(v[:, 1] - _NECK_CUT) < snap
+    v[near] = _neck_radius(v[near])
+    s = np.sign(np.where(near, 0.0, v[:, 1] - _NECK_CUT))
+    new_pts: list[np.ndarray] = []
+    key: dict[tuple[int, int], int] = {}
+    n0 = len(v)
+
+    def cross(i: int, j: int) -> int:
+        k = (min(i, j), max(i, j))
+        if k not in key:
+            t = (_NECK_CUT - v[i, 1]) / (v[j, 1] - v[i, 1])
+            key[k] = n0 + len(new_pts)
+            new_pts.append(v[i] + t * (v[j] - v[i]))
+        return key[k]
+
+    out: list[tuple[int, int, int]] = []
+    for tri in f:
+        st = s[tri]
+        if (st >= 0).all():
+            if (st > 0).any():
+                out.append(tuple(tri))
+            continue
+        if (st <= 0).all():
+            continue
+        up = int((st > 0).sum())
+        # Rotate so that the lone vertex (above when one is above, below when two are) is first.
+        r = int(np.flatnonzero(st > 0)[0]) if up == 1 else int(np.flatnonzero(st < 0)[0])
+        a, b, c = np.roll(tri, -r)
+        if up == 1:
+            out.append((a, b if s[b] == 0 else cross(a, b), c if s[c] == 0 else cross(a, c)))
+            continue
+        # Two above (b, c), one below (a): the quad b, c, p, q.
+        p, q = cross(c, a), cross(b, a)
+        if sym[b] == c:  # the face is its own mirror image: cut it with a midline vertex
+            m = n0 + len(new_pts)
+            new_pts.append(0.5 * (new_pts[p - n0] + new_pts[q - n0]))
+            out += [(b, c, m), (c, p, m), (b, m, q)]
+        elif np.linalg.norm(v[b] - new_pts[p - n0]) < np.linalg.norm(v[c] - new_pts[q - n0]):
+            out += [(b, c, p), (b, p, q)]
+        else:
+            out += [(b, c, q), (c, p, q)]
+    pts = np.array(new_pts)
+    pts = _neck_radius(pts)
+    v = np.concatenate([v, pts])
+    # Mirror partners of the new vertices: the crossing of the mirrored edge.
+    sym_new = np.concatenate([sym, np.arange(n0, len(v))])
+    for (i, j), k in key.items():
+        sym_new[k] = key[(min(sym[i], sym[j]), max(sym[i], sym[j]))]
+    f = np.array(out, dtype=np.int64)
     used = np.zeros(len(v), bool)
     used[f.ravel()] = True
-    used &= used[sym]  # keep the vertex set symmetric
     new = -np.ones(len(v), np.int64)
     new[used] = np.arange(int(used.sum()))
-    return v[used], new[f], new[sym[used]], used
+    v, sym_new = v[used], new[sym_new[used]]
+    v[:, 1] = np.where(np.abs(v[:, 1] - _NECK_CUT) < 1e-9, _NECK_CUT, v[:, 1])
+    return symmetrise_exactly(v, sym_new), new[f], sym_new
 
 
 def _pick(v: np.ndarray, candidates: np.ndarray, score: np.ndarray) -> int:
@@ -297,8 +363,9 @@ def _build(resolution: int) -> HeadTemplate:
     r[half] = _cast(d[half])
     r[sym[half]] = r[half]
     v = symmetrise_exactly(_CENTRE + r[:, None] * d, sym)
-    v, f, sym, used = _cut_neck(v, f, sym)
-    d = d[used]
+    v, f, sym = _cut_neck(v, f, sym)
+    d = v - _CENTRE
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
     lm = _landmarks(v, sym)
     regions = _regions(v, sym)
     return HeadTemplate(
