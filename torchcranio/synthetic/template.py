@@ -28,16 +28,27 @@ import torch
 
 from torchcranio.errors import ParameterError
 from torchcranio.structures import Mesh
-from torchcranio.synthetic._field import EAR_FRAME, head_field
+from torchcranio.synthetic._field import (
+    EAR_FRAME,
+    EYE,
+    MOUTH,
+    NOSE,
+    RAY_CENTRE,
+    ear_coordinates,
+    ear_lift,
+    head_field,
+)
 from torchcranio.synthetic._sphere import geodesic_sphere, mirror_pairs, symmetrise_exactly
 
 __all__ = ["HeadTemplate", "head_template", "LANDMARK_NAMES", "REGION_NAMES"]
 
 # Ray-casting centre, chosen so that every ray meets the head surface once (star-shaped).
-_CENTRE = np.array([0.0, -15.0, -5.0])
+_CENTRE = RAY_CENTRE
 _NECK_CUT = -138.0  # millimetres: the surface is clipped at the plane y = _NECK_CUT
 _NECK_AXIS_Z = -18.0  # the neck tube's axis (synthetic/_field.py) runs through z = -18 mm
 _R_MAX = 300.0
+_FACE_ZOOM = 1.8  # sampling density on the face against the back of the head: k² = 3.2
+_FACE_AXIS_Y = -0.1  # the zoom's axis points forwards and slightly down, at the mid-face
 
 LANDMARK_NAMES: tuple[str, ...] = (
     "exocanthion_l",
@@ -145,15 +156,27 @@ def _warp(u: np.ndarray, axis: np.ndarray, strength: float, width: float) -> np.
     return np.cos(a_new)[:, None] * axis + np.sin(a_new)[:, None] * tangent
 
 
+def _zoom(u: np.ndarray, axis: np.ndarray, k: float) -> np.ndarray:
+    """Conformal zoom of the sphere towards ``axis``: stereographic projection from the opposite
+    pole, scaling by 1 / k, projecting back. Sampling becomes k² denser at ``axis`` and k²
+    sparser opposite it, and triangles keep their shape (the map is conformal)."""
+    cos_a = np.clip(u @ axis, -1.0, 1.0)
+    a = np.arccos(cos_a)
+    a_new = 2.0 * np.arctan(np.tan(0.5 * a) / k)
+    tangent = u - cos_a[:, None] * axis
+    norm = np.linalg.norm(tangent, axis=1, keepdims=True)
+    tangent = np.where(norm > 1e-12, tangent / np.maximum(norm, 1e-12), 0.0)
+    return np.cos(a_new)[:, None] * axis + np.sin(a_new)[:, None] * tangent
+
+
 def _directions(u: np.ndarray) -> np.ndarray:
+    # The face carries most of the detail: zoom the sampling towards it first.
+    face = np.array([0.0, _FACE_AXIS_Y, 1.0])
+    out = _zoom(u, face / np.linalg.norm(face), _FACE_ZOOM)
     ear = EAR_FRAME["centre"] - _CENTRE
     ear = ear / np.linalg.norm(ear)
-    face = np.array([0.0, -5.0, 100.0]) - _CENTRE
-    face = face / np.linalg.norm(face)
-    out = u.copy()
-    left = u[:, 0] >= 0
-    out[left] = _warp(u[left], ear, 0.6, 0.45)
-    out = _warp(out, face, 0.35, 0.6)
+    left = out[:, 0] >= 0
+    out[left] = _warp(out[left], ear, 0.7, 0.4)
     # Push samples away from the bottom pole, which the neck cut discards anyway.
     out = _warp(out, np.array([0.0, -1.0, 0.0]), -0.9, 0.6)
     return out
@@ -280,6 +303,11 @@ def _nearest(v: np.ndarray, candidates: np.ndarray, target) -> int:
     return int(candidates[np.argmin(d)])
 
 
+def _nearest_xy(v: np.ndarray, candidates: np.ndarray, target) -> int:
+    d = np.linalg.norm(v[candidates, :2] - np.asarray(target, float), axis=1)
+    return int(candidates[np.argmin(d)])
+
+
 def _landmarks(v: np.ndarray, sym: np.ndarray) -> dict[str, int]:
     idx = np.arange(len(v))
     mid = idx[sym == idx]
@@ -304,15 +332,22 @@ def _landmarks(v: np.ndarray, sym: np.ndarray) -> dict[str, int]:
     ear = left[_ear_mask(v[left])]
     vault = np.setdiff1d(left[(y[left] > 20) & (y[left] < 90) & (z[left] < 60)], ear)
     lm["eurion_l"] = _pick(v, vault, x)
-    lm["exocanthion_l"] = _nearest(v, left, (44.5, 16.0, 72.0))
-    lm["endocanthion_l"] = _nearest(v, left, (16.5, 15.0, 80.0))
-    lm["alare_l"] = _nearest(v, left, (17.0, -22.0, 92.0))
-    lm["cheilion_l"] = _nearest(v, left, (27.0, -49.5, 87.0))
-    f = EAR_FRAME
-    up = (v - f["centre"]) @ f["up"]
-    lm["superaurale_l"] = _pick(v, ear, up)
-    lm["subaurale_l"] = _pick(v, ear, -up)
-    lm["tragion_l"] = _nearest(v, left, f["centre"] + (-4.0) * f["up"] + (-7.0) * f["back"])
+    front = left[z[left] > 60.0]
+    lm["exocanthion_l"] = _nearest_xy(v, front, EYE["outer"])
+    lm["endocanthion_l"] = _nearest_xy(v, front, EYE["inner"])
+    lm["alare_l"] = _nearest_xy(v, left[z[left] > 80.0], NOSE["alare"])
+    half = MOUTH["half_width"]
+    lm["cheilion_l"] = _nearest_xy(v, front, (half, MOUTH["stomion_y"] + 1.5))
+    a, b = ear_coordinates(v[ear])[:2]
+    pinna = ear[a * a + b * b < 1.05]
+    a_all = np.zeros(len(v))
+    a_all[ear] = a
+    lm["superaurale_l"] = _pick(v, pinna, a_all)
+    lm["subaurale_l"] = _pick(v, pinna, -a_all)
+    # Tragion: the notch just above the tragus, at the front of the pinna.
+    ab = np.full((len(v), 2), 9.0)
+    ab[ear] = np.stack([a, b], 1)
+    lm["tragion_l"] = _pick(v, ear, -np.hypot(ab[:, 0] + 0.02, ab[:, 1] + 0.98))
     for name in list(lm):
         if name.endswith("_l"):
             lm[name[:-2] + "_r"] = int(sym[lm[name]])
@@ -320,12 +355,11 @@ def _landmarks(v: np.ndarray, sym: np.ndarray) -> dict[str, int]:
 
 
 def _ear_mask(p: np.ndarray) -> np.ndarray:
-    """Points (of the left side) in the pinna's footprint and standing off the scalp."""
-    f = EAR_FRAME
-    d = p - f["centre"]
-    u, v = d @ f["up"], d @ f["back"]
-    inside = (u / 36.0) ** 2 + ((v - 8.0) / 24.0) ** 2 < 1.0
-    return inside & (p[:, 0] > 64.0)
+    """Surface points (of the left side) inside the pinna's outline or raised by the pinna."""
+    a, b, _, along = ear_coordinates(p)
+    s = np.sqrt(a * a + b * b)
+    raised = (ear_lift(p) > 0.5) & (s < 2.2)
+    return (along > 0.0) & ((s < 1.0) | raised) & (p[:, 0] > 40.0)
 
 
 def _regions(v: np.ndarray, sym: np.ndarray) -> dict[str, np.ndarray]:
