@@ -196,9 +196,11 @@ def _mouth_lines(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
 
 
 def _lips(p: np.ndarray) -> np.ndarray:
-    """Outward relief (mm) of the lips over the lower face: a skin lip with a philtrum, a
-    vermilion border with its white roll, a closed mouth line, the commissures and the
-    mentolabial sulcus. ``p`` is (..., 3) with x already mirrored to |x|."""
+    """Outward relief (mm) of the lips over the lower face at points p: (..., 3), x mirrored.
+
+    A skin lip with a philtrum, a vermilion border with its white roll, a closed mouth line,
+    the commissures and the mentolabial sulcus.
+    """
     x, y = p[..., 0], p[..., 1]
     stomion, upper, lower, taper = _mouth_lines(x)
     up_h = np.maximum(upper - stomion, 0.6)
@@ -246,8 +248,11 @@ def _eye_coords(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _lids(p: np.ndarray) -> np.ndarray:
-    """Thickness (mm) of the eyelids over the eyeball: upper and lower lids with rounded margins
-    around an almond-shaped fissure, and the upper lid's crease."""
+    """Thickness (mm) of the eyelids over the eyeball at points p: (..., 3), x mirrored.
+
+    Upper and lower lids with rounded margins around an almond-shaped fissure, and the upper
+    lid's crease.
+    """
     r, q = _eye_coords(p[..., 0], p[..., 1])
     open_ = np.sqrt(np.clip(1.0 - r * r, 0.0, 1.0))
     # The upper margin's highest point lies towards the inner corner, the lower one's outwards.
@@ -265,8 +270,10 @@ NOSE = {"ala": (11.5, -23.0, 95.0), "ala_radii": (5.3, 7.5, 8.5), "alare": (16.8
 
 
 def _nose(p: np.ndarray) -> np.ndarray:
-    """The external nose: dorsum, a tip of two domes, alae, the columella and two nostrils
-    closed by shallow smooth pits in the underside."""
+    """Field of the external nose at points p: (..., 3), x mirrored.
+
+    Dorsum, tip, alae, the columella and two nostrils closed by smooth pits in the underside.
+    """
     dorsum = _round_cone(p, (0.0, 20.0, 88.0), (0.0, -13.0, 103.0), 5.0, 7.0)
     domes = _ellipsoid(p, (2.6, -17.0, 104.0), (6.6, 6.0, 6.5))
     nose = _smin(dorsum, domes, 4.0)

@@ -157,9 +157,12 @@ def _warp(u: np.ndarray, axis: np.ndarray, strength: float, width: float) -> np.
 
 
 def _zoom(u: np.ndarray, axis: np.ndarray, k: float) -> np.ndarray:
-    """Conformal zoom of the sphere towards ``axis``: stereographic projection from the opposite
-    pole, scaling by 1 / k, projecting back. Sampling becomes k² denser at ``axis`` and k²
-    sparser opposite it, and triangles keep their shape (the map is conformal)."""
+    """Zoom unit vectors u: (N, 3) conformally towards ``axis``.
+
+    Stereographic projection from the opposite pole, scaling by 1 / k, projecting back.
+    Sampling becomes k² denser at ``axis`` and k² sparser opposite it, and triangles keep their
+    shape (the map is conformal).
+    """
     cos_a = np.clip(u @ axis, -1.0, 1.0)
     a = np.arccos(cos_a)
     a_new = 2.0 * np.arctan(np.tan(0.5 * a) / k)
@@ -205,9 +208,11 @@ def _cast(directions: np.ndarray, step: float = 2.0, iterations: int = 30) -> np
 
 
 def _neck_radius(p: np.ndarray) -> np.ndarray:
-    """Points on the head surface in the neck plane, found along horizontal rays from the neck
-    axis through ``p`` (the neck is a vertical tube there, so this is where the surface meets the
-    plane)."""
+    """Move points p: (N, 3) onto the head surface in the neck plane.
+
+    Each moves along the horizontal ray from the neck axis through it (the neck is a vertical
+    tube there, so this is where the surface meets the plane).
+    """
     axis = np.array([0.0, _NECK_CUT, _NECK_AXIS_Z])
     h = p - axis
     h[:, 1] = 0.0
