@@ -112,9 +112,7 @@ def test_adult_proportions(default):
     assert 44 < _dist(default, "cheilion_l", "cheilion_r") < 60
     assert 52 < _dist(default, "superaurale_l", "subaurale_l") < 72
     v = default.vertices
-    # The nasal tip is the most anterior point; the apex may fall between midline samples, so
-    # an off-midline neighbour can stand a fraction of a millimetre further forward.
-    assert float(v[:, 2].max()) - float(v[default.landmarks["pronasale"], 2]) < 0.5
+    assert float(v[default.landmarks["pronasale"], 2]) == pytest.approx(float(v[:, 2].max()))
     assert float(v[default.landmarks["vertex"], 1]) == pytest.approx(float(v[:, 1].max()))
 
 

@@ -1,4 +1,4 @@
-"""Template head detail: planar neck, anthropometric proportions, lips, nose, eyelids, ears."""
+"""The detailed template head: planar neck, proportions, lips, nose, eyelids and ears."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from torchcranio import ParameterError
 from torchcranio.synthetic import head_template
 from torchcranio.synthetic._field import EYE, MOUTH, NOSE, ear_coordinates, ear_lift, head_field
 from torchcranio.synthetic.template import _NECK_CUT
@@ -13,7 +14,7 @@ from torchcranio.synthetic.template import _NECK_CUT
 
 @pytest.fixture(scope="module")
 def default():
-    return head_template()
+    return head_template(style="detailed")
 
 
 def _boundary_vertices(f: np.ndarray) -> np.ndarray:
@@ -28,7 +29,7 @@ def _dist(t, a: str, b: str) -> float:
 
 @pytest.mark.parametrize("res", [12, 30])
 def test_mirror_symmetry_to_1e9(res, default):
-    t = default if res == 30 else head_template(res)
+    t = default if res == 30 else head_template(res, style="detailed")
     v = t.vertices.numpy()
     err = np.abs(v[t.sym.numpy()] * np.array([-1.0, 1.0, 1.0]) - v).max()
     assert err <= 1e-9
@@ -36,7 +37,7 @@ def test_mirror_symmetry_to_1e9(res, default):
 
 @pytest.mark.parametrize("res", [12, 30])
 def test_neck_boundary_is_planar(res, default):
-    t = default if res == 30 else head_template(res)
+    t = default if res == 30 else head_template(res, style="detailed")
     v, f = t.vertices.numpy(), t.triangles.numpy()
     bv = _boundary_vertices(f)
     # Every boundary vertex lies on the cut plane, every other vertex above it.
@@ -49,6 +50,30 @@ def test_neck_boundary_is_planar(res, default):
     # Boundary triangles are not slivers (the clip snaps vertices close to the plane).
     mesh = trimesh.Trimesh(v, f, process=False)
     assert np.rad2deg(mesh.face_angles.min()) > 3.0
+
+
+@pytest.mark.parametrize("res", [12, 30])
+def test_mesh_validity(res, default):
+    # The classic template's guarantees: consistent outward winding, no flipped, degenerate or
+    # needle triangles, two faces per edge except one vertex-simple loop, a disc (Euler 1).
+    t = default if res == 30 else head_template(res, style="detailed")
+    v, f = t.vertices.numpy(), t.triangles.numpy()
+    mesh = trimesh.Trimesh(v, f, process=False)
+    assert mesh.is_winding_consistent and mesh.euler_number == 1
+    assert np.rad2deg(mesh.face_angles.min()) > 3.0 and mesh.area_faces.min() > 1e-2
+    c = t.centre.numpy()
+    assert bool(((mesh.face_normals * (mesh.triangles_center - c)).sum(1) > 0).all())
+    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, count = np.unique(e, axis=0, return_counts=True)
+    assert count.max() == 2 and len(_boundary_vertices(f)) == int((count == 1).sum())
+    assert sum(r.numel() for r in t.regions.values()) == t.n_vertices
+    ear_l, ear_r = t.regions["ear_l"].numpy(), t.regions["ear_r"].numpy()
+    assert np.array_equal(np.sort(t.sym.numpy()[ear_l]), ear_r)
+    for name, i in t.landmarks.items():
+        if name.endswith("_l"):
+            assert t.landmarks[name[:-2] + "_r"] == int(t.sym[i]) and v[i, 0] > 0
+        elif not name.endswith("_r"):
+            assert int(t.sym[i]) == i
 
 
 def test_directions_are_the_vertex_rays(default):
@@ -213,3 +238,15 @@ def test_ears_stand_off_with_helix_antihelix_and_concha(default):
     # spans its length and breadth.
     eurion = float(default.vertices[default.landmarks["eurion_l"], 0])
     assert ear[:, 0].max() - eurion > 8.0
+
+
+def test_style_is_recorded_and_checked(default):
+    assert default.style == "detailed" and default.copy().style == "detailed"
+    assert head_template(12).style == "classic"
+    # The styles share names but not geometry.
+    classic = head_template(12)
+    detailed = head_template(12, style="detailed")
+    assert tuple(classic.landmarks) == tuple(detailed.landmarks)
+    assert tuple(classic.regions) == tuple(detailed.regions)
+    with pytest.raises(ParameterError, match="style"):
+        head_template(12, style="fancy")

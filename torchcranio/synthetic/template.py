@@ -1,9 +1,11 @@
 """The procedural template head: a symmetric triangle mesh with named landmarks and regions.
 
-Construction (deterministic, no data files):
+Two styles share the names and the guarantees below: ``"classic"`` (the default; built by
+:mod:`torchcranio.synthetic._classic`) and ``"detailed"``, built here. Construction of the
+detailed head (deterministic, no data files):
 
-1. A mirror-symmetric geodesic sphere (:mod:`torchcranio.synthetic._sphere`) is warped so that
-   vertices gather on the ears and the face, where the surface has detail.
+1. A mirror-symmetric geodesic sphere (:mod:`torchcranio.synthetic._sphere`) is zoomed
+   conformally towards the face and warped towards the ears, where the surface has detail.
 2. Each sphere direction ``u`` is cast as a ray from a fixed centre ``c`` and the outermost zero of
    the implicit head field (:mod:`torchcranio.synthetic._field`) along it gives the vertex
    ``c + r(u) u``. The mesh is therefore a radial graph over the sphere: a triangle's normal always
@@ -15,7 +17,9 @@ Construction (deterministic, no data files):
 
 Frame (as everywhere in torchcranio): millimetres, x towards the subject's left, y up, z forward,
 origin midway between the ear canals. Proportions follow adult means of the anthropometric
-literature (Farkas 1994): head length ≈ 190 mm, breadth ≈ 150 mm, nasion–gnathion ≈ 120 mm.
+literature (Farkas 1994; ``../shared/data/anthropometry.md``, sexes pooled): head length
+192 mm, breadth 148 mm, nasion–gnathion 113 mm, nose 51 × 34 mm, biocular width 90 mm, mouth
+width 52 mm, ear length 62 mm, head circumference 561 mm (at resolution 30).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import torch
 
 from torchcranio.errors import ParameterError
 from torchcranio.structures import Mesh
+from torchcranio.synthetic._classic import build_classic
 from torchcranio.synthetic._field import (
     EAR_FRAME,
     EYE,
@@ -38,9 +43,13 @@ from torchcranio.synthetic._field import (
     ear_lift,
     head_field,
 )
+from torchcranio.synthetic._names import LANDMARK_NAMES, REGION_NAMES
 from torchcranio.synthetic._sphere import geodesic_sphere, mirror_pairs, symmetrise_exactly
 
-__all__ = ["HeadTemplate", "head_template", "LANDMARK_NAMES", "REGION_NAMES"]
+__all__ = ["HeadTemplate", "head_template", "LANDMARK_NAMES", "REGION_NAMES", "STYLES"]
+
+# Template styles: "classic" (the first template, the default) and "detailed".
+STYLES: tuple[str, ...] = ("classic", "detailed")
 
 # Ray-casting centre, chosen so that every ray meets the head surface once (star-shaped).
 _CENTRE = RAY_CENTRE
@@ -49,45 +58,6 @@ _NECK_AXIS_Z = -18.0  # the neck tube's axis (synthetic/_field.py) runs through 
 _R_MAX = 300.0
 _FACE_ZOOM = 1.8  # sampling density on the face against the back of the head: k² = 3.2
 _FACE_AXIS_Y = -0.1  # the zoom's axis points forwards and slightly down, at the mid-face
-
-LANDMARK_NAMES: tuple[str, ...] = (
-    "exocanthion_l",
-    "exocanthion_r",
-    "endocanthion_l",
-    "endocanthion_r",
-    "nasion",
-    "pronasale",
-    "subnasale",
-    "alare_l",
-    "alare_r",
-    "cheilion_l",
-    "cheilion_r",
-    "labiale_superius",
-    "labiale_inferius",
-    "pogonion",
-    "gnathion",
-    "glabella",
-    "opisthocranion",
-    "vertex",
-    "eurion_l",
-    "eurion_r",
-    "superaurale_l",
-    "superaurale_r",
-    "subaurale_l",
-    "subaurale_r",
-    "tragion_l",
-    "tragion_r",
-)
-REGION_NAMES: tuple[str, ...] = (
-    "cranium",
-    "face",
-    "eyes",
-    "nose",
-    "mouth",
-    "ear_l",
-    "ear_r",
-    "neck",
-)
 
 
 @dataclass
@@ -104,11 +74,13 @@ class HeadTemplate(Mesh):
             from :attr:`centre` on which it lies).
         centre: (3,) float64, the ray-casting centre, millimetres.
         resolution: the geodesic frequency the template was built with.
+        style: the template style it was built with (see :func:`head_template`).
     """
 
     directions: torch.Tensor | None = None
     centre: torch.Tensor | None = None
     resolution: int = 0
+    style: str = "classic"
 
     def symmetry_index_sets(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(left, self, right) vertex index tensors with ``sym[left] == right``."""
@@ -141,6 +113,7 @@ class HeadTemplate(Mesh):
             directions=self.directions.clone(),
             centre=self.centre.clone(),
             resolution=self.resolution,
+            style=self.style,
         )
 
 
@@ -391,8 +364,7 @@ def _regions(v: np.ndarray, sym: np.ndarray) -> dict[str, np.ndarray]:
     return {name: np.flatnonzero(label == k) for k, name in enumerate(REGION_NAMES)}
 
 
-@functools.lru_cache(maxsize=8)
-def _build(resolution: int) -> HeadTemplate:
+def _build_detailed(resolution: int) -> dict:
     u, f = geodesic_sphere(resolution)
     sym = mirror_pairs(u)
     d = symmetrise_exactly(_directions(u), sym)
@@ -405,38 +377,65 @@ def _build(resolution: int) -> HeadTemplate:
     v, f, sym = _cut_neck(v, f, sym)
     d = v - _CENTRE
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    lm = _landmarks(v, sym)
-    regions = _regions(v, sym)
+    return {
+        "vertices": v,
+        "triangles": f,
+        "sym": sym,
+        "directions": d,
+        "landmarks": _landmarks(v, sym),
+        "regions": _regions(v, sym),
+        "centre": _CENTRE.copy(),
+    }
+
+
+@functools.lru_cache(maxsize=8)
+def _build(resolution: int, style: str) -> HeadTemplate:
+    parts = build_classic(resolution) if style == "classic" else _build_detailed(resolution)
     return HeadTemplate(
-        vertices=torch.from_numpy(v),
-        triangles=torch.from_numpy(f),
-        landmarks=lm,
-        regions={k: torch.from_numpy(r_) for k, r_ in regions.items()},
-        sym=torch.from_numpy(sym),
-        directions=torch.from_numpy(d),
-        centre=torch.from_numpy(_CENTRE.copy()),
+        vertices=torch.from_numpy(parts["vertices"]),
+        triangles=torch.from_numpy(parts["triangles"]),
+        landmarks=parts["landmarks"],
+        regions={k: torch.from_numpy(r_) for k, r_ in parts["regions"].items()},
+        sym=torch.from_numpy(parts["sym"]),
+        directions=torch.from_numpy(parts["directions"]),
+        centre=torch.from_numpy(parts["centre"]),
         resolution=resolution,
+        style=style,
     )
 
 
-def head_template(resolution: int = 30) -> HeadTemplate:
+def head_template(resolution: int = 30, style: str = "classic") -> HeadTemplate:
     """The procedural template head.
 
     Args:
         resolution: geodesic frequency n of the underlying sphere (10 n² + 2 sphere vertices,
             about 90 % of which survive the neck cut). The default, 30, gives about 8 300
-            vertices; 12 gives about 1 300 (handy in tests), 48 about 21 000.
+            vertices (``"classic"``) or 8 900 (``"detailed"``); 12 gives about 1 300 (handy
+            in tests), 48 about 21 000.
+        style: ``"classic"`` (the default, unchanged so that earlier results reproduce) or
+            ``"detailed"``: a face with anthropometric proportions (Farkas 1994), lips with a
+            vermilion border and a closed mouth line, eyelids, a nose with alae, columella and
+            closed nostrils, ears with helix, antihelix and concha, a planar neck boundary, and
+            about 3× denser sampling on the face than on the back of the head. Both have the
+            same landmark and region names, exact mirror symmetry and one boundary loop.
 
     Returns:
         A :class:`HeadTemplate` (a fresh copy: modifying it does not affect later calls).
+
+    Raises:
+        ParameterError: for a resolution outside [6, 80] or an unknown style.
 
     Example:
         >>> t = head_template()
         >>> t.vertices.shape[1], bool((t.vertices[t.sym, 0] == -t.vertices[:, 0]).all())
         (3, True)
+        >>> head_template(12, style="detailed").style
+        'detailed'
     """
     if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)):
         raise ParameterError(f"resolution: expected an integer, got {resolution!r}")
     if not 6 <= int(resolution) <= 80:
         raise ParameterError(f"resolution: expected an integer in [6, 80], got {resolution}")
-    return _build(int(resolution)).copy()
+    if style not in STYLES:
+        raise ParameterError(f"style: expected one of {STYLES}, got {style!r}")
+    return _build(int(resolution), style).copy()
