@@ -164,8 +164,10 @@ def test_vermilion_border_curves_as_a_cupids_bow():
 
 
 def _underside_height(x: float, z: float) -> float:
-    """Height of the nose's underside above (x, ·, z): marching up from the upper lip, the first
-    surface point after the air below the nose."""
+    """Height of the nose's underside above (x, ·, z).
+
+    Marching up from the upper lip: the first surface point after the air below the nose.
+    """
     ys = np.linspace(-45.0, -10.0, 701)
     inside = head_field(np.stack([np.full_like(ys, x), ys, np.full_like(ys, z)], 1)) < 0
     air = int(np.argmax(~inside))

@@ -277,14 +277,17 @@ class AgeRegression:
 
     @property
     def knots_(self) -> np.ndarray | None:
+        """Knot positions of the fitted spline (years); None for the linear basis."""
         return self._require_fit().knots
 
     @property
     def residual_var_(self) -> np.ndarray:
+        """(K,) residual variance of each coefficient after the regression."""
         return self._require_fit().residual_var
 
     @property
     def n_coefficients(self) -> int:
+        """Number of regression coefficients per shape coefficient."""
         return int(self._require_fit().beta.shape[1])
 
     # -- prediction ----------------------------------------------------------------------------
@@ -401,9 +404,11 @@ def age_cross_validation(
     Args:
         model: the LinearModel.
         coeffs: (S, K) coefficients or (S, N, 3) vertex sets.
-        ages: (S,) years. sex: optional (S,).
+        ages: (S,) years.
+        sex: optional (S,).
         basis: "linear" or "spline".
-        folds: number of folds (≥ 2). seed: fold assignment.
+        folds: number of folds (≥ 2).
+        seed: fold assignment.
         groups: lower bounds of the age groups of ``by_group`` (thesis Table 5.3's by default).
         use_sex: give the estimate the held-out shapes' sex.
 

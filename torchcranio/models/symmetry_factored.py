@@ -184,25 +184,31 @@ class SymmetryFactoredModel(nn.Module):
 
     @property
     def n_vertices(self) -> int:
+        """Number of vertices N."""
         return int(self.sym.numel())
 
     @property
     def n_symmetric(self) -> int:
+        """Number of symmetric components."""
         return int(self.stddev_sym.numel())
 
     @property
     def n_asymmetric(self) -> int:
+        """Number of asymmetric components."""
         return int(self.stddev_asym.numel())
 
     @property
     def n_components(self) -> int:
+        """Number of components, symmetric and asymmetric together."""
         return self.n_symmetric + self.n_asymmetric
 
     @property
     def dtype(self) -> torch.dtype:
+        """Floating dtype of the parameters."""
         return self.mean_sym.dtype
 
     def extra_repr(self) -> str:
+        """Return the sizes for the module's printout."""
         return (
             f"n_vertices={self.n_vertices}, n_symmetric={self.n_symmetric}, "
             f"n_asymmetric={self.n_asymmetric}"
@@ -267,7 +273,8 @@ class SymmetryFactoredModel(nn.Module):
         Args:
             n_components: K modes in all, split by :func:`allocate_by_variance` (the K modes of
                 largest variance across both parts).
-            n_symmetric, n_asymmetric: a fixed split instead (each defaults to all its modes).
+            n_symmetric: symmetric modes of a fixed split instead (default all of them).
+            n_asymmetric: asymmetric modes of a fixed split instead (default all of them).
 
         Returns:
             :class:`SymmetryFactoredModel` with the leading modes of each part.
@@ -402,6 +409,7 @@ class SymmetryFactoredModel(nn.Module):
 
         (i) the closest symmetric head: least squares for ``b_sym`` on the observed vertices;
         (ii) the asymmetry: least squares for ``b_asym`` on what (i) leaves unexplained there.
+
         Then decode eq. 5.33 over all vertices.
 
         Args:
