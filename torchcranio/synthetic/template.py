@@ -1,20 +1,25 @@
 """The procedural template head: a symmetric triangle mesh with named landmarks and regions.
 
-Construction (deterministic, no data files):
+Two styles share the names and the guarantees below: ``"classic"`` (the default; built by
+:mod:`torchcranio.synthetic._classic`) and ``"detailed"``, built here. Construction of the
+detailed head (deterministic, no data files):
 
-1. A mirror-symmetric geodesic sphere (:mod:`torchcranio.synthetic._sphere`) is warped so that
-   vertices gather on the ears and the face, where the surface has detail.
+1. A mirror-symmetric geodesic sphere (:mod:`torchcranio.synthetic._sphere`) is zoomed
+   conformally towards the face and warped towards the ears, where the surface has detail.
 2. Each sphere direction ``u`` is cast as a ray from a fixed centre ``c`` and the outermost zero of
    the implicit head field (:mod:`torchcranio.synthetic._field`) along it gives the vertex
    ``c + r(u) u``. The mesh is therefore a radial graph over the sphere: a triangle's normal always
    has a positive component along its own rays, so no triangle can fold over.
-3. Faces below the neck cut are removed, leaving one boundary loop at the neck.
+3. The surface is clipped at a horizontal plane below the jaw, leaving one planar boundary loop
+   at the neck.
 4. The left half is computed and mirrored, so the reflection ``x → -x`` maps vertex ``i`` onto
    ``sym[i]`` exactly and self-symmetric vertices lie exactly on x = 0.
 
 Frame (as everywhere in torchcranio): millimetres, x towards the subject's left, y up, z forward,
 origin midway between the ear canals. Proportions follow adult means of the anthropometric
-literature (Farkas 1994): head length ≈ 190 mm, breadth ≈ 150 mm, nasion–gnathion ≈ 120 mm.
+literature (Farkas 1994; ``../shared/data/anthropometry.md``, sexes pooled): head length
+192 mm, breadth 148 mm, nasion–gnathion 113 mm, nose 51 × 34 mm, biocular width 90 mm, mouth
+width 52 mm, ear length 62 mm, head circumference 561 mm (at resolution 30).
 """
 
 from __future__ import annotations
@@ -27,54 +32,32 @@ import torch
 
 from torchcranio.errors import ParameterError
 from torchcranio.structures import Mesh
-from torchcranio.synthetic._field import EAR_FRAME, head_field
+from torchcranio.synthetic._classic import build_classic
+from torchcranio.synthetic._field import (
+    EAR_FRAME,
+    EYE,
+    MOUTH,
+    NOSE,
+    RAY_CENTRE,
+    ear_coordinates,
+    ear_lift,
+    head_field,
+)
+from torchcranio.synthetic._names import LANDMARK_NAMES, REGION_NAMES
 from torchcranio.synthetic._sphere import geodesic_sphere, mirror_pairs, symmetrise_exactly
 
-__all__ = ["HeadTemplate", "head_template", "LANDMARK_NAMES", "REGION_NAMES"]
+__all__ = ["HeadTemplate", "head_template", "LANDMARK_NAMES", "REGION_NAMES", "STYLES"]
+
+# Template styles: "classic" (the first template, the default) and "detailed".
+STYLES: tuple[str, ...] = ("classic", "detailed")
 
 # Ray-casting centre, chosen so that every ray meets the head surface once (star-shaped).
-_CENTRE = np.array([0.0, -15.0, -5.0])
-_NECK_CUT = -138.0  # millimetres: faces with a vertex below this height are removed
+_CENTRE = RAY_CENTRE
+_NECK_CUT = -138.0  # millimetres: the surface is clipped at the plane y = _NECK_CUT
+_NECK_AXIS_Z = -18.0  # the neck tube's axis (synthetic/_field.py) runs through z = -18 mm
 _R_MAX = 300.0
-
-LANDMARK_NAMES: tuple[str, ...] = (
-    "exocanthion_l",
-    "exocanthion_r",
-    "endocanthion_l",
-    "endocanthion_r",
-    "nasion",
-    "pronasale",
-    "subnasale",
-    "alare_l",
-    "alare_r",
-    "cheilion_l",
-    "cheilion_r",
-    "labiale_superius",
-    "labiale_inferius",
-    "pogonion",
-    "gnathion",
-    "glabella",
-    "opisthocranion",
-    "vertex",
-    "eurion_l",
-    "eurion_r",
-    "superaurale_l",
-    "superaurale_r",
-    "subaurale_l",
-    "subaurale_r",
-    "tragion_l",
-    "tragion_r",
-)
-REGION_NAMES: tuple[str, ...] = (
-    "cranium",
-    "face",
-    "eyes",
-    "nose",
-    "mouth",
-    "ear_l",
-    "ear_r",
-    "neck",
-)
+_FACE_ZOOM = 1.8  # sampling density on the face against the back of the head: k² = 3.2
+_FACE_AXIS_Y = -0.1  # the zoom's axis points forwards and slightly down, at the mid-face
 
 
 @dataclass
@@ -91,11 +74,13 @@ class HeadTemplate(Mesh):
             from :attr:`centre` on which it lies).
         centre: (3,) float64, the ray-casting centre, millimetres.
         resolution: the geodesic frequency the template was built with.
+        style: the template style it was built with (see :func:`head_template`).
     """
 
     directions: torch.Tensor | None = None
     centre: torch.Tensor | None = None
     resolution: int = 0
+    style: str = "classic"
 
     def symmetry_index_sets(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(left, self, right) vertex index tensors with ``sym[left] == right``."""
@@ -128,6 +113,7 @@ class HeadTemplate(Mesh):
             directions=self.directions.clone(),
             centre=self.centre.clone(),
             resolution=self.resolution,
+            style=self.style,
         )
 
 
@@ -145,15 +131,30 @@ def _warp(u: np.ndarray, axis: np.ndarray, strength: float, width: float) -> np.
     return np.cos(a_new)[:, None] * axis + np.sin(a_new)[:, None] * tangent
 
 
+def _zoom(u: np.ndarray, axis: np.ndarray, k: float) -> np.ndarray:
+    """Zoom unit vectors u: (N, 3) conformally towards ``axis``.
+
+    Stereographic projection from the opposite pole, scaling by 1 / k, projecting back.
+    Sampling becomes k² denser at ``axis`` and k² sparser opposite it, and triangles keep their
+    shape (the map is conformal).
+    """
+    cos_a = np.clip(u @ axis, -1.0, 1.0)
+    a = np.arccos(cos_a)
+    a_new = 2.0 * np.arctan(np.tan(0.5 * a) / k)
+    tangent = u - cos_a[:, None] * axis
+    norm = np.linalg.norm(tangent, axis=1, keepdims=True)
+    tangent = np.where(norm > 1e-12, tangent / np.maximum(norm, 1e-12), 0.0)
+    return np.cos(a_new)[:, None] * axis + np.sin(a_new)[:, None] * tangent
+
+
 def _directions(u: np.ndarray) -> np.ndarray:
+    # The face carries most of the detail: zoom the sampling towards it first.
+    face = np.array([0.0, _FACE_AXIS_Y, 1.0])
+    out = _zoom(u, face / np.linalg.norm(face), _FACE_ZOOM)
     ear = EAR_FRAME["centre"] - _CENTRE
     ear = ear / np.linalg.norm(ear)
-    face = np.array([0.0, -5.0, 100.0]) - _CENTRE
-    face = face / np.linalg.norm(face)
-    out = u.copy()
-    left = u[:, 0] >= 0
-    out[left] = _warp(u[left], ear, 0.6, 0.45)
-    out = _warp(out, face, 0.35, 0.6)
+    left = out[:, 0] >= 0
+    out[left] = _warp(out[left], ear, 0.7, 0.4)
     # Push samples away from the bottom pole, which the neck cut discards anyway.
     out = _warp(out, np.array([0.0, -1.0, 0.0]), -0.9, 0.6)
     return out
@@ -181,30 +182,96 @@ def _cast(directions: np.ndarray, step: float = 2.0, iterations: int = 30) -> np
     return out
 
 
+def _neck_radius(p: np.ndarray) -> np.ndarray:
+    """Move points p: (N, 3) onto the head surface in the neck plane.
+
+    Each moves along the horizontal ray from the neck axis through it (the neck is a vertical
+    tube there, so this is where the surface meets the plane).
+    """
+    axis = np.array([0.0, _NECK_CUT, _NECK_AXIS_Z])
+    h = p - axis
+    h[:, 1] = 0.0
+    h /= np.maximum(np.linalg.norm(h, axis=1, keepdims=True), 1e-12)
+    lo, hi = np.zeros(len(p)), np.full(len(p), 120.0)
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        inside = head_field(axis + mid[:, None] * h) < 0
+        lo, hi = np.where(inside, mid, lo), np.where(inside, hi, mid)
+    return axis + (0.5 * (lo + hi))[:, None] * h
+
+
 def _cut_neck(v: np.ndarray, f: np.ndarray, sym: np.ndarray):
-    """Drop faces below the neck cut and the vertices they leave unused; reindex everything."""
-    keep_v = v[:, 1] >= _NECK_CUT
-    keep_f = keep_v[f].all(1)
-    # Faces hanging on by one vertex only would make bow-tie vertices: drop them iteratively.
-    for _ in range(10):
-        ff = f[keep_f]
-        used = np.zeros(len(v), bool)
-        used[ff.ravel()] = True
-        edges = np.sort(ff[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-        _, inv, count = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
-        boundary_edges_per_face = (count[inv.reshape(-1, 3)] == 1).sum(1)
-        bad = np.zeros(len(f), bool)
-        bad[np.flatnonzero(keep_f)[boundary_edges_per_face >= 2]] = True
-        if not bad.any():
-            break
-        keep_f &= ~bad
-    f = f[keep_f]
+    """Clip the surface at the plane y = ``_NECK_CUT``: one planar boundary loop.
+
+    Vertices within a fraction of an edge of the plane are moved onto it (so that clipping makes
+    no slivers), faces that cross it are cut along it (new vertices on the crossing edges), faces
+    below it are dropped. The mirror pairing is carried to the new vertices, and a face that is
+    its own mirror image is cut with a midline vertex so that the triangle set stays symmetric.
+
+    Returns:
+        (vertices, triangles, sym) of the clipped mesh.
+    """
+    e = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    dy = np.abs(v[e[:, 0], 1] - v[e[:, 1], 1])
+    crossing = (v[e, 1] - _NECK_CUT).prod(1) < 0
+    snap = 0.3 * float(np.median(dy[crossing]))
+    v = v.copy()
+    near = np.abs(v[:, 1] - _NECK_CUT) < snap
+    v[near] = _neck_radius(v[near])
+    s = np.sign(np.where(near, 0.0, v[:, 1] - _NECK_CUT))
+    new_pts: list[np.ndarray] = []
+    key: dict[tuple[int, int], int] = {}
+    n0 = len(v)
+
+    def cross(i: int, j: int) -> int:
+        k = (min(i, j), max(i, j))
+        if k not in key:
+            t = (_NECK_CUT - v[i, 1]) / (v[j, 1] - v[i, 1])
+            key[k] = n0 + len(new_pts)
+            new_pts.append(v[i] + t * (v[j] - v[i]))
+        return key[k]
+
+    out: list[tuple[int, int, int]] = []
+    for tri in f:
+        st = s[tri]
+        if (st >= 0).all():
+            if (st > 0).any():
+                out.append(tuple(tri))
+            continue
+        if (st <= 0).all():
+            continue
+        up = int((st > 0).sum())
+        # Rotate so that the lone vertex (above when one is above, below when two are) is first.
+        r = int(np.flatnonzero(st > 0)[0]) if up == 1 else int(np.flatnonzero(st < 0)[0])
+        a, b, c = np.roll(tri, -r)
+        if up == 1:
+            out.append((a, b if s[b] == 0 else cross(a, b), c if s[c] == 0 else cross(a, c)))
+            continue
+        # Two above (b, c), one below (a): the quad b, c, p, q.
+        p, q = cross(c, a), cross(b, a)
+        if sym[b] == c:  # the face is its own mirror image: cut it with a midline vertex
+            m = n0 + len(new_pts)
+            new_pts.append(0.5 * (new_pts[p - n0] + new_pts[q - n0]))
+            out += [(b, c, m), (c, p, m), (b, m, q)]
+        elif np.linalg.norm(v[b] - new_pts[p - n0]) < np.linalg.norm(v[c] - new_pts[q - n0]):
+            out += [(b, c, p), (b, p, q)]
+        else:
+            out += [(b, c, q), (c, p, q)]
+    pts = np.array(new_pts)
+    pts = _neck_radius(pts)
+    v = np.concatenate([v, pts])
+    # Mirror partners of the new vertices: the crossing of the mirrored edge.
+    sym_new = np.concatenate([sym, np.arange(n0, len(v))])
+    for (i, j), k in key.items():
+        sym_new[k] = key[(min(sym[i], sym[j]), max(sym[i], sym[j]))]
+    f = np.array(out, dtype=np.int64)
     used = np.zeros(len(v), bool)
     used[f.ravel()] = True
-    used &= used[sym]  # keep the vertex set symmetric
     new = -np.ones(len(v), np.int64)
     new[used] = np.arange(int(used.sum()))
-    return v[used], new[f], new[sym[used]], used
+    v, sym_new = v[used], new[sym_new[used]]
+    v[:, 1] = np.where(np.abs(v[:, 1] - _NECK_CUT) < 1e-9, _NECK_CUT, v[:, 1])
+    return symmetrise_exactly(v, sym_new), new[f], sym_new
 
 
 def _pick(v: np.ndarray, candidates: np.ndarray, score: np.ndarray) -> int:
@@ -213,6 +280,11 @@ def _pick(v: np.ndarray, candidates: np.ndarray, score: np.ndarray) -> int:
 
 def _nearest(v: np.ndarray, candidates: np.ndarray, target) -> int:
     d = np.linalg.norm(v[candidates] - np.asarray(target, float), axis=1)
+    return int(candidates[np.argmin(d)])
+
+
+def _nearest_xy(v: np.ndarray, candidates: np.ndarray, target) -> int:
+    d = np.linalg.norm(v[candidates, :2] - np.asarray(target, float), axis=1)
     return int(candidates[np.argmin(d)])
 
 
@@ -240,15 +312,22 @@ def _landmarks(v: np.ndarray, sym: np.ndarray) -> dict[str, int]:
     ear = left[_ear_mask(v[left])]
     vault = np.setdiff1d(left[(y[left] > 20) & (y[left] < 90) & (z[left] < 60)], ear)
     lm["eurion_l"] = _pick(v, vault, x)
-    lm["exocanthion_l"] = _nearest(v, left, (44.5, 16.0, 72.0))
-    lm["endocanthion_l"] = _nearest(v, left, (16.5, 15.0, 80.0))
-    lm["alare_l"] = _nearest(v, left, (17.0, -22.0, 92.0))
-    lm["cheilion_l"] = _nearest(v, left, (27.0, -49.5, 87.0))
-    f = EAR_FRAME
-    up = (v - f["centre"]) @ f["up"]
-    lm["superaurale_l"] = _pick(v, ear, up)
-    lm["subaurale_l"] = _pick(v, ear, -up)
-    lm["tragion_l"] = _nearest(v, left, f["centre"] + (-4.0) * f["up"] + (-7.0) * f["back"])
+    front = left[z[left] > 60.0]
+    lm["exocanthion_l"] = _nearest_xy(v, front, EYE["outer"])
+    lm["endocanthion_l"] = _nearest_xy(v, front, EYE["inner"])
+    lm["alare_l"] = _nearest_xy(v, left[z[left] > 80.0], NOSE["alare"])
+    half = MOUTH["half_width"]
+    lm["cheilion_l"] = _nearest_xy(v, front, (half, MOUTH["stomion_y"] + 1.5))
+    a, b = ear_coordinates(v[ear])[:2]
+    pinna = ear[a * a + b * b < 1.05]
+    a_all = np.zeros(len(v))
+    a_all[ear] = a
+    lm["superaurale_l"] = _pick(v, pinna, a_all)
+    lm["subaurale_l"] = _pick(v, pinna, -a_all)
+    # Tragion: the notch just above the tragus, at the front of the pinna.
+    ab = np.full((len(v), 2), 9.0)
+    ab[ear] = np.stack([a, b], 1)
+    lm["tragion_l"] = _pick(v, ear, -np.hypot(ab[:, 0] + 0.02, ab[:, 1] + 0.98))
     for name in list(lm):
         if name.endswith("_l"):
             lm[name[:-2] + "_r"] = int(sym[lm[name]])
@@ -256,12 +335,11 @@ def _landmarks(v: np.ndarray, sym: np.ndarray) -> dict[str, int]:
 
 
 def _ear_mask(p: np.ndarray) -> np.ndarray:
-    """Points (of the left side) in the pinna's footprint and standing off the scalp."""
-    f = EAR_FRAME
-    d = p - f["centre"]
-    u, v = d @ f["up"], d @ f["back"]
-    inside = (u / 36.0) ** 2 + ((v - 8.0) / 24.0) ** 2 < 1.0
-    return inside & (p[:, 0] > 64.0)
+    """Surface points (of the left side) inside the pinna's outline or raised by the pinna."""
+    a, b, _, along = ear_coordinates(p)
+    s = np.sqrt(a * a + b * b)
+    raised = (ear_lift(p) > 0.5) & (s < 2.2)
+    return (along > 0.0) & ((s < 1.0) | raised) & (p[:, 0] > 40.0)
 
 
 def _regions(v: np.ndarray, sym: np.ndarray) -> dict[str, np.ndarray]:
@@ -288,8 +366,7 @@ def _regions(v: np.ndarray, sym: np.ndarray) -> dict[str, np.ndarray]:
     return {name: np.flatnonzero(label == k) for k, name in enumerate(REGION_NAMES)}
 
 
-@functools.lru_cache(maxsize=8)
-def _build(resolution: int) -> HeadTemplate:
+def _build_detailed(resolution: int) -> dict:
     u, f = geodesic_sphere(resolution)
     sym = mirror_pairs(u)
     d = symmetrise_exactly(_directions(u), sym)
@@ -299,40 +376,68 @@ def _build(resolution: int) -> HeadTemplate:
     r[half] = _cast(d[half])
     r[sym[half]] = r[half]
     v = symmetrise_exactly(_CENTRE + r[:, None] * d, sym)
-    v, f, sym, used = _cut_neck(v, f, sym)
-    d = d[used]
-    lm = _landmarks(v, sym)
-    regions = _regions(v, sym)
+    v, f, sym = _cut_neck(v, f, sym)
+    d = v - _CENTRE
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return {
+        "vertices": v,
+        "triangles": f,
+        "sym": sym,
+        "directions": d,
+        "landmarks": _landmarks(v, sym),
+        "regions": _regions(v, sym),
+        "centre": _CENTRE.copy(),
+    }
+
+
+@functools.lru_cache(maxsize=8)
+def _build(resolution: int, style: str) -> HeadTemplate:
+    parts = build_classic(resolution) if style == "classic" else _build_detailed(resolution)
     return HeadTemplate(
-        vertices=torch.from_numpy(v),
-        triangles=torch.from_numpy(f),
-        landmarks=lm,
-        regions={k: torch.from_numpy(r_) for k, r_ in regions.items()},
-        sym=torch.from_numpy(sym),
-        directions=torch.from_numpy(d),
-        centre=torch.from_numpy(_CENTRE.copy()),
+        vertices=torch.from_numpy(parts["vertices"]),
+        triangles=torch.from_numpy(parts["triangles"]),
+        landmarks=parts["landmarks"],
+        regions={k: torch.from_numpy(r_) for k, r_ in parts["regions"].items()},
+        sym=torch.from_numpy(parts["sym"]),
+        directions=torch.from_numpy(parts["directions"]),
+        centre=torch.from_numpy(parts["centre"]),
         resolution=resolution,
+        style=style,
     )
 
 
-def head_template(resolution: int = 30) -> HeadTemplate:
+def head_template(resolution: int = 30, style: str = "classic") -> HeadTemplate:
     """The procedural template head.
 
     Args:
         resolution: geodesic frequency n of the underlying sphere (10 n² + 2 sphere vertices,
             about 90 % of which survive the neck cut). The default, 30, gives about 8 300
-            vertices; 12 gives about 1 300 (handy in tests), 48 about 21 000.
+            vertices (``"classic"``) or 8 900 (``"detailed"``); 12 gives about 1 300 (handy
+            in tests), 48 about 21 000.
+        style: ``"classic"`` (the default, unchanged so that earlier results reproduce) or
+            ``"detailed"``: a face with anthropometric proportions (Farkas 1994), lips with a
+            vermilion border and a closed mouth line, eyelids, a nose with alae, columella and
+            closed nostrils, ears with helix, antihelix and concha, a planar neck boundary, and
+            about 3× denser sampling on the face than on the back of the head. Both have the
+            same landmark and region names, exact mirror symmetry and one boundary loop.
 
     Returns:
         A :class:`HeadTemplate` (a fresh copy: modifying it does not affect later calls).
+
+    Raises:
+        ParameterError: for a resolution outside [6, 80] or an unknown style.
 
     Example:
         >>> t = head_template()
         >>> t.vertices.shape[1], bool((t.vertices[t.sym, 0] == -t.vertices[:, 0]).all())
         (3, True)
+        >>> head_template(12, style="detailed").style
+        'detailed'
     """
     if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)):
         raise ParameterError(f"resolution: expected an integer, got {resolution!r}")
     if not 6 <= int(resolution) <= 80:
         raise ParameterError(f"resolution: expected an integer in [6, 80], got {resolution}")
-    return _build(int(resolution)).copy()
+    if style not in STYLES:
+        raise ParameterError(f"style: expected one of {STYLES}, got {style!r}")
+    return _build(int(resolution), style).copy()
