@@ -45,6 +45,12 @@ FILLS = ("template", "model", None)
 # after the landmark similarity, 5 mm after the coarse stage) and whose normal is within 60° of
 # the scan's there.
 _COARSE_DISTANCE = 0.10
+# A scan with triangles tells where it ends (its rim), which decides what a face scan lacks;
+# distance then only rules out gross mismatches. After a similarity from face landmarks the
+# cranium of a full-head scan lies up to ~25 mm from the template's (a head 10-20 % larger or
+# smaller than the template's face predicts): a 10 mm bound left up to 60 % of the template,
+# most of the cranium, unsupported and to the fill, which slides there.
+_COARSE_DISTANCE_MESH = 0.35
 _FINE_DISTANCE = 0.06
 _MIN_COS = 0.5
 # After the coarse stage the folds of lips and nostrils may face away by more than 60° while the
@@ -83,8 +89,9 @@ def support_mask(
         triangles: (F, 3) int64 template triangles.
         scan_points: (N, 3) float tensor, millimetres.
         scan_triangles: optional (F', 3) int64 scan triangles.
-        max_distance: millimetres; default a fraction of the template's RMS radius (10 % for
-            ``stage="coarse"``, 6 % for ``stage="fine"``).
+        max_distance: millimetres; default a fraction of the template's RMS radius (for
+            ``stage="coarse"`` 35 % with ``scan_triangles``, whose rim test decides what a
+            partial scan lacks, 10 % for a point cloud; 6 % for ``stage="fine"``).
         min_cos: cosine of the largest angle between the two normals (default 0.5 for
             ``stage="coarse"``, 0 for ``stage="fine"``).
         stage: "coarse" (after the similarity alignment) or "fine" (after the coarse stage).
@@ -99,13 +106,16 @@ def support_mask(
         raise ParameterError(f"stage: expected 'coarse' or 'fine', got {stage!r}")
     v = vertices.double()
     x = scan_points.double()
+    has_triangles = scan_triangles is not None and bool(scan_triangles.numel())
     if max_distance is None:
-        frac = _COARSE_DISTANCE if stage == "coarse" else _FINE_DISTANCE
+        frac = _FINE_DISTANCE
+        if stage == "coarse":
+            frac = _COARSE_DISTANCE_MESH if has_triangles else _COARSE_DISTANCE
         max_distance = frac * _rms_radius(v)
     if min_cos is None:
         min_cos = _MIN_COS if stage == "coarse" else _FINE_MIN_COS
     n_t = vertex_normals(v, triangles)
-    if scan_triangles is not None and scan_triangles.numel():
+    if has_triangles:
         ft = scan_triangles.long()
         proj = point_to_surface(v, x, ft)
         dist, point = proj.distance, proj.point
