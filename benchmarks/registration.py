@@ -1,12 +1,14 @@
 """Benchmark: dense correspondence of a template to a synthetic scan (thesis §4.3, §5.2).
 
-Times ``torchcranio.registration.register`` for each method on a ~10 000-vertex template and a
-~30 000-point scan (``--quick``: ~2 500 and ~6 000) and, as the peer, trimesh's non-rigid ICP
-(Amberg et al. 2007, the NICP the thesis compares with) on the same aligned template and scan.
-Prints the time of every stage, then one table: case | ours | peer | ratio, with the median true
-correspondence error and mean nearest-point error of each result (synthetic ground truth).
+Times ``torchcranio.registration.register`` for each method (with its default final fine stage,
+and without it) on a ~10 000-vertex template and a ~30 000-point scan (``--quick``: ~2 500 and
+~6 000) and, as the peer, trimesh's non-rigid ICP (Amberg et al. 2007, the NICP the thesis
+compares with) on the same aligned template and scan, in the same process. Prints the time of
+every stage, then one table: case | ours | peer | ratio, with the median true correspondence
+error (TCE) and the mean nearest-point error both ways (template → scan, scan → registered
+surface) of each result (synthetic ground truth).
 
-    python benchmarks/registration.py [--quick] [--repeats N] [--no-peer]
+    python benchmarks/registration.py [--quick] [--repeats N] [--no-peer] [--methods cpd_lb]
 """
 
 from __future__ import annotations
@@ -24,12 +26,14 @@ from torchcranio.synthetic import population
 from torchcranio.synthetic.scan import scan as make_scan
 
 
-def _errors(vertices: torch.Tensor, triangles: torch.Tensor, sc) -> tuple[float, float]:
+def _errors(vertices: torch.Tensor, triangles: torch.Tensor, sc) -> tuple[float, float, float]:
+    """Median TCE, mean nearest-point error template → scan and scan → registered surface."""
     tce = true_correspondence_error(
         vertices, triangles, sc.vertices, sc.source_triangle, sc.source_barycentric
     )
     npe = nearest_point_error(vertices, sc.vertices, sc.triangles)
-    return float(tce.median()), float(npe)
+    back = nearest_point_error(sc.vertices, vertices, triangles)
+    return float(tce.median()), float(npe), float(back)
 
 
 def _peer(tpl, sc) -> tuple[float, torch.Tensor]:
@@ -56,6 +60,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="small template and scan")
     parser.add_argument("--repeats", type=int, default=None, help="runs per case (median)")
     parser.add_argument("--no-peer", action="store_true", help="skip trimesh's NICP")
+    parser.add_argument("--methods", default="icpd,cpd_lb,sacpd_lb")
     args = parser.parse_args()
     torch.set_num_threads(2)
     resolution, density = (16, 25) if args.quick else (32, 55)
@@ -70,35 +75,46 @@ def main() -> None:
         f"torch threads {torch.get_num_threads()}, load average {load:.1f}"
     )
 
+    methods = args.methods.split(",")
     rows = []
-    for method in ("icpd", "cpd_lb", "sacpd_lb"):
-        times, res = [], None
-        for _ in range(repeats):
-            start = time.perf_counter()
-            res = register(tpl, sc, method=method)
-            times.append(time.perf_counter() - start)
-        assert res is not None
-        stages = ", ".join(f"{k} {v:.2f}" for k, v in res.timings.items())
-        print(f"  {method:9s} stages (s): {stages}")
-        rows.append((method, statistics.median(times), *_errors(res.vertices, tpl.triangles, sc)))
+    peer_times: list[float] = []
+    peer_err = (float("nan"),) * 3
+    for method in methods:
+        for fine in (True, False):
+            times, res = [], None
+            for _ in range(repeats):
+                start = time.perf_counter()
+                res = register(tpl, sc, method=method, fine=fine)
+                times.append(time.perf_counter() - start)
+            assert res is not None
+            stages = ", ".join(f"{k} {v:.2f}" for k, v in res.timings.items())
+            case = method if fine else f"{method}, fine=False"
+            print(f"  {case:20s} stages (s): {stages}", flush=True)
+            errors = _errors(res.vertices, tpl.triangles, sc)
+            rows.append((case, statistics.median(times), *errors))
+        if not args.no_peer:  # interleaved, so that the load changes both alike
+            peer_t, peer_v = _peer(tpl, sc)
+            peer_times.append(peer_t)
+            peer_err = _errors(peer_v.to(tpl.vertices.dtype), tpl.triangles, sc)
+            print(f"  trimesh nricp_amberg {peer_t:.1f} s", flush=True)
 
-    peer_time, peer_err = float("nan"), (float("nan"), float("nan"))
-    if not args.no_peer:
-        peer_time, peer_v = _peer(tpl, sc)
-        peer_err = _errors(peer_v.to(tpl.vertices.dtype), tpl.triangles, sc)
-
+    peer_time = statistics.median(peer_times) if peer_times else float("nan")
     print()
     print(
-        "| case | ours (s) | peer: trimesh NICP (s) | ratio | ours TCE / NPE (mm) "
-        "| peer TCE / NPE |"
+        f"template {tpl.n_vertices} vertices, scan {sc.vertices.shape[0]} points; "
+        f"peer: trimesh nricp_amberg, median of {len(peer_times)} runs"
+    )
+    print(
+        "| case | ours (s) | peer (s) | speed-up | ours TCE / NPE / scan→reg (mm) "
+        "| peer TCE / NPE / scan→reg (mm) |"
     )
     print("|---|---|---|---|---|---|")
-    for method, t_ours, tce, npe in rows:
+    for case, t_ours, tce, npe, back in rows:
         ratio = peer_time / t_ours if peer_time == peer_time else float("nan")
         print(
-            f"| register {method}, {tpl.n_vertices} → {sc.vertices.shape[0]} | {t_ours:.1f} | "
-            f"{peer_time:.1f} | {ratio:.1f}× | {tce:.2f} / {npe:.2f} | "
-            f"{peer_err[0]:.2f} / {peer_err[1]:.2f} |"
+            f"| `{case}` | {t_ours:.1f} | {peer_time:.1f} | {ratio:.1f}× | "
+            f"{tce:.2f} / {npe:.2f} / {back:.2f} | "
+            f"{peer_err[0]:.2f} / {peer_err[1]:.2f} / {peer_err[2]:.2f} |"
         )
 
 

@@ -7,11 +7,14 @@ same run's ``stages["projected"]``: the LB projection's output). Trimesh's non-r
 (``nricp_amberg``, Amberg et al. 2007) runs on the same landmark-aligned template and scan in the
 same process, for time and both error directions.
 
-Per subject it prints the median true correspondence error (TCE) of every result, per region;
-then the distribution over subjects: median of the per-subject medians, worst subject, and the
-median time with its ratio to the peer's.
+Per subject it prints the median true correspondence error (TCE) of every result, per region,
+and the error of the held-out landmarks (those not given); then the distribution over subjects:
+median of the per-subject medians, worst subject, held-out landmark errors, and the median time
+with its ratio to the peer's. ``--given face5`` gives only the four eye corners and the nose tip
+(what a face scanner's software marks).
 
     python benchmarks/registration_accuracy.py [--seeds 1000-1019] [--resolution 12]
+        [--given 12|face5|name,name,...]
 """
 
 from __future__ import annotations
@@ -31,7 +34,15 @@ from torchcranio.synthetic.scan import scan as make_scan
 from torchcranio.synthetic.template import LANDMARK_NAMES, REGION_NAMES
 
 METHODS = ("icpd", "cpd_lb", "sacpd_lb")
-GIVEN = LANDMARK_NAMES[:12]
+FACE5 = ("exocanthion_l", "exocanthion_r", "endocanthion_l", "endocanthion_r", "pronasale")
+
+
+def _given(text: str) -> tuple[str, ...]:
+    if text == "face5":
+        return FACE5
+    if text.isdigit():
+        return tuple(LANDMARK_NAMES[: int(text)])
+    return tuple(text.split(","))
 
 
 def _seeds(text: str) -> list[int]:
@@ -41,8 +52,11 @@ def _seeds(text: str) -> list[int]:
     return [int(s) for s in text.split(",")]
 
 
-def _errors(vertices: torch.Tensor, tpl, sc, label: torch.Tensor) -> dict[str, float]:
-    """Median TCE overall and per region, and the mean nearest-point error both ways."""
+def _errors(
+    vertices: torch.Tensor, tpl, sc, label: torch.Tensor, held: list[str]
+) -> dict[str, float]:
+    """Median TCE overall and per region, the mean nearest-point error both ways and the
+    held-out landmarks' errors (``held_<name>``, millimetres)."""
     e = true_correspondence_error(
         vertices, tpl.triangles, sc.vertices, sc.source_triangle, sc.source_barycentric
     )
@@ -52,7 +66,13 @@ def _errors(vertices: torch.Tensor, tpl, sc, label: torch.Tensor) -> dict[str, f
             out[name] = float(e[label == k].median())
     out["npe"] = float(nearest_point_error(vertices, sc.vertices, sc.triangles))
     out["npe_scan"] = float(nearest_point_error(sc.vertices, vertices, tpl.triangles))
+    for name in held:
+        out[f"held_{name}"] = float((vertices[tpl.landmarks[name]] - sc.landmarks[name]).norm())
     return out
+
+
+def _held(row: dict[str, float]) -> list[float]:
+    return [v for k, v in row.items() if k.startswith("held_")]
 
 
 def _peer(tpl, sc, ids: torch.Tensor, lm: torch.Tensor) -> tuple[float, torch.Tensor]:
@@ -77,7 +97,10 @@ def main() -> None:
     parser.add_argument("--resolution", type=int, default=12, help="template resolution")
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--no-peer", action="store_true", help="skip trimesh's NICP")
+    parser.add_argument("--given", default="12", help="landmarks given: N first, face5, names")
     args = parser.parse_args()
+    given = _given(args.given)
+    held = [n for n in LANDMARK_NAMES if n not in given]
     torch.set_num_threads(2)
     methods = args.methods.split(",")
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
@@ -88,32 +111,41 @@ def main() -> None:
     def record(case: str, errors: dict[str, float], seconds: float) -> None:
         results.setdefault(case, []).append(errors)
         times.setdefault(case, []).append(seconds)
-        regions = " ".join(f"{k[:5]} {v:.2f}" for k, v in errors.items() if k != "all")
-        print(f"  {case:16s} {seconds:6.1f} s  TCE {errors['all']:.2f}  ({regions})", flush=True)
+        regions = " ".join(
+            f"{k[:5]} {v:.2f}" for k, v in errors.items() if k != "all" and "held_" not in k
+        )
+        lm = f"  held-out lm median {statistics.median(_held(errors)):.2f}" if held else ""
+        print(
+            f"  {case:16s} {seconds:6.1f} s  TCE {errors['all']:.2f}  ({regions}){lm}", flush=True
+        )
 
     for seed in _seeds(args.seeds):
         pop = population(1, seed=seed, resolution=args.resolution)
         tpl = pop.template
         sc = make_scan(pop.vertices[0], seed=0, template=tpl, atlas_size=0)
         label = tpl.region_of()[tpl.triangles[sc.source_triangle, 0]]
-        ids = torch.tensor([tpl.landmarks[n] for n in GIVEN])
-        lm = torch.stack([sc.landmarks[n] for n in GIVEN])
+        ids = torch.tensor([tpl.landmarks[n] for n in given])
+        lm = torch.stack([sc.landmarks[n] for n in given])
         print(f"subject {seed}: template {tpl.n_vertices}, scan {sc.vertices.shape[0]} points")
         for method in methods:
             start = time.perf_counter()
             res = register(tpl, sc, ids, lm, method=method, fine=True)
             total = time.perf_counter() - start
             fine_s = res.timings.get("fine", 0.0)
-            record(method, _errors(res.stages["projected"], tpl, sc, label), total - fine_s)
-            record(method + "+fine", _errors(res.vertices, tpl, sc, label), total)
+            coarse = _errors(res.stages["projected"], tpl, sc, label, held)
+            record(method, coarse, total - fine_s)
+            record(method + "+fine", _errors(res.vertices, tpl, sc, label, held), total)
         if not args.no_peer:
             peer_s, peer_v = _peer(tpl, sc, ids, lm)
-            record("nricp_amberg", _errors(peer_v, tpl, sc, label), peer_s)
+            record("nricp_amberg", _errors(peer_v, tpl, sc, label, held), peer_s)
 
     print()
     peer_t = statistics.median(times["nricp_amberg"]) if "nricp_amberg" in times else float("nan")
     n = len(next(iter(results.values())))
-    print(f"{n} subjects, resolution {args.resolution}; TCE in mm (median per subject)")
+    print(
+        f"{n} subjects, resolution {args.resolution}, {len(given)} landmarks given; "
+        "TCE in mm (median per subject)"
+    )
     print("| case | median of medians | worst | p90 cranium | median neck | NPE / scan→reg "
           "| time (s) | peer time / ours |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|")
@@ -130,6 +162,21 @@ def main() -> None:
             f"{npe:.2f} / {npe_s:.2f} | {t:.1f} | {peer_t / t:.1f}× |"
         )
     print()
+    if held:
+        print(f"held-out landmarks ({len(held)} a subject; mm): per-subject median, and pooled")
+        for case, rows in results.items():
+            per = [statistics.median(_held(r)) for r in rows]
+            pooled = np.concatenate([_held(r) for r in rows])
+            print(
+                f"  {case:16s} per subject: median {statistics.median(per):.2f}, worst "
+                f"{max(per):.2f}; pooled: median {np.median(pooled):.2f}, p90 "
+                f"{np.quantile(pooled, 0.9):.2f}, max {pooled.max():.2f}"
+            )
+        print("held-out landmarks, median over subjects (mm):")
+        for case, rows in results.items():
+            parts = [f"{n} {statistics.median(r[f'held_{n}'] for r in rows):.1f}" for n in held]
+            print(f"  {case:16s} " + ", ".join(parts))
+        print()
     print("per region, median over subjects of the per-subject median TCE (mm):")
     for case, rows in results.items():
         parts = []

@@ -157,7 +157,7 @@ def test_fine_fit_rejects_bad_arguments(warped):
         fine_fit(v, f, tv, tf, iterations=0)
 
 
-def test_register_runs_the_fine_stage_when_asked():
+def test_register_runs_the_fine_stage_by_default():
     from torchcranio.metrics.correspondence import true_correspondence_error
     from torchcranio.registration import register
     from torchcranio.synthetic import population
@@ -167,8 +167,8 @@ def test_register_runs_the_fine_stage_when_asked():
     tpl = pop.template
     sc = scan(pop.vertices[0], seed=2, template=tpl)
     kw = {"method": "cpd_lb", "cpd_nonrigid": False}
-    fine = register(tpl, sc, fine=True, **kw)
-    coarse = register(tpl, sc, **kw)
+    fine = register(tpl, sc, **kw)
+    coarse = register(tpl, sc, fine=False, **kw)
     assert "fine" in fine.timings and "fine" not in coarse.timings
     torch.testing.assert_close(fine.stages["projected"], coarse.vertices)
     assert fine.qc["fine_flipped"] == 0

@@ -25,8 +25,8 @@ features puts it (the point-to-plane data term exerts no tangential force); the 
 steps reach the tips. The tangential hold (positions h: the result of the first stages) is
 optional and off by default: on the synthetic population it kept some of the slide that the
 stiff stages had not yet undone, and measured worse than the stiffness term alone. Each step is
-one point-to-plane solve over the 3V unknowns by conjugate gradients, preconditioned with the
-per-vertex :class:`~torchcranio.geometry.SparseLeastSquares` factorisation.
+one point-to-plane solve over the 3V unknowns by conjugate gradients, preconditioned with a
+sparse Cholesky factorisation of the per-vertex (V, V) normal matrix.
 """
 
 from __future__ import annotations
@@ -50,7 +50,13 @@ from torchcranio._checks import (
 )
 from torchcranio.errors import ParameterError, ShapeError
 
-__all__ = ["DEFAULT_SCHEDULE", "FineFit", "fine_fit", "fine_stage", "flipped_triangles"]
+__all__ = [
+    "DEFAULT_SCHEDULE",
+    "FineFit",
+    "fine_fit",
+    "fine_stage",
+    "flipped_triangles",
+]
 
 # Stiffness α per stage (dimensionless: L holds cotangent weights, so L·X is in millimetres).
 # Measured on the synthetic population (benchmarks/registration_accuracy.py).
@@ -174,6 +180,7 @@ def fine_fit(
     step: str = "plane",
     cg_tol: float = 1e-5,
     seed: int = 0,
+    observed: Any = None,
 ) -> FineFit:
     """Refine a registered template towards a scan, non-rigid ICP style (see the module text).
 
@@ -213,6 +220,10 @@ def fine_fit(
             slide is undone only slowly, since the tangential position is held each step).
         cg_tol: relative residual at which the conjugate gradients stop.
         seed: seed of that subset.
+        observed: optional (V,) bool, the vertices the scan supports
+            (:mod:`torchcranio.registration.partial`): only they take template → scan pairs,
+            and only scan points closest to a triangle of them take scan → template pairs; the
+            others follow by the stiffness term. None: every vertex.
 
     Returns:
         :class:`FineFit` ``(vertices, flipped, history, seconds)``.
@@ -230,12 +241,12 @@ def fine_fit(
         (torch.Size([1423, 3]), 0)
     """
     from torchcranio.geometry import (
-        SparseLeastSquares,
         cotangent_laplacian,
         nearest_neighbours,
         point_to_surface,
         to_scipy_sparse,
     )
+    from torchcranio.geometry.sparse_solve import _Factor, _have_cholespy
 
     start = time.perf_counter()
     v = check_point_set(vertices, "vertices", dims=(3,)).double()
@@ -288,12 +299,20 @@ def fine_fit(
             )
         check_finite(lm_pos, "landmark_targets")
 
+    obs = None
+    if observed is not None:
+        obs = as_tensor(observed, "observed").bool().reshape(-1).numpy()
+        if obs.shape != (n_v,):
+            raise ShapeError(f"observed: expected ({n_v},) bool, got {tuple(obs.shape)}")
     fnp = f.numpy()
     plane = step == "plane"
     lap = to_scipy_sparse(cotangent_laplacian(ref, f), "csr")
+    ltl = (lap.T @ lap).tocsr()
+    ref_np = ref.numpy()
+    backend = "cholespy" if _have_cholespy() else "splu"
     if plane:
-        ltl3 = _kron3((lap.T @ lap).tocsr())
-        ltl3_ref = ltl3 @ ref.numpy().reshape(-1)
+        ltl3 = _kron3(ltl)
+        ltl3_ref = ltl3 @ ref_np.reshape(-1)
     edge = (ref[f[:, [1, 2, 0]]] - ref[f]).norm(dim=-1)
     floor = float(edge.median())
     cos_max = math.cos(math.radians(float(max_angle)))
@@ -309,7 +328,6 @@ def fine_fit(
         if max_reverse_points is not None and rev_pool.size > max_reverse_points:
             rng = np.random.default_rng(seed)
             rev_pool = np.sort(rng.choice(rev_pool, max_reverse_points, replace=False))
-    solver = None
     current = v.clone()
     held: np.ndarray | None = v.numpy().copy() if hold_after == 0 else None
     history: list[dict[str, float]] = []
@@ -331,6 +349,8 @@ def fine_fit(
                 c, d, n = x_np[nn.index.numpy()], nn.distance.numpy(), tpl_n
             cut = _cut(d, max_distance, floor)
             ok = (d <= cut) & ((n * tpl_n).sum(1) >= cos_max)
+            if obs is not None:
+                ok &= obs
             ids = np.flatnonzero(ok)
             one = np.ones((ids.size, 1))
             asm.data(ids[:, None], one, cur[ids], c[ids], n[ids], 1.0, float(point_weight))
@@ -346,6 +366,8 @@ def fine_fit(
                 good = (bd <= _cut(bd, max_distance, floor)) & ((tn * qn).sum(1) >= cos_max)
                 # Scan points closest to the template's boundary (its neck cut) are dropped.
                 good &= ~_on_boundary(bary, tri, boundary)
+                if obs is not None:
+                    good &= obs[tri].all(1)
                 g = np.flatnonzero(good)
                 n_rev = g.size
                 p = back.point.numpy()[g]
@@ -357,26 +379,27 @@ def fine_fit(
             if lm_ids is not None and landmark_weight > 0:
                 asm.points(lm_ids.numpy(), lm_pos.numpy(), float(landmark_weight))
             S, C, W = asm.build()
-            if solver is None:
-                solver = SparseLeastSquares(lap, S, lam=alpha, weights=W)
-            else:
-                solver = solver.with_constraints(S, weights=W, lam=alpha)
-            new = solver.solve(ref, C)
+            # The per-vertex normal matrix α² LᵀL + SᵀWS, factorised once per solve: its
+            # solution starts the point-to-plane solve and its factor preconditions it.
+            StW1 = S.T.multiply(W.numpy()).tocsr()
+            factor = _Factor((alpha * alpha * ltl + StW1 @ S).tocsc(), backend)
+            rhs1 = alpha * alpha * (ltl @ ref_np) + StW1 @ C.numpy()
+            new_np = factor.solve(rhs1)
             cg_steps = 0
             if plane:
                 # Exact point-to-plane over the 3V coordinates by conjugate gradients; the
-                # per-vertex solver (whose normal matrix bounds this one) preconditions it.
+                # per-vertex factor (whose normal matrix bounds this one) preconditions it.
                 S3, C3, W3 = asm.build3()
                 StW = S3.T.multiply(W3).tocsr()
                 A3 = (alpha * alpha * ltl3 + StW @ S3).tocsr()
                 b3 = alpha * alpha * ltl3_ref + StW @ C3
 
-                def precondition(r: np.ndarray, solver: Any = solver) -> np.ndarray:
-                    rhs = torch.from_numpy(r.reshape(n_v, 3))
-                    return solver.solve_normal(rhs).numpy().reshape(-1)
+                def precondition(r: np.ndarray, factor: Any = factor) -> np.ndarray:
+                    return factor.solve(r.reshape(n_v, 3)).reshape(-1)
 
-                x3, cg_steps = _pcg(A3, b3, new.numpy().reshape(-1), precondition, cg_tol, 200)
-                new = torch.from_numpy(x3.reshape(n_v, 3))
+                x3, cg_steps = _pcg(A3, b3, new_np.reshape(-1), precondition, cg_tol, 200)
+                new_np = x3.reshape(n_v, 3)
+            new = torch.from_numpy(np.ascontiguousarray(new_np))
             history.append(
                 {
                     "stiffness": alpha,
@@ -568,11 +591,14 @@ def fine_stage(
     lm_pos: torch.Tensor | None,
     stages: dict[str, torch.Tensor],
     options: bool | Mapping[str, Any],
+    observed: torch.Tensor | None = None,
+    reference: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """The fine stage as :func:`~torchcranio.registration.register` runs it after the LB
-    projection: the stiffness term keeps the deformation of the similarity-aligned template
-    (``stages["aligned"]``) smooth; ``options`` (True or a mapping of :func:`fine_fit`
-    keywords) override the defaults. Records the input as ``stages["projected"]``.
+    projection: the stiffness term keeps the deformation of ``reference`` (default the
+    similarity-aligned template, ``stages["aligned"]``) smooth; ``options`` (True or a mapping
+    of :func:`fine_fit` keywords) override the defaults; only the ``observed``
+    vertices (all when None) are pulled onto the scan. Records the input as ``stages["projected"]``.
 
     Returns:
         (V, 3) refined vertices and QC numbers (``fine_flipped``: triangles turned over).
@@ -591,7 +617,8 @@ def fine_stage(
         triangles,
         lm_ids,
         lm_pos,
-        reference=stages.get("aligned", vertices),
+        reference=stages.get("aligned", vertices) if reference is None else reference,
+        observed=observed,
         **kw,
     )
     return out.vertices, {"fine_flipped": float(out.flipped.sum())}

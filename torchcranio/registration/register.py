@@ -430,9 +430,20 @@ def _register_one(
     if opts["fine"]:  # the final non-rigid ICP stage (torchcranio.registration.fine)
         from torchcranio.registration.fine import fine_stage
 
+        fine_opts = opts["fine"]
+        if fixed_ids is not None and fixed_weight != _HARD_LANDMARK_WEIGHT:
+            # Soft landmarks stay soft: the same weight against 1 for a data pair.
+            fine_opts = {
+                "landmark_weight": fixed_weight,
+                **(fine_opts if isinstance(fine_opts, Mapping) else {}),
+            }
         vertices, fine_qc = fine_stage(
-            vertices, template, x, scan.triangles, lm_ids, lm_pos, stages, opts["fine"]
-        )
+            vertices, template, x, scan.triangles, fixed_ids, fixed_pos, stages, fine_opts,
+            observed=None if opts["fill"] is None or bool(observed.all()) else observed,
+            # A partial scan: the unsupported part keeps its fill (template or model) and
+            # follows the refinement of the supported part smoothly.
+            reference=vertices if fit is not None else None,
+        )  # fmt: skip
         qc.update(fine_qc)
         clock.lap("fine")
 
@@ -584,7 +595,7 @@ def register(
     model: Any = None,
     landmark_weight: float | None = None,
     qc_limits: Mapping[str, float] | None = None,
-    fine: bool | Mapping[str, Any] = False,
+    fine: bool | Mapping[str, Any] = True,
     units: str | None = None,
 ) -> RegistrationResult | RegistrationBatch:
     """Register a template to one scan or several (thesis §4.3, §5.2, Appendix B).
@@ -656,10 +667,11 @@ def register(
         qc_limits: overrides of :data:`torchcranio.registration.qc.QC_LIMITS` for the
             ``passed`` / ``failures`` verdict in ``res.qc``.
         fine: run the final fine stage after the LB projection (non-rigid ICP with decreasing
-            stiffness, :func:`torchcranio.registration.fine.fine_fit`): True, False, or a
-            mapping of its options (``schedule``, ``iterations``, ...). It halves the median
-            true correspondence error on fresh synthetic subjects
-            (``benchmarks/registration_accuracy.py``) at a few seconds a scan.
+            stiffness, :func:`torchcranio.registration.fine.fine_fit`; on by default): True,
+            False (stop at the LB projection), or a mapping of its options (``schedule``,
+            ``iterations``, ...). Over 20 fresh synthetic subjects
+            (``benchmarks/registration_accuracy.py``, ``cpd_lb``, 12 landmarks) it takes the
+            median true correspondence error from 3.9 to 1.5 mm, for about a third more time.
         units: the scans' length unit, "mm", "cm" or "m"; None reads it from each scan's size
             against the template's (:func:`~torchcranio.registration.placement.unit_factor`).
             Scans and their landmarks are converted to millimetres, and so is the result
