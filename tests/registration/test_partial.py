@@ -159,3 +159,25 @@ def test_partial_options_are_checked(face_subject):
         register(tpl, sc, landmark_weight=-1.0)
     with pytest.raises(ParameterError, match="qc_limits"):
         register(tpl, sc, qc_limits={"max_npe": 1.0})
+
+
+@pytest.mark.parametrize("seed", [23, 27])
+def test_a_full_head_is_supported_over_its_cranium(seed):
+    # Heads whose cranium lies 10-20 mm from where the face landmarks' similarity puts the
+    # template's: a 10 mm support bound left up to a third of the cranium to the fill, which
+    # slides there. The scan's rim, not the distance, says what a scan lacks.
+    from torchcranio.registration.register import _similarity
+    from torchcranio.synthetic import LANDMARK_NAMES, population
+    from torchcranio.synthetic.scan import scan
+
+    pop = population(1, seed=seed, resolution=8)
+    tpl = pop.template
+    sc = scan(pop.vertices[0], seed=0, template=tpl, atlas_size=0)
+    names = LANDMARK_NAMES[:12]
+    ids = torch.tensor([tpl.landmarks[n] for n in names])
+    R, s, t = _similarity(tpl.vertices, ids, torch.stack([sc.landmarks[n] for n in names]))
+    mask = support_mask(s * tpl.vertices @ R.T + t, tpl.triangles, sc.vertices, sc.triangles)
+    assert float(mask[tpl.regions["cranium"]].double().mean()) >= 0.98
+    assert float(mask.double().mean()) >= 0.95
+    # What is left is the neck's cut rim.
+    assert float(mask[tpl.regions["neck"]].double().mean()) < 1.0
