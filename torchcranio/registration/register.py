@@ -439,10 +439,12 @@ def _register_one(
             }
         vertices, fine_qc = fine_stage(
             vertices, template, x, scan.triangles, fixed_ids, fixed_pos, stages, fine_opts,
-            observed=None if opts["fill"] is None or bool(observed.all()) else observed,
-            # A partial scan: the unsupported part keeps its fill (template or model) and
-            # follows the refinement of the supported part smoothly.
-            reference=vertices if fit is not None else None,
+            # A partial scan: only its supported part is pulled onto it, the rest keeps its
+            # fill (template or model) and follows smoothly. A whole scan (the neck rim and a
+            # few ear folds unsupported) is refined everywhere: leaving those out measured
+            # worse (benchmarks/registration_accuracy.py).
+            observed=None if fit is None else observed,
+            reference=None if fit is None else vertices,
         )  # fmt: skip
         qc.update(fine_qc)
         clock.lap("fine")
