@@ -32,7 +32,7 @@ def small():
 
 def test_input_forms_give_the_same_result(small):
     tpl, sc = small
-    kw = {"method": "cpd_lb", "cpd_nonrigid": False}
+    kw = {"method": "cpd_lb", "cpd_nonrigid": False, "fine": False}  # the forms, not the fit
     ref = register(tpl, sc, **kw)
     assert ref.vertices.shape == tpl.vertices.shape
     assert list(ref.timings)[:3] == ["input", "align", "cpd_affine"]
@@ -50,7 +50,7 @@ def test_input_forms_give_the_same_result(small):
 
 def test_a_list_of_scans_is_a_batch(small):
     tpl, sc = small
-    kw = {"method": "cpd_lb", "cpd_nonrigid": False}
+    kw = {"method": "cpd_lb", "cpd_nonrigid": False, "fine": False}
     batch = register(tpl, [sc, sc], **kw)
     assert isinstance(batch, RegistrationBatch) and len(batch) == 2
     assert batch.vertices.shape == (2, *tpl.vertices.shape)
@@ -169,8 +169,9 @@ def test_sacpd_lb_keeps_the_contour_and_symmetry(subject):
 
     pop, tpl, _, _ = subject
     sc = _scan(subject)
-    sym = register(tpl, sc, method="sacpd_lb")
-    cpd_lb = register(tpl, sc, method="cpd_lb")
+    # A property of the symmetric coarse stage (thesis §5.2): compared before the fine stage.
+    sym = register(tpl, sc, method="sacpd_lb", fine=False)
+    cpd_lb = register(tpl, sc, method="cpd_lb", fine=False)
     self_ids = (tpl.sym == torch.arange(tpl.n_vertices)).nonzero()[:, 0]
     truth = pop.vertices[0] @ sc.rotation.T + sc.translation
     contour = symmetry_contour(truth, tpl.triangles, reference=tpl.vertices)
@@ -203,8 +204,8 @@ def test_adaptive_template_lowers_loops_and_error_over_subjects():
         pop = population(1, seed=seed, resolution=12)
         tpl = pop.template
         sc = scan(pop.vertices[0], seed=0, template=tpl)
-        for adapt in (True, False):
-            res = register(tpl, sc, method="icpd", adapt=adapt)
+        for adapt in (True, False):  # a claim on ICPD's start: before the fine stage
+            res = register(tpl, sc, method="icpd", adapt=adapt, fine=False)
             # The hysteresis lets every run meet the 0.1 % stopping rule of Algorithm 1.
             assert res.qc["changed_fraction"] < 1e-3
             loops[adapt] += res.qc["loops"]
