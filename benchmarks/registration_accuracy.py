@@ -55,8 +55,7 @@ def _seeds(text: str) -> list[int]:
 def _errors(
     vertices: torch.Tensor, tpl, sc, label: torch.Tensor, held: list[str]
 ) -> dict[str, float]:
-    """Median TCE overall and per region, the mean nearest-point error both ways and the
-    held-out landmarks' errors (``held_<name>``, millimetres)."""
+    """Median TCE overall and per region, NPE both ways, held-out landmark errors (mm)."""
     e = true_correspondence_error(
         vertices, tpl.triangles, sc.vertices, sc.source_triangle, sc.source_barycentric
     )
@@ -76,7 +75,7 @@ def _held(row: dict[str, float]) -> list[float]:
 
 
 def _peer(tpl, sc, ids: torch.Tensor, lm: torch.Tensor) -> tuple[float, torch.Tensor]:
-    """trimesh's NICP from the landmark-aligned template, the landmarks as constraints."""
+    """Run trimesh's NICP from the landmark-aligned template, the landmarks as constraints."""
     import trimesh
     from trimesh.registration import nricp_amberg
 

@@ -3,7 +3,7 @@
 The coarse stages (ICPD, CPD-LB, SA-CPD, each followed by the LB projection of thesis §4.3.3)
 leave the template on the scan but short of tips and rims (nose tip, alae, lips), and free to
 slide along smooth, featureless parts (cranium, neck). This stage refines the vertices X (V, 3)
-by a sequence of sparse least-squares problems, one per (stiffness, iteration) of a schedule:
+by a sequence of sparse least-squares problems, one per (stiffness, iteration) of a schedule::
 
     α² ‖L (X − R)‖²                      stiffness: the deformation from the reference R is
                                           smooth (L the cotangent Laplacian of R, Kronecker-
@@ -66,12 +66,14 @@ DEFAULT_SCHEDULE: tuple[float, ...] = (30.0, 10.0, 3.0, 1.0)
 class FineFit(NamedTuple):
     """Result of :func:`fine_fit`.
 
-    vertices: (V, 3) refined vertices, millimetres.
-    flipped: (F,) bool, triangles whose normal turned by more than 90° from the reference's.
-    history: one dict per solve: ``stiffness``, ``pairs`` (template → scan pairs kept),
-        ``reverse_pairs`` (scan → template), ``distance`` (mean template → scan distance of the
-        kept pairs, millimetres, before the solve), ``moved`` (mean vertex motion, millimetres).
-    seconds: wall-clock time of the whole fit.
+    Attributes:
+        vertices: (V, 3) refined vertices, millimetres.
+        flipped: (F,) bool, triangles whose normal turned by more than 90° from the reference's.
+        history: one dict per solve: ``stiffness``, ``pairs`` (template → scan pairs kept),
+            ``reverse_pairs`` (scan → template), ``distance`` (mean template → scan distance of
+            the kept pairs, millimetres, before the solve), ``moved`` (mean vertex motion,
+            millimetres).
+        seconds: wall-clock time of the whole fit.
     """
 
     vertices: torch.Tensor
@@ -462,9 +464,11 @@ class _Assembly:
         w: float,
         mu: float,
     ) -> None:
-        """Points Σ weight·x_vertex (now at ``now``) towards ``target`` along ``normal``, plus
-        ``mu`` of point-to-point. Without ``plane``, the plane is replaced by the target
-        projected on it along the normal from the current point (a normal-projection step)."""
+        """Points Σ weight·x_vertex (now at ``now``) towards ``target`` along ``normal``.
+
+        Plus ``mu`` of point-to-point. Without ``plane``, the plane is replaced by the target
+        projected on it along the normal from the current point (a normal-projection step).
+        """
         if vertex.shape[0] == 0:
             return
         rows = _blend(vertex, weight, self.n)
@@ -573,8 +577,10 @@ def _boundary_vertices(triangles: np.ndarray, n: int) -> np.ndarray:
 
 
 def _on_boundary(bary: np.ndarray, tri: np.ndarray, boundary: np.ndarray) -> np.ndarray:
-    """(K,) bool: closest points on a boundary vertex or edge of the template (one barycentric
-    weight ~0 with the other corners on the boundary)."""
+    """(K,) bool: closest points on a boundary vertex or edge of the template.
+
+    One barycentric weight ~0 with the other corners on the boundary.
+    """
     zero = bary < 1e-9
     inner = ~boundary[tri]
     # The point lies on the face spanned by its nonzero corners; it is on the boundary when
@@ -594,11 +600,12 @@ def fine_stage(
     observed: torch.Tensor | None = None,
     reference: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """The fine stage as :func:`~torchcranio.registration.register` runs it after the LB
-    projection: the stiffness term keeps the deformation of ``reference`` (default the
-    similarity-aligned template, ``stages["aligned"]``) smooth; ``options`` (True or a mapping
-    of :func:`fine_fit` keywords) override the defaults; only the ``observed``
-    vertices (all when None) are pulled onto the scan. Records the input as ``stages["projected"]``.
+    """The fine stage as :func:`~torchcranio.registration.register` runs it after the LB projection.
+
+    The stiffness term keeps the deformation of ``reference`` (default the similarity-aligned
+    template, ``stages["aligned"]``) smooth; ``options`` (True or a mapping of :func:`fine_fit`
+    keywords) override the defaults; only the ``observed`` vertices (all when None) are pulled
+    onto the scan. Records the input as ``stages["projected"]``.
 
     Returns:
         (V, 3) refined vertices and QC numbers (``fine_flipped``: triangles turned over).
