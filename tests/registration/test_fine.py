@@ -189,3 +189,37 @@ def test_register_runs_the_fine_stage_by_default():
         register(tpl, sc, fine="yes", **kw)
     with pytest.raises(ParameterError, match="unknown options"):
         register(tpl, sc, fine={"stifness": 3.0}, **kw)
+
+
+def test_default_registration_meets_held_out_landmarks():
+    # A full head with only the five landmarks a face scanner's software marks: the default
+    # registration (fine stage on) lands the 21 landmarks that were not given (cranium, ears,
+    # chin, mouth) within 2 mm median, meets the given ones within 1 mm, and halves the true
+    # correspondence error of the coarse stages.
+    from torchcranio.metrics.correspondence import true_correspondence_error
+    from torchcranio.registration import register
+    from torchcranio.synthetic import LANDMARK_NAMES, population
+    from torchcranio.synthetic.scan import scan
+
+    given = ("exocanthion_l", "exocanthion_r", "endocanthion_l", "endocanthion_r", "pronasale")
+    held = [n for n in LANDMARK_NAMES if n not in given]
+    pop = population(1, seed=23, resolution=8)
+    tpl = pop.template
+    sc = scan(pop.vertices[0], seed=0, template=tpl, atlas_size=0)
+    ids = torch.tensor([tpl.landmarks[n] for n in given])
+    pos = torch.stack([sc.landmarks[n] for n in given])
+    res = register(tpl, sc, ids, pos, method="cpd_lb")
+
+    def tce(v):
+        return float(
+            true_correspondence_error(
+                v, tpl.triangles, sc.vertices, sc.source_triangle, sc.source_barycentric
+            ).median()
+        )
+
+    hid = torch.tensor([tpl.landmarks[n] for n in held])
+    out = (res.vertices[hid] - torch.stack([sc.landmarks[n] for n in held])).norm(dim=1)
+    assert float(out.median()) <= 2.0
+    assert float((res.vertices[ids] - pos).norm(dim=1).max()) <= 1.0
+    assert tce(res.vertices) <= 1.8
+    assert tce(res.vertices) <= 0.5 * tce(res.stages["projected"])
