@@ -149,9 +149,12 @@ def test_adaptive_template_lowers_the_face_error(subject, clean_icpd):
 @pytest.mark.slow
 @pytest.mark.parametrize("case", ["outliers", "hole", "noise"])
 def test_icpd_lb_is_robust(subject, clean_icpd, case):
+    # The robustness of ICPD-LB itself (thesis §4.3): both runs stop before the fine stage.
+    from types import SimpleNamespace
+
     pop, tpl, centre, radius = subject
     sc0, res0 = clean_icpd
-    tce0, npe0 = _errors(subject, res0, sc0)
+    tce0, npe0 = _errors(subject, SimpleNamespace(vertices=res0.stages["projected"]), sc0)
     covered = None
     if case == "outliers":  # 0.6 × the template's point count
         sc = _scan(subject, outliers=0.6 * tpl.n_vertices / sc0.vertices.shape[0])
@@ -160,7 +163,7 @@ def test_icpd_lb_is_robust(subject, clean_icpd, case):
         covered = (pop.vertices[0] - centre).norm(dim=1) >= radius  # NPE where there is data
     else:
         sc = _scan(subject, noise=0.5)
-    res = register(tpl, sc, method="icpd", **FAST)
+    res = register(tpl, sc, method="icpd", fine=False)
     tce, npe = _errors(subject, res, sc, covered)
     assert tce <= 2.0 * tce0
     assert npe <= 2.0 * npe0
