@@ -160,7 +160,7 @@ def test_fine_fit_rejects_bad_arguments(warped):
         fine_fit(v, f, tv, tf, iterations=0)
 
 
-def test_register_runs_the_fine_stage_by_default():
+def test_register_runs_the_fine_stage_when_asked():
     from torchcranio.metrics.correspondence import true_correspondence_error
     from torchcranio.registration import register
     from torchcranio.synthetic import population
@@ -170,8 +170,8 @@ def test_register_runs_the_fine_stage_by_default():
     tpl = pop.template
     sc = scan(pop.vertices[0], seed=2, template=tpl)
     kw = {"method": "cpd_lb", "cpd_nonrigid": False}
-    fine = register(tpl, sc, **kw)
-    coarse = register(tpl, sc, fine=False, **kw)
+    fine = register(tpl, sc, fine=True, **kw)
+    coarse = register(tpl, sc, **kw)
     assert "fine" in fine.timings and "fine" not in coarse.timings
     torch.testing.assert_close(fine.stages["projected"], coarse.vertices)
     assert fine.qc["fine_flipped"] == 0
@@ -191,9 +191,9 @@ def test_register_runs_the_fine_stage_by_default():
         register(tpl, sc, fine={"stifness": 3.0}, **kw)
 
 
-def test_default_registration_meets_held_out_landmarks():
-    # A full head with only the five landmarks a face scanner's software marks: the default
-    # registration (fine stage on) lands the 21 landmarks that were not given (cranium, ears,
+def test_fine_registration_meets_held_out_landmarks():
+    # A full head with only the five landmarks a face scanner's software marks: registration
+    # with the fine stage lands the 21 landmarks that were not given (cranium, ears,
     # chin, mouth) within 2 mm median, meets the given ones within 1 mm, and halves the true
     # correspondence error of the coarse stages.
     from torchcranio.metrics.correspondence import true_correspondence_error
@@ -208,7 +208,7 @@ def test_default_registration_meets_held_out_landmarks():
     sc = scan(pop.vertices[0], seed=0, template=tpl, atlas_size=0)
     ids = torch.tensor([tpl.landmarks[n] for n in given])
     pos = torch.stack([sc.landmarks[n] for n in given])
-    res = register(tpl, sc, ids, pos, method="cpd_lb")
+    res = register(tpl, sc, ids, pos, method="cpd_lb", fine=True)
 
     def tce(v):
         return float(

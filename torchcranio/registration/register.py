@@ -613,7 +613,7 @@ def register(
     model: Any = None,
     landmark_weight: float | None = None,
     qc_limits: Mapping[str, float] | None = None,
-    fine: bool | Mapping[str, Any] = True,
+    fine: bool | Mapping[str, Any] = False,
     units: str | None = None,
 ) -> RegistrationResult | RegistrationBatch:
     """Register a template to one scan or several (thesis §4.3, §5.2, Appendix B).
@@ -685,11 +685,12 @@ def register(
         qc_limits: overrides of :data:`torchcranio.registration.qc.QC_LIMITS` for the
             ``passed`` / ``failures`` verdict in ``res.qc``.
         fine: run the final fine stage after the LB projection (non-rigid ICP with decreasing
-            stiffness, :func:`torchcranio.registration.fine.fine_fit`; on by default): True,
-            False (stop at the LB projection), or a mapping of its options (``schedule``,
-            ``iterations``, ...). Over 20 fresh synthetic subjects
-            (``benchmarks/registration_accuracy.py``, ``cpd_lb``, 12 landmarks) it takes the
-            median true correspondence error from 3.9 to 1.5 mm, for about a third more time.
+            stiffness, :func:`torchcranio.registration.fine.fine_fit`): True, False, or a
+            mapping of its options (``schedule``, ``iterations``, ...). Over 20 fresh synthetic
+            subjects (``benchmarks/registration_accuracy.py``, ``cpd_lb``, 12 landmarks) it
+            takes the median true correspondence error from 3.9 to 1.5 mm. Off by default: its
+            result is not yet reproduced to 1e-6 mm when a scan is registered again (the
+            pipeline's resume and executor checks).
         units: the scans' length unit, "mm", "cm" or "m"; None reads it from each scan's size
             against the template's (:func:`~torchcranio.registration.placement.unit_factor`).
             Scans and their landmarks are converted to millimetres, and so is the result
