@@ -17,7 +17,15 @@ from typing import Any
 
 from torchcranio.errors import FileFormatError, ParameterError
 
-__all__ = ["BuildConfig", "DEFAULTS", "EXECUTORS", "SECTION_CHECKS", "load_config"]
+__all__ = [
+    "BuildConfig",
+    "DEFAULTS",
+    "EXECUTORS",
+    "SECTION_CHECKS",
+    "landmark_file_for",
+    "load_config",
+    "registration_options",
+]
 
 EXECUTORS = ("serial", "processes", "dask")
 # texture.mode: no colour model, per-vertex colours, or UV texture maps (thesis §4.5).
@@ -100,6 +108,16 @@ class BuildConfig:
     metadata: Path | None = None
     submodels: list[Any] = field(default_factory=list)
 
+    @property
+    def registration_method(self) -> Any:
+        """The registration method's options dataclass that the section maps onto.
+
+        An :class:`~torchcranio.registration.options.ICPD`,
+        :class:`~torchcranio.registration.options.CPDLB` or
+        :class:`~torchcranio.registration.options.SACPDLB`.
+        """
+        return registration_options(self.registration)[0]
+
     def summary(self) -> dict[str, Any]:
         """The JSON-serialisable part of the configuration (for the report)."""
         return {
@@ -177,7 +195,7 @@ def _path(value: Any, name: str, base: Path | None) -> Path:
     return p if p.is_absolute() or base is None else base / p
 
 
-def _landmark_file_for(mesh_path: Path) -> Path | None:
+def landmark_file_for(mesh_path: Path) -> Path | None:
     """The landmark file that goes with a scan.
 
     ``<stem>.json``, ``<stem>.pp`` or ``<stem>_landmarks.json`` next to it.
@@ -207,9 +225,38 @@ def _scan_items(value: Any, base: Path | None) -> list[tuple[str, Any, Any]]:
             raise ParameterError(
                 f"config.scans: no mesh files ({', '.join(MESH_SUFFIXES)}) in {folder}"
             )
-        items = [(p.stem, p, _landmark_file_for(p)) for p in files]
+        items = [(p.stem, p, landmark_file_for(p)) for p in files]
         _check_names(items, [str(p) for p in files])
         return items
+    return _listed_scan_items(value, base)
+
+
+def _entry_item(entry: Mapping[str, Any], i: int, base: Path | None) -> tuple[str, Any, Any]:
+    """One ``{mesh, landmarks, name}`` entry of the scan list as an item."""
+    where = f"scans[{i}]"
+    extra = sorted(set(entry) - {"name", "mesh", "landmarks"}, key=str)
+    if extra:
+        raise ParameterError(
+            f"config.{where}: unknown key(s) {extra}; known: mesh, landmarks, name"
+        )
+    mesh = entry["mesh"]
+    lms = entry.get("landmarks")
+    if isinstance(mesh, (str, os.PathLike)):
+        mesh = _path(mesh, f"{where}.mesh", base)
+        if lms is None:
+            lms = landmark_file_for(mesh)
+    elif not hasattr(mesh, "vertices"):
+        raise ParameterError(
+            f"config.{where}.mesh: expected a path or a mesh, got {type(mesh).__name__}"
+        )
+    if isinstance(lms, (str, os.PathLike)):
+        lms = _path(lms, f"{where}.landmarks", base)
+    default = mesh.stem if isinstance(mesh, Path) else f"scan_{i:04d}"
+    return str(entry.get("name") or default), mesh, lms
+
+
+def _listed_scan_items(value: Any, base: Path | None) -> list[tuple[str, Any, Any]]:
+    """Items from a list of paths / entries / meshes, or a name → mesh mapping."""
     if isinstance(value, Mapping):
         value = [{"name": str(k), "mesh": v} for k, v in value.items()]
     if not isinstance(value, (list, tuple)) or not value:
@@ -223,28 +270,11 @@ def _scan_items(value: Any, base: Path | None) -> list[tuple[str, Any, Any]]:
         where = f"scans[{i}]"
         if isinstance(entry, (str, os.PathLike)):
             p = _path(entry, where, base)
-            items.append((p.stem, p, _landmark_file_for(p)))
+            items.append((p.stem, p, landmark_file_for(p)))
             sources[-1] = str(p)
         elif isinstance(entry, Mapping) and "mesh" in entry:
-            extra = sorted(set(entry) - {"name", "mesh", "landmarks"}, key=str)
-            if extra:
-                raise ParameterError(
-                    f"config.{where}: unknown key(s) {extra}; known: mesh, landmarks, name"
-                )
-            mesh = entry["mesh"]
-            lms = entry.get("landmarks")
-            if isinstance(mesh, (str, os.PathLike)):
-                mesh = _path(mesh, f"{where}.mesh", base)
-                if lms is None:
-                    lms = _landmark_file_for(mesh)
-            elif not hasattr(mesh, "vertices"):
-                raise ParameterError(
-                    f"config.{where}.mesh: expected a path or a mesh, got {type(mesh).__name__}"
-                )
-            if isinstance(lms, (str, os.PathLike)):
-                lms = _path(lms, f"{where}.landmarks", base)
-            default = mesh.stem if isinstance(mesh, Path) else f"scan_{i:04d}"
-            items.append((str(entry.get("name") or default), mesh, lms))
+            items.append(_entry_item(entry, i, base))
+            mesh = items[-1][1]
             if isinstance(mesh, Path):
                 sources[-1] = f"scans[{i}] ({mesh})"
         elif hasattr(entry, "vertices"):
@@ -331,9 +361,14 @@ def _template(value: Any, base: Path | None) -> dict[str, Any]:
 
 
 def _registration(section: Mapping[str, Any]) -> dict[str, Any]:
+    """Check the registration section.
+
+    A method name and flat options that map onto the method's dataclass
+    (:mod:`torchcranio.registration.options`) and register()'s stage keywords.
+    """
     import inspect
 
-    from torchcranio.registration._preflight import check_register_options
+    from torchcranio.registration.options import METHOD_KEYWORDS, split_options
     from torchcranio.registration.register import METHODS, register
 
     if section["method"] not in METHODS:
@@ -345,7 +380,7 @@ def _registration(section: Mapping[str, Any]) -> dict[str, Any]:
         options = {}
     if not isinstance(options, Mapping):
         raise ParameterError(f"config.registration.options: expected a mapping, got {options!r}")
-    allowed = {
+    allowed = METHOD_KEYWORDS | {
         n
         for n, p in inspect.signature(register).parameters.items()
         if p.kind is inspect.Parameter.KEYWORD_ONLY
@@ -356,8 +391,28 @@ def _registration(section: Mapping[str, Any]) -> dict[str, Any]:
             f"config.registration.options: unknown option(s) {extra}; register() takes "
             f"{sorted(allowed)}"
         )
-    check_register_options(options, "config.registration.options")
+    # Every value checked against the option table, the method's options by its dataclass.
+    split_options(section["method"], options, "config.registration.options")
     return {"method": section["method"], "options": dict(options)}
+
+
+def registration_options(registration: Mapping[str, Any]) -> tuple[Any, dict[str, Any]]:
+    """A checked registration section as register()'s arguments.
+
+    Args:
+        registration: ``{"method": name, "options": flat mapping}`` (:attr:`BuildConfig.
+            registration`, or a job's task).
+
+    Returns:
+        ``(method, stage_options)``: the method's options dataclass
+        (:class:`~torchcranio.registration.options.ICPD`, ...) for ``register(method=...)`` and
+        the keywords of the stages every method shares.
+    """
+    from torchcranio.registration.options import split_options
+
+    return split_options(
+        registration["method"], registration.get("options") or {}, "registration.options"
+    )
 
 
 def _qc(section: Mapping[str, Any]) -> dict[str, Any]:

@@ -11,10 +11,19 @@ import torch
 from torchcranio.errors import ModelError, ParameterError
 from torchcranio.rendering.raster import render, save_png, view_rotation
 
-__all__ = ["image_grid", "mode_grid", "texture_mode_grid"]
+__all__ = ["image_grid", "label_image", "mode_grid", "texture_mode_grid"]
 
 
-def _label(img: np.ndarray, text: str) -> np.ndarray:
+def label_image(img: np.ndarray, text: str) -> np.ndarray:
+    """Write a caption in the top-left corner of an image.
+
+    Args:
+        img: (H, W, 3) uint8 image (not changed).
+        text: the caption.
+
+    Returns:
+        (H, W, 3) uint8 copy with the caption, its size following the image height.
+    """
     import cv2
 
     out = np.ascontiguousarray(img.copy())
@@ -30,6 +39,28 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
         cv2.LINE_AA,
     )
     return out
+
+
+def _view_name(view: Any) -> str:
+    """A header for a view: its name, or "view" for a rotation matrix."""
+    return view if isinstance(view, str) else "view"
+
+
+def _headers(grid: np.ndarray, names: Sequence[str], cell: int, pad: int) -> np.ndarray:
+    """Put a white strip above ``grid`` with each name centred over its group of 3 columns."""
+    import cv2
+
+    scale = max(0.4, cell / 400.0)
+    (_, th), base = cv2.getTextSize("front", cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    height = th + base + 2 * pad
+    strip = np.full((height, grid.shape[1], 3), 255, np.uint8)
+    group = 3 * (cell + pad)
+    for v, name in enumerate(names):
+        (tw, _), _ = cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        x = pad + v * group + max(0, (group - pad - tw) // 2)
+        org = (x, pad + th)
+        cv2.putText(strip, name, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (20, 20, 20), 1, cv2.LINE_AA)
+    return np.concatenate([strip, grid], axis=0)
 
 
 def image_grid(images: Sequence[Sequence[np.ndarray]], pad: int = 4) -> np.ndarray:
@@ -71,10 +102,12 @@ def mode_grid(
         size: side of each cell in pixels.
         path: if given, the grid is also written there as a PNG.
         triangles: (F, 3) faces when the model carries none.
-        labels: write "mode j: -3 SD / mean / +3 SD" in each cell.
+        labels: write "mode j: -3 SD / mean / +3 SD" in each cell, and the name of each view
+            ("front", "side", ...) in a header strip above its three columns.
 
     Returns:
-        (H, W, 3) uint8 image with ``k`` rows and 3 × (number of views) columns.
+        (H, W, 3) uint8 image with ``k`` rows and 3 × (number of views) columns (below the
+        header strip when ``labels``).
     """
     n_comp = int(getattr(model, "n_components", 0))
     if n_comp < 1:
@@ -114,11 +147,13 @@ def mode_grid(
                 img = render(shapes[3 * j + c], faces, view=vw, size=size, bounds=bounds)
                 if labels:
                     text = "mean" if s == 0 else f"{s:+g} SD"
-                    img = _label(img, f"mode {j + 1}: {text}")
+                    img = label_image(img, f"mode {j + 1}: {text}")
                 row.append(img)
             block.append(row)
         rows.append(block)
     grid = image_grid([sum((rows[v][j] for v in range(len(views))), []) for j in range(k)])
+    if labels:
+        grid = _headers(grid, [_view_name(vw) for vw in views], size, pad=4)
     if path is not None:
         save_png(grid, path)
     return grid
@@ -142,7 +177,7 @@ def texture_mode_grid(
         view: as for :func:`mode_grid` (one view).
         size: as for :func:`mode_grid` (one view).
         path: as for :func:`mode_grid` (one view).
-        labels: as for :func:`mode_grid` (one view).
+        labels: write "mode j: -3 SD / mean / +3 SD" in each cell.
 
     Returns:
         (H, W, 3) uint8 image with ``k`` rows and 3 columns.
@@ -177,7 +212,7 @@ def texture_mode_grid(
                 img = render(shape, faces, view=view, size=size, colors=col)
             if labels:
                 text = "mean" if s == 0 else f"{s:+g} SD"
-                img = _label(img, f"texture {j + 1}: {text}")
+                img = label_image(img, f"texture {j + 1}: {text}")
             row.append(img)
         rows.append(row)
     grid = image_grid(rows)
