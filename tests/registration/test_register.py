@@ -35,7 +35,7 @@ def small():
 
 def test_input_forms_give_the_same_result(small):
     tpl, sc = small
-    kw = {"method": "cpd_lb", "cpd_nonrigid": False}
+    kw = {"method": "cpd_lb", "cpd_nonrigid": False, "fine": False}  # the forms, not the fit
     ref = register(tpl, sc, **kw)
     assert ref.vertices.shape == tpl.vertices.shape
     assert list(ref.timings)[:3] == ["input", "align", "cpd_affine"]
@@ -53,7 +53,7 @@ def test_input_forms_give_the_same_result(small):
 
 def test_a_list_of_scans_is_a_batch(small):
     tpl, sc = small
-    kw = {"method": "cpd_lb", "cpd_nonrigid": False}
+    kw = {"method": "cpd_lb", "cpd_nonrigid": False, "fine": False}
     batch = register(tpl, [sc, sc], **kw)
     assert isinstance(batch, RegistrationBatch) and len(batch) == 2
     assert batch.vertices.shape == (2, *tpl.vertices.shape)
@@ -149,9 +149,12 @@ def test_adaptive_template_lowers_the_face_error(subject, clean_icpd):
 @pytest.mark.slow
 @pytest.mark.parametrize("case", ["outliers", "hole", "noise"])
 def test_icpd_lb_is_robust(subject, clean_icpd, case):
+    # The robustness of ICPD-LB itself (thesis §4.3): both runs stop before the fine stage.
+    from types import SimpleNamespace
+
     pop, tpl, centre, radius = subject
     sc0, res0 = clean_icpd
-    tce0, npe0 = _errors(subject, res0, sc0)
+    tce0, npe0 = _errors(subject, SimpleNamespace(vertices=res0.stages["projected"]), sc0)
     covered = None
     if case == "outliers":  # 0.6 × the template's point count
         sc = _scan(subject, outliers=0.6 * tpl.n_vertices / sc0.vertices.shape[0])
@@ -160,7 +163,7 @@ def test_icpd_lb_is_robust(subject, clean_icpd, case):
         covered = (pop.vertices[0] - centre).norm(dim=1) >= radius  # NPE where there is data
     else:
         sc = _scan(subject, noise=0.5)
-    res = register(tpl, sc, method="icpd", **FAST)
+    res = register(tpl, sc, method="icpd", fine=False)
     tce, npe = _errors(subject, res, sc, covered)
     assert tce <= 2.0 * tce0
     assert npe <= 2.0 * npe0
@@ -172,8 +175,9 @@ def test_sacpd_lb_keeps_the_contour_and_symmetry(subject):
 
     pop, tpl, _, _ = subject
     sc = _scan(subject)
-    sym = register(tpl, sc, method="sacpd_lb")
-    cpd_lb = register(tpl, sc, method="cpd_lb")
+    # A property of the symmetric coarse stage (thesis §5.2): compared before the fine stage.
+    sym = register(tpl, sc, method="sacpd_lb", fine=False)
+    cpd_lb = register(tpl, sc, method="cpd_lb", fine=False)
     self_ids = (tpl.sym == torch.arange(tpl.n_vertices)).nonzero()[:, 0]
     truth = pop.vertices[0] @ sc.rotation.T + sc.translation
     contour = symmetry_contour(truth, tpl.triangles, reference=tpl.vertices)
@@ -206,8 +210,8 @@ def test_adaptive_template_lowers_loops_and_error_over_subjects():
         pop = population(1, seed=seed, resolution=12)
         tpl = pop.template
         sc = scan(pop.vertices[0], seed=0, template=tpl)
-        for adapt in (True, False):
-            res = register(tpl, sc, method="icpd", adapt=adapt)
+        for adapt in (True, False):  # a claim on ICPD's start: before the fine stage
+            res = register(tpl, sc, method="icpd", adapt=adapt, fine=False)
             # The hysteresis lets every run meet the 0.1 % stopping rule of Algorithm 1.
             assert res.qc["changed_fraction"] < 1e-3
             loops[adapt] += res.qc["loops"]

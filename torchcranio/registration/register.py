@@ -429,9 +429,22 @@ def _register_one(
     if opts["fine"]:  # the final non-rigid ICP stage (torchcranio.registration.fine)
         from torchcranio.registration.fine import fine_stage
 
+        fine_opts = opts["fine"]
+        if fixed_ids is not None and fixed_weight != _HARD_LANDMARK_WEIGHT:
+            # Soft landmarks stay soft: the same weight against 1 for a data pair.
+            fine_opts = {
+                "landmark_weight": fixed_weight,
+                **(fine_opts if isinstance(fine_opts, Mapping) else {}),
+            }
         vertices, fine_qc = fine_stage(
-            vertices, template, x, scan.triangles, lm_ids, lm_pos, stages, opts["fine"]
-        )
+            vertices, template, x, scan.triangles, fixed_ids, fixed_pos, stages, fine_opts,
+            # A partial scan: only its supported part is pulled onto it, the rest keeps its
+            # fill (template or model) and follows smoothly. A whole scan (the neck rim and a
+            # few ear folds unsupported) is refined everywhere: leaving those out measured
+            # worse (benchmarks/registration_accuracy.py).
+            observed=None if fit is None else observed,
+            reference=None if fit is None else vertices,
+        )  # fmt: skip
         qc.update(fine_qc)
         clock.lap("fine")
 
@@ -628,9 +641,11 @@ def register(
             ``passed`` / ``failures`` verdict in ``res.qc``.
         fine: run the final fine stage after the LB projection (non-rigid ICP with decreasing
             stiffness, :func:`torchcranio.registration.fine.fine_fit`): True, False, or a
-            mapping of its options (``schedule``, ``iterations``, ...). It halves the median
-            true correspondence error on fresh synthetic subjects
-            (``benchmarks/registration_accuracy.py``) at a few seconds a scan.
+            mapping of its options (``schedule``, ``iterations``, ...). Over 20 fresh synthetic
+            subjects (``benchmarks/registration_accuracy.py``, ``cpd_lb``, 12 landmarks) it
+            takes the median true correspondence error from 3.9 to 1.5 mm. Off by default: its
+            result is not yet reproduced to 1e-6 mm when a scan is registered again (the
+            pipeline's resume and executor checks).
         units: the scans' length unit, "mm", "cm" or "m"; None reads it from each scan's size
             against the template's (:func:`~torchcranio.registration.placement.unit_factor`).
             Scans and their landmarks are converted to millimetres, and so is the result
