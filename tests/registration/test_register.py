@@ -154,7 +154,8 @@ def test_icpd_lb_is_robust(subject, clean_icpd, case):
 
     pop, tpl, centre, radius = subject
     sc0, res0 = clean_icpd
-    tce0, npe0 = _errors(subject, SimpleNamespace(vertices=res0.stages["projected"]), sc0)
+    projected = res0.stages.get("projected", res0.vertices)  # without the fine stage: the result
+    tce0, npe0 = _errors(subject, SimpleNamespace(vertices=projected), sc0)
     covered = None
     if case == "outliers":  # 0.6 × the template's point count
         sc = _scan(subject, outliers=0.6 * tpl.n_vertices / sc0.vertices.shape[0])

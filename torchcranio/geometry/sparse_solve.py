@@ -50,12 +50,15 @@ __all__ = [
     "CoordinateLeastSquares",
     "sparse_least_squares",
     "selection_matrix",
+    "SparseFactor",
+    "have_cholespy",
 ]
 
 _BACKENDS = ("auto", "cholespy", "splu", "factorized")
 
 
-def _have_cholespy() -> bool:
+def have_cholespy() -> bool:
+    """Tell whether the optional cholespy backend imports."""
     try:
         import cholespy  # noqa: F401
     except ImportError:
@@ -127,7 +130,7 @@ def _torch_sparse(m: sp.spmatrix) -> torch.Tensor:
     ).coalesce()
 
 
-class _Factor:
+class SparseFactor:
     """A factorisation of the SPD matrix ``A`` behind one ``solve(B (V, n)) -> (V, n)``."""
 
     def __init__(self, A: sp.csc_matrix, backend: str) -> None:
@@ -159,6 +162,7 @@ class _Factor:
                 raise NumericalError(f"the normal matrix is singular: {exc}") from exc
 
     def solve(self, b: np.ndarray) -> np.ndarray:
+        """Solve ``A X = b`` for ``b`` (V,) or (V, n)."""
         b = np.ascontiguousarray(b, dtype=np.float64)
         if self.backend == "cholespy":
             x = np.zeros_like(b)
@@ -174,7 +178,7 @@ class _FactorSolve(torch.autograd.Function):
     """``X = A⁻¹ B`` for a fixed factorised SPD ``A``; backward is one more solve."""
 
     @staticmethod
-    def forward(ctx, rhs: torch.Tensor, factor: _Factor) -> torch.Tensor:  # type: ignore[override]
+    def forward(ctx, rhs: torch.Tensor, factor: SparseFactor) -> torch.Tensor:  # type: ignore[override]
         ctx.factor = factor
         x = factor.solve(rhs.detach().cpu().double().numpy())
         return torch.from_numpy(x).to(device=rhs.device, dtype=rhs.dtype)
@@ -233,8 +237,8 @@ class SparseLeastSquares:
         if backend not in _BACKENDS:
             raise ParameterError(f"backend: expected one of {_BACKENDS}, got {backend!r}")
         if backend == "auto":
-            backend = "cholespy" if _have_cholespy() else "splu"
-        elif backend == "cholespy" and not _have_cholespy():
+            backend = "cholespy" if have_cholespy() else "splu"
+        elif backend == "cholespy" and not have_cholespy():
             raise DependencyError(
                 "backend='cholespy' needs the cholespy package (pip install "
                 "cholespy, or the torchcranio[solvers] extra)"
@@ -273,7 +277,7 @@ class SparseLeastSquares:
         StW = self._S.T.multiply(w).tocsr() if weights is not None else self._S.T.tocsr()
         A = (lam * lam * self._LtL + StW @ self._S).tocsc()
         self._check_anchored()
-        self._factor = _Factor(A, backend)
+        self._factor = SparseFactor(A, backend)
         self._A = A
         self._L_t = _torch_sparse(self._L)
         self._Lt_t = _torch_sparse(self._L.T)

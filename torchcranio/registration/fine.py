@@ -248,7 +248,7 @@ def fine_fit(
         point_to_surface,
         to_scipy_sparse,
     )
-    from torchcranio.geometry.sparse_solve import _Factor, _have_cholespy
+    from torchcranio.geometry.sparse_solve import SparseFactor, have_cholespy
 
     start = time.perf_counter()
     v = check_point_set(vertices, "vertices", dims=(3,)).double()
@@ -311,7 +311,7 @@ def fine_fit(
     lap = to_scipy_sparse(cotangent_laplacian(ref, f), "csr")
     ltl = (lap.T @ lap).tocsr()
     ref_np = ref.numpy()
-    backend = "cholespy" if _have_cholespy() else "splu"
+    backend = "cholespy" if have_cholespy() else "splu"
     if plane:
         ltl3 = _kron3(ltl)
         ltl3_ref = ltl3 @ ref_np.reshape(-1)
@@ -384,7 +384,7 @@ def fine_fit(
             # The per-vertex normal matrix α² LᵀL + SᵀWS, factorised once per solve: its
             # solution starts the point-to-plane solve and its factor preconditions it.
             StW1 = S.T.multiply(W.numpy()).tocsr()
-            factor = _Factor((alpha * alpha * ltl + StW1 @ S).tocsc(), backend)
+            factor = SparseFactor((alpha * alpha * ltl + StW1 @ S).tocsc(), backend)
             rhs1 = alpha * alpha * (ltl @ ref_np) + StW1 @ C.numpy()
             new_np = factor.solve(rhs1)
             cg_steps = 0
