@@ -127,3 +127,28 @@ def test_augmentation_lowers_the_test_landmark_error(collection):
     aug = test_error(res.model, True)
     assert aug < v1 < v2
     assert test_error(res.model, False) < v2  # also as a plain fitting prior
+
+
+def test_denoise_matches_a_dense_cpd_and_lb_projection_reference():
+    # With every vertex a Nyström point the kernel is exact, so the batched spectral form of
+    # step (B) must equal CPD's M-step / σ² loop with the dense kernel, then the dense
+    # least-squares LB projection [λL; I] X = [λ L Y; T].
+    from torchcranio.building.ear import denoise_ears
+
+    y, f = _small_mesh()
+    g = torch.Generator().manual_seed(4)
+    x = y + torch.randn(3, 81, 3, generator=g, dtype=torch.float64)
+    beta, cpd_lam, stiff = 4.0, 2.0, 0.8
+    out = denoise_ears(y, x, f, beta=beta, lam=cpd_lam, stiffness=stiff, n_iter=5, n_landmarks=81)
+    G = np.exp(-torch.cdist(y, y).square().numpy() / (2 * beta**2))
+    L = cotangent_laplacian(y, f).to_dense().numpy()
+    A = np.vstack([stiff * L, np.eye(81)])
+    for b in range(3):
+        d = (x[b] - y).numpy()
+        sigma2 = (d**2).sum() / (3 * 81)
+        for _ in range(5):
+            moved = G @ np.linalg.solve(G + cpd_lam * sigma2 * np.eye(81), d)
+            sigma2 = ((d - moved) ** 2).sum() / (3 * 81)
+        T = y.numpy() + moved
+        ref = np.linalg.lstsq(A, np.vstack([stiff * L @ y.numpy(), T]), rcond=None)[0]
+        np.testing.assert_allclose(out[b].numpy(), ref, atol=1e-6)

@@ -17,16 +17,18 @@ Fig. 6.3 of the thesis, batched over all images:
        reduces to the M-step ``(G + λσ² I) W = X − Y``, ``T = Y + G W`` alternated with the
        σ² update; here ``G`` is a Nyström approximation of the Gaussian kernel on the mean
        (its eigenbasis is computed once per round and shared by all images, so the step is a
-       spectral filter of the displacement field, batched). The LB projection then solves
-       ``[λL; I] X = [λ L Y; T]`` with one factorisation for all images.
+       spectral filter of the displacement field, batched). The LB projection
+       ``[λL; I] X = [λ L Y; T]`` is linear in ``T − Y``, which lies in the kernel's
+       eigenbasis, so it is applied once to that basis (:func:`denoise_operator`).
 
    (C) **LB mesh editing to the 2D landmarks** (eq. 6.5): the denoised mesh is posed in the
-       image frame by its fitted ``s, R, t`` and ``[λ L ; G S] X = [λ L X₀ ; x]`` is solved with
-       :class:`~torchcranio.geometry.CoordinateLeastSquares`: x and y of the landmark vertices
-       are constrained, z only by an anchor row, the mean z of the landmark vertices, kept at
-       its posed value. Because ``L₃ = I₃ ⊗ L`` does not couple coordinates, z is then exactly
-       the posed z: editing moves the mesh in the image plane only. The mesh is posed back by
-       the inverse similarity. One factorisation serves all images.
+       image frame by its fitted ``s, R, t`` and ``[λ L ; G S] X = [λ L X₀ ; x]`` is solved:
+       x and y of the landmark vertices are constrained, z only by an anchor row, the mean z
+       of the landmark vertices, kept at its posed value. Because ``L₃ = I₃ ⊗ L`` does not
+       couple coordinates, z is then exactly the posed z: editing moves the mesh in the image
+       plane only. x and y are ``X₀ + H (x − S X₀)`` with ``H = (λ²LᵀL + SᵀS)⁻¹ Sᵀ``
+       (:func:`edit_operator`: one factorisation, M right-hand sides, shared by all images).
+       The mesh is posed back by the inverse similarity.
 
 2. **Build** (§6.1.4): GPA with scale removed (images carry no scale) and PCA of the augmented
    meshes; the original meshes stay in the set by default (``keep_originals``).
@@ -49,12 +51,7 @@ import torch
 from torchcranio._checks import as_tensor, check_finite, check_indices
 from torchcranio.building.pca import pca
 from torchcranio.errors import ParameterError, ShapeError
-from torchcranio.geometry import (
-    CoordinateLeastSquares,
-    SparseLeastSquares,
-    cotangent_laplacian,
-    selection_matrix,
-)
+from torchcranio.geometry import SparseLeastSquares, cotangent_laplacian
 from torchcranio.geometry.gpa import generalized_procrustes
 from torchcranio.models.linear import LinearModel
 
@@ -62,7 +59,10 @@ __all__ = [
     "EarRound",
     "EarModelResult",
     "initial_ear_model",
+    "DenoiseOperator",
+    "denoise_operator",
     "denoise_ears",
+    "edit_operator",
     "edit_to_landmarks",
     "pose_meshes",
     "AugmentedSets",
@@ -85,6 +85,7 @@ class EarRound:
         n_samples: meshes in the model built at the end of the round.
         seconds: wall time of the round (fit, denoise, edit, build).
         change: relative change of ``fit_error_px`` from the previous round (None first).
+        step_seconds: wall time of each step, ``{"fit", "denoise", "edit", "build"}``.
     """
 
     round: int
@@ -96,6 +97,7 @@ class EarRound:
     n_samples: int
     seconds: float
     change: float | None = None
+    step_seconds: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -198,8 +200,20 @@ def unpose_meshes(
 def _nystrom_basis(
     y: torch.Tensor, beta: float, n_landmarks: int, seed: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Eigenpairs (N, k), (k,) of a Nyström approximation of the Gaussian kernel
-    ``exp(−|y_i − y_j|² / (2β²))`` on the points (N, 3), from ``n_landmarks`` random points."""
+    """Eigenpairs of a Nyström approximation of the Gaussian kernel on points.
+
+    The kernel is ``exp(−|y_i − y_j|² / (2β²))``, approximated from ``n_landmarks`` random
+    points.
+
+    Args:
+        y: (N, 3) points, millimetres.
+        beta: kernel width, millimetres.
+        n_landmarks: Nyström points.
+        seed: seed of the point choice.
+
+    Returns:
+        (N, k) orthonormal eigenvectors and their (k,) eigenvalues.
+    """
     n = y.shape[0]
     g = torch.Generator().manual_seed(seed)
     m = min(n, n_landmarks)
@@ -217,6 +231,57 @@ def _nystrom_basis(
     return Q, lam
 
 
+class DenoiseOperator(NamedTuple):
+    """What step (B) shares across a batch: everything that depends on the mean only.
+
+    Attributes:
+        mean: (N, 3) the model mean Y, millimetres.
+        basis: (N, k) orthonormal eigenvectors Q of the (Nyström) CPD kernel on the mean.
+        eigenvalues: (k,) their kernel eigenvalues g.
+        projected: (N, k) ``(λ²LᵀL + I)⁻¹ Q``, the LB projection applied to the basis.
+    """
+
+    mean: torch.Tensor
+    basis: torch.Tensor
+    eigenvalues: torch.Tensor
+    projected: torch.Tensor
+
+
+def denoise_operator(
+    mean: torch.Tensor,
+    triangles: torch.Tensor,
+    beta: float = 6.0,
+    stiffness: float = 1.0,
+    n_landmarks: int = 400,
+    seed: int = 0,
+    laplacian: torch.Tensor | None = None,
+) -> DenoiseOperator:
+    """Factorise step (B) once for a batch (:func:`denoise_ears`).
+
+    The CPD kernel's eigenbasis is computed once on the mean, and the LB projection
+    ``(λ²LᵀL + I)⁻¹`` is applied to that basis (k right-hand sides of one factorisation)
+    instead of to every image's mesh (3B right-hand sides).
+
+    Args:
+        mean: (N, 3) the model mean, millimetres.
+        triangles: (F, 3) int64.
+        beta: width of CPD's Gaussian kernel, millimetres.
+        stiffness: λ of the LB projection.
+        n_landmarks: Nyström points of the kernel approximation.
+        seed: seed of the Nyström points.
+        laplacian: optional (N, N) Laplacian of the mean (default: cotangent).
+
+    Returns:
+        :class:`DenoiseOperator`.
+    """
+    y = mean.detach().double()
+    Q, g = _nystrom_basis(y, float(beta), n_landmarks, seed)
+    L = cotangent_laplacian(y, triangles) if laplacian is None else laplacian
+    n = y.shape[0]
+    solver = SparseLeastSquares(L, torch.arange(n), lam=float(stiffness))
+    return DenoiseOperator(y, Q, g, solver.solve_normal(Q))
+
+
 def denoise_ears(
     mean: torch.Tensor,
     fitted: torch.Tensor,
@@ -227,38 +292,81 @@ def denoise_ears(
     n_iter: int = 5,
     n_landmarks: int = 400,
     seed: int = 0,
+    operator: DenoiseOperator | None = None,
 ) -> torch.Tensor:
-    """Step (B), §6.1.2: CPD (non-rigid, known correspondence) from ``mean`` to every fitted
-    mesh, then the LB-regularised projection.
+    """Step (B), §6.1.2: CPD from the mean to every fitted mesh, then the LB projection.
+
+    CPD is non-rigid with the known one-to-one correspondence, so its E-step is the identity
+    and EM reduces to the M-step ``(G + λσ² I) W = X − Y``, ``T = Y + G W``, alternated with
+    the σ² update. With ``G = Q diag(g) Qᵀ`` (Nyström, orthonormal Q) the M-step is the
+    spectral filter ``G W = Q diag(g / (g + λσ²)) Qᵀ (X − Y)`` and the σ² update needs only
+    the coefficients ``Qᵀ (X − Y)`` (the residual outside Q's span is constant), so the EM loop
+    runs on (B, k, 3) coefficients. The LB projection ``[λL; I] X = [λ L Y; T]`` gives
+    ``X = Y + (λ²LᵀL + I)⁻¹ (T − Y)``, linear in ``T − Y``, hence
+    ``X = Y + P diag(filter) Qᵀ (X − Y)`` with ``P`` from :func:`denoise_operator`.
 
     Args:
-        mean: (N, 3) the model mean Y, millimetres. fitted: (B, N, 3) the fitted meshes X.
+        mean: (N, 3) the model mean Y, millimetres.
+        fitted: (B, N, 3) the fitted meshes X.
         triangles: (F, 3).
-        beta: width of CPD's Gaussian kernel, millimetres. lam: CPD's λ (motion coherence).
+        beta: width of CPD's Gaussian kernel, millimetres.
+        lam: CPD's λ (motion coherence).
         stiffness: λ of the LB projection ``[λL; I] X = [λ L Y; T]``.
         n_iter: EM iterations (M-step and σ² update; the E-step is the identity).
         n_landmarks: Nyström points of the kernel approximation.
+        seed: seed of the Nyström points.
+        operator: a :func:`denoise_operator` of this mean (then ``beta``, ``stiffness``,
+            ``n_landmarks`` and ``seed`` are its own); built here when None.
 
     Returns:
         (B, N, 3) denoised meshes.
     """
-    y = mean.double()
+    if operator is None:
+        operator = denoise_operator(mean, triangles, beta, stiffness, n_landmarks, seed)
+    y, Q, g, P = operator
+    b, n = fitted.shape[:2]
     d = fitted.double() - y  # (B, N, 3) displacements X − Y
-    Q, g = _nystrom_basis(y, float(beta), n_landmarks, seed)
-    coef = torch.einsum("nk,bnd->bkd", Q, d)  # displacement in the kernel's eigenbasis
-    n = y.shape[0]
+    cols = d.permute(1, 0, 2).reshape(n, -1)  # (N, 3B): one matrix product for the batch
+    coef = (Q.T @ cols).reshape(-1, b, 3).permute(1, 0, 2)  # (B, k, 3)
+    outside = (d.square().sum((1, 2)) - coef.square().sum((1, 2))).clamp_min(0)  # |d − QQᵀd|²
     sigma2 = d.square().sum((1, 2)) / (3 * n)  # (B,)
     for _ in range(max(1, n_iter)):
-        # (G + λσ² I) W = D, G W = Q diag(g / (g + λσ²)) Qᵀ D (the out-of-range part of D has
-        # kernel eigenvalue ~0 and is filtered out).
         filt = g[None] / (g[None] + float(lam) * sigma2[:, None])  # (B, k)
-        moved = torch.einsum("nk,bkd->bnd", Q, coef * filt[..., None])
-        sigma2 = (d - moved).square().sum((1, 2)) / (3 * n)
+        kept = coef * filt[..., None]
+        # |d − Q(c∘f)|² = |c∘(1 − f)|² + |d − QQᵀd|² (Q orthonormal)
+        sigma2 = ((coef - kept).square().sum((1, 2)) + outside) / (3 * n)
         sigma2 = sigma2.clamp_min(1e-12)
-    T = y + moved
-    L = cotangent_laplacian(y, triangles)
-    solver = SparseLeastSquares(L, torch.arange(n), lam=float(stiffness))
-    return solver.solve(y.expand_as(T), T).to(fitted.dtype)
+    moved = P @ kept.permute(1, 0, 2).reshape(-1, 3 * b)  # (N, 3B)
+    return (y + moved.reshape(n, b, 3).permute(1, 0, 2)).to(fitted.dtype)
+
+
+def edit_operator(
+    laplacian: torch.Tensor, landmark_ids: torch.Tensor, stiffness: float
+) -> torch.Tensor:
+    """Factorise step (C) once for a batch (:func:`edit_to_landmarks`).
+
+    For one coordinate, ``[λL; S] X = [λ L X₀; x]`` has the normal equations
+    ``(λ²LᵀL + SᵀS) X = λ²LᵀL X₀ + Sᵀ x``, so ``X = X₀ + H (x − S X₀)`` with
+    ``H = (λ²LᵀL + SᵀS)⁻¹ Sᵀ``: M right-hand sides of one factorisation serve every image.
+
+    Args:
+        laplacian: (N, N) Laplacian.
+        landmark_ids: (M,) constrained vertices.
+        stiffness: λ > 0.
+
+    Returns:
+        (N, M) the influence matrix H.
+
+    Raises:
+        ParameterError: λ is not positive.
+    """
+    if not float(stiffness) > 0:
+        raise ParameterError(f"stiffness: expected λ > 0, got {stiffness!r}")
+    n, m = laplacian.shape[0], landmark_ids.numel()
+    solver = SparseLeastSquares(laplacian, landmark_ids, lam=float(stiffness))
+    St = torch.zeros(n, m, dtype=torch.float64)
+    St.index_put_((landmark_ids, torch.arange(m)), torch.ones(m, dtype=torch.float64), True)
+    return solver.solve_normal(St)
 
 
 def edit_to_landmarks(
@@ -268,32 +376,43 @@ def edit_to_landmarks(
     landmarks_2d: torch.Tensor,
     stiffness: float,
     laplacian: torch.Tensor | None = None,
+    influence: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Step (C), eq. 6.5: ``[λ L ; G S] X = [λ L X₀ ; x]`` for meshes posed in the image frame.
 
     ``G S`` selects x and y of the landmark vertices; z is anchored by one row holding the mean
-    z of the landmark vertices at its value in ``posed`` (so, L acting on each coordinate
-    alone, z is returned unchanged). As λ → 0 the landmark vertices' x, y meet the 2D landmarks.
+    z of the landmark vertices at its value in ``posed``. L acts on each coordinate alone, so
+    z's system ``[λL; a] z = [λ L z₀; a z₀]`` is solved exactly by ``z = z₀``: z is returned
+    unchanged (no solve), and x and y are ``X₀ + H (x − S X₀)`` with the influence matrix ``H``
+    of :func:`edit_operator`. As λ → 0 the landmark vertices' x, y meet the 2D landmarks.
 
     Args:
         posed: (B, N, 3) meshes in the image frame (:func:`pose_meshes`), pixels.
-        triangles: (F, 3). landmark_ids: (M,) distinct vertices. landmarks_2d: (B, M, 2) pixels.
+        triangles: (F, 3).
+        landmark_ids: (M,) vertices.
+        landmarks_2d: (B, M, 2) pixels.
         stiffness: λ > 0.
         laplacian: optional (N, N) Laplacian (default: cotangent Laplacian of ``posed[0]``;
             cotangents are similarity invariant, so that of the model mean serves every pose).
+        influence: optional (N, M) :func:`edit_operator` of this Laplacian, ids and λ.
 
     Returns:
         (B, N, 3) edited meshes, image frame.
+
+    Raises:
+        ParameterError: λ is not positive.
     """
     if not float(stiffness) > 0:
         raise ParameterError(f"stiffness: expected λ > 0, got {stiffness!r}")
-    n, m = posed.shape[1], landmark_ids.numel()
-    L = cotangent_laplacian(posed[0].double(), triangles) if laplacian is None else laplacian
-    anchor = selection_matrix(landmark_ids[None], n, torch.full((1, m), 1.0 / m))
-    solver = CoordinateLeastSquares(L, [landmark_ids, landmark_ids, anchor], lam=float(stiffness))
-    z_mean = posed[:, landmark_ids, 2].mean(-1, keepdim=True)
-    x = landmarks_2d.to(posed.dtype)
-    return solver.solve(posed, [x[..., 0], x[..., 1], z_mean])
+    if influence is None:
+        L = cotangent_laplacian(posed[0].double(), triangles) if laplacian is None else laplacian
+        influence = edit_operator(L, landmark_ids, stiffness)
+    b, n = posed.shape[:2]
+    H = influence.to(posed.dtype)
+    r = landmarks_2d.to(posed.dtype) - posed[:, landmark_ids, :2]  # (B, M, 2)
+    step = H @ r.permute(1, 0, 2).reshape(r.shape[1], -1)  # (N, 2B)
+    xy = posed[..., :2] + step.reshape(n, b, 2).permute(1, 0, 2)
+    return torch.cat([xy, posed[..., 2:]], -1)
 
 
 def _landmark_error(points: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -367,28 +486,31 @@ def augment_ear_model(
     for r in range(max_rounds):
         t0 = time.perf_counter()
         k = min(ks[r], model.n_components)
-        edited, errors = _round(
+        out = augment_landmark_sets(
             model,
             x2d,
-            f,
             ids,
-            fit,
-            k,
-            lams[r],
-            prior,
-            denoise,
-            (denoise_beta, denoise_lam, denoise_stiffness),
+            fit=fit,
+            n_components=k,
+            stiffness=lams[r],
+            prior=prior,
+            denoise=denoise,
+            denoise_args=(denoise_beta, denoise_lam, denoise_stiffness),
         )
+        edited = out.meshes
+        errors = [float(e.mean()) for e in (out.fit_error, out.denoised_error, out.edited_error)]
+        t1 = time.perf_counter()
         train = torch.cat([x_meshes, edited]) if keep_originals else edited
         meta = {"kind": "ear", "stage": f"round {r + 1}", "keep_originals": keep_originals}
         model = _model(train, f, ids, True, landmark_names, meta)
+        steps = dict(out.seconds or {})
+        steps["build"] = time.perf_counter() - t1
         change = None
         if history:
             prev = history[-1].fit_error_px
             change = abs(errors[0] - prev) / max(prev, 1e-12)
-        history.append(
-            EarRound(r + 1, k, lams[r], *errors, train.shape[0], time.perf_counter() - t0, change)
-        )
+        dt = time.perf_counter() - t0
+        history.append(EarRound(r + 1, k, lams[r], *errors, train.shape[0], dt, change, steps))
         if change is not None and change < tol:
             break
     return EarModelResult(model, history, initial, edited)
@@ -402,6 +524,7 @@ class AugmentedSets(NamedTuple):
         R: (B, 3, 3), s: (B,), t: (B, 2): the fitted SOP cameras (eq. 6.3).
         fit_error, denoised_error, edited_error: (B,) mean 2D landmark distance (pixels)
             after (A), (B) and (C) (equal when a step is skipped).
+        seconds: wall time of each step, ``{"fit", "denoise", "edit"}``.
     """
 
     meshes: torch.Tensor
@@ -411,6 +534,7 @@ class AugmentedSets(NamedTuple):
     fit_error: torch.Tensor
     denoised_error: torch.Tensor
     edited_error: torch.Tensor
+    seconds: dict[str, float] | None = None
 
 
 def augment_landmark_sets(
@@ -442,48 +566,30 @@ def augment_landmark_sets(
     x2d = landmarks_2d
     ids = landmark_ids
     f = model.triangles
+    seconds: dict[str, float] = {}
+    t0 = time.perf_counter()
     res = fit(model, x2d, ids, n_components=n_components, prior=prior)
     R, s, t = res.R.to(x2d.dtype), res.s.to(x2d.dtype), res.t.to(x2d.dtype)
     with torch.no_grad():
         fitted = model(res.coeffs.to(model.dtype)).to(x2d.dtype)  # (B, N, 3)
     e_fit = _landmark_error(pose_meshes(fitted[:, ids], R, s, t)[..., :2], x2d)
+    t1 = time.perf_counter()
+    seconds["fit"] = t1 - t0
     mean = model.mean.detach().to(x2d.dtype)
+    L = cotangent_laplacian(mean.double(), f) if (denoise or edit) else None
     X0 = fitted
     if denoise:
         beta, cpd_lam, stiff = denoise_args
-        X0 = denoise_ears(mean, fitted, f, beta=beta, lam=cpd_lam, stiffness=stiff)
+        op = denoise_operator(mean, f, beta=beta, stiffness=stiff, laplacian=L)
+        X0 = denoise_ears(mean, fitted, f, lam=cpd_lam, operator=op)
     posed = pose_meshes(X0, R, s, t)
     e_den = _landmark_error(posed[:, ids, :2], x2d)
+    t2 = time.perf_counter()
+    seconds["denoise"] = t2 - t1
     if edit:
-        L = cotangent_laplacian(mean.double(), f)
-        posed = edit_to_landmarks(posed, f, ids, x2d, stiffness, laplacian=L)
+        H = edit_operator(L, ids, stiffness)  # type: ignore[arg-type]
+        posed = edit_to_landmarks(posed, f, ids, x2d, stiffness, influence=H)
     e_edit = _landmark_error(posed[:, ids, :2], x2d)
-    return AugmentedSets(unpose_meshes(posed, R, s, t), R, s, t, e_fit, e_den, e_edit)
-
-
-def _round(
-    model: LinearModel,
-    x2d: torch.Tensor,
-    f: torch.Tensor,
-    ids: torch.Tensor,
-    fit: Callable[..., Any],
-    k: int,
-    lam: float,
-    prior: float,
-    denoise: bool,
-    denoise_args: tuple[float, float, float],
-) -> tuple[torch.Tensor, tuple[float, float, float]]:
-    """Steps A-C for every set; the edited meshes (model frame) and the three mean errors."""
-    out = augment_landmark_sets(
-        model,
-        x2d,
-        ids,
-        fit=fit,
-        n_components=k,
-        stiffness=lam,
-        prior=prior,
-        denoise=denoise,
-        denoise_args=denoise_args,
-    )
-    errors = (out.fit_error, out.denoised_error, out.edited_error)
-    return out.meshes, tuple(float(e.mean()) for e in errors)  # type: ignore[return-value]
+    meshes = unpose_meshes(posed, R, s, t)
+    seconds["edit"] = time.perf_counter() - t2
+    return AugmentedSets(meshes, R, s, t, e_fit, e_den, e_edit, seconds)

@@ -15,7 +15,7 @@ from typing import Any, NamedTuple
 import torch
 
 from torchcranio._checks import as_tensor, check_finite, check_points
-from torchcranio.errors import ConvergenceError, ParameterError, ShapeError
+from torchcranio.errors import ConvergenceError, DegenerateInputError, ParameterError, ShapeError
 from torchcranio.geometry.procrustes import _similarity
 
 __all__ = ["GPAResult", "generalized_procrustes"]
@@ -45,6 +45,38 @@ def _centroid_size(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """Weighted RMS distance from the centroid: (..., N, D), weights (N,) summing to 1 → (...)."""
     c = (w[:, None] * x).sum(-2, keepdim=True)
     return ((x - c).square().sum(-1) * w).sum(-1).sqrt()
+
+
+def _fit_to_mean(x: torch.Tensor, mean: torch.Tensor, w: torch.Tensor, scale: bool) -> tuple:
+    """Umeyama fits of every shape (S, N, D) onto one target (N, D), weights (N,) summing to 1.
+
+    The same result as :func:`~torchcranio.geometry.procrustes._similarity` with the target
+    expanded, in fewer passes over the shapes: the target's centring is done once, and the
+    cross-covariance ``Σ w (y − ȳ) xᵀ`` needs no centred copy of x (the weights sum to 1).
+    """
+    mx = torch.einsum("n,snd->sd", w, x)  # (S, D)
+    my = w @ mean
+    yc = mean - my
+    var_x = torch.einsum("n,snd->s", w, x.square()) - mx.square().sum(-1)
+    if bool((var_x <= 1e-300).any()):
+        raise DegenerateInputError(
+            "shapes: a shape has all its (weighted) points at one place; no rotation is defined"
+        )
+    cov = torch.einsum("nd,sne->sde", w[:, None] * yc, x)  # (S, D, D)
+    u, sig, vh = torch.linalg.svd(cov)
+    d = torch.sign(torch.linalg.det(u @ vh))
+    d = torch.where(d == 0, torch.ones_like(d), d)
+    flip = torch.ones_like(sig)
+    flip[:, -1] = d
+    rot = (u * flip[:, None, :]) @ vh
+    s = (sig * flip).sum(-1) / var_x if scale else torch.ones_like(var_x)
+    t = my - s[:, None] * (rot @ mx[..., None])[..., 0]
+    return rot, s, t
+
+
+def _apply(x: torch.Tensor, r: torch.Tensor, s: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """``s · x @ Rᵀ + t`` for (S, N, D) shapes, scale folded into the rotation."""
+    return torch.baddbmm(t[:, None, :], x, (s[:, None, None] * r).transpose(1, 2))
 
 
 def generalized_procrustes(
@@ -91,7 +123,6 @@ def generalized_procrustes(
         if bool((w < 0).any()) or float(w.sum()) <= 0:
             raise ParameterError("weights: expected non-negative weights with a positive sum")
         w = w / w.sum()
-    wb = w.expand(s_count, n)
 
     reference = x64[0]
     target_size = _centroid_size(x64, w).mean()
@@ -99,9 +130,8 @@ def generalized_procrustes(
     converged = False
     iterations = 0
     for iterations in range(1, int(max_iter) + 1):  # noqa: B007 - reported after the loop
-        r, s, t = _similarity(x64, mean.expand_as(x64), wb, scale)
-        aligned = s[:, None, None] * (x64 @ r.transpose(1, 2)) + t[:, None, :]
-        new_mean = aligned.mean(0)
+        r, s, t = _fit_to_mean(x64, mean, w, scale)
+        new_mean = _apply(x64, r, s, t).mean(0)
         # Fix the gauge: anchor the mean rigidly to the first shape, and its size when
         # scale is removed (otherwise similarity GPA shrinks towards a point).
         ra, _, ta = _similarity(new_mean[None], reference[None], w[None], False)
@@ -117,8 +147,8 @@ def generalized_procrustes(
     if not converged and strict:
         raise ConvergenceError(f"generalized_procrustes: no convergence in {max_iter} iterations")
     # Final fit of every shape to the converged mean.
-    r, s, t = _similarity(x64, mean.expand_as(x64), wb, scale)
-    aligned = s[:, None, None] * (x64 @ r.transpose(1, 2)) + t[:, None, :]
+    r, s, t = _fit_to_mean(x64, mean, w, scale)
+    aligned = _apply(x64, r, s, t)
     dt = x.dtype
     return GPAResult(
         aligned.to(dt), aligned.mean(0).to(dt), r.to(dt), s.to(dt), t.to(dt), iterations, converged
