@@ -9,11 +9,13 @@
    head part: eq. 6.6, ``S'_pf X'_e = S*_pf X*_h−e``. The joint mesh is watertight where the
    head was, consistently wound and exactly symmetric (the left side mirrors the right).
 2. **Per sample** (§6.2.2-6.2.3): a head sample and an ear sample. The sample's seam ring
-   corresponds vertex to vertex with the template's, so the alignment is the closed-form
-   similarity (Umeyama) of the template ring onto it, applied to the template placement, with
-   the ear's scale normalised to the template ear (not an ICP per sample); the ring's rest
-   position follows the head's ring by the same similarity. Seam
-   editing, eq. 6.7: ``[L ; λ S_pf] X = [L X_ear ; λ S_pf X_head]`` (λ on the constraint rows)
+   corresponds vertex to vertex with the template's, so the default alignment
+   (``alignment="ring"``) is the closed-form similarity (Umeyama) of the template ring onto
+   it, applied to the template placement, with the ear's scale normalised to the template ear;
+   ``alignment="icp"`` refines that by the thesis' trimmed point-to-plane ICP of the ear onto
+   the head's ear region (:func:`point_to_plane_icp`). The ring's rest position moves with
+   the ear. Then one of :data:`MERGE_METHODS`; the default (``"seam"``) is seam editing,
+   eq. 6.7: ``[L ; λ S_pf] X = [L X_ear ; λ S_pf X_head]`` (λ on the constraint rows)
    pulls the ear part's ring onto the head's, editing the ear within ``edit_rings`` of the seam
    (a region of interest; the ear beyond is held by constraint rows of the same λ); then
    implicit fairing (Desbrun et al. 1999),
@@ -38,12 +40,13 @@ import torch
 from scipy.spatial import cKDTree
 
 from torchcranio.building.pca import pca
-from torchcranio.errors import MeshError, ModelError, ParameterError
+from torchcranio.errors import MeshError, ModelError, ParameterError, ShapeError
 from torchcranio.geometry import (
     SparseLeastSquares,
     cotangent_laplacian,
     uniform_laplacian,
 )
+from torchcranio.geometry.normals import vertex_normals
 from torchcranio.models.linear import LinearModel
 
 __all__ = [
@@ -52,6 +55,8 @@ __all__ = [
     "MergeReport",
     "joint_template",
     "dihedral_angles",
+    "point_to_plane_icp",
+    "MERGE_METHODS",
     "merge_ear_model",
 ]
 
@@ -104,6 +109,114 @@ def _point_icp(
         dR, dt = _kabsch(p[keep], dst[j[keep]])
         R, t = dR @ R, dR @ t + dt
         if np.linalg.norm(dR - np.eye(3)) < 1e-10 and np.linalg.norm(dt) < 1e-10:
+            break
+    return R, t
+
+
+def _axis_angle(w: np.ndarray) -> np.ndarray:
+    """(B, 3, 3) rotations exp([w]×) of (B, 3) axis-angle vectors (Rodrigues)."""
+    theta = np.linalg.norm(w, axis=-1)[:, None, None]
+    K = _skew(w / np.maximum(theta[..., 0], 1e-300))
+    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * (K @ K)
+
+
+def _skew(a: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) cross-product matrices ``[a]×`` of (..., 3) vectors."""
+    K = np.zeros(a.shape + (3,))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -a[..., 2], a[..., 1], -a[..., 0]
+    return K - np.swapaxes(K, -1, -2)
+
+
+def point_to_plane_icp(
+    source: Any,
+    target: Any,
+    target_normals: Any,
+    *,
+    n_iter: int = 30,
+    trim: float = 0.8,
+    point_weight: float = 0.1,
+    tol: float = 1e-10,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Trimmed point-to-plane ICP: the rigid motion moving each source onto its target surface.
+
+    Each iteration pairs every source point with its nearest target point, keeps the ``trim``
+    fraction of pairs with the smallest distances (trimmed ICP: outliers and parts with no
+    counterpart drop out), and takes the Gauss-Newton step of
+    ``Σ (n_jᵀ (R p_i + t − q_j))² + μ |R p_i + t − q_j|²`` linearised in a small rotation about
+    the kept points' centroid (point-to-plane, Chen & Medioni 1992; the small point-to-point
+    weight μ fixes the motions a near-planar target leaves free, such as sliding along it).
+    Batched over B independent problems (one k-d tree query per problem and iteration).
+
+    Args:
+        source: (B, P, 3) points to move, millimetres (start from a rough alignment).
+        target: (B, Q, 3) target surface points (e.g. mesh vertices).
+        target_normals: (B, Q, 3) unit normals at the target points.
+        n_iter: maximum iterations.
+        trim: fraction of pairs kept each iteration, in (0, 1].
+        point_weight: μ ≥ 0 of the point-to-point term.
+        tol: stop when every step's rotation (radians) and translation (mm) are below it.
+
+    Returns:
+        ``R`` (B, 3, 3) and ``t`` (B, 3), float64 arrays, with ``R @ p + t`` on the target.
+
+    Raises:
+        ShapeError: the point sets do not have the shapes above.
+        ParameterError: ``trim`` is not in (0, 1], ``n_iter`` < 1 or μ < 0.
+    """
+    p0 = np.asarray(torch.as_tensor(source).double())
+    q = np.asarray(torch.as_tensor(target).double())
+    nq = np.asarray(torch.as_tensor(target_normals).double())
+    if p0.ndim != 3 or p0.shape[-1] != 3 or q.ndim != 3 or q.shape[0] != p0.shape[0]:
+        raise ShapeError(
+            f"source, target: expected (B, P, 3) and (B, Q, 3), got {p0.shape} and {q.shape}"
+        )
+    if nq.shape != q.shape:
+        raise ShapeError(f"target_normals: expected {q.shape}, got {nq.shape}")
+    if not 0 < float(trim) <= 1 or int(n_iter) < 1 or not float(point_weight) >= 0:
+        raise ParameterError(
+            f"trim, n_iter, point_weight: expected (0, 1], >= 1, >= 0, got {trim}, {n_iter}, "
+            f"{point_weight}"
+        )
+    b, n_pts = p0.shape[:2]
+    keep = max(6, int(round(float(trim) * n_pts)))
+    trees = [cKDTree(x) for x in q]
+    R = np.repeat(np.eye(3)[None], b, 0)
+    t = np.zeros((b, 3))
+    rows = np.arange(b)[:, None]
+    mu = float(point_weight)
+    for _ in range(int(n_iter)):
+        p = p0 @ R.transpose(0, 2, 1) + t[:, None]
+        found = [tree.query(x) for tree, x in zip(trees, p)]
+        d = np.stack([f[0] for f in found])
+        j = np.stack([f[1] for f in found])
+        order = np.argsort(d, axis=-1)[:, :keep]  # (B, keep) the closest pairs
+        pk, jk = p[rows, order], j[rows, order]
+        qk, nk = q[rows, jk], nq[rows, jk]
+        c = pk.mean(1)
+        a = pk - c[:, None]
+        J = np.concatenate([np.cross(a, nk), nk], -1)  # (B, keep, 6) plane rows
+        r = ((pk - qk) * nk).sum(-1)
+        A = np.einsum("bki,bkj->bij", J, J)
+        g = np.einsum("bki,bk->bi", J, r)
+        if mu > 0:
+            # Point rows: p + ω × a + τ − q, i.e. [−[a]×, I] (ω, τ).
+            S = _skew(a)  # (B, keep, 3, 3)
+            StS = np.einsum("bkji,bkjl->bil", S, S)
+            Ssum = S.sum(1)
+            A[:, :3, :3] += mu * StS
+            A[:, :3, 3:] += mu * Ssum  # (−[a]×)ᵀ = [a]×
+            A[:, 3:, :3] += mu * np.swapaxes(Ssum, 1, 2)
+            A[:, 3:, 3:] += mu * keep * np.eye(3)
+            e = pk - qk
+            g[:, :3] += mu * np.einsum("bkij,bkj->bi", S, e)
+            g[:, 3:] += mu * e.sum(1)
+        A += 1e-12 * np.trace(A, axis1=1, axis2=2)[:, None, None] * np.eye(6)
+        x = -np.linalg.solve(A, g[..., None])[..., 0]
+        dR = _axis_angle(x[:, :3])
+        # p ↦ dR (p − c) + c + τ composed with p ↦ R p + t.
+        R = dR @ R
+        t = (dR @ (t - c)[..., None])[..., 0] + c + x[:, 3:]
+        if np.abs(x).max() < tol:
             break
     return R, t
 
@@ -361,15 +474,35 @@ def _rings(triangles: np.ndarray, n: int, seeds: np.ndarray, depth: int) -> np.n
     return dist
 
 
+MERGE_METHODS: tuple[str, ...] = ("seam", "smoothing", "free_form")
+"""The merges of :func:`merge_ear_model` (thesis §6.2.3 and Fig. 6.13):
+
+- ``"seam"``: eq. 6.7 seam editing (the ear within ``edit_rings`` of the seam is edited, the
+  rest is held), then implicit fairing of the seam band (the method of §6.2.3);
+- ``"smoothing"``: the rigidly aligned ear, then the same fairing (Fig. 6.13 (3));
+- ``"free_form"``: free-form Laplacian editing of the whole ear, only the seam ring
+  constrained (Fig. 6.13 (4)), then the same fairing.
+"""
+
+ALIGNMENTS: tuple[str, ...] = ("icp", "ring")
+
+
 class Merger:
     """The per-sample merge of §6.2.2-6.2.3 with its factorisations shared by every sample.
 
     Args:
         joint: the :class:`JointTemplate`.
-        head_mean: (Vh, 3) head template the joint was made from; ear_mean: (Ne, 3) ear mean.
-        head_triangles: (Fh, 3); head_sym: (Vh,).
+        head_mean: (Vh, 3) head template the joint was made from.
+        ear_mean: (Ne, 3) ear mean.
+        head_triangles: (Fh, 3).
+        head_sym: (Vh,).
         stiffness: λ of eq. 6.7 (on the constraint rows; large pulls the ring onto the head).
-        fairing: λ dt of the implicit fairing. band_rings: rings around the seam that are faired.
+        fairing: λ dt of the implicit fairing.
+        band_rings: rings around the seam that are faired.
+        edit_rings: eq. 6.7 edits the ear within this many rings of the seam (``"seam"``).
+        method: one of :data:`MERGE_METHODS`.
+        alignment: ``"ring"`` (the closed-form similarity of the seam ring) or ``"icp"`` (then
+            trimmed point-to-plane ICP of the ear onto the head's ear region, §6.2.2).
     """
 
     def __init__(
@@ -383,7 +516,14 @@ class Merger:
         fairing: float = 0.5,
         band_rings: int = 2,
         edit_rings: int = 2,
+        method: str = "seam",
+        alignment: str = "ring",
     ) -> None:
+        if method not in MERGE_METHODS:
+            raise ParameterError(f"method: expected one of {MERGE_METHODS}, got {method!r}")
+        if alignment not in ALIGNMENTS:
+            raise ParameterError(f"alignment: expected one of {ALIGNMENTS}, got {alignment!r}")
+        self.method, self.alignment = method, alignment
         self.joint = joint
         self.head_triangles = torch.as_tensor(head_triangles)
         self.head_sym = np.asarray(head_sym)
@@ -401,10 +541,11 @@ class Merger:
         seams = np.concatenate([joint.seam_ids["right"].numpy(), joint.seam_ids["left"].numpy()])
         self.ring_distance = _rings(f, n, seams, max(band_rings, edit_rings) + 8)
         # The edit's region of interest: the ear within edit_rings of the seam; the rest of
-        # the ear is held at its rigid position (constraint rows of the same weight λ).
+        # the ear is held at its rigid position (constraint rows of the same weight λ). The
+        # free-form edit constrains the ring only.
         far = np.flatnonzero(self.ring_distance[part.numpy()[: self.n_ear]] > edit_rings)
-        self.held = far
-        ids = torch.from_numpy(np.concatenate([ring_local, far]))
+        self.held = far if method == "seam" else far[:0]
+        ids = torch.from_numpy(np.concatenate([ring_local, self.held]))
         # eq. 6.7 puts λ on the constraint rows: [L; λS] has the solution of [L/λ; S].
         self.edit = SparseLeastSquares(L, ids, lam=1.0 / float(stiffness))
         free = np.flatnonzero(self.ring_distance <= band_rings)
@@ -414,18 +555,26 @@ class Merger:
         self.free, self.fixed = free, fixed
         self.A_ff = spla.splu(A[free][:, free].tocsc())
         self.A_fc = A[free][:, fixed]
+        # ICP: a subset of ear vertices against the head's (cut) ear region.
+        step = max(1, self.n_ear // 500)
+        self.icp_points = np.arange(0, self.n_ear, step)
+        self.icp_region = joint.head_region
+        self.icp_trim = 0.8
+        self.head_mean, self.ear_mean = head_mean, ear_mean
+        self._offset: tuple[np.ndarray, np.ndarray] | None = None
 
-    def place(self, ears: np.ndarray, heads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Rigid alignment (§6.2.2) of canonical right ears (B, Ne, 3) to the right ear holes
-        of heads (B, Vh, 3). The hole's seam ring is in correspondence with the template's, so
-        the similarity from the template ring to the sample's is closed-form (Umeyama; the
-        trimmed ICP of :func:`joint_template` is needed once, for the template); the ear is
-        scale-normalised to its template size and moved with it. Returns the ear parts
-        (B, Ne + R, 3), ring included, and their ring targets (B, R, 3)."""
+    def _ring_placement(self, ears: np.ndarray, heads: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Closed-form placement of ears (B, Ne, 3) on heads (B, Vh, 3).
+
+        Each ear is moved by the similarity of the template's seam ring onto the head's,
+        scale normalised to the template ear. Returns the similarities ``s`` (B,), ``R``
+        (B, 3, 3), ``t`` (B, 3) of the ears, the rings' rest positions (B, R, 3) (the
+        template ring moved by the same ring similarity) and the rings' targets (B, R, 3).
+        """
         j = self.joint
         s0, R0, t0 = j.placement["right"]
         loop = j.ear_loop
-        parts, targets = [], []
+        out: list[list[np.ndarray]] = [[], [], [], [], []]
         for ear, head in zip(ears, heads):
             ring = head[self.kept[self.seam]]
             Rr, sr, tr = _umeyama(self.ring_template, ring)
@@ -437,9 +586,62 @@ class Merger:
             # The ring's rest position follows the head's ring by the same similarity (the
             # strip takes up any difference of ear size).
             rest = sr * self.ring_template @ Rr.T + tr
-            parts.append(np.concatenate([s * ear @ Rf.T + tf, rest]))
-            targets.append(ring)
-        return np.stack(parts), np.stack(targets)
+            for lst, v in zip(out, (np.float64(s), Rf, tf, rest, ring)):
+                lst.append(v)
+        return tuple(np.stack(v) for v in out)
+
+    def place(self, ears: np.ndarray, heads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rigid alignment (§6.2.2) of canonical right ears to the right ear holes of heads.
+
+        The ear is scale-normalised to the head's ear (its boundary's size relative to the
+        seam ring as in the template) and placed by the closed-form similarity of the seam
+        ring. With ``alignment="icp"`` the placement is then refined by trimmed point-to-plane
+        ICP of the ear onto the head's ear region (the head vertices the ear replaces); the
+        template's own ICP offset is taken out first (in the ear's frame), so that the
+        template ear on the template head stays where the joint template put it. The ring's
+        rest position moves rigidly with the ear.
+
+        Args:
+            ears: (B, Ne, 3) canonical right ears.
+            heads: (B, Vh, 3) heads.
+
+        Returns:
+            The ear parts (B, Ne + R, 3), ring included, and their ring targets (B, R, 3).
+        """
+        s, R, t, rests, targets = self._ring_placement(ears, heads)
+        placed = s[:, None, None] * ears @ R.transpose(0, 2, 1) + t[:, None]
+        if self.alignment == "icp":
+            Rd, td = self._template_offset()
+            Ri, ti = self._icp_raw(placed, heads)
+            # x ↦ Ri (s R (Rd x + td) + t) + ti for the ear; for the ring, the same motion
+            # written in the head frame: y ↦ Ri (s R (Rd (Rᵀ (y − t) / s) + td) + t) + ti.
+            corrected = (ears @ Rd.T + td) * s[:, None, None] @ R.transpose(0, 2, 1) + t[:, None]
+            placed = corrected @ Ri.transpose(0, 2, 1) + ti[:, None]
+            local = ((rests - t[:, None]) @ R) / s[:, None, None]
+            moved = (local @ Rd.T + td) * s[:, None, None] @ R.transpose(0, 2, 1) + t[:, None]
+            rests = moved @ Ri.transpose(0, 2, 1) + ti[:, None]
+        return np.concatenate([placed, rests], 1), targets
+
+    def _template_offset(self) -> tuple[np.ndarray, np.ndarray]:
+        """The rigid motion ``x ↦ Rd x + td`` (canonical ear frame) undoing the ICP fit of the
+        template ear on the template head: ``D = P0⁻¹ T0⁻¹ P0``."""
+        if self._offset is None:
+            s0, R0, t0 = self.joint.placement["right"]
+            tpl = s0 * self.ear_mean @ R0.T + t0
+            RT, tT = (v[0] for v in self._icp_raw(tpl[None], self.head_mean[None]))
+            Rd = R0.T @ RT.T @ R0
+            td = R0.T @ (RT.T @ (t0 - tT) - t0) / s0
+            self._offset = (Rd, td)
+        return self._offset
+
+    def _icp_raw(self, placed: np.ndarray, heads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Trimmed point-to-plane ICP (R (B, 3, 3), t (B, 3)) of placed ears onto the heads'
+        ear regions."""
+        hv = torch.from_numpy(np.ascontiguousarray(heads))
+        normals = vertex_normals(hv, self.head_triangles)
+        reg = torch.from_numpy(self.icp_region)
+        src = torch.from_numpy(np.ascontiguousarray(placed[:, self.icp_points]))
+        return point_to_plane_icp(src, hv[:, reg], normals[:, reg], trim=self.icp_trim)
 
     def merge(self, heads: np.ndarray, ears: np.ndarray) -> dict[str, np.ndarray]:
         """Merged joint vertex sets (B, V, 3) of heads (B, Vh, 3) and canonical right ears
@@ -447,9 +649,11 @@ class Merger:
         b = heads.shape[0]
         mirrored = _mirror(heads[:, self.head_sym])  # left side seen as a right side
         parts, targets = self.place(np.concatenate([ears, ears]), np.concatenate([heads, mirrored]))
-        held = parts[:, self.held]
-        goal = np.concatenate([targets, held], 1)
-        edited = self.edit.solve(torch.from_numpy(parts), torch.from_numpy(goal)).numpy()
+        if self.method == "smoothing":
+            edited = parts
+        else:
+            goal = np.concatenate([targets, parts[:, self.held]], 1)
+            edited = self.edit.solve(torch.from_numpy(parts), torch.from_numpy(goal)).numpy()
         gap = np.linalg.norm(edited[:, self.n_ear :] - targets, axis=-1)  # (2B, R)
         j = self.joint
         out = np.empty((b, j.vertices.shape[0], 3))
@@ -491,6 +695,10 @@ class MergeReport:
         rigid_dihedral_deg: seam band's 95th percentile after rigid alignment and fairing only.
         n_samples: merged samples behind the model. generalisation_mm, training_mm: mean vertex
             error of fresh and of training merged samples reconstructed by the model.
+        seam_dihedral_percentiles: 50th, 95th and 99th percentiles of the seam band's dihedral
+            angles over the measured merged samples; head_dihedral_percentiles: the same over
+            all edges of the plain head mean.
+        method, alignment: the merge (:data:`MERGE_METHODS`) and the rigid alignment used.
     """
 
     seam_gap_mm: float
@@ -502,6 +710,10 @@ class MergeReport:
     n_samples: int
     generalisation_mm: float
     training_mm: float
+    seam_dihedral_percentiles: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    head_dihedral_percentiles: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    method: str = "seam"
+    alignment: str = "ring"
 
 
 def dihedral_angles(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -521,10 +733,10 @@ def dihedral_angles(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.nda
     return np.rad2deg(np.arccos(cos)), k[:-1][same]
 
 
-def _band_dihedral(x: np.ndarray, f: np.ndarray, ring_distance: np.ndarray) -> float:
+def _band_angles(x: np.ndarray, f: np.ndarray, ring_distance: np.ndarray) -> np.ndarray:
+    """Dihedral angles (degrees) of the edges within 2 rings of the seam."""
     ang, edges = dihedral_angles(x, f)
-    band = (ring_distance[edges] <= 2).all(1)
-    return float(np.percentile(ang[band], 95))
+    return ang[(ring_distance[edges] <= 2).all(1)]
 
 
 def merge_ear_model(
@@ -541,6 +753,8 @@ def merge_ear_model(
     generalisation_tol: float = 0.1,
     seed: int = 0,
     return_report: bool = False,
+    method: str = "seam",
+    alignment: str = "ring",
 ) -> LinearModel | tuple[LinearModel, MergeReport]:
     """Merge an ear model into a head model (thesis §6.2): one linear model of the joint mesh.
 
@@ -557,6 +771,14 @@ def merge_ear_model(
         edit_rings: eq. 6.7 edits the ear within this many rings of the seam; the ear beyond is
             held at its rigid position (constraint rows of weight λ).
         seed: random coefficient pairs. return_report: also return a :class:`MergeReport`.
+        method: ``"seam"`` (eq. 6.7 then fairing, default), ``"smoothing"`` (rigid alignment
+            then fairing) or ``"free_form"`` (Laplacian editing of the whole ear, ring
+            constrained, then fairing); see :data:`MERGE_METHODS`.
+        alignment: ``"ring"`` (default: the closed-form similarity of the seam ring, scale
+            normalised to the template ear) or ``"icp"`` (then trimmed point-to-plane ICP of the
+            ear onto the head's ear region, §6.2.2). On the synthetic heads the per-sample ICP
+            is less consistent than the ring fit (larger rigid gaps, a less linear merged
+            model; ``benchmarks/ear.py``), hence the default.
 
     Returns:
         The merged :class:`LinearModel` (joint triangles, ``sym``, head landmarks off the ears
@@ -572,7 +794,9 @@ def merge_ear_model(
     hf = head_model.triangles.numpy()
     hs = head_model.sym.numpy()
     joint = joint_template(hm, hf, hs, ear_region, em, ear_model.triangles)
-    merger = Merger(joint, hm, em, hf, hs, stiffness, fairing, band_rings, edit_rings)
+    merger = Merger(
+        joint, hm, em, hf, hs, stiffness, fairing, band_rings, edit_rings, method, alignment
+    )
     g = torch.Generator().manual_seed(int(seed))
     kh, ke = head_model.n_components, ear_model.n_components
 
@@ -610,24 +834,27 @@ def merge_ear_model(
     ear_far = ear_far[ring[ear_far] > 2]
     f = joint.triangles.numpy()
     k = min(16, n)
-    head_ang = [
-        np.percentile(dihedral_angles(h, hf)[0], 95)
-        for h in (head_model(torch.zeros(1, kh, dtype=head_model.dtype)).double().numpy())
-    ]
+    head_mean = head_model(torch.zeros(1, kh, dtype=head_model.dtype)).double().numpy()[0]
+    head_all = dihedral_angles(head_mean, hf)[0]
+    band = np.concatenate([_band_angles(x, f, ring) for x in train["merged"][:k]])
+    rigid_band = [_band_angles(x, f, ring) for x in merger.fair(train["rigid"][:k])]
+    q = (50, 95, 99)
     report = MergeReport(
         seam_gap_mm=float(train["gap"].max()),
         rigid_gap_mm=float(train["rigid_gap"].max()),
         ear_change_mm=float(
             np.linalg.norm(train["merged"][:, ear_far] - train["rigid"][:, ear_far], axis=-1).max()
         ),
-        seam_dihedral_deg=float(np.mean([_band_dihedral(x, f, ring) for x in train["merged"][:k]])),
-        head_dihedral_deg=float(np.mean(head_ang)),
-        rigid_dihedral_deg=float(
-            np.mean([_band_dihedral(x, f, ring) for x in merger.fair(train["rigid"][:k])])
-        ),
+        seam_dihedral_deg=float(np.percentile(band, 95)),
+        head_dihedral_deg=float(np.percentile(head_all, 95)),
+        rigid_dihedral_deg=float(np.percentile(np.concatenate(rigid_band), 95)),
         n_samples=n,
         generalisation_mm=gen,
         training_mm=tr,
+        seam_dihedral_percentiles=tuple(float(v) for v in np.percentile(band, q)),
+        head_dihedral_percentiles=tuple(float(v) for v in np.percentile(head_all, q)),
+        method=method,
+        alignment=alignment,
     )
     return model, report
 
