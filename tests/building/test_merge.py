@@ -13,7 +13,7 @@ import torchcranio
 from torchcranio import LinearModel
 from torchcranio.building import build_model
 from torchcranio.building.ear import initial_ear_model
-from torchcranio.building.merge import joint_template
+from torchcranio.building.merge import MERGE_METHODS, joint_template
 from torchcranio.synthetic import ear_collection, head_template, population
 
 
@@ -86,3 +86,57 @@ def test_merged_model_seam_gap_files_and_onnx(models, tmp_path):
     c = torch.randn(3, merged.n_components, dtype=merged.dtype)
     got, ref = np.asarray(runner(c), np.float64), merged(c).numpy()
     assert np.abs(got - ref).max() / np.abs(ref).max() <= 1e-5
+
+
+def test_point_to_plane_icp_recovers_a_known_rigid_motion():
+    from torchcranio.building.merge import _axis_angle, point_to_plane_icp
+    from torchcranio.geometry.normals import vertex_normals
+    from torchcranio.synthetic import ear_template
+
+    t = ear_template(2.0)
+    v = t.vertices.double()
+    n = vertex_normals(v, t.triangles).numpy()
+    v = v.numpy()
+    R_true = _axis_angle(np.array([[0.06, -0.04, 0.05]]))[0]
+    t_true = np.array([1.5, -1.0, 0.8])
+    src = (v - t_true) @ R_true  # R_true @ src + t_true = v, vertex for vertex
+    rng = np.random.default_rng(0)
+    outliers = src[: len(v) // 8] + 15.0 * rng.standard_normal((len(v) // 8, 3))
+    R, tr = point_to_plane_icp(np.concatenate([src, outliers])[None], v[None], n[None], trim=0.8)
+    np.testing.assert_allclose(R[0], R_true, atol=1e-9)
+    np.testing.assert_allclose(tr[0], t_true, atol=1e-8)
+
+
+def test_merge_methods_and_icp_alignment(models):
+    from torchcranio.building.merge import Merger, _axis_angle
+
+    h, head, ear = models
+    hm, em = head.mean.detach().double().numpy(), ear.mean.detach().double().numpy()
+    j = joint_template(hm, h.triangles, h.sym, h.regions["ear_r"], em, ear.triangles)
+    hf, hs = h.triangles.numpy(), h.sym.numpy()
+    with torch.no_grad():
+        heads = head(torch.randn(2, 4, generator=torch.Generator().manual_seed(1)).double())
+        ears = ear(torch.randn(2, 4, generator=torch.Generator().manual_seed(2)).double())
+    heads, ears = heads.numpy(), ears.numpy()
+    out = {m: Merger(j, hm, em, hf, hs, method=m).merge(heads, ears) for m in MERGE_METHODS}
+    far = j.ear_ids["right"].numpy()
+    far = far[Merger(j, hm, em, hf, hs).ring_distance[far] > 2]
+
+    def change(r):
+        return np.linalg.norm(r["edited"][:, far] - r["rigid"][:, far], axis=-1).max()
+
+    # Smoothing only leaves the rigid gap; both edits close it; only the free-form edit
+    # reshapes the ear away from the seam.
+    np.testing.assert_allclose(out["smoothing"]["gap"], out["smoothing"]["rigid_gap"])
+    assert out["smoothing"]["gap"].max() > 1.0
+    assert out["seam"]["gap"].max() <= 0.05 and out["free_form"]["gap"].max() <= 0.05
+    assert change(out["seam"]) <= 1e-3 and change(out["free_form"]) > 0.2
+    # ICP alignment: the template ear on the template head is a fixed point, and a rigidly
+    # moved head carries the ear along by the same motion (closed form).
+    icp = Merger(j, hm, em, hf, hs, alignment="icp")
+    parts, _ = icp.place(em[None], hm[None])
+    np.testing.assert_allclose(parts[0, : icp.n_ear], j.vertices[j.ear_ids["right"]], atol=1e-8)
+    G = _axis_angle(np.array([[0.05, 0.08, -0.03]]))[0]
+    g_t = np.array([2.0, -1.0, 3.0])
+    moved, _ = icp.place(em[None], (hm @ G.T + g_t)[None])
+    np.testing.assert_allclose(moved[0], parts[0] @ G.T + g_t, atol=1e-6)

@@ -699,6 +699,8 @@ class MergeReport:
             angles over the measured merged samples; head_dihedral_percentiles: the same over
             all edges of the plain head mean.
         method, alignment: the merge (:data:`MERGE_METHODS`) and the rigid alignment used.
+        rigid_gap_median_mm: median over samples of the per-sample max ring gap after the
+            rigid alignment alone.
     """
 
     seam_gap_mm: float
@@ -714,6 +716,7 @@ class MergeReport:
     head_dihedral_percentiles: tuple[float, float, float] = (0.0, 0.0, 0.0)
     method: str = "seam"
     alignment: str = "ring"
+    rigid_gap_median_mm: float = 0.0
 
 
 def dihedral_angles(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -855,6 +858,7 @@ def merge_ear_model(
         head_dihedral_percentiles=tuple(float(v) for v in np.percentile(head_all, q)),
         method=method,
         alignment=alignment,
+        rigid_gap_median_mm=float(np.median(train["rigid_gap"].max(-1))),
     )
     return model, report
 
