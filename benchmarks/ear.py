@@ -14,13 +14,22 @@ model, fitting only). Measured on the test sets:
   specificity at m components;
 - speed: seconds per augmentation round, the whole bootstrap.
 
+- merges (§6.3.4, Fig. 6.13): seam editing, smoothing only and free-form editing, each with the
+  closed-form ring alignment and the trimmed point-to-plane ICP: seam gap, seam-band dihedral
+  angles against the head's own, ear change beyond 2 rings (``--merge-only``, ``--image``).
+
 Run: ``python benchmarks/ear.py`` (7 055-vertex ears, 500 + 100 sets) or ``--quick``.
-Timings are wall clock on whatever machine runs it; no peer implements this pipeline.
+Timings are wall clock on whatever machine runs it, printed with the load average. No peer
+implements this pipeline, so the speed section times each step of a round against the same
+equations solved without sharing across the batch (the library's earlier form: the EM loop in
+vertex space, every image's mesh through the LB solves, z solved, GPA refitting an expanded
+mean), and checks that both give the same meshes.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import torch
@@ -117,27 +126,250 @@ def merge_benchmark(ear_model, head_resolution: int, edit_rings: int = 4) -> Non
     )
 
 
+# --- speed: one round, shared operators against the same steps without sharing ---------------
+
+
+def _unshared_denoise(mean, fitted, f, beta=6.0, lam=2.0, stiffness=1.0, n_iter=5):
+    """Step (B) without sharing: the EM loop in vertex space (a (B, N, 3) product per
+    iteration) and the LB projection solved for all 3B columns."""
+    from torchcranio.building.ear import _nystrom_basis
+    from torchcranio.geometry import SparseLeastSquares, cotangent_laplacian
+
+    y = mean.double()
+    d = fitted.double() - y
+    Q, g = _nystrom_basis(y, beta, 400, 0)
+    coef = torch.einsum("nk,bnd->bkd", Q, d)
+    n = y.shape[0]
+    sigma2 = d.square().sum((1, 2)) / (3 * n)
+    for _ in range(n_iter):
+        filt = g[None] / (g[None] + lam * sigma2[:, None])
+        moved = torch.einsum("nk,bkd->bnd", Q, coef * filt[..., None])
+        sigma2 = ((d - moved).square().sum((1, 2)) / (3 * n)).clamp_min(1e-12)
+    L = cotangent_laplacian(y, f)
+    solver = SparseLeastSquares(L, torch.arange(n), lam=stiffness)
+    return solver.solve(y.expand_as(fitted), y + moved)
+
+
+def _unshared_edit(posed, f, ids, x2d, stiffness):
+    """Step (C) without sharing: eq. 6.5 solved for every image's x, y and anchored z."""
+    from torchcranio.geometry import CoordinateLeastSquares, cotangent_laplacian, selection_matrix
+
+    n, m = posed.shape[1], ids.numel()
+    L = cotangent_laplacian(posed[0].double(), f)
+    anchor = selection_matrix(ids[None], n, torch.full((1, m), 1.0 / m))
+    solver = CoordinateLeastSquares(L, [ids, ids, anchor], lam=stiffness)
+    z = posed[:, ids, 2].mean(-1, keepdim=True)
+    return solver.solve(posed, [x2d[..., 0], x2d[..., 1], z])
+
+
+def _unshared_gpa(x, n_iter):
+    """Similarity GPA refitting every shape to an expanded copy of the mean each iteration."""
+    from torchcranio.geometry.procrustes import _similarity
+
+    mean = x[0]
+    for _ in range(n_iter):
+        r, s, t = _similarity(x, mean.expand_as(x), None, True)
+        mean = (s[:, None, None] * (x @ r.transpose(1, 2)) + t[:, None]).mean(0)
+    return mean
+
+
+def speed_benchmark(c, k: int = 10, stiffness: float = 1.0, repeats: int = 2) -> None:
+    """Steps of one round (K, λ) over all training sets: shared operators against unshared."""
+    from torchcranio.building.ear import (
+        _model,
+        denoise_ears,
+        denoise_operator,
+        edit_operator,
+        edit_to_landmarks,
+        initial_ear_model,
+    )
+    from torchcranio.geometry import cotangent_laplacian
+    from torchcranio.geometry.gpa import generalized_procrustes
+
+    ids, f, x2d = c.landmark_ids, c.triangles, c.train_landmarks_2d
+    model = initial_ear_model(c.meshes, f, ids)
+    fit = fit_landmarks_2d(model, x2d, ids, n_components=k, prior=2.25)
+    with torch.no_grad():
+        fitted = model(fit.coeffs)
+    mean = model.mean.detach().double()
+    posed = pose_meshes(fitted, fit.R, fit.s, fit.t)
+
+    def ours_denoise():
+        L = cotangent_laplacian(mean, f)
+        return denoise_ears(mean, fitted, f, operator=denoise_operator(mean, f, laplacian=L))
+
+    def ours_edit():
+        H = edit_operator(cotangent_laplacian(mean, f), ids, stiffness)
+        return edit_to_landmarks(posed, f, ids, x2d, stiffness, influence=H)
+
+    shapes = torch.cat([c.meshes, fitted])
+    n_gpa = generalized_procrustes(shapes, scale=True).iterations
+    steps = {
+        "fit (A)": (
+            lambda: fit_landmarks_2d(model, x2d, ids, n_components=k, prior=2.25),
+            None,
+        ),
+        "denoise (B)": (ours_denoise, lambda: _unshared_denoise(mean, fitted, f)),
+        "edit (C)": (ours_edit, lambda: _unshared_edit(posed, f, ids, x2d, stiffness)),
+        "GPA (build)": (
+            lambda: generalized_procrustes(shapes, scale=True),
+            lambda: _unshared_gpa(shapes, n_gpa + 1),
+        ),
+        "GPA + PCA (build)": (lambda: _model(shapes, f, ids, True, None, {}), None),
+    }
+    # The two forms agree (same equations, exact rewrites).
+    diff_b = float((ours_denoise() - _unshared_denoise(mean, fitted, f)).abs().max())
+    diff_c = float((ours_edit() - _unshared_edit(posed, f, ids, x2d, stiffness)).abs().max())
+    load0 = os.getloadavg()
+    print(
+        f"\nspeed: one round (K={k}, λ={stiffness}) over {len(x2d)} sets of "
+        f"{c.template.n_vertices}-vertex ears, {torch.get_num_threads()} threads; best of "
+        f"{repeats}; load average before {load0[0]:.1f}"
+    )
+    print("| step | shared (s) | unshared (s) | ratio |\n|---|---|---|---|")
+    total = 0.0
+    for name, (ours, peer) in steps.items():
+        t_ours = best_of(ours, repeats)
+        if name != "GPA (build)":
+            total += t_ours
+        if peer is None:
+            print(f"| {name} | {t_ours:.2f} | - | - |")
+        else:
+            t_peer = best_of(peer, repeats)
+            print(f"| {name} | {t_ours:.2f} | {t_peer:.2f} | {t_peer / t_ours:.1f}x |")
+    print(f"| round (fit + denoise + edit + build) | {total:.2f} | | |")
+    print(
+        f"max difference shared vs unshared: denoise {diff_b:.1e} mm, edit {diff_c:.1e} px; "
+        f"load average after {os.getloadavg()[0]:.1f}"
+    )
+
+
+def best_of(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+# --- merge comparison: methods and alignments (thesis §6.3.4, Fig. 6.13) ----------------------
+
+
+def _head_model(resolution: int):
+    from torchcranio.synthetic import head_template, population
+
+    h = head_template(resolution)
+    heads = population(30, seed=5, resolution=resolution)
+    base = torchcranio.build_model(heads.vertices, h.triangles, n_components=8)
+    head = torchcranio.LinearModel(
+        base.mean, base.components, base.stddev, triangles=h.triangles, sym=h.sym,
+        dtype=torch.float64,
+    )  # fmt: skip
+    return h, head
+
+
+def merge_comparison(ear_model, head_resolution: int, image: str | None, n_samples: int) -> None:
+    """Every merge method with both alignments: seam gap, seam-band dihedral angles against
+    the head's own, ear change beyond 2 rings; and a picture of one sample (Fig. 6.13)."""
+    from torchcranio.building.merge import MERGE_METHODS, Merger, joint_template
+
+    h, head = _head_model(head_resolution)
+    ear = ear_model.truncate(min(10, ear_model.n_components))
+    print(
+        f"\nmerge comparison: head {head.n_vertices} vertices ({head.n_components} components), "
+        f"ear {ear.n_vertices} ({ear.n_components} components), {n_samples} samples each"
+    )
+    print(
+        "| alignment | method | seam gap max (mm) | rigid gap median / max (mm) | ear change "
+        "beyond 2 rings (mm) | seam-band dihedral p50 / p95 / p99 (°) | generalisation − "
+        "training (mm) | time (s) |\n|---|---|---|---|---|---|---|---|"
+    )
+    head_q = None
+    for alignment in ("ring", "icp"):
+        for method in MERGE_METHODS:
+            t0 = time.perf_counter()
+            _, r = torchcranio.merge_ear_model(
+                head, ear, ear_region=h.regions["ear_r"], n_samples=n_samples,
+                return_report=True, method=method, alignment=alignment,
+            )  # fmt: skip
+            dt = time.perf_counter() - t0
+            q = " / ".join(f"{v:.1f}" for v in r.seam_dihedral_percentiles)
+            head_q = " / ".join(f"{v:.1f}" for v in r.head_dihedral_percentiles)
+            print(
+                f"| {alignment} | {method} | {r.seam_gap_mm:.3f} | {r.rigid_gap_median_mm:.2f} / "
+                f"{r.rigid_gap_mm:.2f} | {r.ear_change_mm:.2f} | {q} | "
+                f"{r.generalisation_mm - r.training_mm:.4f} | {dt:.1f} |"
+            )
+    print(f"(plain head mean, all edges: dihedral p50 / p95 / p99 {head_q}°)")
+    if image is None:
+        return
+    from torchcranio.rendering import image_grid, render, save_png, view_rotation
+
+    hm = head.mean.detach().double().numpy()
+    em = ear.mean.detach().double().numpy()
+    hf, hs = head.triangles.numpy(), head.sym.numpy()
+    joint = joint_template(hm, hf, hs, h.regions["ear_r"], em, ear.triangles)
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        sample_h = head(torch.randn(1, head.n_components, generator=g, dtype=torch.float64))
+        sample_e = ear(2.0 * torch.randn(1, ear.n_components, generator=g, dtype=torch.float64))
+    heads, ears = sample_h.numpy(), sample_e.numpy()
+    columns = {}
+    for method in MERGE_METHODS:
+        out = Merger(joint, hm, em, hf, hs, method=method).merge(heads, ears)
+        columns[method] = out["merged"][0]
+        columns["rigid"] = out["rigid"][0]
+    f = joint.triangles.numpy()
+    ear_ids = joint.ear_ids["right"].numpy()
+    views = ("right", (-60.0, 10.0), (-120.0, 10.0))
+    rows = []
+    for v in views:
+        rot = view_rotation(v)
+        pts = columns["rigid"][ear_ids] @ rot.T
+        lo, hi = pts[:, :2].min(0), pts[:, :2].max(0)
+        pad = 0.35 * float((hi - lo).max())
+        c = (lo + hi) / 2
+        half = float((hi - lo).max()) / 2 + pad
+        bounds = (c[0] - half, c[0] + half, c[1] - half, c[1] + half)
+        row = [render(heads[0], hf, view=v, size=220, bounds=bounds)]
+        for key in ("rigid", "smoothing", "free_form", "seam"):
+            row.append(render(columns[key], f, view=v, size=220, bounds=bounds))
+        rows.append(row)
+    save_png(image_grid(rows), image)
+    print(
+        f"wrote {image}: columns plain head, rigid alignment, smoothing only, free-form "
+        "editing, seam editing (eq. 6.7) + fairing; rows: right, -60°, -120° azimuth"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="1 531-vertex ears, 120 + 40 sets")
     ap.add_argument("--seed", type=int, default=101)
     ap.add_argument("--test-stiffness", type=float, default=1.0)
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--merge-only", action="store_true", help="only the merge (initial model)")
+    ap.add_argument("--merge-only", action="store_true", help="only the merges (initial model)")
+    ap.add_argument("--speed-only", action="store_true", help="only the per-step speed")
+    ap.add_argument("--image", default=None, help="PNG of the merge comparison")
     args = ap.parse_args()
     if args.quick:
         c = ear_collection(args.seed, n_train=120, n_test=40, n_pairs=10, spacing=1.2)
     else:
         c = ear_collection(args.seed)
     ids = c.landmark_ids
+    head_res = 12 if args.quick else 20
     if args.merge_only:
         from torchcranio.building.ear import initial_ear_model
 
+        initial = initial_ear_model(c.meshes, c.triangles, ids)
         for rings in (2, 4):
             print(f"\nedit region: {rings} rings around the seam")
-            merge_benchmark(
-                initial_ear_model(c.meshes, c.triangles, ids), 12 if args.quick else 20, rings
-            )
+            merge_benchmark(initial, head_res, rings)
+        merge_comparison(initial, head_res, args.image, 48)
+        return
+    speed_benchmark(c)
+    if args.speed_only:
         return
     v = c.template.n_vertices
     n_train, n_test = len(c.train_landmarks_2d), len(c.test_landmarks_2d)
@@ -184,7 +416,7 @@ def main() -> None:
             f"{float(shape_error(out.meshes, c.test_ears).mean()):.2f} | {gen} | {spec} |"
         )
     print(f"(generalisation and specificity at m = {ms} components, against {n_unique} true ears)")
-    merge_benchmark(boot.model, 12 if args.quick else 20)
+    merge_benchmark(boot.model, head_res)
 
 
 if __name__ == "__main__":
