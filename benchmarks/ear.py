@@ -130,8 +130,11 @@ def merge_benchmark(ear_model, head_resolution: int, edit_rings: int = 4) -> Non
 
 
 def _unshared_denoise(mean, fitted, f, beta=6.0, lam=2.0, stiffness=1.0, n_iter=5):
-    """Step (B) without sharing: the EM loop in vertex space (a (B, N, 3) product per
-    iteration) and the LB projection solved for all 3B columns."""
+    """Step (B) without sharing across the batch.
+
+    The EM loop in vertex space (a (B, N, 3) product per iteration) and the LB projection
+    solved for all 3B columns.
+    """
     from torchcranio.building.ear import _nystrom_basis
     from torchcranio.geometry import SparseLeastSquares, cotangent_laplacian
 
@@ -245,6 +248,7 @@ def speed_benchmark(c, k: int = 10, stiffness: float = 1.0, repeats: int = 2) ->
 
 
 def best_of(fn, repeats: int) -> float:
+    """Best wall time (s) of ``repeats`` calls."""
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -270,8 +274,11 @@ def _head_model(resolution: int):
 
 
 def merge_comparison(ear_model, head_resolution: int, image: str | None, n_samples: int) -> None:
-    """Every merge method with both alignments: seam gap, seam-band dihedral angles against
-    the head's own, ear change beyond 2 rings; and a picture of one sample (Fig. 6.13)."""
+    """Compare every merge method with both alignments, and picture one sample (Fig. 6.13).
+
+    Prints the seam gap, the seam-band dihedral angles against the head's own and the ear
+    change beyond 2 rings.
+    """
     from torchcranio.building.merge import MERGE_METHODS, Merger, joint_template
 
     h, head = _head_model(head_resolution)

@@ -6,13 +6,19 @@ model is then merged into a small synthetic head model (``merge_ear_model``). Wr
 ear modes, the fitted landmarks over some test sets, and the merged head's ear from three views
 next to the plain head.
 
-    python examples/ear_model.py --quick
+    python examples/ear_model.py --quick [--out DIR]
+
+The run checks the figures the README states for it (section "Ear model"): the augmented
+model fits the test landmarks better than the 20-mesh model and within ``TEST_ERROR_PX``; the
+merged model's seam gap is within 0.05 mm, the ear beyond 2 rings of the seam moves by at most
+0.2 mm, and the seam band's 95th-percentile dihedral angle stays below the plain head's.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -22,6 +28,11 @@ from torchcranio.building.ear import augment_landmark_sets, pose_meshes
 from torchcranio.fitting import fit_landmarks_2d
 from torchcranio.rendering import image_grid, mode_grid, render, save_png
 from torchcranio.synthetic import EAR_LANDMARK_NAMES, ear_collection, head_template, population
+
+# Thresholds stated in the README ("Ear model": examples/ear_model.py --quick).
+TEST_ERROR_PX = {True: 1.9, False: 1.9}  # augmented model, fit only, per --quick
+SEAM_GAP_MM = 0.05
+EAR_CHANGE_MM = 0.2
 
 
 def _landmark_picture(points: np.ndarray, fitted: np.ndarray, size: int = 256) -> np.ndarray:
@@ -40,7 +51,10 @@ def _landmark_picture(points: np.ndarray, fitted: np.ndarray, size: int = 256) -
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="coarse ears, fewer sets")
+    parser.add_argument("--out", default=".", help="folder for the PNGs")
     args = parser.parse_args()
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
     if args.quick:
         c = ear_collection(11, n_train=80, n_test=20, n_pairs=4, spacing=1.2)
         rounds, head_res = 2, 12
@@ -74,7 +88,7 @@ def main() -> int:
         f"test landmark error (fit only): 20-mesh model {initial:.2f} px, augmented {augmented:.2f}"
     )
 
-    mode_grid(res.model, k=3, view="right", size=192, path="ear_modes.png")
+    mode_grid(res.model, k=3, view="right", size=192, path=str(out_dir / "ear_modes.png"))
     out = augment_landmark_sets(
         res.model, c.test_landmarks_2d[:4], ids, fit=fit_landmarks_2d,
         n_components=min(40, res.model.n_components), denoise=False, edit=False,
@@ -83,7 +97,7 @@ def main() -> int:
     pictures = [
         _landmark_picture(c.test_landmarks_2d[i].numpy(), fitted[i].numpy()) for i in range(4)
     ]
-    save_png(image_grid([pictures]), "ear_fitted_landmarks.png")
+    save_png(image_grid([pictures]), str(out_dir / "ear_fitted_landmarks.png"))
 
     h = head_template(head_res)
     heads = population(16, seed=3, resolution=head_res)
@@ -108,9 +122,24 @@ def main() -> int:
         ]
         for v in views
     ]
-    save_png(image_grid(rows), "merged_head_ear.png")
+    save_png(image_grid(rows), str(out_dir / "merged_head_ear.png"))
+    print(
+        f"ear change beyond 2 rings {report.ear_change_mm:.3f} mm; seam-band p95 dihedral "
+        f"{report.seam_dihedral_deg:.1f}° (plain head {report.head_dihedral_deg:.1f}°)"
+    )
 
-    ok = augmented < initial and report.seam_gap_mm <= 0.05 and len(res.history) >= 1
+    checks = {
+        "augmented below the 20-mesh model": augmented < initial,
+        f"augmented test error <= {TEST_ERROR_PX[args.quick]} px": (
+            augmented <= TEST_ERROR_PX[args.quick]
+        ),
+        f"seam gap <= {SEAM_GAP_MM} mm": report.seam_gap_mm <= SEAM_GAP_MM,
+        f"ear change beyond 2 rings <= {EAR_CHANGE_MM} mm": report.ear_change_mm <= EAR_CHANGE_MM,
+        "seam band smoother than the head": report.seam_dihedral_deg < report.head_dihedral_deg,
+    }
+    for name, passed in checks.items():
+        print(f"check: {name}: {'ok' if passed else 'FAILED'}")
+    ok = all(checks.values())
     print(f"check: ear_model {'ok' if ok else 'FAILED'}")
     return 0 if ok else 1
 

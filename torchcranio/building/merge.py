@@ -623,8 +623,11 @@ class Merger:
         return np.concatenate([placed, rests], 1), targets
 
     def _template_offset(self) -> tuple[np.ndarray, np.ndarray]:
-        """The rigid motion ``x ↦ Rd x + td`` (canonical ear frame) undoing the ICP fit of the
-        template ear on the template head: ``D = P0⁻¹ T0⁻¹ P0``."""
+        """The rigid motion undoing the template's own ICP fit, in the canonical ear frame.
+
+        ``x ↦ Rd x + td`` is ``D = P0⁻¹ T0⁻¹ P0``: P0 the template placement, T0 the ICP fit
+        of the placed template ear on the template head.
+        """
         if self._offset is None:
             s0, R0, t0 = self.joint.placement["right"]
             tpl = s0 * self.ear_mean @ R0.T + t0
@@ -635,8 +638,10 @@ class Merger:
         return self._offset
 
     def _icp_raw(self, placed: np.ndarray, heads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Trimmed point-to-plane ICP (R (B, 3, 3), t (B, 3)) of placed ears onto the heads'
-        ear regions."""
+        """Trimmed point-to-plane ICP of placed ears (B, Ne, 3) onto the heads' ear regions.
+
+        Returns ``R`` (B, 3, 3) and ``t`` (B, 3).
+        """
         hv = torch.from_numpy(np.ascontiguousarray(heads))
         normals = vertex_normals(hv, self.head_triangles)
         reg = torch.from_numpy(self.icp_region)
@@ -644,8 +649,11 @@ class Merger:
         return point_to_plane_icp(src, hv[:, reg], normals[:, reg], trim=self.icp_trim)
 
     def merge(self, heads: np.ndarray, ears: np.ndarray) -> dict[str, np.ndarray]:
-        """Merged joint vertex sets (B, V, 3) of heads (B, Vh, 3) and canonical right ears
-        (B, Ne, 3), with the intermediate stages for measurements."""
+        """Merge heads (B, Vh, 3) and canonical right ears (B, Ne, 3) into joint vertex sets.
+
+        Returns ``{"merged", "edited", "rigid"}`` (B, V, 3) joint vertex sets (final, before
+        fairing, rigid alignment only) and ``{"gap", "rigid_gap"}`` (2B, R) ring distances.
+        """
         b = heads.shape[0]
         mirrored = _mirror(heads[:, self.head_sym])  # left side seen as a right side
         parts, targets = self.place(np.concatenate([ears, ears]), np.concatenate([heads, mirrored]))
@@ -672,8 +680,10 @@ class Merger:
         }
 
     def fair(self, x: np.ndarray) -> np.ndarray:
-        """Implicit fairing (Desbrun et al. 1999) of (B, V, 3) joint vertex sets on the seam
-        band: ``(I − λ dt L) X' = X`` for the band's vertices, the others fixed."""
+        """Implicit fairing (Desbrun et al. 1999) of (B, V, 3) joint vertex sets on the band.
+
+        ``(I − λ dt L) X' = X`` for the seam band's vertices, the others fixed.
+        """
         b, n = x.shape[:2]
         cols = x.transpose(1, 0, 2).reshape(n, -1)
         out = cols.copy()
