@@ -279,7 +279,7 @@ def merge_comparison(ear_model, head_resolution: int, image: str | None, n_sampl
     Prints the seam gap, the seam-band dihedral angles against the head's own and the ear
     change beyond 2 rings.
     """
-    from torchcranio.building.merge import MERGE_METHODS, Merger, joint_template
+    from torchcranio.building.merge import MERGE_METHODS
 
     h, head = _head_model(head_resolution)
     ear = ear_model.truncate(min(10, ear_model.n_components))
@@ -309,44 +309,66 @@ def merge_comparison(ear_model, head_resolution: int, image: str | None, n_sampl
                 f"{r.generalisation_mm - r.training_mm:.4f} | {dt:.1f} |"
             )
     print(f"(plain head mean, all edges: dihedral p50 / p95 / p99 {head_q}°)")
-    if image is None:
-        return
+    if image is not None:
+        merge_picture(ear, head_resolution, image)
+
+
+def merge_picture(ear, head_resolution: int, image: str) -> None:
+    """Picture the merges of one sample (thesis Fig. 6.13), coloured by the ear's change.
+
+    Of 16 random (head, ear) samples at 2 SD, the one with the largest rigid gap; columns: plain
+    head, rigid alignment, smoothing only, free-form editing, seam editing (eq. 6.7) + fairing;
+    rows: three views of the right ear. Red shows each vertex's distance from its rigidly aligned
+    position (0 to 2 mm).
+    """
+    from torchcranio.building.merge import MERGE_METHODS, Merger, joint_template
     from torchcranio.rendering import image_grid, render, save_png, view_rotation
 
+    h, head = _head_model(head_resolution)
     hm = head.mean.detach().double().numpy()
     em = ear.mean.detach().double().numpy()
     hf, hs = head.triangles.numpy(), head.sym.numpy()
     joint = joint_template(hm, hf, hs, h.regions["ear_r"], em, ear.triangles)
     g = torch.Generator().manual_seed(3)
     with torch.no_grad():
-        sample_h = head(torch.randn(1, head.n_components, generator=g, dtype=torch.float64))
-        sample_e = ear(2.0 * torch.randn(1, ear.n_components, generator=g, dtype=torch.float64))
-    heads, ears = sample_h.numpy(), sample_e.numpy()
+        heads = head(2.0 * torch.randn(16, head.n_components, generator=g, dtype=torch.float64))
+        ears = ear(2.0 * torch.randn(16, ear.n_components, generator=g, dtype=torch.float64))
+    heads, ears = heads.numpy(), ears.numpy()
+    mergers = {m: Merger(joint, hm, em, hf, hs, method=m) for m in MERGE_METHODS}
+    worst = int(mergers["seam"].merge(heads, ears)["rigid_gap"][:16].max(-1).argmax())
+    heads, ears = heads[worst : worst + 1], ears[worst : worst + 1]
     columns = {}
-    for method in MERGE_METHODS:
-        out = Merger(joint, hm, em, hf, hs, method=method).merge(heads, ears)
+    for method, merger in mergers.items():
+        out = merger.merge(heads, ears)
         columns[method] = out["merged"][0]
         columns["rigid"] = out["rigid"][0]
+        gap = float(out["rigid_gap"][0].max())
+    grey = torch.tensor([0.8, 0.8, 0.8], dtype=torch.float64)
+    red = torch.tensor([0.9, 0.1, 0.1], dtype=torch.float64)
+
+    def colours(x):
+        d = torch.from_numpy(x - columns["rigid"]).norm(dim=-1).clamp(max=2.0)[:, None] / 2.0
+        return (1 - d) * grey + d * red
+
     f = joint.triangles.numpy()
     ear_ids = joint.ear_ids["right"].numpy()
-    views = ("right", (-60.0, 10.0), (-120.0, 10.0))
     rows = []
-    for v in views:
-        rot = view_rotation(v)
-        pts = columns["rigid"][ear_ids] @ rot.T
+    for v in ("right", (-60.0, 10.0), (-120.0, 10.0)):
+        pts = columns["rigid"][ear_ids] @ view_rotation(v).T
         lo, hi = pts[:, :2].min(0), pts[:, :2].max(0)
-        pad = 0.35 * float((hi - lo).max())
-        c = (lo + hi) / 2
-        half = float((hi - lo).max()) / 2 + pad
+        c, half = (lo + hi) / 2, 0.62 * float((hi - lo).max())
         bounds = (c[0] - half, c[0] + half, c[1] - half, c[1] + half)
         row = [render(heads[0], hf, view=v, size=220, bounds=bounds)]
-        for key in ("rigid", "smoothing", "free_form", "seam"):
-            row.append(render(columns[key], f, view=v, size=220, bounds=bounds))
+        row.append(render(columns["rigid"], f, view=v, size=220, bounds=bounds))
+        for key in ("smoothing", "free_form", "seam"):
+            x = columns[key]
+            row.append(render(x, f, view=v, size=220, bounds=bounds, colors=colours(x)))
         rows.append(row)
     save_png(image_grid(rows), image)
     print(
-        f"wrote {image}: columns plain head, rigid alignment, smoothing only, free-form "
-        "editing, seam editing (eq. 6.7) + fairing; rows: right, -60°, -120° azimuth"
+        f"wrote {image}: sample {worst} of 16 (rigid gap {gap:.2f} mm); columns plain head, rigid "
+        "alignment, smoothing only, free-form editing, seam editing (eq. 6.7) + fairing; red: "
+        "distance from the rigid position, 0-2 mm"
     )
 
 
@@ -359,6 +381,7 @@ def main() -> None:
     ap.add_argument("--merge-only", action="store_true", help="only the merges (initial model)")
     ap.add_argument("--speed-only", action="store_true", help="only the per-step speed")
     ap.add_argument("--image", default=None, help="PNG of the merge comparison")
+    ap.add_argument("--picture-only", action="store_true", help="only the merge picture")
     args = ap.parse_args()
     if args.quick:
         c = ear_collection(args.seed, n_train=120, n_test=40, n_pairs=10, spacing=1.2)
@@ -374,6 +397,11 @@ def main() -> None:
             print(f"\nedit region: {rings} rings around the seam")
             merge_benchmark(initial, head_res, rings)
         merge_comparison(initial, head_res, args.image, 48)
+        return
+    if args.picture_only:
+        from torchcranio.building.ear import initial_ear_model
+
+        merge_picture(initial_ear_model(c.meshes, c.triangles, ids), head_res, args.image)
         return
     speed_benchmark(c)
     if args.speed_only:
