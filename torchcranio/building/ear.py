@@ -102,10 +102,13 @@ class EarRound:
 
 @dataclass
 class EarModelResult:
-    """Result of :func:`augment_ear_model`: ``model`` (the ear :class:`LinearModel`, the 55
-    landmark vertex ids in ``metadata["landmark_ids"]``), ``history`` (one :class:`EarRound` per
-    round), ``initial`` (the model of the meshes alone) and ``augmented`` ((B, N, 3) the last
-    round's edited meshes, model frame)."""
+    """Result of :func:`augment_ear_model`.
+
+    ``model`` (the ear :class:`LinearModel`, the 55 landmark vertex ids in
+    ``metadata["landmark_ids"]``), ``history`` (one :class:`EarRound` per round), ``initial`` (the
+    model of the meshes alone) and ``augmented`` ((B, N, 3) the last round's edited meshes, model
+    frame).
+    """
 
     model: LinearModel
     history: list[EarRound]
@@ -153,7 +156,8 @@ def initial_ear_model(
 
     Args:
         meshes: (S, N, 3) ears in correspondence (canonical right ears), millimetres, S ≥ 2.
-        triangles: (F, 3) int64. landmark_ids: (55,) vertex of each landmark.
+        triangles: (F, 3) int64.
+        landmark_ids: (55,) vertex of each landmark.
         landmark_names: optional names of the landmarks (stored in ``model.landmarks``).
 
     Returns:
@@ -183,8 +187,11 @@ def _check_meshes(
 
 
 def pose_meshes(X: torch.Tensor, R: torch.Tensor, s: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """(B, N, 3) meshes in the image frame of their SOP cameras: ``s · X @ R.T + (t, 0)``, so
-    that the first two coordinates are the projections (eq. 6.3) and z is the scaled depth."""
+    """(B, N, 3) meshes in the image frame of their SOP cameras.
+
+    ``s · X @ R.T + (t, 0)``, so that the first two coordinates are the projections (eq. 6.3) and z
+    is the scaled depth.
+    """
     t3 = torch.cat([t, t.new_zeros(t.shape[0], 1)], -1)
     return s[:, None, None] * (X @ R.transpose(1, 2)) + t3[:, None]
 
@@ -451,7 +458,8 @@ def augment_ear_model(
     Args:
         meshes: (S, N, 3) ears in correspondence (canonical right ears), millimetres.
         landmarks_2d: (B, M, 2) landmark sets, pixels (other people's ears).
-        triangles: (F, 3). landmark_ids: (M,) vertex of each landmark.
+        triangles: (F, 3).
+        landmark_ids: (M,) vertex of each landmark.
         fit: the batched SOP landmark fit, called as ``fit(model, landmarks, ids,
             n_components=k, prior=prior)`` and returning ``coeffs, R, s, t`` fields
             (:func:`torchcranio.fitting.fit_landmarks_2d`).
@@ -461,7 +469,9 @@ def augment_ear_model(
         tol: stop when the training fit error changes by less than this fraction.
         prior: landmark noise variance of the fit, pixels².
         denoise: run step (B) (False: edit the fitted meshes directly).
-        denoise_beta, denoise_lam, denoise_stiffness: see :func:`denoise_ears`.
+        denoise_beta: see :func:`denoise_ears`.
+        denoise_lam: see :func:`denoise_ears`.
+        denoise_stiffness: see :func:`denoise_ears`.
         keep_originals: the S meshes stay in every augmented set (default True).
         landmark_names: optional names stored in the model's ``landmarks``.
 
@@ -554,11 +564,15 @@ def augment_landmark_sets(
 
     Args:
         model: the ear :class:`LinearModel` (triangles needed for (B) and (C)).
-        landmarks_2d: (B, M, 2) pixels. landmark_ids: (M,).
+        landmarks_2d: (B, M, 2) pixels.
+        landmark_ids: (M,).
         fit: the batched SOP fit (see :func:`augment_ear_model`).
-        n_components: K of (A). stiffness: λ of (C). prior: noise variance of (A), pixels².
-        denoise, edit: run (B), (C). denoise_args: ``(beta, lam, stiffness)`` of
-            :func:`denoise_ears`.
+        n_components: K of (A).
+        stiffness: λ of (C).
+        prior: noise variance of (A), pixels².
+        denoise: run step (B).
+        edit: run step (C).
+        denoise_args: ``(beta, lam, stiffness)`` of :func:`denoise_ears`.
 
     Returns:
         :class:`AugmentedSets`.

@@ -135,10 +135,10 @@ def mode_fields(template: HeadTemplate | None = None) -> tuple[list[str], np.nda
     """The generating displacement fields on a template.
 
     Returns:
-        names: K mode names (see :data:`MODE_SD_MM`).
-        fields: (K, V, 3) float64 displacements in millimetres for a unit (1 SD) coefficient;
-            each field's largest vertex displacement equals ``MODE_SD_MM[name]``.
-        symmetric: (K,) bool, whether the field commutes with the mirror (``D[sym] = F D``).
+        ``(names, fields, symmetric)``: the K mode names (see :data:`MODE_SD_MM`); (K, V, 3)
+        float64 displacements in millimetres for a unit (1 SD) coefficient, each field's largest
+        vertex displacement equal to ``MODE_SD_MM[name]``; (K,) bool, whether the field commutes
+        with the mirror (``D[sym] = F D``).
     """
     t = head_template() if template is None else template
     v = t.vertices.numpy()
@@ -211,7 +211,8 @@ def growth_factors(age, sex) -> np.ndarray:
     """(n, 3) scale factors of the cranium, the upper/middle face and the lower face.
 
     Args:
-        age: (n,) years. sex: (n,) 1 for male, 0 for female.
+        age: (n,) years.
+        sex: (n,) 1 for male, 0 for female.
 
     Growth curves (thesis §4.8.3): the cranium reaches adult size fastest (time constant 4 years,
     newborn/adult length 1/1.19); the upper and middle face (time constant 7 years, 1/1.33) and the
@@ -270,6 +271,7 @@ class Population:
     albedo_fields: list[AlbedoField] | None = None
 
     def __len__(self) -> int:
+        """Return the number of subjects."""
         return int(self.vertices.shape[0])
 
     @property
@@ -339,8 +341,11 @@ def _age_quadrature(
 def _variance_parts(
     resolution: int, age_range: tuple[float, float], child_fraction: float, sex: int | None
 ) -> tuple[float, float]:
-    """Expected symmetric and asymmetric (per unit ``asymmetry``) total variance, mm², of a
-    population: growth of the template plus the modes, each scaled by the growth field."""
+    """Expected symmetric and asymmetric total variance, mm², of a population.
+
+    The asymmetric part per unit ``asymmetry``: growth of the template plus the modes, each scaled
+    by the growth field.
+    """
     t = head_template(resolution)
     names, d, symmetric = _cached_fields(resolution)
     weights = _cached_weights(resolution)
@@ -389,7 +394,10 @@ def asymmetry_scale(
 
     Args:
         fraction: in [0, 1).
-        resolution, age_range, child_fraction, sex: as for :func:`population`.
+        resolution: as for :func:`population`.
+        age_range: as for :func:`population`.
+        child_fraction: as for :func:`population`.
+        sex: as for :func:`population`.
     """
     f = float(fraction)
     if not 0.0 <= f < 1.0:
@@ -405,8 +413,10 @@ def asymmetric_fraction(
     child_fraction: float = 0.3,
     sex: int | None = None,
 ) -> float:
-    """The asymmetric modes' expected share of a population's variance (see
-    :func:`asymmetry_scale`, its inverse)."""
+    """The asymmetric modes' expected share of a population's variance.
+
+    See :func:`asymmetry_scale`, its inverse.
+    """
     sym_var, asym_var = _variance_parts(resolution, tuple(age_range), child_fraction, sex)
     a = float(asymmetry) ** 2 * asym_var
     return a / (sym_var + a)
@@ -519,8 +529,10 @@ def _cached_weights(resolution: int) -> dict[str, np.ndarray]:
 
 
 def scaphocephaly_field(template: HeadTemplate) -> np.ndarray:
-    """(V, 3) displacement of full-severity scaphocephaly (sagittal synostosis), millimetres:
-    a long, narrow vault with a sagittal keel and frontal and occipital bossing."""
+    """(V, 3) displacement of full-severity scaphocephaly (sagittal synostosis), millimetres.
+
+    A long, narrow vault with a sagittal keel and frontal and occipital bossing.
+    """
     v = template.vertices.numpy()
     n = _normals(v, template.triangles.numpy())
     w = _weights(v)
