@@ -30,7 +30,7 @@ from torchcranio.rendering import image_grid, mode_grid, render, save_png
 from torchcranio.synthetic import EAR_LANDMARK_NAMES, ear_collection, head_template, population
 
 # Thresholds stated in the README ("Ear model": examples/ear_model.py --quick).
-TEST_ERROR_PX = {True: 1.9, False: 1.9}  # augmented model, fit only, per --quick
+TEST_ERROR_PX = 1.7  # augmented model, test landmark error through the fit only
 SEAM_GAP_MM = 0.05
 EAR_CHANGE_MM = 0.2
 
@@ -130,9 +130,7 @@ def main() -> int:
 
     checks = {
         "augmented below the 20-mesh model": augmented < initial,
-        f"augmented test error <= {TEST_ERROR_PX[args.quick]} px": (
-            augmented <= TEST_ERROR_PX[args.quick]
-        ),
+        f"augmented test error <= {TEST_ERROR_PX} px": (augmented <= TEST_ERROR_PX),
         f"seam gap <= {SEAM_GAP_MM} mm": report.seam_gap_mm <= SEAM_GAP_MM,
         f"ear change beyond 2 rings <= {EAR_CHANGE_MM} mm": report.ear_change_mm <= EAR_CHANGE_MM,
         "seam band smoother than the head": report.seam_dihedral_deg < report.head_dihedral_deg,
