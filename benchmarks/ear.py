@@ -153,12 +153,12 @@ def _unshared_denoise(mean, fitted, f, beta=6.0, lam=2.0, stiffness=1.0, n_iter=
     return solver.solve(y.expand_as(fitted), y + moved)
 
 
-def _unshared_edit(posed, f, ids, x2d, stiffness):
+def _unshared_edit(posed, f, ids, x2d, stiffness, mean):
     """Step (C) without sharing: eq. 6.5 solved for every image's x, y and anchored z."""
     from torchcranio.geometry import CoordinateLeastSquares, cotangent_laplacian, selection_matrix
 
     n, m = posed.shape[1], ids.numel()
-    L = cotangent_laplacian(posed[0].double(), f)
+    L = cotangent_laplacian(mean, f)
     anchor = selection_matrix(ids[None], n, torch.full((1, m), 1.0 / m))
     solver = CoordinateLeastSquares(L, [ids, ids, anchor], lam=stiffness)
     z = posed[:, ids, 2].mean(-1, keepdim=True)
@@ -213,7 +213,7 @@ def speed_benchmark(c, k: int = 10, stiffness: float = 1.0, repeats: int = 2) ->
             None,
         ),
         "denoise (B)": (ours_denoise, lambda: _unshared_denoise(mean, fitted, f)),
-        "edit (C)": (ours_edit, lambda: _unshared_edit(posed, f, ids, x2d, stiffness)),
+        "edit (C)": (ours_edit, lambda: _unshared_edit(posed, f, ids, x2d, stiffness, mean)),
         "GPA (build)": (
             lambda: generalized_procrustes(shapes, scale=True),
             lambda: _unshared_gpa(shapes, n_gpa + 1),
@@ -222,7 +222,7 @@ def speed_benchmark(c, k: int = 10, stiffness: float = 1.0, repeats: int = 2) ->
     }
     # The two forms agree (same equations, exact rewrites).
     diff_b = float((ours_denoise() - _unshared_denoise(mean, fitted, f)).abs().max())
-    diff_c = float((ours_edit() - _unshared_edit(posed, f, ids, x2d, stiffness)).abs().max())
+    diff_c = float((ours_edit() - _unshared_edit(posed, f, ids, x2d, stiffness, mean)).abs().max())
     load0 = os.getloadavg()
     print(
         f"\nspeed: one round (K={k}, λ={stiffness}) over {len(x2d)} sets of "

@@ -155,3 +155,28 @@ def test_denoise_matches_a_dense_cpd_and_lb_projection_reference():
         T = y.numpy() + moved
         ref = np.linalg.lstsq(A, np.vstack([stiff * L @ y.numpy(), T]), rcond=None)[0]
         np.testing.assert_allclose(out[b].numpy(), ref, atol=1e-6)
+
+
+def test_denoise_equals_the_vertex_space_em_with_a_nystrom_kernel():
+    # Fewer Nyström points than vertices: the (B, k, 3) EM loop and the basis pushed through
+    # the LB projection must give what the EM loop in vertex space and the projection of every
+    # mesh give (the form without sharing).
+    from torchcranio.building.ear import _nystrom_basis, denoise_ears
+    from torchcranio.geometry import SparseLeastSquares
+
+    y, f = _small_mesh()
+    g = torch.Generator().manual_seed(5)
+    x = y + 0.5 * torch.randn(3, *y.shape, generator=g, dtype=torch.float64)
+    out = denoise_ears(y, x, f, n_landmarks=30)
+    Q, ev = _nystrom_basis(y, 6.0, 30, 0)
+    d = x - y
+    n = y.shape[0]
+    sigma2 = d.square().sum((1, 2)) / (3 * n)
+    coef = torch.einsum("nk,bnd->bkd", Q, d)
+    for _ in range(5):
+        filt = ev[None] / (ev[None] + 2.0 * sigma2[:, None])
+        moved = torch.einsum("nk,bkd->bnd", Q, coef * filt[..., None])
+        sigma2 = ((d - moved).square().sum((1, 2)) / (3 * n)).clamp_min(1e-12)
+    solver = SparseLeastSquares(cotangent_laplacian(y, f), torch.arange(n), lam=1.0)
+    ref = solver.solve(y.expand_as(x), y + moved)
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-8)

@@ -246,12 +246,15 @@ class DenoiseOperator(NamedTuple):
         basis: (N, k) orthonormal eigenvectors Q of the (Nyström) CPD kernel on the mean.
         eigenvalues: (k,) their kernel eigenvalues g.
         projected: (N, k) ``(λ²LᵀL + I)⁻¹ Q``, the LB projection applied to the basis.
+        gram: (k, k) ``QᵀQ`` (the identity up to rounding; kept so that the σ² update is
+            exact for the computed basis).
     """
 
     mean: torch.Tensor
     basis: torch.Tensor
     eigenvalues: torch.Tensor
     projected: torch.Tensor
+    gram: torch.Tensor
 
 
 def denoise_operator(
@@ -286,7 +289,7 @@ def denoise_operator(
     L = cotangent_laplacian(y, triangles) if laplacian is None else laplacian
     n = y.shape[0]
     solver = SparseLeastSquares(L, torch.arange(n), lam=float(stiffness))
-    return DenoiseOperator(y, Q, g, solver.solve_normal(Q))
+    return DenoiseOperator(y, Q, g, solver.solve_normal(Q), Q.T @ Q)
 
 
 def denoise_ears(
@@ -307,8 +310,9 @@ def denoise_ears(
     and EM reduces to the M-step ``(G + λσ² I) W = X − Y``, ``T = Y + G W``, alternated with
     the σ² update. With ``G = Q diag(g) Qᵀ`` (Nyström, orthonormal Q) the M-step is the
     spectral filter ``G W = Q diag(g / (g + λσ²)) Qᵀ (X − Y)`` and the σ² update needs only
-    the coefficients ``Qᵀ (X − Y)`` (the residual outside Q's span is constant), so the EM loop
-    runs on (B, k, 3) coefficients. The LB projection ``[λL; I] X = [λ L Y; T]`` gives
+    the coefficients ``c = Qᵀ (X − Y)``: ``|X − Y − Q a|² = |X − Y|² − 2 cᵀa + aᵀ QᵀQ a``
+    with ``a = c ∘ filter``, so the EM loop runs on (B, k, 3) coefficients. The LB projection
+    ``[λL; I] X = [λ L Y; T]`` gives
     ``X = Y + (λ²LᵀL + I)⁻¹ (T − Y)``, linear in ``T − Y``, hence
     ``X = Y + P diag(filter) Qᵀ (X − Y)`` with ``P`` from :func:`denoise_operator`.
 
@@ -330,18 +334,19 @@ def denoise_ears(
     """
     if operator is None:
         operator = denoise_operator(mean, triangles, beta, stiffness, n_landmarks, seed)
-    y, Q, g, P = operator
+    y, Q, g, P, gram = operator
     b, n = fitted.shape[:2]
     d = fitted.double() - y  # (B, N, 3) displacements X − Y
     cols = d.permute(1, 0, 2).reshape(n, -1)  # (N, 3B): one matrix product for the batch
     coef = (Q.T @ cols).reshape(-1, b, 3).permute(1, 0, 2)  # (B, k, 3)
-    outside = (d.square().sum((1, 2)) - coef.square().sum((1, 2))).clamp_min(0)  # |d − QQᵀd|²
-    sigma2 = d.square().sum((1, 2)) / (3 * n)  # (B,)
+    d2 = d.square().sum((1, 2))
+    sigma2 = d2 / (3 * n)  # (B,)
     for _ in range(max(1, n_iter)):
         filt = g[None] / (g[None] + float(lam) * sigma2[:, None])  # (B, k)
         kept = coef * filt[..., None]
-        # |d − Q(c∘f)|² = |c∘(1 − f)|² + |d − QQᵀd|² (Q orthonormal)
-        sigma2 = ((coef - kept).square().sum((1, 2)) + outside) / (3 * n)
+        # |d − Q a|² = |d|² − 2 cᵀa + aᵀ QᵀQ a, a = c ∘ f
+        quad = (kept * torch.einsum("ij,bjd->bid", gram, kept)).sum((1, 2))
+        sigma2 = (d2 - 2 * (coef * kept).sum((1, 2)) + quad).clamp_min(0) / (3 * n)
         sigma2 = sigma2.clamp_min(1e-12)
     moved = P @ kept.permute(1, 0, 2).reshape(-1, 3 * b)  # (N, 3B)
     return (y + moved.reshape(n, b, 3).permute(1, 0, 2)).to(fitted.dtype)
