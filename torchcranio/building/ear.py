@@ -338,14 +338,16 @@ def denoise_ears(
     b, n = fitted.shape[:2]
     d = fitted.double() - y  # (B, N, 3) displacements X − Y
     cols = d.permute(1, 0, 2).reshape(n, -1)  # (N, 3B): one matrix product for the batch
-    coef = (Q.T @ cols).reshape(-1, b, 3).permute(1, 0, 2)  # (B, k, 3)
+    k = Q.shape[1]
+    coef = (Q.T @ cols).reshape(k, b, 3).permute(1, 0, 2)  # (B, k, 3)
     d2 = d.square().sum((1, 2))
     sigma2 = d2 / (3 * n)  # (B,)
     for _ in range(max(1, n_iter)):
         filt = g[None] / (g[None] + float(lam) * sigma2[:, None])  # (B, k)
         kept = coef * filt[..., None]
         # |d − Q a|² = |d|² − 2 cᵀa + aᵀ QᵀQ a, a = c ∘ f
-        quad = (kept * torch.einsum("ij,bjd->bid", gram, kept)).sum((1, 2))
+        cols_k = kept.permute(1, 0, 2).reshape(k, -1)  # (k, 3B): one product for the batch
+        quad = (cols_k * (gram @ cols_k)).reshape(k, b, 3).sum((0, 2))
         sigma2 = (d2 - 2 * (coef * kept).sum((1, 2)) + quad).clamp_min(0) / (3 * n)
         sigma2 = sigma2.clamp_min(1e-12)
     moved = P @ kept.permute(1, 0, 2).reshape(-1, 3 * b)  # (N, 3B)
