@@ -468,7 +468,7 @@ def growth_sequence(
         (H, W, 3) uint8 image; all panels share one framing, so sizes compare across ages.
     """
     from torchcranio.rendering import render, save_png, view_rotation
-    from torchcranio.rendering.grid import _label, image_grid
+    from torchcranio.rendering.grid import image_grid, label_image
 
     reg = model if isinstance(model, AgeRegression) else regression
     if reg is None:
@@ -490,7 +490,9 @@ def growth_sequence(
         bounds = (lo[0] - pad, hi[0] + pad, lo[1] - pad, hi[1] + pad)
         rows.append(
             [
-                _label(render(h, lin.triangles, view=view, size=size, bounds=bounds), f"{x:g} y")
+                label_image(
+                    render(h, lin.triangles, view=view, size=size, bounds=bounds), f"{x:g} y"
+                )
                 for h, x in zip(heads, a)
             ]
         )
