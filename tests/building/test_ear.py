@@ -130,3 +130,53 @@ def test_augmentation_lowers_the_test_landmark_error(collection):
     aug = test_error(res.model, True)
     assert aug < v1 < v2
     assert test_error(res.model, False) < v2  # also as a plain fitting prior
+
+
+def test_denoise_matches_a_dense_cpd_and_lb_projection_reference():
+    # With every vertex a Nyström point the kernel is exact, so the batched spectral form of
+    # step (B) must equal CPD's M-step / σ² loop with the dense kernel, then the dense
+    # least-squares LB projection [λL; I] X = [λ L Y; T].
+    from torchcranio.building.ear import denoise_ears
+
+    y, f = _small_mesh()
+    g = torch.Generator().manual_seed(4)
+    x = y + torch.randn(3, 81, 3, generator=g, dtype=torch.float64)
+    beta, cpd_lam, stiff = 4.0, 2.0, 0.8
+    out = denoise_ears(y, x, f, beta=beta, lam=cpd_lam, stiffness=stiff, n_iter=5, n_landmarks=81)
+    G = np.exp(-torch.cdist(y, y).square().numpy() / (2 * beta**2))
+    L = cotangent_laplacian(y, f).to_dense().numpy()
+    A = np.vstack([stiff * L, np.eye(81)])
+    for b in range(3):
+        d = (x[b] - y).numpy()
+        sigma2 = (d**2).sum() / (3 * 81)
+        for _ in range(5):
+            moved = G @ np.linalg.solve(G + cpd_lam * sigma2 * np.eye(81), d)
+            sigma2 = ((d - moved) ** 2).sum() / (3 * 81)
+        T = y.numpy() + moved
+        ref = np.linalg.lstsq(A, np.vstack([stiff * L @ y.numpy(), T]), rcond=None)[0]
+        np.testing.assert_allclose(out[b].numpy(), ref, atol=1e-6)
+
+
+def test_denoise_equals_the_vertex_space_em_with_a_nystrom_kernel():
+    # Fewer Nyström points than vertices: the (B, k, 3) EM loop and the basis pushed through
+    # the LB projection must give what the EM loop in vertex space and the projection of every
+    # mesh give (the form without sharing).
+    from torchcranio.building.ear import _nystrom_basis, denoise_ears
+    from torchcranio.geometry import SparseLeastSquares
+
+    y, f = _small_mesh()
+    g = torch.Generator().manual_seed(5)
+    x = y + 0.5 * torch.randn(3, *y.shape, generator=g, dtype=torch.float64)
+    out = denoise_ears(y, x, f, n_landmarks=30)
+    Q, ev = _nystrom_basis(y, 6.0, 30, 0)
+    d = x - y
+    n = y.shape[0]
+    sigma2 = d.square().sum((1, 2)) / (3 * n)
+    coef = torch.einsum("nk,bnd->bkd", Q, d)
+    for _ in range(5):
+        filt = ev[None] / (ev[None] + 2.0 * sigma2[:, None])
+        moved = torch.einsum("nk,bkd->bnd", Q, coef * filt[..., None])
+        sigma2 = ((d - moved).square().sum((1, 2)) / (3 * n)).clamp_min(1e-12)
+    solver = SparseLeastSquares(cotangent_laplacian(y, f), torch.arange(n), lam=1.0)
+    ref = solver.solve(y.expand_as(x), y + moved)
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-8)
