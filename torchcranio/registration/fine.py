@@ -254,58 +254,13 @@ def fine_fit(
     v = check_point_set(vertices, "vertices", dims=(3,)).double()
     n_v = v.shape[0]
     f = check_triangles(triangles, n_v)
-    x, xb = check_points(target_points, "target_points", dims=(3,), dtype=torch.float64)
-    if xb:
-        raise ShapeError(f"target_points: expected (N, 3), got shape {tuple(x.shape)}")
-    x = x[0]
-    ft = (
-        None
-        if target_triangles is None
-        else check_triangles(target_triangles, x.shape[0], "target_triangles")
+    x, ft = _check_target(target_points, target_triangles)
+    ref = _check_reference(reference, v, affine_reference)
+    alphas = _check_options(
+        schedule, landmark_weight, point_weight, hold, iterations, max_angle, step, max_distance
     )
-    if ft is not None and ft.numel() == 0:
-        ft = None
-    ref = v if reference is None else as_tensor(reference, "reference", dtype=torch.float64)
-    if ref.shape != v.shape:
-        raise ShapeError(f"reference: expected {tuple(v.shape)}, got {tuple(ref.shape)}")
-    check_finite(ref, "reference")
-    if affine_reference:
-        # The stiffness term penalises any deformation of a curved surface, scaling included:
-        # the reference is first moved by the affine map that best fits it to the input.
-        ref = _affine_fit(ref, v)
-    alphas = _check_schedule(schedule)
-    for name, value in (
-        ("landmark_weight", landmark_weight),
-        ("point_weight", point_weight),
-        ("hold", hold),
-    ):
-        if not (math.isfinite(float(value)) and float(value) >= 0):
-            raise ParameterError(f"{name}: expected a finite number >= 0, got {value!r}")
-    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
-        raise ParameterError(f"iterations: expected an integer >= 1, got {iterations!r}")
-    if not 0 < float(max_angle) <= 180:
-        raise ParameterError(f"max_angle: expected degrees in (0, 180], got {max_angle!r}")
-    if step not in ("normal", "plane"):
-        raise ParameterError(f"step: expected 'normal' or 'plane', got {step!r}")
-    if max_distance is not None and not float(max_distance) > 0:
-        raise ParameterError(f"max_distance: expected a positive number, got {max_distance!r}")
-    lm_ids = lm_pos = None
-    if (landmark_ids is None) != (landmark_targets is None):
-        raise ParameterError("landmark_ids and landmark_targets: give both or neither")
-    if landmark_ids is not None:
-        lm_ids = check_indices(landmark_ids, n_v, "landmark_ids")
-        lm_pos = as_tensor(landmark_targets, "landmark_targets", dtype=torch.float64)
-        if lm_pos.shape != (lm_ids.numel(), 3):
-            raise ShapeError(
-                f"landmark_targets: expected ({lm_ids.numel()}, 3), got {tuple(lm_pos.shape)}"
-            )
-        check_finite(lm_pos, "landmark_targets")
-
-    obs = None
-    if observed is not None:
-        obs = as_tensor(observed, "observed").bool().reshape(-1).numpy()
-        if obs.shape != (n_v,):
-            raise ShapeError(f"observed: expected ({n_v},) bool, got {tuple(obs.shape)}")
+    lm_ids, lm_pos = _check_landmarks(landmark_ids, landmark_targets, n_v)
+    obs = _check_observed(observed, n_v)
     fnp = f.numpy()
     plane = step == "plane"
     lap = to_scipy_sparse(cotangent_laplacian(ref, f), "csr")
@@ -415,6 +370,94 @@ def fine_fit(
             current = new
     out = current.to(as_tensor(vertices, "vertices").dtype)
     return FineFit(out, flipped_triangles(current, ref, f), history, time.perf_counter() - start)
+
+
+def _check_target(target_points: Any, target_triangles: Any) -> tuple[torch.Tensor, Any]:
+    """The scan as (N, 3) float64 points and its (F', 3) triangles, or None for a cloud."""
+    x, xb = check_points(target_points, "target_points", dims=(3,), dtype=torch.float64)
+    if xb:
+        raise ShapeError(f"target_points: expected (N, 3), got shape {tuple(x.shape)}")
+    x = x[0]
+    ft = (
+        None
+        if target_triangles is None
+        else check_triangles(target_triangles, x.shape[0], "target_triangles")
+    )
+    if ft is not None and ft.numel() == 0:
+        ft = None
+    return x, ft
+
+
+def _check_reference(reference: Any, v: torch.Tensor, affine_reference: bool) -> torch.Tensor:
+    """The (V, 3) stiffness reference, affinely fitted to ``v`` (V, 3) when asked."""
+    ref = v if reference is None else as_tensor(reference, "reference", dtype=torch.float64)
+    if ref.shape != v.shape:
+        raise ShapeError(f"reference: expected {tuple(v.shape)}, got {tuple(ref.shape)}")
+    check_finite(ref, "reference")
+    if affine_reference:
+        # The stiffness term penalises any deformation of a curved surface, scaling included:
+        # the reference is first moved by the affine map that best fits it to the input.
+        ref = _affine_fit(ref, v)
+    return ref
+
+
+def _check_observed(observed: Any, n_v: int) -> np.ndarray | None:
+    """The optional (V,) bool mask of supported vertices, as numpy."""
+    if observed is None:
+        return None
+    obs = as_tensor(observed, "observed").bool().reshape(-1).numpy()
+    if obs.shape != (n_v,):
+        raise ShapeError(f"observed: expected ({n_v},) bool, got {tuple(obs.shape)}")
+    return obs
+
+
+def _check_options(
+    schedule: Sequence[float],
+    landmark_weight: float,
+    point_weight: float,
+    hold: float,
+    iterations: int,
+    max_angle: float,
+    step: str,
+    max_distance: float | None,
+) -> tuple[float, ...]:
+    """Check :func:`fine_fit`'s numeric options; return the stiffness schedule."""
+    alphas = _check_schedule(schedule)
+    for name, value in (
+        ("landmark_weight", landmark_weight),
+        ("point_weight", point_weight),
+        ("hold", hold),
+    ):
+        if not (math.isfinite(float(value)) and float(value) >= 0):
+            raise ParameterError(f"{name}: expected a finite number >= 0, got {value!r}")
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+        raise ParameterError(f"iterations: expected an integer >= 1, got {iterations!r}")
+    if not 0 < float(max_angle) <= 180:
+        raise ParameterError(f"max_angle: expected degrees in (0, 180], got {max_angle!r}")
+    if step not in ("normal", "plane"):
+        raise ParameterError(f"step: expected 'normal' or 'plane', got {step!r}")
+    if max_distance is not None and not float(max_distance) > 0:
+        raise ParameterError(f"max_distance: expected a positive number, got {max_distance!r}")
+    return alphas
+
+
+def _check_landmarks(
+    landmark_ids: Any, landmark_targets: Any, n_v: int
+) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """Check the optional landmarks: (L,) template ids and their (L, 3) scan positions."""
+    lm_ids = lm_pos = None
+    if (landmark_ids is None) != (landmark_targets is None):
+        raise ParameterError("landmark_ids and landmark_targets: give both or neither")
+    if landmark_ids is not None:
+        lm_ids = check_indices(landmark_ids, n_v, "landmark_ids")
+        lm_pos = as_tensor(landmark_targets, "landmark_targets", dtype=torch.float64)
+        if lm_pos.shape != (lm_ids.numel(), 3):
+            raise ShapeError(
+                f"landmark_targets: expected ({lm_ids.numel()}, 3), got {tuple(lm_pos.shape)}"
+            )
+        check_finite(lm_pos, "landmark_targets")
+
+    return lm_ids, lm_pos
 
 
 def _cut(d: np.ndarray, max_distance: float | None, floor: float) -> float:

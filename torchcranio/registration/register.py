@@ -271,132 +271,12 @@ def _register_one(
     clock.lap("align")
 
     if method == "icpd":
-        from torchcranio.registration.adaptive_template import (
-            adaptive_template,
-            part_landmarks,
-            posterior_template,
-        )
-        from torchcranio.registration.gpmm import gp_fit, template_basis
-        from torchcranio.registration.icpd import icpd
-
-        start = aligned
-        if opts["adapt"] == "lb" and lm_ids is not None and template.regions:
-            if lm_names is not None:
-                parts = part_landmarks(lm_names, opts["parts"])
-            else:  # names unknown: a part is placed by the landmarks lying in its region
-                parts = {}
-                for part in opts["parts"] or ():
-                    if part in template.regions:
-                        inside = torch.isin(lm_ids, template.regions[part])
-                        parts[part] = inside.nonzero()[:, 0].tolist()
-            start = adaptive_template(
-                aligned,
-                template.triangles,
-                template.regions,
-                lm_ids,
-                lm_pos,
-                parts,
-                stiffness=opts["adapt_stiffness"],
-            ).vertices
-            stages["adapted"] = start
-            clock.lap("adapt")
-        if opts["adapt"] == "posterior" and lm_ids is not None:  # eq. 4.2-4.3
-            start = posterior_template(aligned, lm_ids, lm_pos, template.regions).vertices
-            stages["adapted"] = start
-            clock.lap("adapt")
-        if opts["gp_fit"]:  # GP coefficients fitted to the scan, before ICPD and LB
-            basis = template_basis(v0, template.regions)
-            start = gp_fit(start, x, basis, lm_ids, lm_pos).vertices
-            stages["gp_fit"] = start
-            clock.lap("gp_fit")
-        res = icpd(
-            start if fit is None else start[fit],
-            x,
-            max_iter=opts["max_loops"],
-            tol=opts["icpd_tol"],
-            hysteresis=opts["icpd_hysteresis"],
-            beta=opts["beta"],
-            lam=opts["lam"],
-            w=opts["w"],
-            trim=opts["trim"],
-            low_rank=opts["low_rank"],
-            max_points=opts["max_points"],
-            seed=opts["seed"],
-        )
-        deformed = _continue(start, res.points, template.triangles, fit)
-        qc["loops"] = float(res.loops)
-        qc["changed_fraction"] = res.changed[-1] / (v0.shape[0] if fit is None else int(fit.sum()))
-        clock.lap("icpd")
+        deformed = _coarse_icpd(template, x, aligned, fit, lm_ids, lm_pos, lm_names, opts, stages,
+                                qc, clock)  # fmt: skip
     elif method == "cpd_lb":
-        from torchcranio.registration import cpd
-
-        g = torch.Generator().manual_seed(opts["seed"])
-        a = random_subset(v0.shape[0], opts["max_points"], g)
-        if fit is not None:  # CPD's source: supported vertices only
-            ids = fit.nonzero()[:, 0]
-            pick = random_subset(ids.numel(), opts["max_points"], g)
-            a = ids if pick is None else ids[pick]
-        b = None if a is None else facing_subset(aligned[a], x)
-        res = cpd.affine(
-            aligned if a is None else aligned[a], x if b is None else x[b], w=opts["w"]
-        )
-        deformed = (res.points if a is None else res.transform(aligned)).to(v0.dtype)
-        deformed = _continue(aligned, deformed, template.triangles, fit, full=True)
-        qc["iterations"] = float(res.iterations)
-        clock.lap("cpd_affine")
-        if opts["cpd_nonrigid"]:
-            # Appendix B, step 5: CPD-nonrigid refines the affine fit before the projection.
-            src = deformed if a is None else deformed[a]
-            low_rank = opts["low_rank"]
-            res = cpd.nonrigid(
-                src,
-                x if b is None else x[b],
-                beta=opts["beta"],
-                lam=opts["lam"],
-                w=opts["w"],
-                low_rank=None if low_rank is None else min(low_rank, src.shape[0] - 1),
-            )
-            moved = (res.points if a is None else res.transform(deformed)).to(v0.dtype)
-            deformed = _continue(deformed, moved, template.triangles, fit, full=True)
-            clock.lap("cpd_nonrigid")
+        deformed = _coarse_cpd_lb(template, x, aligned, fit, opts, qc, clock)
     else:
-        from torchcranio.registration.sacpd import sacpd
-
-        if template.sym is None:
-            raise MeshError("method='sacpd_lb': the template has no .sym (mirror permutation)")
-        # The data go to the template's frame (symmetry plane x = 0); the template keeps it.
-        x_t = ((x - t) @ R) / s
-        sym, sub = template.sym, None
-        if fit is not None:  # a subset closed under the mirror pairs, re-indexed
-            from torchcranio.registration.partial import symmetric_closure
-
-            keep = symmetric_closure(fit, template.sym)
-            sub = keep.nonzero()[:, 0]
-            new = torch.full((v0.shape[0],), -1, dtype=torch.long)
-            new[sub] = torch.arange(sub.numel())
-            sym = new[template.sym[sub]]
-        res = sacpd(
-            v0 if sub is None else v0[sub],
-            x_t,
-            sym,
-            w=opts["w"],
-            beta=opts["beta"],
-            lam=opts["lam"],
-            max_points=opts["max_points"],
-            trim=opts["trim"],
-            low_rank=opts["low_rank"],
-            seed=opts["seed"],
-        )
-        points = res.points
-        if sub is not None:  # the rest continued in the template's frame: still symmetric
-            keep_sub = torch.zeros_like(fit)
-            keep_sub[sub] = True
-            points = _continue(v0, points, template.triangles, keep_sub)
-        stages["symmetric"] = points
-        on_target = points @ res.R.transpose(-1, -2) + res.t.unsqueeze(-2)
-        deformed = s * on_target @ R.T + t
-        qc["iterations"] = float(res.iterations[0])
-        clock.lap("sacpd")
+        deformed = _coarse_sacpd(template, x, (R, s, t), fit, opts, stages, qc, clock)
     stages["deformed"] = deformed
 
     observed, deformed = _fine_support(template, deformed, aligned, scan, support, opts)
@@ -482,6 +362,176 @@ def _register_one(
     return RegistrationResult(
         vertices, template.triangles, method, clock.timings, qc, per_vertex, stages, observed
     )
+
+
+def _coarse_icpd(
+    template: Mesh,
+    x: torch.Tensor,
+    aligned: torch.Tensor,
+    fit: torch.Tensor | None,
+    lm_ids: torch.Tensor | None,
+    lm_pos: torch.Tensor | None,
+    lm_names: list[str] | None,
+    opts: dict[str, Any],
+    stages: dict[str, torch.Tensor],
+    qc: dict[str, float],
+    clock: _Clock,
+) -> torch.Tensor:
+    """Run ICPD's coarse stage (adaptive template, GP fit, ICPD); return (V, 3) vertices."""
+    from torchcranio.registration.adaptive_template import (
+        adaptive_template,
+        part_landmarks,
+        posterior_template,
+    )
+    from torchcranio.registration.gpmm import gp_fit, template_basis
+    from torchcranio.registration.icpd import icpd
+
+    v0 = template.vertices
+    start = aligned
+    if opts["adapt"] == "lb" and lm_ids is not None and template.regions:
+        if lm_names is not None:
+            parts = part_landmarks(lm_names, opts["parts"])
+        else:  # names unknown: a part is placed by the landmarks lying in its region
+            parts = {}
+            for part in opts["parts"] or ():
+                if part in template.regions:
+                    inside = torch.isin(lm_ids, template.regions[part])
+                    parts[part] = inside.nonzero()[:, 0].tolist()
+        start = adaptive_template(
+            aligned,
+            template.triangles,
+            template.regions,
+            lm_ids,
+            lm_pos,
+            parts,
+            stiffness=opts["adapt_stiffness"],
+        ).vertices
+        stages["adapted"] = start
+        clock.lap("adapt")
+    if opts["adapt"] == "posterior" and lm_ids is not None:  # eq. 4.2-4.3
+        start = posterior_template(aligned, lm_ids, lm_pos, template.regions).vertices
+        stages["adapted"] = start
+        clock.lap("adapt")
+    if opts["gp_fit"]:  # GP coefficients fitted to the scan, before ICPD and LB
+        basis = template_basis(v0, template.regions)
+        start = gp_fit(start, x, basis, lm_ids, lm_pos).vertices
+        stages["gp_fit"] = start
+        clock.lap("gp_fit")
+    res = icpd(
+        start if fit is None else start[fit],
+        x,
+        max_iter=opts["max_loops"],
+        tol=opts["icpd_tol"],
+        hysteresis=opts["icpd_hysteresis"],
+        beta=opts["beta"],
+        lam=opts["lam"],
+        w=opts["w"],
+        trim=opts["trim"],
+        low_rank=opts["low_rank"],
+        max_points=opts["max_points"],
+        seed=opts["seed"],
+    )
+    deformed = _continue(start, res.points, template.triangles, fit)
+    qc["loops"] = float(res.loops)
+    qc["changed_fraction"] = res.changed[-1] / (v0.shape[0] if fit is None else int(fit.sum()))
+    clock.lap("icpd")
+    return deformed
+
+
+def _coarse_cpd_lb(
+    template: Mesh,
+    x: torch.Tensor,
+    aligned: torch.Tensor,
+    fit: torch.Tensor | None,
+    opts: dict[str, Any],
+    qc: dict[str, float],
+    clock: _Clock,
+) -> torch.Tensor:
+    """Run CPD-LB's coarse stage (CPD affine, then nonrigid); return (V, 3) vertices."""
+    from torchcranio.registration import cpd
+
+    v0 = template.vertices
+    g = torch.Generator().manual_seed(opts["seed"])
+    a = random_subset(v0.shape[0], opts["max_points"], g)
+    if fit is not None:  # CPD's source: supported vertices only
+        ids = fit.nonzero()[:, 0]
+        pick = random_subset(ids.numel(), opts["max_points"], g)
+        a = ids if pick is None else ids[pick]
+    b = None if a is None else facing_subset(aligned[a], x)
+    res = cpd.affine(aligned if a is None else aligned[a], x if b is None else x[b], w=opts["w"])
+    deformed = (res.points if a is None else res.transform(aligned)).to(v0.dtype)
+    deformed = _continue(aligned, deformed, template.triangles, fit, full=True)
+    qc["iterations"] = float(res.iterations)
+    clock.lap("cpd_affine")
+    if opts["cpd_nonrigid"]:
+        # Appendix B, step 5: CPD-nonrigid refines the affine fit before the projection.
+        src = deformed if a is None else deformed[a]
+        low_rank = opts["low_rank"]
+        res = cpd.nonrigid(
+            src,
+            x if b is None else x[b],
+            beta=opts["beta"],
+            lam=opts["lam"],
+            w=opts["w"],
+            low_rank=None if low_rank is None else min(low_rank, src.shape[0] - 1),
+        )
+        moved = (res.points if a is None else res.transform(deformed)).to(v0.dtype)
+        deformed = _continue(deformed, moved, template.triangles, fit, full=True)
+        clock.lap("cpd_nonrigid")
+    return deformed
+
+
+def _coarse_sacpd(
+    template: Mesh,
+    x: torch.Tensor,
+    similarity: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    fit: torch.Tensor | None,
+    opts: dict[str, Any],
+    stages: dict[str, torch.Tensor],
+    qc: dict[str, float],
+    clock: _Clock,
+) -> torch.Tensor:
+    """Run SA-CPD in the template's frame; return the (V, 3) vertices in the scan's frame."""
+    from torchcranio.registration.sacpd import sacpd
+
+    v0 = template.vertices
+    R, s, t = similarity
+    if template.sym is None:
+        raise MeshError("method='sacpd_lb': the template has no .sym (mirror permutation)")
+    # The data go to the template's frame (symmetry plane x = 0); the template keeps it.
+    x_t = ((x - t) @ R) / s
+    sym, sub = template.sym, None
+    if fit is not None:  # a subset closed under the mirror pairs, re-indexed
+        from torchcranio.registration.partial import symmetric_closure
+
+        keep = symmetric_closure(fit, template.sym)
+        sub = keep.nonzero()[:, 0]
+        new = torch.full((v0.shape[0],), -1, dtype=torch.long)
+        new[sub] = torch.arange(sub.numel())
+        sym = new[template.sym[sub]]
+    res = sacpd(
+        v0 if sub is None else v0[sub],
+        x_t,
+        sym,
+        w=opts["w"],
+        beta=opts["beta"],
+        lam=opts["lam"],
+        max_points=opts["max_points"],
+        trim=opts["trim"],
+        low_rank=opts["low_rank"],
+        seed=opts["seed"],
+    )
+    points = res.points
+    if sub is not None:  # the rest continued in the template's frame: still symmetric
+        keep_sub = torch.zeros_like(fit)
+        keep_sub[sub] = True
+        points = _continue(v0, points, template.triangles, keep_sub)
+    stages["symmetric"] = points
+    on_target = points @ res.R.transpose(-1, -2) + res.t.unsqueeze(-2)
+    deformed = s * on_target @ R.T + t
+    qc["iterations"] = float(res.iterations[0])
+    clock.lap("sacpd")
+    return deformed
 
 
 def _coarse_support(template: Mesh, aligned: torch.Tensor, scan: _Scan, opts: dict) -> torch.Tensor:
