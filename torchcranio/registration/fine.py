@@ -276,7 +276,7 @@ def fine_fit(
     boundary = _boundary_vertices(fnp, n_v)
     x_np = x.numpy()
     if ft is not None:
-        scan_fn = _unit(_face_cross(x_np, ft.numpy()))
+        ft_np = ft.numpy()
         scan_vn = _vertex_normals(x_np, ft.numpy())
         on_surface = np.zeros(x.shape[0], bool)
         on_surface[ft.numpy().ravel()] = True
@@ -300,7 +300,11 @@ def fine_fit(
             if ft is not None:
                 proj = point_to_surface(current, x, ft)
                 c, d = proj.point.numpy(), proj.distance.numpy()
-                n = scan_fn[proj.triangle.numpy()]
+                # The scan's vertex normals blended at the closest point: continuous where the
+                # closest point crosses an edge (a face normal jumps there, and a 1e-11 mm change
+                # of the input could then move the result by a tenth of a millimetre).
+                tri_s = ft_np[proj.triangle.numpy()]
+                n = _unit((scan_vn[tri_s] * proj.barycentric.numpy()[:, :, None]).sum(1))
             else:
                 nn = nearest_neighbours(current, x)
                 c, d, n = x_np[nn.index.numpy()], nn.distance.numpy(), tpl_n
