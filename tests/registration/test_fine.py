@@ -160,7 +160,7 @@ def test_fine_fit_rejects_bad_arguments(warped):
         fine_fit(v, f, tv, tf, iterations=0)
 
 
-def test_register_runs_the_fine_stage_when_asked():
+def test_register_runs_the_fine_stage_by_default():
     from torchcranio.metrics.correspondence import true_correspondence_error
     from torchcranio.registration import register
     from torchcranio.synthetic import population
@@ -170,8 +170,8 @@ def test_register_runs_the_fine_stage_when_asked():
     tpl = pop.template
     sc = scan(pop.vertices[0], seed=2, template=tpl)
     kw = {"method": "cpd_lb", "cpd_nonrigid": False}
-    fine = register(tpl, sc, fine=True, **kw)
-    coarse = register(tpl, sc, **kw)
+    fine = register(tpl, sc, **kw)  # the default
+    coarse = register(tpl, sc, fine=False, **kw)
     assert "fine" in fine.timings and "fine" not in coarse.timings
     torch.testing.assert_close(fine.stages["projected"], coarse.vertices)
     assert fine.qc["fine_flipped"] == 0
@@ -223,3 +223,24 @@ def test_fine_registration_meets_held_out_landmarks():
     assert float((res.vertices[ids] - pos).norm(dim=1).max()) <= 1.0
     assert tce(res.vertices) <= 1.8
     assert tce(res.vertices) <= 0.5 * tce(res.stages["projected"])
+
+
+def test_fine_stage_does_not_depend_on_the_thread_count():
+    # The coarse result differs by ~1e-11 mm between thread counts; with face normals (which
+    # jump across scan edges) the fine stage turned that into ~0.2 mm. Blended vertex normals
+    # keep it continuous, which the pipeline's executors and resume checks (1e-8 mm) rely on.
+    from torchcranio.registration import register
+    from torchcranio.synthetic import head_template, population
+    from torchcranio.synthetic.scan import scan
+
+    tpl = head_template(8)
+    sc = scan(population(1, seed=3, resolution=8).vertices[0], seed=1, noise=0.1, density=12)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = register(tpl, sc, method="cpd_lb").vertices
+        torch.set_num_threads(2)
+        two = register(tpl, sc, method="cpd_lb").vertices
+    finally:
+        torch.set_num_threads(before)
+    torch.testing.assert_close(one, two, rtol=0, atol=1e-8)
