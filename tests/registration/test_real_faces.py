@@ -63,8 +63,8 @@ def test_real_face_true_correspondence_error(bench):
     )
     fine, ok = mod.carried_error(ra.vertices, rb.vertices, faces["f66"], faces["m18"], f)
     assert float(ok.double().mean()) > 0.85  # measured 0.94
-    # Measured (f66 -> m18, resolution 24, landmark-free): median 1.93 -> 1.51 mm with the fine
-    # stage, p90 4.57 -> 2.75 mm: on the line of the 1.5 / 3 mm targets (met on 34 of the 132
+    # Measured (f66 -> m18, resolution 24, landmark-free): median 1.93 -> 1.53 mm with the fine
+    # stage, p90 4.57 -> 2.74 mm: on the line of the 1.5 / 3 mm targets (met on 35 of the 132
     # ordered pairs; benchmarks/real_faces.py and the README).
     assert float(fine[ok].median()) <= 1.6
     assert float(fine[ok].quantile(0.9)) <= 3.0
