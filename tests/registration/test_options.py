@@ -56,8 +56,13 @@ def test_old_and_new_call_forms_give_identical_results(small, flat, typed):
         old = register(tpl, sc, **flat)
     new = _quiet(register, tpl, sc, method=typed)
     assert old.method == new.method == typed.name
-    assert torch.equal(old.vertices, new.vertices)
-    assert old.qc["nearest_point_error"] == new.qc["nearest_point_error"]
+    # Both forms resolve to the same options; the results then agree to the reproducibility of a
+    # registration (threaded reductions in the fine stage may differ in the last bits).
+    with pytest.warns(DeprecationWarning):
+        flat_opts = resolve_method(flat["method"], {k: v for k, v in flat.items() if k != "method"})
+    assert flat_opts == typed
+    torch.testing.assert_close(old.vertices, new.vertices, rtol=0, atol=1e-8)
+    assert old.qc["nearest_point_error"] == pytest.approx(new.qc["nearest_point_error"], rel=1e-9)
 
 
 def test_a_method_name_alone_is_its_defaults_without_warning():
