@@ -12,33 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from torchcranio.synthetic._field import _ellipsoid, _round_cone, _smax, _smin
+
 __all__ = ["head_field", "EAR_FRAME"]
-
-
-def _ellipsoid(p: np.ndarray, c, a) -> np.ndarray:
-    q = (p - np.asarray(c)) / np.asarray(a)
-    k0 = np.linalg.norm(q, axis=-1)
-    k1 = np.linalg.norm(q / np.asarray(a), axis=-1)
-    return k0 * (k0 - 1.0) / np.maximum(k1, 1e-9)
-
-
-def _round_cone(p: np.ndarray, a, b, ra: float, rb: float) -> np.ndarray:
-    # Capsule whose radius varies linearly from ra at a to rb at b (a cheap bound).
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    ab = b - a
-    t = np.clip(((p - a) @ ab) / (ab @ ab), 0.0, 1.0)
-    closest = a + t[..., None] * ab
-    return np.linalg.norm(p - closest, axis=-1) - (ra + (rb - ra) * t)
-
-
-def _smin(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
-    # Polynomial smooth minimum: a union with a fillet of about k millimetres.
-    h = np.clip(0.5 + 0.5 * (b - a) / k, 0.0, 1.0)
-    return b * (1 - h) + a * h - k * h * (1 - h)
-
-
-def _smax(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
-    return -_smin(-a, -b, k)
 
 
 # The left pinna's local frame: centre, then unit axes (length: up and slightly back; breadth:

@@ -32,7 +32,7 @@ import torch
 
 from torchcranio.errors import ParameterError
 from torchcranio.structures import Mesh
-from torchcranio.synthetic._classic import build_classic
+from torchcranio.synthetic._classic import _pick, _warp, build_classic
 from torchcranio.synthetic._field import (
     EAR_FRAME,
     EYE,
@@ -115,20 +115,6 @@ class HeadTemplate(Mesh):
             resolution=self.resolution,
             style=self.style,
         )
-
-
-def _warp(u: np.ndarray, axis: np.ndarray, strength: float, width: float) -> np.ndarray:
-    """Pull unit vectors towards ``axis`` (denser sampling there).
-
-    The angle α to the axis becomes α (1 - s exp(-(α/w)²)), monotone for s < 1.
-    """
-    cos_a = np.clip(u @ axis, -1.0, 1.0)
-    a = np.arccos(cos_a)
-    a_new = a * (1.0 - strength * np.exp(-((a / width) ** 2)))
-    tangent = u - cos_a[:, None] * axis
-    norm = np.linalg.norm(tangent, axis=1, keepdims=True)
-    tangent = np.where(norm > 1e-12, tangent / np.maximum(norm, 1e-12), 0.0)
-    return np.cos(a_new)[:, None] * axis + np.sin(a_new)[:, None] * tangent
 
 
 def _zoom(u: np.ndarray, axis: np.ndarray, k: float) -> np.ndarray:
@@ -272,15 +258,6 @@ def _cut_neck(v: np.ndarray, f: np.ndarray, sym: np.ndarray):
     v, sym_new = v[used], new[sym_new[used]]
     v[:, 1] = np.where(np.abs(v[:, 1] - _NECK_CUT) < 1e-9, _NECK_CUT, v[:, 1])
     return symmetrise_exactly(v, sym_new), new[f], sym_new
-
-
-def _pick(v: np.ndarray, candidates: np.ndarray, score: np.ndarray) -> int:
-    return int(candidates[np.argmax(score[candidates])])
-
-
-def _nearest(v: np.ndarray, candidates: np.ndarray, target) -> int:
-    d = np.linalg.norm(v[candidates] - np.asarray(target, float), axis=1)
-    return int(candidates[np.argmin(d)])
 
 
 def _nearest_xy(v: np.ndarray, candidates: np.ndarray, target) -> int:
