@@ -11,7 +11,7 @@ from torchcranio.models.registry import MODEL_CLASSES
 
 # The native-format classes come from the one table in ``registry``; FlexibilityModes is a
 # result type, not a stored model.
-_LAZY = {**MODEL_CLASSES, "FlexibilityModes": "torchcranio.models.linear"}
+_LAZY = {**MODEL_CLASSES, "FlexibilityModes": "torchcranio.models.flexibility"}
 
 
 def __getattr__(name: str):

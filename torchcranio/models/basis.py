@@ -11,7 +11,13 @@ import torch
 
 from torchcranio.errors import NumericalError
 
-__all__ = ["decode", "orthonormalise", "orthonormality_error", "solve_coefficients"]
+__all__ = [
+    "decode",
+    "orthonormalise",
+    "orthonormality_error",
+    "project_onto_basis",
+    "solve_coefficients",
+]
 
 
 def decode(
@@ -126,6 +132,45 @@ def solve_coefficients(
             if bool(((diag.amin(-1) ** 2) > 1e-12 * scale).all()):
                 return torch.cholesky_solve(h, chol).squeeze(-1)
     return (torch.linalg.pinv(g, hermitian=True) @ h).squeeze(-1)
+
+
+def project_onto_basis(
+    residuals: torch.Tensor,
+    components: torch.Tensor,
+    stddev: torch.Tensor,
+    weights: torch.Tensor | None,
+    prior: float,
+) -> torch.Tensor:
+    """Coefficients (SD units) of the (weighted, regularised) projection of residuals on a basis.
+
+    Minimises ``Σ_v w_v ||r_v - Σ_j b_j σ_j ψ_j[v]||² + prior · ||b||²`` through
+    :func:`solve_coefficients`. Inputs are trusted (checked by the caller).
+
+    Args:
+        residuals: (B, n, D) points minus the model's mean on the observed vertices.
+        components: (K, n, D) the basis on those vertices.
+        stddev: (K,) standard deviations.
+        weights: (n,) or (B, n) per-point weights (mass times confidence), or None.
+        prior: ridge weight ≥ 0.
+
+    Returns:
+        (B, K) float64 coefficients.
+    """
+    b_size, n_obs, d = residuals.shape
+    k = components.shape[0]
+    flat = components.reshape(k, -1)  # (K, n·D)
+    resid = residuals.reshape(b_size, -1)  # (B, n·D)
+    wc = _coord_weights(weights, d)
+    if weights is None or weights.dim() == 1:
+        gram = _gram(flat, wc)
+        rhs = (resid * wc if wc is not None else resid) @ flat.T
+        n_eff = n_obs if weights is None else int((weights > 0).sum())
+    else:
+        # One K x K Gram per shape (wc is (B, n·D)): a loop over the batch keeps memory at K·n·D.
+        gram = torch.stack([_gram(flat, wc[i]) for i in range(b_size)])
+        rhs = (resid * wc) @ flat.T
+        n_eff = int((weights > 0).sum(-1).min())
+    return solve_coefficients(gram, rhs, stddev.double(), prior, n_eff * d)
 
 
 def _tracing() -> bool:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Any, NamedTuple
+from typing import Any
 
 import torch
 from torch import nn
@@ -36,14 +36,13 @@ from torchcranio._checks import (
 )
 from torchcranio.errors import ModelError, ParameterError, ShapeError
 from torchcranio.models.basis import (
-    _coord_weights,
-    _gram,
     _tracing,
     decode,
     orthonormalise,
     orthonormality_error,
+    project_onto_basis,
 )
-from torchcranio.models.basis import solve_coefficients as _solve_coefficients
+from torchcranio.models.flexibility import FlexibilityModes, flexibility_modes
 
 __all__ = [
     "LinearModel",
@@ -52,21 +51,6 @@ __all__ = [
     "orthonormality_error",
     "orthonormalise",
 ]
-
-
-class FlexibilityModes(NamedTuple):
-    """Modes of variation of a shape's free part while a given part moves least.
-
-    Attributes:
-        modes: (k, N, D) displacement fields, each the displacement of the model shape at one
-            standard deviation (Mahalanobis distance 1) along the mode; show ``mean + t * mode``.
-        magnitudes: (k,) generalised eigenvalues μ of thesis eq. 4.11: the ratio of the squared
-            (mass-weighted) displacement of the free part to that of the fixed part, largest
-            first. A large μ means the fixed part barely moves.
-    """
-
-    modes: torch.Tensor
-    magnitudes: torch.Tensor
 
 
 class LinearModel(nn.Module):
@@ -392,20 +376,8 @@ class LinearModel(nn.Module):
         w = None
         if weights is not None:
             w = as_tensor(weights, "weights").to(dtype=self.dtype, device=self.device)
-            if (
-                w.dim() == 1
-                and w.shape[0] != n_obs
-                and ids is not None
-                and w.shape[0] == (self.n_vertices)
-            ):
-                w = w[ids]
-            elif (
-                w.dim() == 2
-                and w.shape[1] != n_obs
-                and ids is not None
-                and w.shape[1] == (self.n_vertices)
-            ):
-                w = w[:, ids]
+            if ids is not None and w.dim() in (1, 2) and w.shape[-1] == self.n_vertices != n_obs:
+                w = w[..., ids]  # full-size weights: select the observed vertices
             if w.shape not in ((n_obs,), (b_size, n_obs)):
                 raise ShapeError(
                     f"weights: expected shape ({n_obs},) or ({b_size}, {n_obs}), "
@@ -420,21 +392,7 @@ class LinearModel(nn.Module):
 
         mean = self.mean if ids is None else self.mean[ids]
         comps = self.components if ids is None else self.components[:, ids]
-        k, d = self.n_components, self.dim
-        flat = comps.reshape(k, -1)  # (K, n·D)
-        resid = (pts - mean).reshape(b_size, -1)  # (B, n·D)
-        if w is None or w.dim() == 1:
-            wc = _coord_weights(w, d)
-            gram = _gram(flat, wc)
-            rhs = (resid * wc if wc is not None else resid) @ flat.T
-            n_eff = n_obs if w is None else int((w > 0).sum())
-        else:
-            wc = _coord_weights(w, d)  # (B, n·D)
-            # One K x K Gram per shape: a loop over the batch keeps memory at K·n·D.
-            gram = torch.stack([_gram(flat, wc[i]) for i in range(b_size)])
-            rhs = (resid * wc) @ flat.T
-            n_eff = int((w > 0).sum(-1).min())
-        coeffs = _solve_coefficients(gram, rhs, self.stddev.double(), prior, n_eff * d)
+        coeffs = project_onto_basis(pts - mean, comps, self.stddev, w, prior)
         coeffs = coeffs.to(self.dtype)
         return coeffs if batched else coeffs[0]
 
@@ -487,33 +445,11 @@ class LinearModel(nn.Module):
         k = int(k)
         if not 1 <= k <= self.n_components:
             raise ParameterError(f"k: expected 1..{self.n_components}, got {k}")
-        n, d = self.n_vertices, self.dim
-        fixed = torch.zeros(n, dtype=torch.bool, device=self.device)
+        fixed = torch.zeros(self.n_vertices, dtype=torch.bool, device=self.device)
         fixed[ids] = True
         if bool(fixed.all()):
             raise ParameterError("vertex_ids: the fixed part covers every vertex; nothing is free")
-        sd = self.stddev.detach().double()
-        live = sd > 0
-        flat = self.components.detach().double()[live].reshape(int(live.sum()), n * d)
-        mass = self.weights.detach().double() if self.weights is not None else None
-        free_w = (~fixed).double() if mass is None else mass * (~fixed).double()
-        all_w = torch.ones(n, dtype=torch.float64, device=self.device) if mass is None else mass
-        a = _gram(flat, _coord_weights(free_w, d))
-        g = _gram(flat, _coord_weights(all_w, d))
-        chol = torch.linalg.cholesky(g)
-        # L⁻¹ A L⁻ᵀ q = ν q, p = L⁻ᵀ q.
-        tmp = torch.linalg.solve_triangular(chol, a, upper=False)
-        sym_a = torch.linalg.solve_triangular(chol, tmp.T, upper=False)
-        nu, q = torch.linalg.eigh(0.5 * (sym_a + sym_a.T))
-        nu, q = nu.flip(0)[:k], q.flip(1)[:, :k]
-        p = torch.linalg.solve_triangular(chol.T, q, upper=True)  # (K_live, k)
-        # Coefficients in SD units b = p / σ, scaled to unit Mahalanobis norm.
-        b = p / sd[live][:, None]
-        b = b / b.norm(dim=0, keepdim=True)
-        modes = (b.T * sd[live]) @ flat  # (k, N·D)
-        nu = nu.clamp(0.0, 1.0 - 1e-12)
-        mu = nu / (1.0 - nu)
-        return FlexibilityModes(modes.reshape(-1, n, d).to(self.dtype), mu.to(self.dtype))
+        return flexibility_modes(self.components, self.stddev, fixed, k, self.weights)
 
     # -- derived models ------------------------------------------------------------------------
     def _derived(self, **overrides: Any) -> LinearModel:
