@@ -19,7 +19,8 @@ Fig. 6.3 of the thesis, batched over all images:
        (its eigenbasis is computed once per round and shared by all images, so the step is a
        spectral filter of the displacement field, batched). The LB projection
        ``[λL; I] X = [λ L Y; T]`` is linear in ``T − Y``, which lies in the kernel's
-       eigenbasis, so it is applied once to that basis (:func:`denoise_operator`).
+       eigenbasis, so it is applied once to that basis (:func:`denoise_operator`; the step is
+       :mod:`torchcranio.building.ear_denoise`).
 
    (C) **LB mesh editing to the 2D landmarks** (eq. 6.5): the denoised mesh is posed in the
        image frame by its fitted ``s, R, t`` and ``[λ L ; G S] X = [λ L X₀ ; x]`` is solved:
@@ -28,7 +29,8 @@ Fig. 6.3 of the thesis, batched over all images:
        couple coordinates, z is then exactly the posed z: editing moves the mesh in the image
        plane only. x and y are ``X₀ + H (x − S X₀)`` with ``H = (λ²LᵀL + SᵀS)⁻¹ Sᵀ``
        (:func:`edit_operator`: one factorisation, M right-hand sides, shared by all images).
-       The mesh is posed back by the inverse similarity.
+       The mesh is posed back by the inverse similarity (the step is
+       :mod:`torchcranio.building.ear_edit`).
 
 2. **Build** (§6.1.4): GPA with scale removed (images carry no scale) and PCA of the augmented
    meshes; the original meshes stay in the set by default (``keep_originals``).
@@ -49,9 +51,17 @@ from typing import Any, NamedTuple
 import torch
 
 from torchcranio._checks import as_tensor, check_finite, check_indices
+from torchcranio.building.ear_denoise import DenoiseOperator, denoise_ears, denoise_operator
+from torchcranio.building.ear_denoise import _nystrom_basis as _nystrom_basis
+from torchcranio.building.ear_edit import (
+    edit_operator,
+    edit_to_landmarks,
+    pose_meshes,
+    unpose_meshes,
+)
 from torchcranio.building.pca import pca
 from torchcranio.errors import ParameterError, ShapeError
-from torchcranio.geometry import SparseLeastSquares, cotangent_laplacian
+from torchcranio.geometry import cotangent_laplacian
 from torchcranio.geometry.gpa import generalized_procrustes
 from torchcranio.models.linear import LinearModel
 
@@ -184,249 +194,6 @@ def _check_meshes(
     if ids.dim() != 1 or ids.numel() < 4:
         raise ShapeError(f"landmark_ids: expected (M,) with M >= 4, got {tuple(ids.shape)}")
     return x, f, ids
-
-
-def pose_meshes(X: torch.Tensor, R: torch.Tensor, s: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """(B, N, 3) meshes in the image frame of their SOP cameras.
-
-    ``s · X @ R.T + (t, 0)``, so that the first two coordinates are the projections (eq. 6.3) and z
-    is the scaled depth.
-    """
-    t3 = torch.cat([t, t.new_zeros(t.shape[0], 1)], -1)
-    return s[:, None, None] * (X @ R.transpose(1, 2)) + t3[:, None]
-
-
-def unpose_meshes(
-    Y: torch.Tensor, R: torch.Tensor, s: torch.Tensor, t: torch.Tensor
-) -> torch.Tensor:
-    """Inverse of :func:`pose_meshes`."""
-    t3 = torch.cat([t, t.new_zeros(t.shape[0], 1)], -1)
-    return ((Y - t3[:, None]) / s[:, None, None]) @ R
-
-
-def _nystrom_basis(
-    y: torch.Tensor, beta: float, n_landmarks: int, seed: int
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Eigenpairs of a Nyström approximation of the Gaussian kernel on points.
-
-    The kernel is ``exp(−|y_i − y_j|² / (2β²))``, approximated from ``n_landmarks`` random
-    points.
-
-    Args:
-        y: (N, 3) points, millimetres.
-        beta: kernel width, millimetres.
-        n_landmarks: Nyström points.
-        seed: seed of the point choice.
-
-    Returns:
-        (N, k) orthonormal eigenvectors and their (k,) eigenvalues.
-    """
-    n = y.shape[0]
-    g = torch.Generator().manual_seed(seed)
-    m = min(n, n_landmarks)
-    pick = torch.randperm(n, generator=g)[:m]
-    C = torch.exp(-torch.cdist(y, y[pick]).square() / (2 * beta * beta))  # (N, m)
-    W = C[pick]
-    ew, ev = torch.linalg.eigh(W)
-    keep = ew > 1e-10 * ew.max()
-    w_isqrt = ev[:, keep] / ew[keep].sqrt()  # W^{-1/2} on its range
-    M = w_isqrt.T @ (C.T @ C) @ w_isqrt
-    lam, U = torch.linalg.eigh(M)
-    keep2 = lam > 1e-10 * lam.max()
-    lam, U = lam[keep2], U[:, keep2]
-    Q = C @ w_isqrt @ U / lam.sqrt()
-    return Q, lam
-
-
-class DenoiseOperator(NamedTuple):
-    """What step (B) shares across a batch: everything that depends on the mean only.
-
-    Attributes:
-        mean: (N, 3) the model mean Y, millimetres.
-        basis: (N, k) orthonormal eigenvectors Q of the (Nyström) CPD kernel on the mean.
-        eigenvalues: (k,) their kernel eigenvalues g.
-        projected: (N, k) ``(λ²LᵀL + I)⁻¹ Q``, the LB projection applied to the basis.
-        gram: (k, k) ``QᵀQ`` (the identity up to rounding; kept so that the σ² update is
-            exact for the computed basis).
-    """
-
-    mean: torch.Tensor
-    basis: torch.Tensor
-    eigenvalues: torch.Tensor
-    projected: torch.Tensor
-    gram: torch.Tensor
-
-
-def denoise_operator(
-    mean: torch.Tensor,
-    triangles: torch.Tensor,
-    beta: float = 6.0,
-    stiffness: float = 1.0,
-    n_landmarks: int = 400,
-    seed: int = 0,
-    laplacian: torch.Tensor | None = None,
-) -> DenoiseOperator:
-    """Factorise step (B) once for a batch (:func:`denoise_ears`).
-
-    The CPD kernel's eigenbasis is computed once on the mean, and the LB projection
-    ``(λ²LᵀL + I)⁻¹`` is applied to that basis (k right-hand sides of one factorisation)
-    instead of to every image's mesh (3B right-hand sides).
-
-    Args:
-        mean: (N, 3) the model mean, millimetres.
-        triangles: (F, 3) int64.
-        beta: width of CPD's Gaussian kernel, millimetres.
-        stiffness: λ of the LB projection.
-        n_landmarks: Nyström points of the kernel approximation.
-        seed: seed of the Nyström points.
-        laplacian: optional (N, N) Laplacian of the mean (default: cotangent).
-
-    Returns:
-        :class:`DenoiseOperator`.
-    """
-    y = mean.detach().double()
-    Q, g = _nystrom_basis(y, float(beta), n_landmarks, seed)
-    L = cotangent_laplacian(y, triangles) if laplacian is None else laplacian
-    n = y.shape[0]
-    solver = SparseLeastSquares(L, torch.arange(n), lam=float(stiffness))
-    return DenoiseOperator(y, Q, g, solver.solve_normal(Q), Q.T @ Q)
-
-
-def denoise_ears(
-    mean: torch.Tensor,
-    fitted: torch.Tensor,
-    triangles: torch.Tensor,
-    beta: float = 6.0,
-    lam: float = 2.0,
-    stiffness: float = 1.0,
-    n_iter: int = 5,
-    n_landmarks: int = 400,
-    seed: int = 0,
-    operator: DenoiseOperator | None = None,
-) -> torch.Tensor:
-    """Step (B), §6.1.2: CPD from the mean to every fitted mesh, then the LB projection.
-
-    CPD is non-rigid with the known one-to-one correspondence, so its E-step is the identity
-    and EM reduces to the M-step ``(G + λσ² I) W = X − Y``, ``T = Y + G W``, alternated with
-    the σ² update. With ``G = Q diag(g) Qᵀ`` (Nyström, orthonormal Q) the M-step is the
-    spectral filter ``G W = Q diag(g / (g + λσ²)) Qᵀ (X − Y)`` and the σ² update needs only
-    the coefficients ``c = Qᵀ (X − Y)``: ``|X − Y − Q a|² = |X − Y|² − 2 cᵀa + aᵀ QᵀQ a``
-    with ``a = c ∘ filter``, so the EM loop runs on (B, k, 3) coefficients. The LB projection
-    ``[λL; I] X = [λ L Y; T]`` gives
-    ``X = Y + (λ²LᵀL + I)⁻¹ (T − Y)``, linear in ``T − Y``, hence
-    ``X = Y + P diag(filter) Qᵀ (X − Y)`` with ``P`` from :func:`denoise_operator`.
-
-    Args:
-        mean: (N, 3) the model mean Y, millimetres.
-        fitted: (B, N, 3) the fitted meshes X.
-        triangles: (F, 3).
-        beta: width of CPD's Gaussian kernel, millimetres.
-        lam: CPD's λ (motion coherence).
-        stiffness: λ of the LB projection ``[λL; I] X = [λ L Y; T]``.
-        n_iter: EM iterations (M-step and σ² update; the E-step is the identity).
-        n_landmarks: Nyström points of the kernel approximation.
-        seed: seed of the Nyström points.
-        operator: a :func:`denoise_operator` of this mean (then ``beta``, ``stiffness``,
-            ``n_landmarks`` and ``seed`` are its own); built here when None.
-
-    Returns:
-        (B, N, 3) denoised meshes.
-    """
-    if operator is None:
-        operator = denoise_operator(mean, triangles, beta, stiffness, n_landmarks, seed)
-    y, Q, g, P, gram = operator
-    b, n = fitted.shape[:2]
-    d = fitted.double() - y  # (B, N, 3) displacements X − Y
-    cols = d.permute(1, 0, 2).reshape(n, -1)  # (N, 3B): one matrix product for the batch
-    k = Q.shape[1]
-    coef = (Q.T @ cols).reshape(k, b, 3).permute(1, 0, 2)  # (B, k, 3)
-    d2 = d.square().sum((1, 2))
-    sigma2 = d2 / (3 * n)  # (B,)
-    for _ in range(max(1, n_iter)):
-        filt = g[None] / (g[None] + float(lam) * sigma2[:, None])  # (B, k)
-        kept = coef * filt[..., None]
-        # |d − Q a|² = |d|² − 2 cᵀa + aᵀ QᵀQ a, a = c ∘ f
-        cols_k = kept.permute(1, 0, 2).reshape(k, -1)  # (k, 3B): one product for the batch
-        quad = (cols_k * (gram @ cols_k)).reshape(k, b, 3).sum((0, 2))
-        sigma2 = (d2 - 2 * (coef * kept).sum((1, 2)) + quad).clamp_min(0) / (3 * n)
-        sigma2 = sigma2.clamp_min(1e-12)
-    moved = P @ kept.permute(1, 0, 2).reshape(-1, 3 * b)  # (N, 3B)
-    return (y + moved.reshape(n, b, 3).permute(1, 0, 2)).to(fitted.dtype)
-
-
-def edit_operator(
-    laplacian: torch.Tensor, landmark_ids: torch.Tensor, stiffness: float
-) -> torch.Tensor:
-    """Factorise step (C) once for a batch (:func:`edit_to_landmarks`).
-
-    For one coordinate, ``[λL; S] X = [λ L X₀; x]`` has the normal equations
-    ``(λ²LᵀL + SᵀS) X = λ²LᵀL X₀ + Sᵀ x``, so ``X = X₀ + H (x − S X₀)`` with
-    ``H = (λ²LᵀL + SᵀS)⁻¹ Sᵀ``: M right-hand sides of one factorisation serve every image.
-
-    Args:
-        laplacian: (N, N) Laplacian.
-        landmark_ids: (M,) constrained vertices.
-        stiffness: λ > 0.
-
-    Returns:
-        (N, M) the influence matrix H.
-
-    Raises:
-        ParameterError: λ is not positive.
-    """
-    if not float(stiffness) > 0:
-        raise ParameterError(f"stiffness: expected λ > 0, got {stiffness!r}")
-    n, m = laplacian.shape[0], landmark_ids.numel()
-    solver = SparseLeastSquares(laplacian, landmark_ids, lam=float(stiffness))
-    St = torch.zeros(n, m, dtype=torch.float64)
-    St.index_put_((landmark_ids, torch.arange(m)), torch.ones(m, dtype=torch.float64), True)
-    return solver.solve_normal(St)
-
-
-def edit_to_landmarks(
-    posed: torch.Tensor,
-    triangles: torch.Tensor,
-    landmark_ids: torch.Tensor,
-    landmarks_2d: torch.Tensor,
-    stiffness: float,
-    laplacian: torch.Tensor | None = None,
-    influence: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """Step (C), eq. 6.5: ``[λ L ; G S] X = [λ L X₀ ; x]`` for meshes posed in the image frame.
-
-    ``G S`` selects x and y of the landmark vertices; z is anchored by one row holding the mean
-    z of the landmark vertices at its value in ``posed``. L acts on each coordinate alone, so
-    z's system ``[λL; a] z = [λ L z₀; a z₀]`` is solved exactly by ``z = z₀``: z is returned
-    unchanged (no solve), and x and y are ``X₀ + H (x − S X₀)`` with the influence matrix ``H``
-    of :func:`edit_operator`. As λ → 0 the landmark vertices' x, y meet the 2D landmarks.
-
-    Args:
-        posed: (B, N, 3) meshes in the image frame (:func:`pose_meshes`), pixels.
-        triangles: (F, 3).
-        landmark_ids: (M,) vertices.
-        landmarks_2d: (B, M, 2) pixels.
-        stiffness: λ > 0.
-        laplacian: optional (N, N) Laplacian (default: cotangent Laplacian of ``posed[0]``;
-            cotangents are similarity invariant, so that of the model mean serves every pose).
-        influence: optional (N, M) :func:`edit_operator` of this Laplacian, ids and λ.
-
-    Returns:
-        (B, N, 3) edited meshes, image frame.
-
-    Raises:
-        ParameterError: λ is not positive.
-    """
-    if not float(stiffness) > 0:
-        raise ParameterError(f"stiffness: expected λ > 0, got {stiffness!r}")
-    if influence is None:
-        L = cotangent_laplacian(posed[0].double(), triangles) if laplacian is None else laplacian
-        influence = edit_operator(L, landmark_ids, stiffness)
-    b, n = posed.shape[:2]
-    H = influence.to(posed.dtype)
-    r = landmarks_2d.to(posed.dtype) - posed[:, landmark_ids, :2]  # (B, M, 2)
-    step = H @ r.permute(1, 0, 2).reshape(r.shape[1], -1)  # (N, 2B)
-    xy = posed[..., :2] + step.reshape(n, b, 2).permute(1, 0, 2)
-    return torch.cat([xy, posed[..., 2:]], -1)
 
 
 def _landmark_error(points: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
