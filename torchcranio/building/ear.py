@@ -208,6 +208,19 @@ def _schedule(values: Any, name: str, rounds: int, cast: type) -> list:
     return [vals[min(i, len(vals) - 1)] for i in range(rounds)]
 
 
+def _schedules(
+    max_rounds: int, n_components: Sequence[int] | int, stiffness: Sequence[float] | float
+) -> tuple[list[int], list[float]]:
+    """Checked per-round K and λ for ``max_rounds`` rounds (the last value repeats)."""
+    if isinstance(max_rounds, bool) or not isinstance(max_rounds, int) or max_rounds < 1:
+        raise ParameterError(f"max_rounds: expected an integer >= 1, got {max_rounds!r}")
+    ks = _schedule(n_components, "n_components", max_rounds, int)
+    lams = _schedule(stiffness, "stiffness", max_rounds, float)
+    if any(k < 1 for k in ks) or any(not lam > 0 for lam in lams):
+        raise ParameterError("n_components and stiffness: expected K >= 1 and λ > 0")
+    return ks, lams
+
+
 def augment_ear_model(
     meshes: Any,
     landmarks_2d: Any,
@@ -257,12 +270,7 @@ def augment_ear_model(
     if x2d.dim() != 3 or x2d.shape[1:] != (ids.numel(), 2):
         raise ShapeError(f"landmarks_2d: expected (B, {ids.numel()}, 2), got {tuple(x2d.shape)}")
     check_finite(x2d, "landmarks_2d")
-    if isinstance(max_rounds, bool) or not isinstance(max_rounds, int) or max_rounds < 1:
-        raise ParameterError(f"max_rounds: expected an integer >= 1, got {max_rounds!r}")
-    ks = _schedule(n_components, "n_components", max_rounds, int)
-    lams = _schedule(stiffness, "stiffness", max_rounds, float)
-    if any(k < 1 for k in ks) or any(not lam > 0 for lam in lams):
-        raise ParameterError("n_components and stiffness: expected K >= 1 and λ > 0")
+    ks, lams = _schedules(max_rounds, n_components, stiffness)
     initial = initial_ear_model(x_meshes, f, ids, landmark_names)
     model = initial
     history: list[EarRound] = []

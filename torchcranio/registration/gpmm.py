@@ -210,6 +210,28 @@ class GPFit(NamedTuple):
     residual: float
 
 
+def _closest_pairs(
+    index: Any, pts: torch.Tensor, sub: torch.Tensor, cur: torch.Tensor, trim: float | None
+) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """Vertex rows, their scan targets and the mean kept distance of one closest-point pass.
+
+    Every vertex of ``cur`` (V, 3) is paired with its nearest scan point (``index`` over the
+    (N, 3) ``pts``) and every point of ``sub`` (M, 3) with its nearest vertex, both ways so that
+    tips and rims are reached; pairs longer than ``trim`` × their median are dropped.
+    """
+    from torchcranio.geometry.neighbours import nearest_neighbours
+
+    d1, j1 = index.query(cur)
+    d2, i2 = nearest_neighbours(sub, cur)
+    rows = torch.cat([torch.arange(cur.shape[0]), i2])
+    tgt = torch.cat([pts[j1], sub])
+    dist = torch.cat([d1, d2])
+    keep = torch.ones_like(dist, dtype=torch.bool)
+    if trim is not None:
+        keep = dist <= trim * dist.median().clamp_min(1e-9)
+    return rows[keep], tgt[keep], float(dist[keep].mean())
+
+
 def gp_fit(
     start: Any,
     points: Any,
@@ -256,7 +278,7 @@ def gp_fit(
     Returns:
         :class:`GPFit`.
     """
-    from torchcranio.geometry.neighbours import NearestNeighbourIndex, nearest_neighbours
+    from torchcranio.geometry.neighbours import NearestNeighbourIndex
 
     x0 = _as_points(start, "start").double()
     pts = _as_points(points, "points").double()
@@ -287,16 +309,7 @@ def gp_fit(
     cur = x0
     residual = float("nan")
     for _ in range(iterations):
-        d1, j1 = index.query(cur)
-        d2, i2 = nearest_neighbours(sub, cur)
-        rows = torch.cat([torch.arange(x0.shape[0]), i2])
-        tgt = torch.cat([pts[j1], sub])
-        dist = torch.cat([d1, d2])
-        keep = torch.ones_like(dist, dtype=torch.bool)
-        if trim is not None:
-            keep = dist <= trim * dist.median().clamp_min(1e-9)
-        rows, tgt = rows[keep], tgt[keep]
-        residual = float(dist[keep].mean())
+        rows, tgt, residual = _closest_pairs(index, pts, sub, cur, trim)
         a = psi[rows] / math.sqrt(noise)
         rhs = (tgt - x0[rows]) / math.sqrt(noise)
         if lm_rows is not None:
