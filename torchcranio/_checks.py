@@ -28,6 +28,8 @@ __all__ = [
     "check_finite",
     "check_dtype",
     "check_points",
+    "check_point_pair",
+    "check_point_set",
     "check_indices",
     "check_shape",
     "check_triangles",
@@ -105,14 +107,132 @@ def check_dtype(x: torch.Tensor, name: str, kind: str, error: _Error = ShapeErro
         raise error(f"{name}: expected {want}, got {x.dtype}")
 
 
-def check_shape(x: torch.Tensor, name: str, shape: Sequence[int | None]) -> None:
-    """Check ``x.shape`` against a pattern where ``None`` matches any size.
+# Pattern entries that match any number (≥ 0) of dimensions, kornia's "*".
+_ANY_DIMS = ("*", "...")
 
-    Example: ``check_shape(R, "R", (None, 3, 3))``.
+ShapePattern = Sequence[int | str | None]
+
+
+def _pattern_text(pattern: ShapePattern) -> str:
+    return "(" + ", ".join("*" if s is None else str(s) for s in pattern) + ")"
+
+
+def _split_pattern(pattern: ShapePattern, ndim: int) -> list[tuple[int | str | None, int]] | None:
+    """(entry, axis) pairs of a pattern laid over ``ndim`` axes; None when the rank cannot fit."""
+    if isinstance(pattern, str):
+        raise ParameterError(f"pattern: expected a sequence of entries, got the string {pattern!r}")
+    entries = list(pattern)
+    wild = [i for i, e in enumerate(entries) if isinstance(e, str) and e in _ANY_DIMS]
+    if len(wild) > 1:
+        raise ParameterError(f"pattern: at most one '*' or '...', got {_pattern_text(entries)}")
+    for e in entries:
+        if not (isinstance(e, str) and e in _ANY_DIMS):
+            _entry_size(e)  # a malformed entry is an error whatever the tensor
+    if not wild:
+        return list(zip(entries, range(ndim))) if ndim == len(entries) else None
+    i = wild[0]
+    tail = len(entries) - i - 1
+    if ndim < len(entries) - 1:
+        return None
+    return list(zip(entries[:i], range(i))) + list(zip(entries[i + 1 :], range(ndim - tail, ndim)))
+
+
+def _entry_size(entry: int | str | None) -> int | str | None:
+    """An entry as an exact size (int), a symbol (str) or a wildcard (None)."""
+    if isinstance(entry, bool):
+        raise ParameterError(f"pattern: expected sizes or symbols, got {entry!r}")
+    if entry is None:
+        return None
+    if isinstance(entry, int):
+        return entry
+    if isinstance(entry, str) and entry.isdigit():
+        return int(entry)
+    if isinstance(entry, str) and entry.isidentifier():
+        return entry
+    raise ParameterError(f"pattern: expected sizes, symbols or '*', got {entry!r}")
+
+
+def check_shape(
+    x: Any,
+    name_or_pattern: str | ShapePattern,
+    pattern: ShapePattern | None = None,
+    *,
+    name: str | None = None,
+    dims: dict[str, int] | None = None,
+) -> dict[str, int]:
+    """Check ``x.shape`` against a symbolic pattern (kornia's ``KORNIA_CHECK_SHAPE``).
+
+    Two call forms: ``check_shape(x, "points", ["B", "N", "3"])`` and
+    ``check_shape(x, ["B", "N", "3"], name="points")``. Pattern entries:
+
+    - an integer, or a string of digits (``"3"``): that exact size;
+    - a symbol (``"B"``, ``"N"``): any size, but the same size everywhere the symbol appears,
+      in this pattern and in ``dims``;
+    - ``None``: any size;
+    - ``"*"`` or ``"..."`` (at most once): any number of dimensions, leading ones say.
+
+    Args:
+        x: the tensor (anything with a ``.shape``).
+        name_or_pattern: the argument's name (first form) or the pattern (second form).
+        pattern: the pattern, in the first form.
+        name: the argument's name, in the second form (default ``"x"``).
+        dims: symbol → size bindings shared between calls (say a template's and a scan's
+            ``"B"``). Symbols the check binds are added to it once the whole pattern matched.
+
+    Returns:
+        The bindings: ``dims`` itself when given (updated), else a new dict.
+
+    Raises:
+        ShapeError: the rank or a size does not match; the message names the argument, the
+            pattern, the shape received and the symbol or dimension that disagreed.
+
+    Example:
+        >>> dims = check_shape(torch.zeros(2, 5, 3), "template", ["B", "N", "3"])
+        >>> check_shape(torch.zeros(2, 7, 3), "scan", ["B", "M", "3"], dims=dims)
+        {'B': 2, 'N': 5, 'M': 7}
     """
-    if x.dim() != len(shape) or any(s is not None and s != d for s, d in zip(shape, x.shape)):
-        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
-        raise ShapeError(f"{name}: expected shape {want}, got {tuple(x.shape)}")
+    if isinstance(name_or_pattern, str):
+        if pattern is None:
+            raise ParameterError("pattern: expected a shape pattern after the argument's name")
+        label = name_or_pattern
+    else:
+        pattern, label = name_or_pattern, name or "x"
+    shared = {} if dims is None else dims
+    want = _pattern_text(pattern)
+    if not hasattr(x, "shape"):
+        raise ShapeError(f"{label}: expected a tensor of shape {want}, got {type(x).__name__}")
+    shape = tuple(int(d) for d in x.shape)
+    laid = _split_pattern(pattern, len(shape))
+    if laid is None:
+        rank = f"{len(shape)} dimension{'' if len(shape) == 1 else 's'}"
+        raise ShapeError(f"{label}: expected shape {want}, got {shape} ({rank})")
+    bound: dict[str, tuple[int, int]] = {}  # symbol → (size, axis) in this pattern
+    for entry, axis in laid:
+        size, want_size = shape[axis], _entry_size(entry)
+        if want_size is None:
+            continue
+        if isinstance(want_size, int):
+            if size != want_size:
+                raise ShapeError(
+                    f"{label}: expected shape {want}, got {shape} (dimension {axis} must be "
+                    f"{want_size}, got {size})"
+                )
+        elif want_size in bound and bound[want_size][0] != size:
+            first, at = bound[want_size]
+            raise ShapeError(
+                f"{label}: expected shape {want}, got {shape} ({want_size} is {first} at "
+                f"dimension {at} but {size} at dimension {axis})"
+            )
+        elif want_size in shared and shared[want_size] != size:
+            raise ShapeError(
+                f"{label}: expected shape {want} with {want_size} = {shared[want_size]} (as in "
+                f"the other arguments), got {shape} ({want_size} = {size} at dimension {axis})"
+            )
+        else:
+            bound.setdefault(want_size, (size, axis))
+    for symbol, (size, _) in bound.items():
+        shared.setdefault(symbol, size)
+    return shared
 
 
 def check_points(
@@ -166,6 +286,71 @@ def check_point_set(
         d = str(dims[0]) if len(dims) == 1 else "D"
         raise ShapeError(f"{name}: expected one (N, {d}) point set, got shape {tuple(t.shape)}")
     return t[0]
+
+
+def check_point_pair(
+    a: Any,
+    b: Any,
+    names: tuple[str, str] = ("a", "b"),
+    dims: Sequence[int] = (2, 3),
+    *,
+    dims_b: Sequence[int] | None = None,
+    dtype: torch.dtype | None = None,
+    promote: bool = True,
+    min_points: int = 1,
+    expand: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor, bool]:
+    """Validate two point sets and broadcast their batches: the library's one batching rule.
+
+    Each set is ``(N, D)`` or ``(B, N, D)`` (checked by :func:`check_points`). An unbatched set,
+    or a batch of one, is shared by every item of the other set's batch: ``(N, D)`` against
+    ``(B, M, D)`` gives ``(B, N, D)`` and ``(B, M, D)``; two batches of different sizes B ≠ B'
+    (neither 1) raise :class:`ShapeError`, as do different D unless ``dims_b`` is given.
+
+    Args:
+        a: the first set, ``(N, D)`` or ``(B, N, D)``.
+        b: the second set, ``(M, D)`` or ``(B, M, D)``.
+        names: the two arguments' names, for the messages.
+        dims: allowed D of ``a`` (and of ``b`` unless ``dims_b`` is given).
+        dims_b: allowed D of ``b`` when it differs from ``a``'s (image and model points), in
+            which case the two D are not compared.
+        dtype: the floating dtype of both; None keeps theirs (integers become the default).
+        promote: with ``dtype`` None, True casts both to their promoted dtype, False casts
+            ``b`` to ``a``'s.
+        min_points: fewest points in each set.
+        expand: broadcast both to the common batch (views, no copy); False returns them as
+            checked, ``(1 or B, N, D)`` and ``(1 or B, M, D)``.
+
+    Returns:
+        ``(a (B, N, D), b (B, M, D), batched)``, on ``a``'s device; ``batched`` is whether
+        either input was batched (return unbatched results otherwise).
+
+    Example:
+        >>> a, b, batched = check_point_pair(torch.zeros(5, 3), torch.ones(4, 7, 3), ("a", "b"))
+        >>> a.shape, b.shape, batched
+        (torch.Size([4, 5, 3]), torch.Size([4, 7, 3]), True)
+    """
+    name_a, name_b = names
+    x, xb = check_points(a, name_a, dims, dtype, min_points)
+    y_dtype = dtype if dtype is not None or promote else x.dtype
+    y, yb = check_points(b, name_b, dims if dims_b is None else dims_b, y_dtype, min_points)
+    if promote and dtype is None:
+        common = torch.promote_types(x.dtype, y.dtype)
+        x = x.to(common)
+        y = y.to(common)
+    y = y.to(x.device)
+    if dims_b is None and x.shape[-1] != y.shape[-1]:
+        raise ShapeError(
+            f"{name_a} and {name_b}: dimensions differ, got {tuple(x.shape)} and {tuple(y.shape)}"
+        )
+    if x.shape[0] != y.shape[0] and 1 not in (x.shape[0], y.shape[0]):
+        raise ShapeError(
+            f"{name_a} and {name_b}: batch sizes differ, got {tuple(x.shape)} and {tuple(y.shape)}"
+        )
+    if expand:
+        n = max(x.shape[0], y.shape[0])
+        x, y = x.expand(n, -1, -1), y.expand(n, -1, -1)
+    return x, y, xb or yb
 
 
 def check_indices(idx: Any, n: int, name: str) -> torch.Tensor:
