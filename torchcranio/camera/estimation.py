@@ -15,7 +15,7 @@ from typing import Any, NamedTuple
 
 import torch
 
-from torchcranio._checks import as_tensor, check_finite, check_points, check_shape
+from torchcranio._checks import as_tensor, check_finite, check_point_pair, check_shape
 from torchcranio.errors import DegenerateInputError, ShapeError
 
 __all__ = [
@@ -88,16 +88,16 @@ def nearest_sop_unchecked(M: torch.Tensor, t: torch.Tensor) -> ScaledOrthographi
 def _check_pairs(
     image_points: Any, model_points: Any, weights: Any
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, bool]:
-    x, batched = check_points(image_points, "image_points", dims=(2,))
-    X, mbatched = check_points(model_points, "model_points", dims=(3,), dtype=x.dtype)
-    X = X.to(x.device)
-    b = max(x.shape[0], X.shape[0])
-    if x.shape[1] != X.shape[1] or x.shape[0] not in (1, b) or X.shape[0] not in (1, b):
+    x, X, batched = check_point_pair(
+        image_points, model_points, ("image_points", "model_points"), dims=(2,), dims_b=(3,),
+        promote=False,
+    )  # fmt: skip
+    b = x.shape[0]
+    if x.shape[1] != X.shape[1]:
         raise ShapeError(
-            "image_points, model_points: expected (B, L, 2) and (B, L, 3) with the same L and "
-            f"batch, got {tuple(x.shape)} and {tuple(X.shape)}"
+            "image_points, model_points: expected (B, L, 2) and (B, L, 3) with the same L, "
+            f"got {tuple(x.shape)} and {tuple(X.shape)}"
         )
-    x, X = x.expand(b, -1, -1), X.expand(b, -1, -1)
     w = None
     if weights is not None:
         w = as_tensor(weights, "weights").to(dtype=x.dtype, device=x.device)
@@ -113,7 +113,7 @@ def _check_pairs(
             f"image_points: an affine camera needs at least 4 weighted points, got "
             f"{int(n_used.min())}"
         )
-    return x, X, w, batched or mbatched
+    return x, X, w, batched
 
 
 def estimate_affine_camera(

@@ -25,8 +25,8 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from torchcranio._checks import check_points
-from torchcranio.errors import DependencyError, MeshError, ParameterError, ShapeError
+from torchcranio._checks import check_point_pair
+from torchcranio.errors import DependencyError, MeshError, ParameterError
 from torchcranio.geometry._common import check_triangles
 
 __all__ = ["SurfaceProjection", "point_to_surface", "closest_point_on_triangles"]
@@ -208,19 +208,11 @@ def point_to_surface(
         method = "igl" if _have_igl() else "kdtree"
     elif method == "igl" and not _have_igl():
         raise DependencyError("method='igl' needs libigl (pip install libigl)")
-    p, pb = check_points(points, "points", dims=(3,))
-    v, vb = check_points(vertices, "vertices", dims=(3,))
+    p, v, batched = check_point_pair(points, vertices, ("points", "vertices"), dims=(3,))
     f = check_triangles(triangles, v.shape[1], device=v.device)
     if f.shape[0] == 0:
         raise MeshError("triangles: expected at least one triangle, got none")
-    if p.shape[0] != v.shape[0] and 1 not in (p.shape[0], v.shape[0]):
-        raise ShapeError(
-            f"points and vertices: batch sizes differ, got {tuple(p.shape)} and {tuple(v.shape)}"
-        )
-    dtype = torch.promote_types(p.dtype, v.dtype)
-    bsz = max(p.shape[0], v.shape[0])
-    p = p.to(dtype).expand(bsz, -1, -1)
-    v = v.to(device=p.device, dtype=dtype).expand(bsz, -1, -1)
+    bsz = p.shape[0]
     f_np = f.cpu().numpy()
     tri_ids = []
     for b in range(bsz):
@@ -241,6 +233,6 @@ def point_to_surface(
     point = (bary.unsqueeze(-1) * xyz).sum(-2)
     dist = (p - point).norm(dim=-1)
     out = SurfaceProjection(dist, point, tri, bary)
-    if not (pb or vb):
+    if not batched:
         out = SurfaceProjection(*(x[0] for x in out))
     return out

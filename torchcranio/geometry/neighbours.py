@@ -20,8 +20,8 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from torchcranio._checks import check_points
-from torchcranio.errors import ParameterError, ShapeError
+from torchcranio._checks import check_point_pair, check_points
+from torchcranio.errors import ParameterError
 
 __all__ = [
     "Neighbours",
@@ -67,21 +67,7 @@ class MutualNeighbours(NamedTuple):
 
 
 def _check_pair(query: Any, points: Any) -> tuple[torch.Tensor, torch.Tensor, bool]:
-    q, qb = check_points(query, "query", dims=(1, 2, 3, 4))
-    p, pb = check_points(points, "points", dims=(1, 2, 3, 4))
-    if q.shape[-1] != p.shape[-1]:
-        raise ShapeError(
-            f"query and points: dimensions differ, got {tuple(q.shape)} and {tuple(p.shape)}"
-        )
-    if q.shape[0] != p.shape[0] and 1 not in (q.shape[0], p.shape[0]):
-        raise ShapeError(
-            f"query and points: batch sizes differ, got {tuple(q.shape)} and {tuple(p.shape)}"
-        )
-    dtype = torch.promote_types(q.dtype, p.dtype)
-    b = max(q.shape[0], p.shape[0])
-    q = q.to(dtype).expand(b, -1, -1)
-    p = p.to(device=q.device, dtype=dtype).expand(b, -1, -1)
-    return q, p, qb or pb
+    return check_point_pair(query, points, ("query", "points"), dims=(1, 2, 3, 4))
 
 
 def _brute_force(q: torch.Tensor, p: torch.Tensor, k: int) -> torch.Tensor:

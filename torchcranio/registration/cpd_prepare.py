@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from torchcranio._checks import as_tensor, check_indices, check_points
+from torchcranio._checks import as_tensor, check_indices, check_point_pair
 from torchcranio.errors import DegenerateInputError, ParameterError, ShapeError
 
 __all__ = [
@@ -146,23 +146,10 @@ def prepare(
     source: Any, target: Any, source_mask: Any, target_mask: Any, prior: Any, extra_points: int
 ) -> Batch:
     """Validate the public arguments into a :class:`Batch` (D + ``extra_points`` points each)."""
-    ys, yb = check_points(source, "source")
-    xs, xb = check_points(target, "target")
-    dtype = torch.promote_types(ys.dtype, xs.dtype)
-    if dtype not in (torch.float32, torch.float64):
-        raise ShapeError(f"source, target: expected float32 or float64, got {dtype}")
-    ys, xs = ys.to(dtype), xs.to(dtype=dtype, device=ys.device)
-    if ys.shape[-1] != xs.shape[-1]:
-        raise ShapeError(
-            f"source and target: expected the same dimension D, got {ys.shape[-1]} and "
-            f"{xs.shape[-1]}"
-        )
-    batch = max(ys.shape[0], xs.shape[0])
-    if ys.shape[0] not in (1, batch) or xs.shape[0] not in (1, batch):
-        raise ShapeError(
-            f"source and target: batch sizes differ, got {ys.shape[0]} and {xs.shape[0]}"
-        )
-    ys, xs = ys.expand(batch, -1, -1), xs.expand(batch, -1, -1)
+    ys, xs, batched = check_point_pair(source, target, ("source", "target"))
+    if ys.dtype not in (torch.float32, torch.float64):
+        raise ShapeError(f"source, target: expected float32 or float64, got {ys.dtype}")
+    batch = ys.shape[0]
     ym = _mask(source_mask, "source_mask", batch, ys.shape[1], ys.device)
     xm = _mask(target_mask, "target_mask", batch, xs.shape[1], ys.device)
     prior_ids = _prior(prior, ym, xm)
@@ -184,7 +171,7 @@ def prepare(
         x_mask=xm,
         y_mask=ym,
         prior=prior_ids,
-        batched=yb or xb,
+        batched=batched,
     )
 
 

@@ -27,8 +27,8 @@ import torch
 from torchcranio._checks import (
     as_tensor,
     check_indices,
+    check_point_pair,
     check_point_set,
-    check_points,
     check_triangles,
 )
 from torchcranio.errors import ParameterError, ShapeError
@@ -162,12 +162,9 @@ def lb_projection(
     from torchcranio.errors import DegenerateInputError
     from torchcranio.geometry import cotangent_laplacian, mutual_nearest_neighbours
 
-    v, batched = check_points(vertices, "vertices", dims=(3,))
-    x, xb = check_points(target, "target", dims=(3,), dtype=v.dtype)
-    if x.shape[0] not in (1, v.shape[0]) and v.shape[0] != 1:
-        raise ShapeError(
-            f"vertices and target: batch sizes differ, got {tuple(v.shape)} and {tuple(x.shape)}"
-        )
+    v, x, batched = check_point_pair(
+        vertices, target, ("vertices", "target"), dims=(3,), promote=False, expand=False
+    )
     f = check_triangles(triangles, v.shape[1])
     lam = _check_stiffness(stiffness)
     ft = (
@@ -211,6 +208,6 @@ def lb_projection(
         outs.append(_edit(vb, lap, ids, targets, lam, weights).to(v.dtype))
         masks.append(mask)
     out, mask = torch.stack(outs), torch.stack(masks)
-    if not (batched or xb):
+    if not batched:
         return LBProjection(out[0], mask[0])
     return LBProjection(out, mask)

@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from torchcranio._checks import as_tensor, check_finite, check_points
+from torchcranio._checks import as_tensor, check_finite, check_point_pair, check_points
 from torchcranio.errors import NumericalError, ParameterError, ShapeError
 from torchcranio.registration._fit import area_subset, facing_subset, fit_affine
 from torchcranio.symmetry.topology import (
@@ -348,12 +348,10 @@ def sacpd(
         >>> res = sacpd(tpl.vertices, scan_points, tpl.sym, max_iter=2, max_points=500)
         >>> fitted = res.on_target()
     """
-    y, batched = check_points(template, "template", dims=(3,), min_points=4)
-    x, xb = check_points(target, "target", dims=(3,), dtype=y.dtype, min_points=4)
-    if x.shape[0] not in (1, y.shape[0]) and y.shape[0] != 1:
-        raise ShapeError(
-            f"template and target: batch sizes differ, got {tuple(y.shape)} and {tuple(x.shape)}"
-        )
+    y, x, batched = check_point_pair(
+        template, target, ("template", "target"), dims=(3,), promote=False, min_points=4,
+        expand=False,
+    )  # fmt: skip
     topo = symmetric_topology(sym)
     if topo.n_vertices != y.shape[1]:
         raise ShapeError(f"sym: has {topo.n_vertices} entries, template has {y.shape[1]} points")
@@ -409,6 +407,6 @@ def sacpd(
     result = SACPDResult(
         points, R, t, [o[3] for o in outs], [o[4] for o in outs], [o[5] for o in outs]
     )
-    if not (batched or xb):
+    if not batched:
         result.points, result.R, result.t = points[0], R[0], t[0]
     return result
