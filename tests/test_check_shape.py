@@ -150,3 +150,37 @@ def test_without_expand_the_batches_come_back_as_checked():
         torch.zeros(5, 3), torch.ones(4, 7, 3), ("a", "b"), expand=False
     )
     assert a.shape == (1, 5, 3) and b.shape == (4, 7, 3) and batched
+
+
+@pytest.mark.parametrize(
+    ("shape", "bound"), [((5, 3), {"N": 5}), ((2, 5, 3), {"B": 2, "N": 5}), ((0, 3), {"N": 0})]
+)
+def test_an_optional_leading_symbol_reads_unbatched_or_batched(shape, bound):
+    assert check_shape(torch.zeros(shape), "points", ["B?", "N", 3]) == bound
+
+
+@pytest.mark.parametrize(
+    ("shape", "message"),
+    [
+        ((3,), r"expected shape \(N, 3\) or \(B, N, 3\), got \(3,\) \(1 dimension\)"),
+        ((1, 2, 5, 3), r"got \(1, 2, 5, 3\) \(4 dimensions\)"),
+        ((5, 4), r"got \(5, 4\) \(dimension 1 must be 3, got 4\)"),
+    ],
+)
+def test_an_optional_leading_symbol_still_bounds_the_rank(shape, message):
+    with pytest.raises(ShapeError, match=message):
+        check_shape(torch.zeros(shape), "points", ["B?", "N", 3])
+
+
+def test_optional_symbols_share_bindings_when_present():
+    dims = check_shape(torch.zeros(4, 2), "coeffs", ["B?", "k"])
+    assert dims == {"B": 4, "k": 2}
+    with pytest.raises(ShapeError, match="B = 4"):
+        check_shape(torch.zeros(3, 7), "weights", ["B?", "n"], dims=dims)
+    assert check_shape(torch.zeros(7), "weights", ["B?", "n"], dims=dims)["n"] == 7
+
+
+@pytest.mark.parametrize("pattern", [["B?", "*", 3], ["N", "B?"], ["3?", "N"]])
+def test_optional_symbols_lead_and_do_not_mix_with_wildcards(pattern):
+    with pytest.raises(ParameterError):
+        check_shape(torch.zeros(2, 3), "x", pattern)

@@ -113,8 +113,20 @@ _ANY_DIMS = ("*", "...")
 ShapePattern = Sequence[int | str | None]
 
 
+def _optional(entry: Any) -> bool:
+    return isinstance(entry, str) and entry.endswith("?") and entry[:-1].isidentifier()
+
+
 def _pattern_text(pattern: ShapePattern) -> str:
-    return "(" + ", ".join("*" if s is None else str(s) for s in pattern) + ")"
+    """The pattern as the docstrings write it: ``(B, N, 3)``, ``(N, 3) or (B, N, 3)``."""
+    entries = list(pattern)
+    n_opt = next((i for i, e in enumerate(entries) if not _optional(e)), len(entries))
+    forms = []
+    for k in range(n_opt, -1, -1):  # fewest dimensions first
+        kept = [e[:-1] if _optional(e) else e for e in entries[k:]]
+        text = ", ".join("*" if e is None else str(e) for e in kept)
+        forms.append(f"({text},)" if len(kept) == 1 else f"({text})")
+    return " or ".join(forms)
 
 
 def _split_pattern(pattern: ShapePattern, ndim: int) -> list[tuple[int | str | None, int]] | None:
@@ -123,11 +135,22 @@ def _split_pattern(pattern: ShapePattern, ndim: int) -> list[tuple[int | str | N
         raise ParameterError(f"pattern: expected a sequence of entries, got the string {pattern!r}")
     entries = list(pattern)
     wild = [i for i, e in enumerate(entries) if isinstance(e, str) and e in _ANY_DIMS]
-    if len(wild) > 1:
-        raise ParameterError(f"pattern: at most one '*' or '...', got {_pattern_text(entries)}")
+    n_opt = next((i for i, e in enumerate(entries) if not _optional(e)), len(entries))
+    if len(wild) > 1 or (wild and n_opt) or any(_optional(e) for e in entries[n_opt:]):
+        raise ParameterError(
+            "pattern: at most one '*' or '...', or optional leading symbols ('B?'), got "
+            f"{list(entries)}"
+        )
     for e in entries:
         if not (isinstance(e, str) and e in _ANY_DIMS):
-            _entry_size(e)  # a malformed entry is an error whatever the tensor
+            _entry_size(e[:-1] if _optional(e) else e)  # a malformed entry is an error anyway
+    if n_opt:
+        # Optional leading symbols: the tensor may lack the first few of them.
+        drop = len(entries) - ndim
+        if not 0 <= drop <= n_opt:
+            return None
+        kept = [e[:-1] if _optional(e) else e for e in entries[drop:]]
+        return list(zip(kept, range(ndim)))
     if not wild:
         return list(zip(entries, range(ndim))) if ndim == len(entries) else None
     i = wild[0]
@@ -169,7 +192,10 @@ def check_shape(
     - a symbol (``"B"``, ``"N"``): any size, but the same size everywhere the symbol appears,
       in this pattern and in ``dims``;
     - ``None``: any size;
-    - ``"*"`` or ``"..."`` (at most once): any number of dimensions, leading ones say.
+    - ``"*"`` or ``"..."`` (at most once): any number of dimensions, leading ones say;
+    - a symbol ending in ``?`` (leading entries only): a dimension that may be absent, as
+      in the library's unbatched-or-batched inputs: ``["B?", "N", 3]`` is ``(N, 3) or
+      (B, N, 3)``.
 
     Args:
         x: the tensor (anything with a ``.shape``).

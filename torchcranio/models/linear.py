@@ -32,6 +32,7 @@ from torchcranio._checks import (
     check_landmark_indices,
     check_mapping,
     check_points,
+    check_shape,
     check_triangles,
 )
 from torchcranio.errors import ModelError, ParameterError, ShapeError
@@ -191,8 +192,7 @@ class LinearModel(nn.Module):
     # -- checks --------------------------------------------------------------------------------
     def _check_coeffs(self, coeffs: Any, name: str = "coeffs") -> tuple[torch.Tensor, bool]:
         c = as_tensor(coeffs, name)
-        if c.dim() not in (1, 2):
-            raise ShapeError(f"{name}: expected shape (B, k) or (k,), got {tuple(c.shape)}")
+        check_shape(c, name, ["B?", "k"])
         if c.shape[-1] == 0:  # no coefficient given: all are zero, the mean shape
             c = c.new_zeros((*c.shape[:-1], 1))
         if c.shape[-1] > self.n_components:
@@ -378,11 +378,7 @@ class LinearModel(nn.Module):
             w = as_tensor(weights, "weights").to(dtype=self.dtype, device=self.device)
             if ids is not None and w.dim() in (1, 2) and w.shape[-1] == self.n_vertices != n_obs:
                 w = w[..., ids]  # full-size weights: select the observed vertices
-            if w.shape not in ((n_obs,), (b_size, n_obs)):
-                raise ShapeError(
-                    f"weights: expected shape ({n_obs},) or ({b_size}, {n_obs}), "
-                    f"got {tuple(w.shape)}"
-                )
+            check_shape(w, "weights", ["B?", "n"], dims={"B": b_size, "n": n_obs})
             check_finite(w, "weights")
             if bool((w < 0).any()):
                 raise ParameterError("weights: expected non-negative per-point weights")

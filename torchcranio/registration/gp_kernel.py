@@ -27,8 +27,8 @@ from typing import Any, NamedTuple
 
 import torch
 
-from torchcranio._checks import as_tensor, check_finite, check_indices
-from torchcranio.errors import ParameterError, ShapeError
+from torchcranio._checks import as_tensor, check_finite, check_indices, check_shape
+from torchcranio.errors import ParameterError
 
 __all__ = [
     "DEFAULT_REGION_WEIGHTS",
@@ -55,8 +55,7 @@ DEFAULT_REGION_WEIGHTS: dict[str, tuple[float, ...]] = {
 def _as_points(x: Any, name: str) -> torch.Tensor:
     p = as_tensor(x, name)
     p = p if p.is_floating_point() else p.double()
-    if p.dim() != 2 or p.shape[1] != 3:
-        raise ShapeError(f"{name}: expected shape (N, 3), got {tuple(p.shape)}")
+    check_shape(p, name, ["N", 3])
     check_finite(p, name)
     return p
 
@@ -199,11 +198,9 @@ def scalar_kernel(x: Any, y: Any, scales: Any, ax: Any, ay: Any) -> torch.Tensor
     x, y = _as_points(x, "x"), _as_points(y, "y")
     sig = torch.as_tensor(scales, dtype=x.dtype)
     ax, ay = torch.as_tensor(ax, dtype=x.dtype), torch.as_tensor(ay, dtype=x.dtype)
-    if ax.shape != (sig.numel(), x.shape[0]) or ay.shape != (sig.numel(), y.shape[0]):
-        raise ShapeError(
-            f"ax, ay: expected ({sig.numel()}, {x.shape[0]}) and ({sig.numel()}, {y.shape[0]}), "
-            f"got {tuple(ax.shape)} and {tuple(ay.shape)}"
-        )
+    dims = {"S": sig.numel(), "N": x.shape[0], "M": y.shape[0]}
+    check_shape(ax, "ax", ["S", "N"], dims=dims)
+    check_shape(ay, "ay", ["S", "M"], dims=dims)
     d2 = _sqdist(x, y.to(x.dtype))
     out = torch.zeros_like(d2)
     for s in range(sig.numel()):
@@ -263,10 +260,7 @@ def _amplitudes(
     if given is None:
         return kernel.vertex_amplitudes(v, regions)
     a = as_tensor(given, "amplitudes", dtype=v.dtype)
-    if a.shape != (kernel.n_scales, v.shape[0]):
-        raise ShapeError(
-            f"amplitudes: expected ({kernel.n_scales}, {v.shape[0]}), got {tuple(a.shape)}"
-        )
+    check_shape(a, "amplitudes", ["S", "V"], dims={"S": kernel.n_scales, "V": v.shape[0]})
     check_finite(a, "amplitudes")
     return a
 

@@ -24,8 +24,8 @@ from typing import Any, NamedTuple
 
 import torch
 
-from torchcranio._checks import as_tensor, check_finite, check_indices
-from torchcranio.errors import ParameterError, ShapeError
+from torchcranio._checks import as_tensor, check_finite, check_indices, check_shape
+from torchcranio.errors import ParameterError
 from torchcranio.registration.gp_kernel import (
     DEFAULT_REGION_WEIGHTS,
     DeformationKernel,
@@ -120,15 +120,11 @@ def gp_posterior(
     phi = as_tensor(eigenvectors, "eigenvectors")
     phi = phi if phi.is_floating_point() else phi.double()
     lam = as_tensor(eigenvalues, "eigenvalues", dtype=phi.dtype)
-    if phi.dim() != 2 or lam.shape != (phi.shape[1],):
-        raise ShapeError(
-            f"eigenvectors, eigenvalues: expected (V, r) and (r,), got {tuple(phi.shape)} and "
-            f"{tuple(lam.shape)}"
-        )
+    dims = check_shape(phi, "eigenvectors", ["V", "r"])
+    check_shape(lam, "eigenvalues", ["r"], dims=dims)
     ids = check_indices(vertex_ids, phi.shape[0], "vertex_ids")
     y = as_tensor(displacements, "displacements", dtype=phi.dtype)
-    if y.shape != (ids.numel(), 3):
-        raise ShapeError(f"displacements: expected ({ids.numel()}, 3), got {tuple(y.shape)}")
+    check_shape(y, "displacements", ["L", 3], dims={"L": ids.numel()})
     check_finite(y, "displacements")
     nz = _noise(noise, ids.numel(), phi.dtype)
     d = lam.clamp_min(0).sqrt()
@@ -183,8 +179,7 @@ def gp_regression(
     kernel = DeformationKernel() if kernel is None else kernel
     ids = check_indices(vertex_ids, v.shape[0], "vertex_ids")
     y = as_tensor(displacements, "displacements", dtype=v.dtype)
-    if y.shape != (ids.numel(), 3):
-        raise ShapeError(f"displacements: expected ({ids.numel()}, 3), got {tuple(y.shape)}")
+    check_shape(y, "displacements", ["L", 3], dims={"L": ids.numel()})
     check_finite(y, "displacements")
     nz = _noise(noise, ids.numel(), v.dtype)
     a = _amplitudes(kernel, v, regions, amplitudes)
@@ -283,8 +278,7 @@ def gp_fit(
     x0 = _as_points(start, "start").double()
     pts = _as_points(points, "points").double()
     phi = basis.eigenvectors.to(x0.dtype)
-    if phi.shape[0] != x0.shape[0]:
-        raise ShapeError(f"basis: expected {x0.shape[0]} rows, got {tuple(phi.shape)}")
+    check_shape(phi, "basis.eigenvectors", ["V", "r"], dims={"V": x0.shape[0]})
     if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
         raise ParameterError(f"iterations: expected an integer ≥ 1, got {iterations!r}")
     for name, val in (("noise", noise), ("landmark_noise", landmark_noise)):
@@ -296,8 +290,7 @@ def gp_fit(
     if landmark_ids is not None:
         ids = check_indices(landmark_ids, x0.shape[0], "landmark_ids")
         lm = as_tensor(landmarks, "landmarks", dtype=x0.dtype)
-        if lm.shape != (ids.numel(), 3):
-            raise ShapeError(f"landmarks: expected ({ids.numel()}, 3), got {tuple(lm.shape)}")
+        check_shape(lm, "landmarks", ["L", 3], dims={"L": ids.numel()})
         lm_rows = psi[ids] / math.sqrt(landmark_noise)
         lm_rhs = (lm - x0[ids]) / math.sqrt(landmark_noise)
     g = torch.Generator().manual_seed(seed)
