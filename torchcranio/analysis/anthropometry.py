@@ -244,8 +244,9 @@ def measurements(
 def growth_ratio(start: Any, end: Any) -> Any:
     """Growth rate of eq. 4.14, ``(M_e − M_s) / M_s``, as a fraction (0.1875 for 18.75 %).
 
-    ``start`` and ``end`` are numbers or tensors, or two mappings of measurements (such as
-    :func:`measurements` returns), giving a mapping of ratios for their shared keys.
+    ``start`` and ``end`` are numbers or tensors of one shape (say (B,) measurements, mm), or
+    two mappings of measurements (such as :func:`measurements` returns), giving a mapping of
+    ratios for their shared keys.
     """
     if isinstance(start, Mapping) and isinstance(end, Mapping):
         return {k: growth_ratio(start[k], end[k]) for k in start if k in end}

@@ -86,6 +86,14 @@ class MahalanobisResult:
 def chi_percentile(distance: Any, n_components: int) -> torch.Tensor:
     """Percentile 0–100 of Mahalanobis distances (any shape) in the χ_k distribution.
 
+    Args:
+        distance: Mahalanobis distances in standard deviations, of any shape: a scalar,
+            (B,) or (B, T).
+        n_components: k, the number of components the distances were measured over.
+
+    Returns:
+        Percentiles 0–100, the shape of ``distance``.
+
     Example:
         >>> round(float(chi_percentile(torch.tensor(2.4477), 2)), 1)  # the 2-D 95 % ellipse
         95.0

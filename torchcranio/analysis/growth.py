@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
 
 from torchcranio.analysis.age import AgeRegression
 from torchcranio.analysis.anthropometry import MEASUREMENTS, growth_ratio, measurements
@@ -51,7 +50,7 @@ def growth_table(
     start: float = 0.0,
     end: float = 20.0,
     *,
-    sex: Any = None,
+    sex: float | str | None = None,
     reference: Mapping[str, float] | None = None,
 ) -> list[GrowthRow]:
     """Growth of each measurement between two ages of a fitted age regression.

@@ -223,8 +223,13 @@ def build_submodels(
 ) -> dict[str, SubModel]:
     """Build every sub-model; one that cannot be built is returned with its ``error`` instead.
 
-    ``specs`` is a list of :class:`SubModelSpec` or a ``submodels:`` mapping; ``kwargs`` are
-    those of :func:`build_submodel`.
+    Args:
+        vertices: (S, N, 3) training shapes in correspondence, millimetres.
+        specs: a list of :class:`SubModelSpec` or a ``submodels:`` mapping.
+        **kwargs: those of :func:`build_submodel`.
+
+    Returns:
+        Name → :class:`SubModel`.
     """
     if isinstance(specs, Mapping):
         meta = kwargs.get("metadata")

@@ -16,7 +16,7 @@ from typing import Any, NamedTuple
 import torch
 
 from torchcranio._checks import as_tensor, check_finite, check_point_pair, check_shape
-from torchcranio.errors import DegenerateInputError, ShapeError
+from torchcranio.errors import DegenerateInputError
 
 __all__ = [
     "ScaledOrthographic",
@@ -93,11 +93,9 @@ def _check_pairs(
         promote=False,
     )  # fmt: skip
     b = x.shape[0]
-    if x.shape[1] != X.shape[1]:
-        raise ShapeError(
-            "image_points, model_points: expected (B, L, 2) and (B, L, 3) with the same L, "
-            f"got {tuple(x.shape)} and {tuple(X.shape)}"
-        )
+    check_shape(
+        X, "model_points", ["B", "L", 3], dims=check_shape(x, "image_points", ["B", "L", 2])
+    )
     w = None
     if weights is not None:
         w = as_tensor(weights, "weights").to(dtype=x.dtype, device=x.device)

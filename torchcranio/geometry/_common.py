@@ -36,6 +36,13 @@ def to_scipy_sparse(matrix: torch.Tensor, fmt: str = "csc") -> sp.spmatrix:
     """A scipy sparse copy (``fmt`` "csc", "csr" or "coo") of a torch sparse or dense 2-D tensor.
 
     Values are detached and moved to the CPU; the dtype is kept.
+
+    Args:
+        matrix: (R, C) torch sparse (COO or CSR) or dense tensor.
+        fmt: "csc", "csr" or "coo".
+
+    Returns:
+        The (R, C) scipy sparse matrix.
     """
     if matrix.dim() != 2:
         raise ShapeError(f"matrix: expected a 2-D tensor, got shape {tuple(matrix.shape)}")

@@ -131,7 +131,17 @@ def apply_similarity(points: Any, R: Any, s: Any, t: Any) -> torch.Tensor:
 def procrustes_align(
     source: Any, target: Any, scale: bool = True, weights: Any = None
 ) -> torch.Tensor:
-    """``source`` moved onto ``target`` by its best similarity (or rigid motion): same shape."""
+    """``source`` moved onto ``target`` by its best similarity (or rigid motion): same shape.
+
+    Args:
+        source: (B, N, D) or (N, D) points, D ≥ 2 (millimetres).
+        target: same shape as ``source`` (a (N, D) source broadcasts over a batched target).
+        scale: estimate the scale (False: a rigid motion).
+        weights: (N,) or (B, N) non-negative per-point weights, or None.
+
+    Returns:
+        The moved source, the shape of ``target``: (B, N, D) or (N, D).
+    """
     src, tgt, w, batched = _check_pair(source, target, weights)
     r, s, t = _similarity(src, tgt, w, scale)
     out = s[:, None, None] * (src @ r.transpose(1, 2)) + t[:, None, :]

@@ -182,7 +182,7 @@ def symmetry_index_sets(
 
 
 def reduced_size(sym: Any) -> int:
-    """Length 3M + 2S of the reduced representation for permutation ``sym``."""
+    """Length 3M + 2S of the reduced representation for the (N,) permutation ``sym``."""
     return symmetric_topology(sym).reduced_size
 
 

@@ -108,7 +108,7 @@ def to_canonical_right(points: torch.Tensor, side: str) -> torch.Tensor:
 
 
 def from_canonical_right(points: torch.Tensor, side: str) -> torch.Tensor:
-    """Inverse of :func:`to_canonical_right`: a canonical right ear placed on ``side``."""
+    """Inverse of :func:`to_canonical_right`: (..., N, 3) canonical right ears put on ``side``."""
     return mirror_ear(points) if _side(side) == "left" else points
 
 

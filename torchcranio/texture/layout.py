@@ -320,8 +320,8 @@ def template_uv_layout(
     """The ear-aware UV layout of a head template (see the module docstring).
 
     Args:
-        template: a mesh with ``regions`` (the synthetic :class:`HeadTemplate`, or any mesh with
-            the regions named by ``charts``).
+        template: a mesh ((V, 3) vertices, (F, 3) triangles) with ``regions`` (the synthetic
+            :class:`HeadTemplate`, or any mesh with the regions named by ``charts``).
         charts: chart name → region names (default :data:`HEAD_CHARTS`; a chart named "side" is
             split at x = 0). Each connected piece of a chart becomes a chart of its own.
         detail: linear texel-density factor of the face and ear charts relative to the sides.
