@@ -34,7 +34,7 @@ from typing import Any, NamedTuple
 
 import torch
 
-from torchcranio._checks import as_tensor, check_indices
+from torchcranio._checks import as_tensor, check_indices, check_shape
 from torchcranio._deprecation import renamed_arguments
 from torchcranio.camera.estimation import affine_camera_unchecked, nearest_sop_unchecked
 from torchcranio.errors import (
@@ -129,26 +129,19 @@ def _check_inputs(
     x = as_tensor(points, name)
     if not x.is_floating_point():
         x = x.to(dtype)
-    if x.dim() not in (2, 3) or x.shape[-1] != dim:
-        raise ShapeError(f"{name}: expected (L, {dim}) or (B, L, {dim}), got {tuple(x.shape)}")
+    check_shape(x, name, ["B?", "L", dim])
     batched = x.dim() == 3
     x = (x if batched else x.unsqueeze(0)).to(dtype=dtype, device=device)
     b, n_lm = x.shape[:2]
     if b == 0 or n_lm == 0:
         raise ShapeError(f"{name}: expected at least one landmark set, got {tuple(x.shape)}")
     ids = check_indices(vertex_ids, model.mean.shape[0], "landmark_ids").to(device)
-    if ids.shape != (n_lm,):
-        raise ShapeError(
-            f"landmark_ids: expected one vertex index per landmark, shape ({n_lm},), got "
-            f"{tuple(ids.shape)}"
-        )
+    dims = {"B": b, "L": n_lm}
+    check_shape(ids, "landmark_ids", ["L"], dims=dims)
     w = None
     if weights is not None:
         w = as_tensor(weights, "weights").to(dtype=dtype, device=device)
-        if not (w.shape == (n_lm,) or w.shape == (b, n_lm)):
-            raise ShapeError(
-                f"weights: expected shape ({n_lm},) or ({b}, {n_lm}), got {tuple(w.shape)}"
-            )
+        check_shape(w, "weights", ["B?", "L"], dims=dims)
         if not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
             raise ParameterError("weights: expected finite, non-negative weights (0 = missing)")
     # Missing landmarks may be NaN as long as their weight is 0.

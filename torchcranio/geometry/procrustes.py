@@ -12,7 +12,7 @@ from typing import Any, NamedTuple
 
 import torch
 
-from torchcranio._checks import as_tensor, check_finite, check_points
+from torchcranio._checks import as_tensor, check_finite, check_points, check_shape
 from torchcranio.errors import DegenerateInputError, ShapeError
 
 __all__ = ["Similarity", "procrustes", "apply_similarity", "procrustes_align"]
@@ -47,10 +47,8 @@ def _check_pair(source: Any, target: Any, weights: Any) -> tuple[torch.Tensor, .
     if weights is not None:
         w = as_tensor(weights, "weights").to(dtype=src.dtype, device=src.device)
         n = src.shape[1]
-        if w.shape == (n,):
-            w = w.expand(src.shape[0], n)
-        elif not (w.dim() == 2 and w.shape == (src.shape[0], n)):
-            raise ShapeError(f"weights: expected shape ({n},) or (B, {n}), got {tuple(w.shape)}")
+        check_shape(w, "weights", ["B?", "N"], dims={"B": src.shape[0], "N": n})
+        w = w.expand(src.shape[0], n)
         check_finite(w, "weights")
         if bool((w < 0).any()) or bool((w.sum(-1) <= 0).any()):
             raise DegenerateInputError("weights: expected non-negative weights with positive sum")
@@ -120,8 +118,7 @@ def apply_similarity(points: Any, R: Any, s: Any, t: Any) -> torch.Tensor:
     pts, batched = check_points(points, "points", dims=range(2, 16))
     rot = as_tensor(R, "R").to(pts)
     d = pts.shape[-1]
-    if rot.shape[-2:] != (d, d) or rot.dim() not in (2, 3):
-        raise ShapeError(f"R: expected shape ({d}, {d}) or (B, {d}, {d}), got {tuple(rot.shape)}")
+    check_shape(rot, "R", ["B?", "D", "D"], dims={"D": d})
     sc = as_tensor(s, "s").to(pts).reshape(-1, 1, 1)
     tr = as_tensor(t, "t").to(pts).reshape(-1, 1, d)
     out = sc * (pts @ rot.reshape(-1, d, d).transpose(1, 2)) + tr

@@ -24,6 +24,7 @@ from torchcranio._checks import (
     check_indices,
     check_point_set,
     check_points,
+    check_shape,
     check_triangles,
 )
 from torchcranio.errors import ParameterError, ShapeError
@@ -235,8 +236,7 @@ def _surface_ground_truth(
             f"source_triangle: expected ({n_points},) integer triangle indices (-1 for points "
             f"with no source), got {tuple(tri.shape)} {tri.dtype}"
         )
-    if bary.shape != (n_points, 3):
-        raise ShapeError(f"source_barycentric: expected ({n_points}, 3), got {tuple(bary.shape)}")
+    check_shape(bary, "source_barycentric", ["P", 3], dims={"P": n_points})
     tri = tri.long()
     if tri.numel() and int(tri.max()) >= n_triangles:
         raise ParameterError(
@@ -366,8 +366,7 @@ def tangential_error(
     else:
         n_all = as_tensor(normals, "normals", dtype=e.dtype)
         ok = as_tensor(source_triangle, "source_triangle").long() >= 0
-        if n_all.shape != (ok.numel(), 3):
-            raise ShapeError(f"normals: expected ({ok.numel()}, 3), got {tuple(n_all.shape)}")
+        check_shape(n_all, "normals", ["P", 3], dims={"P": ok.numel()})
         n = n_all[ok]
     n = n / n.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(n.dtype).tiny)
     tangential = e - (e * n).sum(-1, keepdim=True) * n

@@ -19,7 +19,7 @@ from typing import Any, NamedTuple
 
 import torch
 
-from torchcranio._checks import as_tensor, check_points, check_triangles
+from torchcranio._checks import as_tensor, check_points, check_shape, check_triangles
 from torchcranio.errors import ShapeError
 
 __all__ = [
@@ -200,10 +200,7 @@ def two_sided_error(
         t2s = nearest_point_error(v.to(x.dtype), x, scan_triangles, reduction="none")
     else:
         t2s = as_tensor(template_to_scan, "template_to_scan")
-        if t2s.shape != (v.shape[0],):
-            raise ShapeError(
-                f"template_to_scan: expected ({v.shape[0]},) distances, got {tuple(t2s.shape)}"
-            )
+        check_shape(t2s, "template_to_scan", ["V"], dims={"V": v.shape[0]})
     keep = torch.ones(v.shape[0], dtype=torch.bool)
     if observed is not None:
         keep = as_tensor(observed, "observed").bool()
