@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 
-from torchcranio._checks import as_tensor
+from torchcranio._checks import as_tensor, check_shape
 from torchcranio.errors import ModelError, ParameterError, ShapeError
 from torchcranio.geometry.procrustes import procrustes_align
 from torchcranio.models.chi import chi_cdf, chi_sf
@@ -143,11 +143,7 @@ def align_to_model(model: Any, vertices: Any) -> torch.Tensor:
     """
     lin = as_linear_model(model)
     x = as_tensor(vertices, "vertices")
-    if x.dim() not in (2, 3) or tuple(x.shape[-2:]) != (lin.n_vertices, lin.dim):
-        raise ShapeError(
-            f"vertices: expected shape (B, {lin.n_vertices}, {lin.dim}) or "
-            f"({lin.n_vertices}, {lin.dim}), got {tuple(x.shape)}"
-        )
+    check_shape(x, "vertices", ["B?", "N", "D"], dims={"N": lin.n_vertices, "D": lin.dim})
     x = x.to(dtype=lin.dtype, device=lin.device)
     scale = bool(lin.metadata.get("scale", False))
     w = None if lin.weights is None else lin.weights.detach()

@@ -15,8 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from torchcranio._checks import as_tensor, check_finite, check_triangles
-from torchcranio.errors import ShapeError
+from torchcranio._checks import as_tensor, check_finite, check_shape, check_triangles
 
 __all__ = ["check_vertices", "check_triangles", "to_scipy_sparse", "from_scipy_sparse"]
 
@@ -26,8 +25,7 @@ def check_vertices(vertices: Any, name: str = "vertices") -> torch.Tensor:
     v = as_tensor(vertices, name)
     if not v.is_floating_point():
         v = v.double()
-    if v.dim() != 2 or v.shape[1] != 3:
-        raise ShapeError(f"{name}: expected shape (V, 3), got {tuple(v.shape)}")
+    check_shape(v, name, ["V", 3])
     check_finite(v, name)
     return v
 
@@ -44,8 +42,7 @@ def to_scipy_sparse(matrix: torch.Tensor, fmt: str = "csc") -> sp.spmatrix:
     Returns:
         The (R, C) scipy sparse matrix.
     """
-    if matrix.dim() != 2:
-        raise ShapeError(f"matrix: expected a 2-D tensor, got shape {tuple(matrix.shape)}")
+    check_shape(matrix, "matrix", ["R", "C"])
     m = matrix.detach().cpu()
     if m.layout == torch.strided:
         out = sp.coo_matrix(m.numpy())

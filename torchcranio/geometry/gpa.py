@@ -14,9 +14,9 @@ from typing import Any, NamedTuple
 
 import torch
 
-from torchcranio._checks import as_tensor, check_finite, check_points
+from torchcranio._checks import as_tensor, check_finite, check_points, check_shape
 from torchcranio._deprecation import renamed_arguments
-from torchcranio.errors import ConvergenceError, DegenerateInputError, ParameterError, ShapeError
+from torchcranio.errors import ConvergenceError, DegenerateInputError, ParameterError
 from torchcranio.geometry.procrustes import _similarity
 
 __all__ = ["GPAResult", "generalized_procrustes"]
@@ -109,8 +109,7 @@ def generalized_procrustes(
         (torch.Size([5, 20, 3]), torch.Size([20, 3]))
     """
     x = as_tensor(meshes, "meshes")
-    if x.dim() != 3:
-        raise ShapeError(f"meshes: expected shape (S, N, D), got {tuple(x.shape)}")
+    check_shape(x, "meshes", ["S", "N", "D"])
     x, _ = check_points(x, "meshes", dims=range(2, 16))
     if int(max_iter) < 1 or not tol > 0:
         raise ParameterError(f"max_iter, tol: expected ≥ 1 and > 0, got {max_iter}, {tol}")
@@ -120,8 +119,7 @@ def generalized_procrustes(
         w = torch.full((n,), 1.0 / n, dtype=torch.float64, device=x.device)
     else:
         w = as_tensor(weights, "weights").to(dtype=torch.float64, device=x.device)
-        if w.shape != (n,):
-            raise ShapeError(f"weights: expected shape ({n},), got {tuple(w.shape)}")
+        check_shape(w, "weights", ["N"], dims={"N": n})
         check_finite(w, "weights")
         if bool((w < 0).any()) or float(w.sum()) <= 0:
             raise ParameterError("weights: expected non-negative weights with a positive sum")

@@ -21,7 +21,7 @@ from typing import Any
 
 import torch
 
-from torchcranio._checks import as_tensor, check_finite
+from torchcranio._checks import as_tensor, check_finite, check_shape
 from torchcranio._linalg import eigh_descending
 from torchcranio.errors import ParameterError, ShapeError
 from torchcranio.geometry.gpa import generalized_procrustes
@@ -168,10 +168,7 @@ def specificity(
         (k,) mean distances in the data's units.
     """
     x = as_tensor(meshes, "meshes")
-    if x.dim() != 3 or x.shape[1:] != (model.n_vertices, model.dim):
-        raise ShapeError(
-            f"meshes: expected shape (S, {model.n_vertices}, {model.dim}), got {tuple(x.shape)}"
-        )
+    check_shape(x, "meshes", ["S", "N", "D"], dims={"N": model.n_vertices, "D": model.dim})
     check_finite(x, "meshes")
     k = model.n_components if max_components is None else int(max_components)
     if not 1 <= k <= model.n_components:
@@ -243,8 +240,7 @@ def plot_model_metrics(
     if len(axes) != len(curves):
         raise ParameterError(f"figure: expected {len(curves)} axes, got {len(axes)}")
     for ax, (title, values, ylabel) in zip(axes, curves):
-        if values.dim() != 1:
-            raise ShapeError(f"{title}: expected a (k,) curve, got {tuple(values.shape)}")
+        check_shape(values, title, ["k"])
         ax.plot(range(1, values.numel() + 1), values.numpy(), label=label)
         ax.set_title(title)
         ax.set_xlabel("number of components")

@@ -18,8 +18,8 @@ from typing import Any
 
 import torch
 
-from torchcranio._checks import as_tensor, check_indices
-from torchcranio.errors import ModelError, ShapeError
+from torchcranio._checks import as_tensor, check_indices, check_shape
+from torchcranio.errors import ModelError
 from torchcranio.models.linear import LinearModel
 from torchcranio.registration.gpmm import DeformationKernel, KLBasis, gp_posterior, kl_basis
 
@@ -47,10 +47,7 @@ def linear_model_from_basis(
     """
     m = as_tensor(mean, "mean", dtype=torch.float64)
     phi = basis.eigenvectors.to(torch.float64)
-    if m.dim() != 2 or m.shape[1] != 3 or phi.shape[0] != m.shape[0]:
-        raise ShapeError(
-            f"mean, basis: expected (V, 3) and (V, r), got {tuple(m.shape)} and {tuple(phi.shape)}"
-        )
+    check_shape(phi, "basis.eigenvectors", ["V", "r"], dims=check_shape(m, "mean", ["V", 3]))
     r = phi.shape[1]
     comps = torch.zeros(r, 3, m.shape[0], 3, dtype=torch.float64)
     for c in range(3):
@@ -161,8 +158,7 @@ def posterior_model(
     mean = model.mean.detach().to(torch.float64)
     ids = check_indices(vertex_ids, mean.shape[0], "vertex_ids")
     y = as_tensor(targets, "targets", dtype=torch.float64)
-    if y.shape != (ids.numel(), 3):
-        raise ShapeError(f"targets: expected ({ids.numel()}, 3), got {tuple(y.shape)}")
+    check_shape(y, "targets", ["L", 3], dims={"L": ids.numel()})
     post = gp_posterior(basis.eigenvectors, basis.eigenvalues, ids, y - mean[ids], noise)
     meta = dict(model.metadata)
     meta["posterior_of"] = int(ids.numel())

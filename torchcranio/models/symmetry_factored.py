@@ -29,6 +29,7 @@ from torchcranio._checks import (
     check_landmark_indices,
     check_mapping,
     check_points,
+    check_shape,
     check_triangles,
 )
 from torchcranio.errors import ModelError, ParameterError, ShapeError
@@ -233,11 +234,9 @@ class SymmetryFactoredModel(nn.Module):
 
     def _coeffs(self, b: Any, k: int, name: str) -> tuple[torch.Tensor, bool]:
         t = as_tensor(b, name, dtype=self.dtype, device=self.mean_sym.device)
+        check_shape(t, name, ["B?", "k"], dims={"k": k})
         batched = t.dim() == 2
-        t = t if batched else t.unsqueeze(0)
-        if t.dim() != 2 or t.shape[1] != k:
-            raise ShapeError(f"{name}: expected shape (B, {k}) or ({k},), got {tuple(t.shape)}")
-        return t, batched
+        return (t if batched else t.unsqueeze(0)), batched
 
     def symmetric(self, b_sym: torch.Tensor) -> torch.Tensor:
         """The symmetric part ``T (x̄_sym + P_sym b_sym)`` (eq. 5.31 + 5.1): (B, N, 3)."""

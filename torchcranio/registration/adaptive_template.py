@@ -26,8 +26,8 @@ from typing import Any
 
 import torch
 
-from torchcranio._checks import as_tensor, check_indices, check_point_set
-from torchcranio.errors import ParameterError, ShapeError
+from torchcranio._checks import as_tensor, check_indices, check_point_set, check_shape
+from torchcranio.errors import ParameterError
 from torchcranio.registration.lb_projection import laplacian_editing
 
 __all__ = [
@@ -138,8 +138,7 @@ def adaptive_template(
     v = check_point_set(vertices, "vertices", dims=(3,))
     ids = check_indices(landmark_ids, v.shape[0], "landmark_ids")
     lm = as_tensor(scan_landmarks, "scan_landmarks", dtype=v.dtype)
-    if lm.shape != (ids.numel(), 3):
-        raise ShapeError(f"scan_landmarks: expected ({ids.numel()}, 3), got {tuple(lm.shape)}")
+    check_shape(lm, "scan_landmarks", ["L", 3], dims={"L": ids.numel()})
     handles, targets = [], []
     transforms: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
     parts: dict[str, torch.Tensor] = {}
@@ -227,7 +226,6 @@ def posterior_template(
     v = check_point_set(vertices, "vertices", dims=(3,))
     ids = check_indices(landmark_ids, v.shape[0], "landmark_ids")
     lm = as_tensor(scan_landmarks, "scan_landmarks", dtype=v.dtype)
-    if lm.shape != (ids.numel(), 3):
-        raise ShapeError(f"scan_landmarks: expected ({ids.numel()}, 3), got {tuple(lm.shape)}")
+    check_shape(lm, "scan_landmarks", ["L", 3], dims={"L": ids.numel()})
     u = gp_regression(v, ids, lm - v[ids], kernel, regions, noise)
     return AdaptedTemplate(v + u)

@@ -35,8 +35,8 @@ from typing import Any
 
 import torch
 
-from torchcranio._checks import as_tensor
-from torchcranio.errors import DegenerateInputError, ParameterError, ShapeError
+from torchcranio._checks import as_tensor, check_shape
+from torchcranio.errors import DegenerateInputError, ParameterError
 from torchcranio.registration.cpd_estep import Posterior, e_step, e_step_batched, initial_sigma2
 from torchcranio.registration.cpd_kernel import (
     DENSE_KERNEL_BYTES,
@@ -514,10 +514,7 @@ def nonrigid(
         extra["precond"] = precond
     if init is not None:
         w0 = as_tensor(init, "init (W)", dtype=yn.dtype).to(yn.device)
-        if tuple(w0.shape[-2:]) != tuple(yn.shape[1:]) or w0.dim() not in (2, 3):
-            raise ShapeError(
-                f"init: expected W of shape ({yn.shape[1]}, {yn.shape[2]}), got {tuple(w0.shape)}"
-            )
+        check_shape(w0, "init", ["B?", "M", "D"], dims={"M": yn.shape[1], "D": yn.shape[2]})
         w_n = w0.expand_as(yn) * ym[:, :, None] / fr.sx[:, None, None]
     gw = apply({**extra, "y_mask": ym}, w_n)
     # CG cannot resolve residuals much below the working precision (float32: ~1e-5).

@@ -20,7 +20,7 @@ from typing import Any
 
 import torch
 
-from torchcranio._checks import as_tensor, check_points
+from torchcranio._checks import as_tensor, check_points, check_shape
 from torchcranio.errors import DegenerateInputError, ShapeError
 from torchcranio.symmetry.topology import SymmetricTopology, symmetric_topology
 
@@ -36,8 +36,7 @@ def _check_weights(weights: Any, n: int, like: torch.Tensor) -> torch.Tensor | N
     if weights is None:
         return None
     w = as_tensor(weights, "weights", dtype=like.dtype, device=like.device)
-    if w.dim() != 1 or w.numel() != n:
-        raise ShapeError(f"weights: expected shape ({n},), got {tuple(w.shape)}")
+    check_shape(w, "weights", ["N"], dims={"N": n})
     if bool((w < 0).any()) or float(w.sum()) <= 0:
         raise DegenerateInputError("weights: expected non-negative weights with a positive sum")
     return w
