@@ -6,6 +6,7 @@ name the argument, what was expected and what was received. Inner functions trus
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -175,6 +176,13 @@ def _entry_size(entry: int | str | None) -> int | str | None:
     raise ParameterError(f"pattern: expected sizes, symbols or '*', got {entry!r}")
 
 
+@functools.lru_cache(maxsize=1024)
+def _compiled(pattern: tuple, ndim: int) -> tuple[tuple[int | str | None, int], ...] | None:
+    """The pattern laid over ``ndim`` axes as (size or symbol or None, axis); cached."""
+    laid = _split_pattern(pattern, ndim)
+    return None if laid is None else tuple((_entry_size(e), axis) for e, axis in laid)
+
+
 def check_shape(
     x: Any,
     name_or_pattern: str | ShapePattern,
@@ -224,38 +232,41 @@ def check_shape(
     else:
         pattern, label = name_or_pattern, name or "x"
     shared = {} if dims is None else dims
-    want = _pattern_text(pattern)
     if not hasattr(x, "shape"):
+        want = _pattern_text(pattern)
         raise ShapeError(f"{label}: expected a tensor of shape {want}, got {type(x).__name__}")
     shape = tuple(int(d) for d in x.shape)
-    laid = _split_pattern(pattern, len(shape))
+    if isinstance(pattern, str):
+        raise ParameterError(f"pattern: expected a sequence of entries, got the string {pattern!r}")
+    laid = _compiled(tuple(pattern), len(shape))
     if laid is None:
         rank = f"{len(shape)} dimension{'' if len(shape) == 1 else 's'}"
-        raise ShapeError(f"{label}: expected shape {want}, got {shape} ({rank})")
+        raise ShapeError(f"{label}: expected shape {_pattern_text(pattern)}, got {shape} ({rank})")
     bound: dict[str, tuple[int, int]] = {}  # symbol → (size, axis) in this pattern
-    for entry, axis in laid:
-        size, want_size = shape[axis], _entry_size(entry)
-        if want_size is None:
+    for want_size, axis in laid:
+        size = shape[axis]
+        if want_size is None or want_size == size:
             continue
         if isinstance(want_size, int):
-            if size != want_size:
-                raise ShapeError(
-                    f"{label}: expected shape {want}, got {shape} (dimension {axis} must be "
-                    f"{want_size}, got {size})"
-                )
-        elif want_size in bound and bound[want_size][0] != size:
-            first, at = bound[want_size]
             raise ShapeError(
-                f"{label}: expected shape {want}, got {shape} ({want_size} is {first} at "
-                f"dimension {at} but {size} at dimension {axis})"
+                f"{label}: expected shape {_pattern_text(pattern)}, got {shape} (dimension {axis} "
+                f"must be {want_size}, got {size})"
             )
+        if want_size in bound:
+            first, at = bound[want_size]
+            if first != size:
+                raise ShapeError(
+                    f"{label}: expected shape {_pattern_text(pattern)}, got {shape} ({want_size} "
+                    f"is {first} at dimension {at} but {size} at dimension {axis})"
+                )
         elif want_size in shared and shared[want_size] != size:
             raise ShapeError(
-                f"{label}: expected shape {want} with {want_size} = {shared[want_size]} (as in "
-                f"the other arguments), got {shape} ({want_size} = {size} at dimension {axis})"
+                f"{label}: expected shape {_pattern_text(pattern)} with {want_size} = "
+                f"{shared[want_size]} (as in the other arguments), got {shape} ({want_size} = "
+                f"{size} at dimension {axis})"
             )
         else:
-            bound.setdefault(want_size, (size, axis))
+            bound[want_size] = (size, axis)
     for symbol, (size, _) in bound.items():
         shared.setdefault(symbol, size)
     return shared

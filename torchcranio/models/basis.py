@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import torch
 
-from torchcranio.errors import NumericalError
+from torchcranio._checks import check_shape
+from torchcranio.errors import NumericalError, ShapeError
 
 __all__ = [
     "decode",
@@ -32,13 +33,19 @@ def decode(
         stddev: (K,) standard deviations.
 
     Returns:
-        (B, N, D) vertex sets. Inputs are trusted (validation happens in the callers).
+        (B, N, D) vertex sets. Only the shapes are checked here (the layer checks the values).
 
     Example:
         >>> decode(torch.zeros(2, 3), torch.ones(4, 3), torch.randn(5, 4, 3), torch.ones(5)).shape
         torch.Size([2, 4, 3])
     """
+    dims = check_shape(mean, "mean", ["N", "D"])
+    check_shape(components, "components", ["K", "N", "D"], dims=dims)
+    check_shape(stddev, "stddev", ["K"], dims=dims)
+    check_shape(coeffs, "coeffs", ["B", "k"])
     k = coeffs.shape[-1]
+    if k > dims["K"]:
+        raise ShapeError(f"coeffs: {k} coefficients given but the basis has {dims['K']}")
     n, d = mean.shape
     # One fused GEMM with the mean as the bias: the (k, N·D) view of the leading components is
     # contiguous, so no copy of the basis is made.
