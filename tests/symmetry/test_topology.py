@@ -104,7 +104,7 @@ def test_from_reduced_is_differentiable():
         (torch.tensor([1, 0, 0]), ParameterError, "permutation"),
         (torch.tensor([1, 2, 0]), ParameterError, "involution"),
         (torch.tensor([0, 5]), ParameterError, "range"),
-        (torch.tensor([[0, 1]]), ShapeError, "1-D"),
+        (torch.tensor([[0, 1]]), ShapeError, r"expected shape \(N,\)"),
         (torch.tensor([0.0, 1.0]), ShapeError, "integer"),
     ],
 )

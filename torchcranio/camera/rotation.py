@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from kornia.geometry import conversions
 
-from torchcranio._checks import as_tensor, check_finite
+from torchcranio._checks import as_tensor, check_finite, check_shape
 from torchcranio.errors import ParameterError, ShapeError
 
 __all__ = [
@@ -107,13 +107,11 @@ def as_rotation_matrix(
     if kind not in _KINDS:
         raise ParameterError(f"kind: expected one of {_KINDS} or None, got {kind!r}")
     if kind == "matrix":
-        if r.dim() < 2 or r.shape[-2:] != (3, 3):
-            raise ShapeError(f"{name}: expected (..., 3, 3) matrices, got shape {tuple(r.shape)}")
+        check_shape(r, name, ["...", 3, 3])
         _check_proper_rotation(r, name)
         return r
     want = 3 if kind == "axis_angle" else 4
-    if r.dim() < 1 or r.shape[-1] != want:
-        raise ShapeError(f"{name}: expected (..., {want}) for kind={kind!r}, got {tuple(r.shape)}")
+    check_shape(r, f"{name} (kind={kind!r})", ["...", want])
     if kind == "quaternion":
         if bool((r.norm(dim=-1) == 0).any()):
             raise ParameterError(f"{name}: a quaternion of norm 0 is not a rotation")

@@ -35,7 +35,7 @@ import scipy.sparse.linalg as spla
 import torch
 from scipy.sparse.csgraph import connected_components
 
-from torchcranio._checks import as_tensor, check_finite
+from torchcranio._checks import as_tensor, check_finite, check_shape
 from torchcranio.errors import (
     DegenerateInputError,
     DependencyError,
@@ -78,9 +78,8 @@ def selection_matrix(index: Any, n_vertices: int, weights: Any | None = None) ->
         raise ShapeError(f"index: expected integer vertex indices, got dtype {idx.dtype}")
     idx = idx.long()
     if idx.dim() == 1:
-        idx = idx.unsqueeze(1)
-    if idx.dim() != 2:
-        raise ShapeError(f"index: expected shape (K,) or (K, m), got {tuple(idx.shape)}")
+        idx = idx.unsqueeze(1)  # (K,): one vertex per row
+    check_shape(idx, "index", ["K", "m"])
     if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= n_vertices):
         raise ParameterError(
             f"index: indices must lie in [0, {n_vertices}), got range "
@@ -248,8 +247,7 @@ class SparseLeastSquares:
             raise ParameterError(f"lam: expected a finite number >= 0, got {lam}")
         self._L = _as_scipy(L, "L")
         n = self._L.shape[0]
-        if self._L.shape != (n, n):
-            raise ShapeError(f"L: expected a square (V, V) matrix, got shape {self._L.shape}")
+        check_shape(self._L, "L", ["V", "V"])
         if isinstance(S, torch.Tensor) and S.dim() == 2 and not S.is_floating_point():
             raise ShapeError(f"S: integer indices must be 1-D (K,), got shape {tuple(S.shape)}")
         if sp.issparse(S) or (isinstance(S, torch.Tensor) and S.dim() == 2):

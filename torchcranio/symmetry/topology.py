@@ -22,7 +22,7 @@ from typing import Any
 
 import torch
 
-from torchcranio._checks import as_tensor, check_points
+from torchcranio._checks import as_tensor, check_points, check_shape
 from torchcranio.errors import ParameterError, ShapeError
 
 __all__ = [
@@ -100,12 +100,9 @@ def check_symmetry(sym: Any, n: int | None = None, name: str = "sym") -> torch.T
     t = as_tensor(sym, name)
     if t.is_floating_point() or t.dtype == torch.bool or t.is_complex():
         raise ShapeError(f"{name}: expected integer vertex indices, got dtype {t.dtype}")
-    if t.dim() != 1:
-        raise ShapeError(f"{name}: expected a 1-D permutation, got shape {tuple(t.shape)}")
+    check_shape(t, name, ["N"], dims=None if n is None else {"N": n})
     t = t.long()
     size = t.numel()
-    if n is not None and size != n:
-        raise ShapeError(f"{name}: expected {n} entries (one per vertex), got {size}")
     if size == 0:
         raise ShapeError(f"{name}: expected at least one vertex, got an empty permutation")
     lo, hi = int(t.min()), int(t.max())
@@ -277,8 +274,7 @@ def from_reduced(x_sym: Any, sym: Any) -> torch.Tensor:
     x = as_tensor(x_sym, "x_sym")
     if not x.is_floating_point():
         x = x.to(torch.get_default_dtype())
-    if x.dim() not in (1, 2):
-        raise ShapeError(f"x_sym: expected (3M+2S,) or (B, 3M+2S), got shape {tuple(x.shape)}")
+    check_shape(x, "x_sym", ["B?", "R"])
     batched = x.dim() == 2
     x = x if batched else x.unsqueeze(0)
     topo = symmetric_topology(sym).to(x.device)
