@@ -32,7 +32,7 @@ def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
     """Rotation matrices (..., 3, 3) of axis-angle vectors (..., 3), angle in radians.
 
     Goes through the unit quaternion (kornia), which is exact for every angle, and keeps the
-    result orthonormal and its gradient finite at the zero rotation. Inputs are trusted.
+    result orthonormal and its gradient finite at the zero rotation. Only the shape is checked.
 
     Example:
         >>> axis_angle_to_matrix(torch.tensor([0.0, 0.0, torch.pi / 2])).round() + 0.0  # no -0.
@@ -40,6 +40,7 @@ def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
                 [ 1.,  0.,  0.],
                 [ 0.,  0.,  1.]])
     """
+    check_shape(axis_angle, "axis_angle", ["...", 3])
     return conversions.quaternion_to_rotation_matrix(
         conversions.axis_angle_to_quaternion(axis_angle)
     )
@@ -47,16 +48,19 @@ def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
 
 def quaternion_to_matrix(quaternion: torch.Tensor) -> torch.Tensor:
     """Rotation matrices (..., 3, 3) of quaternions (..., 4) ``(w, x, y, z)``, normalised first."""
+    check_shape(quaternion, "quaternion", ["...", 4])
     return conversions.quaternion_to_rotation_matrix(quaternion)
 
 
 def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
     """Axis-angle vectors (..., 3), angle in [0, π], of rotation matrices (..., 3, 3)."""
+    check_shape(R, "R", ["...", 3, 3])
     return conversions.rotation_matrix_to_axis_angle(R)
 
 
 def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
     """Unit quaternions (..., 4) ``(w, x, y, z)`` of rotation matrices (..., 3, 3)."""
+    check_shape(R, "R", ["...", 3, 3])
     return conversions.rotation_matrix_to_quaternion(R)
 
 

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from torchcranio._checks import check_point_pair
+from torchcranio._checks import check_point_pair, check_shape
 from torchcranio.errors import DependencyError, MeshError, ParameterError
 from torchcranio.geometry._common import check_triangles
 
@@ -66,6 +66,8 @@ def closest_point_on_triangles(
     §5.1.5: vertex regions, then edge regions, then the face interior. Degenerate triangles give
     a point on one of their edges or corners.
     """
+    for x, name in ((points, "points"), (a, "a"), (b, "b"), (c, "c")):
+        check_shape(x, name, ["...", 3])
     ab, ac, ap = b - a, c - a, points - a
     bp, cp = points - b, points - c
     d1, d2 = (ab * ap).sum(-1), (ac * ap).sum(-1)

@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from torchcranio._checks import check_points
+from torchcranio._checks import check_points, check_shape
 from torchcranio._deprecation import renamed_arguments
 from torchcranio.errors import ConvergenceError, ParameterError, ShapeError
 from torchcranio.symmetry.plane import _check_weights
@@ -79,6 +79,10 @@ def x_rotation_angle(
     Returns:
         (B,) angles in radians.
     """
+    dims = check_shape(source, "source", ["B", "N", 3])
+    check_shape(target, "target", ["B?", "N", 3], dims=dims)
+    if weights is not None:
+        check_shape(weights, "weights", ["N"], dims=dims)
     y, z = source[..., 1], source[..., 2]
     if target.dim() == 2:
         # One target for the batch: two matrix-vector products per term, no (B, N) temporaries.
