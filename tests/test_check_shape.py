@@ -184,3 +184,9 @@ def test_optional_symbols_share_bindings_when_present():
 def test_optional_symbols_lead_and_do_not_mix_with_wildcards(pattern):
     with pytest.raises(ParameterError):
         check_shape(torch.zeros(2, 3), "x", pattern)
+
+
+def test_a_boolean_entry_is_rejected_even_after_its_integer_twin_was_cached():
+    assert check_shape(torch.zeros(1), "x", [1]) == {}
+    with pytest.raises(ParameterError):
+        check_shape(torch.zeros(1), "x", [True])

@@ -238,6 +238,8 @@ def check_shape(
     shape = tuple(int(d) for d in x.shape)
     if isinstance(pattern, str):
         raise ParameterError(f"pattern: expected a sequence of entries, got the string {pattern!r}")
+    if any(isinstance(e, bool) for e in pattern):  # True == 1 would share 1's cached entry
+        raise ParameterError(f"pattern: expected sizes or symbols, got {list(pattern)}")
     laid = _compiled(tuple(pattern), len(shape))
     if laid is None:
         rank = f"{len(shape)} dimension{'' if len(shape) == 1 else 's'}"
