@@ -23,7 +23,7 @@ from typing import Any, NamedTuple
 
 import torch
 
-from torchcranio._checks import as_tensor, check_finite
+from torchcranio._checks import as_tensor, check_finite, check_shape
 from torchcranio._progress import progress_bar
 from torchcranio.errors import ParameterError, ShapeError
 from torchcranio.fitting import _solver
@@ -78,7 +78,8 @@ def pad_scans(scans: Any, dtype: torch.dtype | None = None) -> tuple[torch.Tenso
     sets = []
     for i, sc in enumerate(scans):
         v = as_tensor(getattr(sc, "vertices", sc), f"scans[{i}]")
-        if v.dim() != 2 or v.shape[1] != 3 or v.shape[0] == 0:
+        check_shape(v, f"scans[{i}]", ["M", 3])
+        if v.shape[0] == 0:
             raise ShapeError(f"scans[{i}]: expected (M, 3) points with M ≥ 1, got {tuple(v.shape)}")
         if not v.is_floating_point():
             v = v.to(torch.get_default_dtype())

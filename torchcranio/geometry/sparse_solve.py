@@ -351,20 +351,13 @@ class SparseLeastSquares:
         dtype = torch.promote_types(c.dtype, x0.dtype)
         if not dtype.is_floating_point:
             dtype = torch.float64
+        # X0 and C may each be unbatched or batched (their batches broadcast, checked below).
+        dims = check_shape(x0, name, ["B?", "V", "D"], dims={"V": self.n_vertices})
+        dims.pop("B", None)
+        check_shape(c, "C", ["B?", "K", "D"], dims={**dims, "K": self.n_constraints})
         batched = x0.dim() == 3 or c.dim() == 3
         x0 = x0 if x0.dim() == 3 else x0.unsqueeze(0)
         c = c if c.dim() == 3 else c.unsqueeze(0)
-        if x0.dim() != 3 or x0.shape[1] != self.n_vertices:
-            raise ShapeError(
-                f"{name}: expected ({self.n_vertices}, D) or (B, {self.n_vertices}, "
-                f"D), got shape {tuple(as_tensor(target, name).shape)}"
-            )
-        if c.dim() != 3 or c.shape[1] != self.n_constraints or c.shape[2] != x0.shape[2]:
-            raise ShapeError(
-                f"C: expected ({self.n_constraints}, {x0.shape[2]}) or (B, "
-                f"{self.n_constraints}, {x0.shape[2]}), got shape "
-                f"{tuple(as_tensor(C, 'C').shape)}"
-            )
         if c.shape[0] != x0.shape[0] and 1 not in (c.shape[0], x0.shape[0]):
             raise ShapeError(f"X0 and C: batch sizes differ ({x0.shape[0]} and {c.shape[0]})")
         check_finite(x0, name)
