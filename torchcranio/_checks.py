@@ -292,8 +292,7 @@ def check_points(
         t = t.to(dtype or torch.get_default_dtype())
     elif dtype is not None:
         t = t.to(dtype)
-    if t.dim() not in (2, 3):
-        raise ShapeError(f"{name}: expected (N, D) or (B, N, D) points, got shape {tuple(t.shape)}")
+    check_shape(t, name, ["B?", "N", "D"])
     if t.shape[-1] not in dims:
         raise ShapeError(
             f"{name}: expected the last dimension D in {tuple(dims)}, got shape {tuple(t.shape)}"
