@@ -9,9 +9,16 @@ from __future__ import annotations
 
 import torch
 
-from torchcranio.errors import NumericalError
+from torchcranio._checks import check_shape
+from torchcranio.errors import NumericalError, ShapeError
 
-__all__ = ["decode", "orthonormalise", "orthonormality_error", "solve_coefficients"]
+__all__ = [
+    "decode",
+    "orthonormalise",
+    "orthonormality_error",
+    "project_onto_basis",
+    "solve_coefficients",
+]
 
 
 def decode(
@@ -26,13 +33,19 @@ def decode(
         stddev: (K,) standard deviations.
 
     Returns:
-        (B, N, D) vertex sets. Inputs are trusted (validation happens in the callers).
+        (B, N, D) vertex sets. Only the shapes are checked here (the layer checks the values).
 
     Example:
         >>> decode(torch.zeros(2, 3), torch.ones(4, 3), torch.randn(5, 4, 3), torch.ones(5)).shape
         torch.Size([2, 4, 3])
     """
+    dims = check_shape(mean, "mean", ["N", "D"])
+    check_shape(components, "components", ["K", "N", "D"], dims=dims)
+    check_shape(stddev, "stddev", ["K"], dims=dims)
+    check_shape(coeffs, "coeffs", ["B", "k"])
     k = coeffs.shape[-1]
+    if k > dims["K"]:
+        raise ShapeError(f"coeffs: {k} coefficients given but the basis has {dims['K']}")
     n, d = mean.shape
     # One fused GEMM with the mean as the bias: the (k, N·D) view of the leading components is
     # contiguous, so no copy of the basis is made.
@@ -126,6 +139,45 @@ def solve_coefficients(
             if bool(((diag.amin(-1) ** 2) > 1e-12 * scale).all()):
                 return torch.cholesky_solve(h, chol).squeeze(-1)
     return (torch.linalg.pinv(g, hermitian=True) @ h).squeeze(-1)
+
+
+def project_onto_basis(
+    residuals: torch.Tensor,
+    components: torch.Tensor,
+    stddev: torch.Tensor,
+    weights: torch.Tensor | None,
+    prior: float,
+) -> torch.Tensor:
+    """Coefficients (SD units) of the (weighted, regularised) projection of residuals on a basis.
+
+    Minimises ``Σ_v w_v ||r_v - Σ_j b_j σ_j ψ_j[v]||² + prior · ||b||²`` through
+    :func:`solve_coefficients`. Inputs are trusted (checked by the caller).
+
+    Args:
+        residuals: (B, n, D) points minus the model's mean on the observed vertices.
+        components: (K, n, D) the basis on those vertices.
+        stddev: (K,) standard deviations.
+        weights: (n,) or (B, n) per-point weights (mass times confidence), or None.
+        prior: ridge weight ≥ 0.
+
+    Returns:
+        (B, K) float64 coefficients.
+    """
+    b_size, n_obs, d = residuals.shape
+    k = components.shape[0]
+    flat = components.reshape(k, -1)  # (K, n·D)
+    resid = residuals.reshape(b_size, -1)  # (B, n·D)
+    wc = _coord_weights(weights, d)
+    if weights is None or weights.dim() == 1:
+        gram = _gram(flat, wc)
+        rhs = (resid * wc if wc is not None else resid) @ flat.T
+        n_eff = n_obs if weights is None else int((weights > 0).sum())
+    else:
+        # One K x K Gram per shape (wc is (B, n·D)): a loop over the batch keeps memory at K·n·D.
+        gram = torch.stack([_gram(flat, wc[i]) for i in range(b_size)])
+        rhs = (resid * wc) @ flat.T
+        n_eff = int((weights > 0).sum(-1).min())
+    return solve_coefficients(gram, rhs, stddev.double(), prior, n_eff * d)
 
 
 def _tracing() -> bool:
