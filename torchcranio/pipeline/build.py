@@ -17,7 +17,6 @@ Items run in a loop by default, or in a process pool, or on a Dask cluster.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import sys
@@ -49,17 +48,16 @@ from torchcranio.pipeline.executors import (
 from torchcranio.pipeline.jobs import (
     REGISTERED_FOLDER,
     fingerprint,
-    load_template,
     read_registered,
     register_item,
     registered_path,
     remove_stale_temporaries,
 )
+from torchcranio.pipeline.modelling import model_step
+from torchcranio.pipeline.report import REPORT_JSON, REPORT_MD, build_report, report_markdown
+from torchcranio.pipeline.template_cache import CACHE_FOLDER, cached_template, template_key
 
 __all__ = ["BuildResult", "build_from_scans"]
-
-REPORT_JSON = "report.json"
-REPORT_MD = "report.md"
 
 
 @dataclass
@@ -197,116 +195,6 @@ def _qc_verdict(record: dict[str, Any], cfg: BuildConfig) -> dict[str, Any]:
     return record
 
 
-def _curve(values: torch.Tensor) -> list[float]:
-    return [float(v) for v in values]
-
-
-def _metrics(model: Any, x: torch.Tensor, cfg: BuildConfig, tri: torch.Tensor) -> dict[str, Any]:
-    from torchcranio.building.build import vertex_mass
-    from torchcranio.geometry.gpa import generalized_procrustes
-    from torchcranio.metrics import model as qm
-
-    out: dict[str, Any] = {"compactness": _curve(qm.compactness(model))}
-    s = x.shape[0]
-    k_cap = cfg.metrics["max_components"]
-    if s >= 3:
-        k = min(s - 2, k_cap or s - 2)
-        out["generalisation_mm"] = _curve(
-            qm.generalisation(
-                x,
-                max_components=k,
-                triangles=tri,
-                weighted=cfg.model["weighted"],
-                scale=cfg.model["scale"],
-            )
-        )
-    else:
-        out["generalisation_mm"] = None
-        out["generalisation_note"] = f"needs at least 3 scans, got {s}"
-    # Specificity compares samples with the training shapes in the model's (GPA) frame.
-    mass = vertex_mass(x.mean(0), tri) if cfg.model["weighted"] else None
-    aligned = generalized_procrustes(x, scale=cfg.model["scale"], weights=mass).aligned
-    k = min(model.n_components, k_cap or model.n_components)
-    g = torch.Generator().manual_seed(cfg.metrics["seed"])
-    out["specificity_mm"] = _curve(
-        qm.specificity(
-            model,
-            aligned.to(model.mean.dtype),
-            n_samples=cfg.metrics["n_samples"],
-            max_components=k,
-            generator=g,
-        )
-    )
-    return out
-
-
-def _markdown(report: dict[str, Any]) -> str:
-    lines = ["# Model-building report", ""]
-    s = report["summary"]
-    lines += [
-        f"- scans: {s['n_scans']} (done {s['done']}, resumed {s['resumed']}, failed "
-        f"{s['failed']}, rejected by QC {s['rejected']})",
-        f"- registration: {report['config']['registration']['method']}",
-        f"- model: {report['model']['file'] or 'not built'}",
-    ]
-    m = report["model"]
-    if m.get("n_components"):
-        lines.append(
-            f"- components: {m['n_components']}, vertices: {m['n_vertices']}, weighted: "
-            f"{m['weighted']}"
-        )
-    lines += [
-        "",
-        "## Scans",
-        "",
-        "| scan | status | NPE mean (mm) | landmark error (mm) | time (s) | note |",
-        "|---|---|---|---|---|---|",
-    ]
-    for r in report["items"]:
-        npe = r["qc"].get("nearest_point_error")
-        lme = r["qc"].get("landmark_error")
-        note = (r.get("error") or "").replace("|", "/").replace("\n", " ")[:160]
-        lines.append(
-            f"| {r['name']} | {r['status']} | {'' if npe is None else f'{npe:.3f}'} | "
-            f"{'' if lme is None else f'{lme:.3f}'} | {r['seconds']:.2f} | {note} |"
-        )
-    q = report.get("metrics") or {}
-    if q.get("compactness"):
-        lines += [
-            "",
-            "## Model quality",
-            "",
-            "| m | compactness | generalisation (mm) | specificity (mm) |",
-            "|---|---|---|---|",
-        ]
-        gen = q.get("generalisation_mm") or []
-        spec = q.get("specificity_mm") or []
-        for i, c in enumerate(q["compactness"]):
-            gv = f"{gen[i]:.3f}" if i < len(gen) else ""
-            sv = f"{spec[i]:.3f}" if i < len(spec) else ""
-            lines.append(f"| {i + 1} | {c:.4f} | {gv} | {sv} |")
-    t = q.get("texture") or {}
-    if t.get("compactness"):
-        lines += [
-            "",
-            "## Texture model quality (RGB in [0, 1])",
-            "",
-            "| m | compactness | generalisation | specificity |",
-            "|---|---|---|---|",
-        ]
-        gen = t.get("generalisation") or []
-        spec = t.get("specificity") or []
-        for i, c in enumerate(t["compactness"]):
-            gv = f"{gen[i]:.4f}" if i < len(gen) else ""
-            sv = f"{spec[i]:.4f}" if i < len(spec) else ""
-            lines.append(f"| {i + 1} | {c:.4f} | {gv} | {sv} |")
-    if report.get("submodels"):
-        from torchcranio.pipeline.submodels import submodels_markdown
-
-        lines += submodels_markdown(report["submodels"])
-    return "\n".join(lines) + "\n"
-
-
 def _write_text(path: Path, text: str) -> None:
     with atomic_write(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
@@ -351,9 +239,8 @@ def build_from_scans(
         cfg = load_config(config, **overrides)
     start = time.perf_counter()
     _prepare_output(cfg.output, cfg.model["file"])
-    template = load_template(
-        {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.template.items()}
-    )
+    spec = {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.template.items()}
+    template = cached_template(spec, cfg.output, reuse=cfg.resume)
     tasks = _tasks(cfg)
     records, pending = _resume(tasks, cfg, template.n_vertices)
     try:
@@ -363,7 +250,7 @@ def build_from_scans(
         # Ctrl-C or SIGTERM: the executor has cancelled what had not started; record what is
         # finished (on disk, resumed by the next run) and what is not, then stop.
         items = [records.get(t["name"]) or _cancelled(t) for t in tasks]
-        report = _report(cfg, items, {"file": None, "error": "interrupted"}, None, start)
+        report = build_report(cfg, items, {"file": None, "error": "interrupted"}, None, start)
         with contextlib.suppress(OutputError):
             _write_report(cfg, report)
         # What the command line tells the user: how much a rerun will resume.
@@ -374,8 +261,8 @@ def build_from_scans(
     items = [_qc_verdict(records[t["name"]], cfg) for t in tasks]
     x, items = _read_accepted(items, template.n_vertices)
     _check_coverage(items, cfg, template.n_vertices)
-    model, model_path, model_info, metrics = _model_step(x, items, cfg, template)
-    report = _report(cfg, items, model_info, metrics, start)
+    model, model_path, model_info, metrics = model_step(x, items, cfg, template, template_key(spec))
+    report = build_report(cfg, items, model_info, metrics, start)
     report_path = _write_report(cfg, report)
     if model is None:
         n = 0 if x is None else int(x.shape[0])
@@ -422,7 +309,7 @@ def _check_coverage(items: list[dict[str, Any]], cfg: BuildConfig, n_vertices: i
 
 def _prepare_output(output: Path, model_file: str) -> None:
     """Create the output folders, prove they take files, and remove what a killed run left."""
-    folders = (output, output / REGISTERED_FOLDER)
+    folders = (output, output / REGISTERED_FOLDER, output / CACHE_FOLDER)
     try:
         for folder in folders:
             folder.mkdir(parents=True, exist_ok=True)
@@ -437,6 +324,7 @@ def _prepare_output(output: Path, model_file: str) -> None:
     names = (Path(REPORT_JSON).stem, Path(REPORT_MD).stem, Path(model_file).stem, "write-test")
     remove_stale_temporaries(output, names=names)
     remove_stale_temporaries(output / REGISTERED_FOLDER)
+    remove_stale_temporaries(output / CACHE_FOLDER)
 
 
 def _resume(
@@ -512,145 +400,11 @@ def _read_accepted(
     return (torch.stack(rows) if rows else None), out
 
 
-def _model_step(
-    x: torch.Tensor | None, items: list[dict[str, Any]], cfg: BuildConfig, template: Any
-) -> tuple[Any, Path | None, dict[str, Any], dict[str, Any] | None]:
-    """Build, save and measure the model; a model that cannot be built is reported, not lost."""
-    if x is None or x.shape[0] < 2:
-        return None, None, {"file": None}, None
-    from torchcranio.building.build import build_model
-
-    accepted = [r for r in items if r["status"] in ("done", "resumed")]
-    landmarks = {n: int(i) for n, i in template.landmarks.items() if isinstance(i, int)}
-    try:
-        model = build_model(
-            x,
-            triangles=template.triangles,
-            weighted=cfg.model["weighted"],
-            scale=cfg.model["scale"],
-            n_components=cfg.model["n_components"],
-            landmarks=landmarks or None,
-            metadata={
-                "pipeline": "torchcranio.pipeline.build_from_scans",
-                "registration": cfg.registration["method"],
-                "scans": [r["name"] for r in accepted],
-            },
-            dtype=torch.float64,
-        )
-        texture_metrics = None
-        if cfg.texture["mode"]:
-            from torchcranio.pipeline.texture import texture_model
-
-            model, texture_metrics = texture_model(
-                cfg.texture, template, accepted, model, cfg.model["n_components"], cfg.metrics
-            )
-    except TorchcranioError as exc:
-        return None, None, {"file": None, "error": f"{type(exc).__name__}: {exc}"}, None
-    model_path = cfg.output / cfg.model["file"]
-    _save_model(model, model_path)
-    shape_model = model.shape if cfg.texture["mode"] else model
-    model_info = {
-        "file": str(model_path),
-        "n_components": shape_model.n_components,
-        "n_vertices": shape_model.n_vertices,
-        "n_scans": int(x.shape[0]),
-        "weighted": cfg.model["weighted"],
-        "scale": cfg.model["scale"],
-    }
-    if cfg.texture["mode"]:
-        model_info["texture"] = {
-            "mode": cfg.texture["mode"],
-            "n_components": model.texture.n_components,
-            "size": cfg.texture["size"] if cfg.texture["mode"] == "uv" else None,
-        }
-    metrics = None
-    model_info["fingerprint"] = _model_fingerprint(x, cfg)
-    if cfg.metrics["enabled"]:
-        # A rerun over the same registered scans and settings reuses the stored metrics.
-        metrics = _stored_metrics(cfg, model_info["fingerprint"])
-        try:
-            if metrics is None:
-                metrics = _metrics(shape_model, x, cfg, template.triangles)
-                if texture_metrics is not None:
-                    metrics["texture"] = texture_metrics
-        except TorchcranioError as exc:  # the model is saved; the report says what failed
-            metrics = {"error": f"{type(exc).__name__}: {exc}"}
-    if cfg.submodels:
-        from torchcranio.pipeline.submodels import build_submodel_outputs
-
-        model_info["submodels"] = build_submodel_outputs(
-            cfg, x, [r["name"] for r in accepted], template
-        )
-    return model, model_path, model_info, metrics
-
-
-def _model_fingerprint(x: torch.Tensor, cfg: BuildConfig) -> str:
-    """A hash of what the model and its metrics depend on.
-
-    The training vertex sets and the model, metrics, texture and sub-model settings.
-    """
-    h = hashlib.sha256(x.detach().to(torch.float64).contiguous().numpy().tobytes())
-    settings = {k: getattr(cfg, k, None) for k in ("model", "metrics", "texture", "submodels")}
-    h.update(json.dumps(settings, sort_keys=True, default=str).encode())
-    return h.hexdigest()
-
-
-def _stored_metrics(cfg: BuildConfig, fp: str) -> dict[str, Any] | None:
-    """The metrics of the previous report in the output folder when its model fingerprint is ``fp``.
-
-    None when there is none, it differs, or the report cannot be read.
-    """
-    try:
-        old = json.loads((cfg.output / REPORT_JSON).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-    metrics = old.get("metrics") if isinstance(old, dict) else None
-    model = old.get("model") if isinstance(old, dict) else None
-    if not isinstance(model, dict) or model.get("fingerprint") != fp:
-        return None
-    if not isinstance(metrics, dict) or "error" in metrics or not metrics.get("compactness"):
-        return None
-    return {**metrics, "reused": True}
-
-
-def _save_model(model: Any, path: Path) -> None:
-    from torchcranio.io.model_files import save
-
-    try:
-        with atomic_write(path) as tmp:
-            save(model, tmp)
-    except OSError as exc:
-        raise OutputError(f"{path}: cannot write the model ({exc.strerror or exc})") from exc
-
-
-def _report(
-    cfg: BuildConfig,
-    items: list[dict[str, Any]],
-    model_info: dict[str, Any],
-    metrics: dict[str, Any] | None,
-    start: float,
-) -> dict[str, Any]:
-    kinds = ("done", "resumed", "failed", "rejected", "cancelled")
-    counts = {k: sum(r["status"] == k for r in items) for k in kinds}
-    model_info = dict(model_info)
-    submodels = model_info.pop("submodels", None)
-    report = {
-        "summary": {"n_scans": len(items), **counts, "seconds": time.perf_counter() - start},
-        "config": cfg.summary(),
-        "model": model_info,
-        "metrics": metrics,
-        "items": items,
-    }
-    if submodels is not None:
-        report["submodels"] = submodels
-    return report
-
-
 def _write_report(cfg: BuildConfig, report: dict[str, Any]) -> Path:
     report_path = cfg.output / REPORT_JSON
     try:
         _write_text(report_path, json.dumps(report, indent=1, default=str))
-        _write_text(cfg.output / REPORT_MD, _markdown(report))
+        _write_text(cfg.output / REPORT_MD, report_markdown(report))
     except OSError as exc:
         raise OutputError(
             f"{report_path}: cannot write the report ({exc.strerror or exc})"

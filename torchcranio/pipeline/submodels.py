@@ -36,6 +36,8 @@ def check_submodel_config(
     Returns ``(metadata path or None, [SubModelSpec, ...])``; raises ParameterError /
     ExpressionError / FileFormatError naming the key.
     """
+    if metadata is None and submodels is None:
+        return None, []  # the analysis layer is not loaded for a build without sub-models
     from torchcranio.analysis.submodels import parse_submodel_specs
     from torchcranio.analysis.subsets import read_metadata
 

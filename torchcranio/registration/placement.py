@@ -34,14 +34,16 @@ heads: a scan in metres is a thousand times smaller) and returns the factor to m
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 
 from torchcranio._checks import as_tensor, check_finite
 from torchcranio.errors import ParameterError, ShapeError, UnitsError
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 __all__ = ["Placement", "place", "symmetry_frame", "unit_factor", "UNITS"]
 
@@ -169,6 +171,8 @@ def _candidate_frames(
     p = points.numpy()
     centred = p - p.mean(0)
     axes = np.linalg.eigh(centred.T @ centred)[1]  # ascending spread
+    from scipy.spatial import cKDTree  # on first use: scipy.spatial is slow to import
+
     tree = cKDTree(p)
     starts = [axes[:, k] for k in range(3)]
     for i, j in ((0, 1), (0, 2), (1, 2)):
@@ -430,6 +434,8 @@ def place(
     # An asymmetric or partial scan's best mirror plane may be another one: every candidate
     # plane of the scan gets its starts.
     scan_frames = _candidate_frames(subset(x, 2000), 8)
+    from scipy.spatial import cKDTree
+
     tree = cKDTree(tpl.numpy())
     radius = _rms_radius(tpl)
     cap = _SCORE_CAP * radius

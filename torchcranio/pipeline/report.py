@@ -1,0 +1,123 @@
+"""The report of the model-building job: a JSON-ready dict and its markdown rendering.
+
+``report.json`` holds the summary (counts and seconds), the checked configuration, the model
+(file, size, fingerprint), the metrics and every scan's record; ``report.md`` shows the same as
+tables: one row per scan (status, nearest-point and landmark error, seconds, note) and one per
+component (compactness, generalisation, specificity).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from torchcranio.pipeline.config import BuildConfig
+
+__all__ = ["REPORT_JSON", "REPORT_MD", "build_report", "report_markdown"]
+
+REPORT_JSON = "report.json"
+REPORT_MD = "report.md"
+
+
+def build_report(
+    cfg: BuildConfig,
+    items: list[dict[str, Any]],
+    model_info: dict[str, Any],
+    metrics: dict[str, Any] | None,
+    start: float,
+) -> dict[str, Any]:
+    """The report of a run: summary, configuration, model, metrics and each scan's record.
+
+    Args:
+        cfg: the checked configuration.
+        items: one record per scan, in input order.
+        model_info: the model section (``file``, sizes, fingerprint; ``submodels`` moves to
+            the report's top level).
+        metrics: the model-quality curves, or None.
+        start: :func:`time.perf_counter` at the start of the run.
+
+    Returns:
+        The report as a JSON-ready dict.
+    """
+    kinds = ("done", "resumed", "failed", "rejected", "cancelled")
+    counts = {k: sum(r["status"] == k for r in items) for k in kinds}
+    model_info = dict(model_info)
+    submodels = model_info.pop("submodels", None)
+    report = {
+        "summary": {"n_scans": len(items), **counts, "seconds": time.perf_counter() - start},
+        "config": cfg.summary(),
+        "model": model_info,
+        "metrics": metrics,
+        "items": items,
+    }
+    if submodels is not None:
+        report["submodels"] = submodels
+    return report
+
+
+def report_markdown(report: dict[str, Any]) -> str:
+    """The report as markdown: a summary, the scans table and the model-quality tables."""
+    lines = ["# Model-building report", ""]
+    s = report["summary"]
+    lines += [
+        f"- scans: {s['n_scans']} (done {s['done']}, resumed {s['resumed']}, failed "
+        f"{s['failed']}, rejected by QC {s['rejected']})",
+        f"- registration: {report['config']['registration']['method']}",
+        f"- model: {report['model']['file'] or 'not built'}",
+    ]
+    m = report["model"]
+    if m.get("n_components"):
+        lines.append(
+            f"- components: {m['n_components']}, vertices: {m['n_vertices']}, weighted: "
+            f"{m['weighted']}"
+        )
+    lines += [
+        "",
+        "## Scans",
+        "",
+        "| scan | status | NPE mean (mm) | landmark error (mm) | time (s) | note |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in report["items"]:
+        npe = r["qc"].get("nearest_point_error")
+        lme = r["qc"].get("landmark_error")
+        note = (r.get("error") or "").replace("|", "/").replace("\n", " ")[:160]
+        lines.append(
+            f"| {r['name']} | {r['status']} | {'' if npe is None else f'{npe:.3f}'} | "
+            f"{'' if lme is None else f'{lme:.3f}'} | {r['seconds']:.2f} | {note} |"
+        )
+    q = report.get("metrics") or {}
+    if q.get("compactness"):
+        lines += [
+            "",
+            "## Model quality",
+            "",
+            "| m | compactness | generalisation (mm) | specificity (mm) |",
+            "|---|---|---|---|",
+        ]
+        gen = q.get("generalisation_mm") or []
+        spec = q.get("specificity_mm") or []
+        for i, c in enumerate(q["compactness"]):
+            gv = f"{gen[i]:.3f}" if i < len(gen) else ""
+            sv = f"{spec[i]:.3f}" if i < len(spec) else ""
+            lines.append(f"| {i + 1} | {c:.4f} | {gv} | {sv} |")
+    t = q.get("texture") or {}
+    if t.get("compactness"):
+        lines += [
+            "",
+            "## Texture model quality (RGB in [0, 1])",
+            "",
+            "| m | compactness | generalisation | specificity |",
+            "|---|---|---|---|",
+        ]
+        gen = t.get("generalisation") or []
+        spec = t.get("specificity") or []
+        for i, c in enumerate(t["compactness"]):
+            gv = f"{gen[i]:.4f}" if i < len(gen) else ""
+            sv = f"{spec[i]:.4f}" if i < len(spec) else ""
+            lines.append(f"| {i + 1} | {c:.4f} | {gv} | {sv} |")
+    if report.get("submodels"):
+        from torchcranio.pipeline.submodels import submodels_markdown
+
+        lines += submodels_markdown(report["submodels"])
+    return "\n".join(lines) + "\n"
