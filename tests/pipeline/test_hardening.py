@@ -113,8 +113,8 @@ def test_read_only_output_folder(scans, tmp_path):
         out.chmod(0o755)
 
 
-def test_output_turning_read_only_after_resume(done, scans, monkeypatch):
-    _, out = done
+def test_output_turning_read_only_after_resume(done, scans, tmp_path, monkeypatch):
+    out = _copy(done[1], tmp_path / "job")
 
     def refuse(path, text):
         raise PermissionError(13, "Permission denied", str(path))
@@ -127,6 +127,9 @@ def test_output_turning_read_only_after_resume(done, scans, monkeypatch):
         raise PermissionError(13, "Permission denied")
 
     monkeypatch.setattr("torchcranio.io.model_files.save", refuse_save)
+    # An intact model file of the same inputs is reused, not written: remove it so that the
+    # resumed run has to write one.
+    (out / "model.safetensors").unlink()
     with pytest.raises(OutputError, match="model.safetensors: cannot write the model"):
         build_from_scans(_config(scans, out))
 

@@ -6,9 +6,10 @@ build_model`: GPA, then weighted PCA, thesis §4.4), the model is saved natively
 
 A rerun over the same registered scans and settings does none of that again. The report of the
 previous run (``report.json``) records the model's fingerprint (:func:`model_fingerprint`: the
-training vertex sets, the scan names, the template and the settings) and the SHA-256 of the model
-file; when both match, the model is read back from its file (it is the file a full run writes,
-byte for byte) and the stored metrics are reused.
+training vertex sets, the scan names, the template, the settings and the source of the code
+that builds models) and the SHA-256 of the model file; when both match, the model is read back
+from its file (it is the file a full run writes, byte for byte) and the stored metrics are
+reused. ``resume: false`` builds and measures everything again.
 """
 
 from __future__ import annotations
@@ -24,8 +25,20 @@ from torchcranio._files import atomic_write
 from torchcranio.errors import OutputError, TorchcranioError
 from torchcranio.pipeline.config import BuildConfig
 from torchcranio.pipeline.report import REPORT_JSON
+from torchcranio.pipeline.template_cache import source_digest
 
-__all__ = ["model_fingerprint", "model_step", "previous_report"]
+__all__ = ["model_fingerprint", "model_step", "previous_report", "save_model"]
+
+# The code a model file and its metrics are made by (an edit there builds the model again).
+_SOURCES = (
+    "building",
+    "geometry",
+    "io",
+    "metrics",
+    "models",
+    "pipeline/modelling.py",
+    "pipeline/texture.py",
+)
 
 
 def model_fingerprint(
@@ -39,20 +52,19 @@ def model_fingerprint(
         cfg: the checked configuration (its model, metrics, texture, sub-model and registration
             sections count).
         template_key: :func:`~torchcranio.pipeline.template_cache.template_key` of the template
-            (its triangles weight the PCA).
+            (its triangles weight the PCA). The source of the code that builds, saves and
+            measures models counts too.
 
     Returns:
         A hex SHA-256 digest.
     """
-    from torchcranio import __version__
-
     h = hashlib.sha256(x.detach().to(torch.float64).contiguous().numpy().tobytes())
     settings = {k: getattr(cfg, k, None) for k in ("model", "metrics", "texture", "submodels")}
     settings.update(
         method=cfg.registration["method"],
         names=list(names),
         template=template_key,
-        version=__version__,
+        code=source_digest(_SOURCES),
     )
     h.update(json.dumps(settings, sort_keys=True, default=str).encode())
     return h.hexdigest()

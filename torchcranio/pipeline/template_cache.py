@@ -1,14 +1,14 @@
 """The template of a build, kept in its output folder so that a rerun need not make it again.
 
-Building the synthetic template (a signed-distance head cast onto a geodesic sphere) is most of
-the work of a fully resumed ``torchcranio build``. :func:`cached_template` stores the template's
+Making the synthetic template (a signed-distance head cast onto a geodesic sphere) would be most
+of the work of a fully resumed ``torchcranio build``. :func:`cached_template` stores the template's
 vertices, triangles, mirror pairs, regions and landmarks as ``<output>/cache/template-<key>.
 safetensors`` (tensors plus a JSON record, no pickle) and reads them back on the next run.
 
-The key is a hash of what the template depends on: the template section, the library version,
-the content of a template mesh and landmark file, and the source of the code that makes the
-template (:mod:`torchcranio.synthetic`, the region restriction). Any change there gives another
-key, so a stale file is never read; a file that fails verification (its checksum) is rebuilt.
+The key is a hash of what the template depends on: the template section, the content of a
+template mesh and landmark file, and the source of the code that makes the template
+(:mod:`torchcranio.synthetic`, the region restriction). Any change there gives another key, so a
+stale file is never read; a file that fails verification (its checksum) is made again.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from torchcranio.errors import FileFormatError
 from torchcranio.pipeline.jobs import load_template
 from torchcranio.structures import Mesh
 
-__all__ = ["CACHE_FOLDER", "cached_template", "template_key"]
+__all__ = ["CACHE_FOLDER", "cached_template", "source_digest", "template_key"]
 
 CACHE_FOLDER = "cache"
 _META_KEY = "torchcranio_template"
@@ -37,12 +37,21 @@ _PACKAGE = Path(__file__).resolve().parents[1]
 _SOURCES = ("synthetic", "pipeline/jobs.py", "registration/partial.py")
 
 
-def _code_digest() -> str:
+def source_digest(entries: tuple[str, ...]) -> str:
+    """SHA-256 of the source of the named parts of the package (folders or ``.py`` files).
+
+    Args:
+        entries: paths inside the package, e.g. ``("synthetic", "pipeline/jobs.py")``.
+
+    Returns:
+        A hex digest that changes with any edit of that code (so a cache made by other code is
+        never read).
+    """
     h = hashlib.sha256()
-    for entry in _SOURCES:
+    for entry in entries:
         path = _PACKAGE / entry
-        for file in sorted(path.glob("*.py")) if path.is_dir() else [path]:
-            h.update(file.name.encode())
+        for file in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
+            h.update(str(file.relative_to(_PACKAGE)).encode())
             h.update(file.read_bytes())
     return h.hexdigest()
 
@@ -54,17 +63,14 @@ def template_key(spec: Mapping[str, Any]) -> str:
         spec: the checked template section (``synthetic``, ``mesh``, ``landmarks``, ``regions``).
 
     Returns:
-        A 32-character hex digest: the section, the library version, the bytes of the files it
-        names and the source of the code that builds a template.
+        A 32-character hex digest: the section, the bytes of the files it names and the source
+        of the code that builds a template.
     """
-    from torchcranio import __version__
-
     h = hashlib.sha256(json.dumps(dict(spec), sort_keys=True, default=str).encode())
-    h.update(__version__.encode())
     for key in ("mesh", "landmarks"):
         if spec.get(key) is not None:
             h.update(Path(spec[key]).read_bytes())
-    h.update(_code_digest().encode())
+    h.update(source_digest(_SOURCES).encode())
     return h.hexdigest()[:32]
 
 
