@@ -1,9 +1,11 @@
-"""Time a fully resumed ``torchcranio build``: every scan already registered, metrics cached.
+"""Time a fully resumed ``torchcranio build``: every scan already registered, nothing to redo.
 
-Target: under 3 s for the shipped configuration (``configs/build_model.yaml``). The same run times
-the first, full build of the same scans and prints the ratio, and separates the interpreter's
-start (``python -c "import torchcranio.cli"``) from the resumed build itself (``main([...])`` in
-this process: reading the registered vertex sets, GPA, PCA, the cached metrics, the report).
+Target: under 3 s wall for the shipped configuration (``configs/build_model.yaml``). A resumed
+run reads the registered vertex sets and the template, model file and metrics that the first run
+stored in its output folder (checked by fingerprint and checksum) and writes the report. The same
+run times the first, full build of the same scans and prints the ratio, and separates the floor
+that any ``torchcranio`` command pays (``python -c "import torch"`` and ``python -c "import
+torchcranio.cli"``) from the resumed build itself (``main([...])`` in this process).
 
     python benchmarks/resumed_build.py [--n 10] [--resolution 30] [--repeats 3] [--work DIR]
 
@@ -42,9 +44,9 @@ def _run(args: list[str]) -> tuple[float, float]:
     return time.perf_counter() - t0, _child_cpu() - c0
 
 
-def _startup() -> tuple[float, float]:
+def _startup(code: str) -> tuple[float, float]:
     t0, c0 = time.perf_counter(), _child_cpu()
-    subprocess.run([sys.executable, "-c", "import torchcranio.cli"], check=True, cwd=ROOT)
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
     return time.perf_counter() - t0, _child_cpu() - c0
 
 
@@ -82,8 +84,13 @@ def _measure(work: Path, args: argparse.Namespace) -> None:
     build = ["build", str(cfg_path), "--quiet"]
 
     full = _run(build)
-    resumed = [_run(build) for _ in range(args.repeats)]
-    startup = [_startup() for _ in range(args.repeats)]
+    load_before = os.getloadavg()
+    # Interleaved, so that a change of load hits every row alike.
+    resumed, torch_only, startup = [], [], []
+    for _ in range(args.repeats):
+        resumed.append(_run(build))
+        torch_only.append(_startup("import torch"))
+        startup.append(_startup("import torchcranio.cli"))
 
     from torchcranio.cli import main as cli_main
 
@@ -94,17 +101,20 @@ def _measure(work: Path, args: argparse.Namespace) -> None:
         in_process.append((time.perf_counter() - t0, time.process_time() - c0))
 
     med = statistics.median(w for w, _ in resumed)
-    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    floor = statistics.median(w for w, _ in torch_only)
+    load = " → ".join(", ".join(f"{x:.1f}" for x in a) for a in (load_before, os.getloadavg()))
     print(f"\n{args.n} synthetic scans, template {args.resolution}, {args.repeats} repeats")
     print(f"load average {load} on {os.cpu_count()} cores (wall times stretch under load)")
     print("| run | median wall s | best wall s | median CPU s |")
     print("|---|---|---|---|")
     print(_row("full build (first run)", [full]))
     print(_row("resumed build, fresh interpreter", resumed))
+    print(_row("interpreter start + import torch", torch_only))
     print(_row("interpreter start + import torchcranio.cli", startup))
     print(_row("resumed build, main() in process", in_process))
     print(
-        f"full / resumed (wall): {full[0] / med:.1f}x; target < 3 s for the resumed run: "
+        f"full / resumed (wall): {full[0] / med:.1f}x; resumed / import torch (wall): "
+        f"{med / floor:.2f}x; target < 3 s for the resumed run: "
         f"{'met' if med < 3.0 else 'not met'} (median {med:.2f} s wall)"
     )
 

@@ -355,6 +355,58 @@ def _read_scan(task: Mapping[str, Any]) -> tuple[Mesh, dict[str, torch.Tensor] |
     return scan, _as_positions(lms, scan.vertices)
 
 
+def _landmark_pairs(
+    name: str, lms: dict[str, torch.Tensor] | None, tpl: Mesh, required: bool
+) -> tuple[dict[str, int] | None, dict[str, torch.Tensor] | None]:
+    """The template's and the scan's landmarks on the names both have (None, None: no file).
+
+    Raises:
+        ParameterError: no landmark file while ``required``, or an unknown name.
+        DegenerateInputError: fewer than 3 shared names (a similarity needs 3).
+    """
+    if lms is None:
+        if required:
+            raise ParameterError(
+                f"scan {name!r}: no landmark file found (expected <name>.json, <name>.pp or "
+                "<name>_landmarks.json next to the mesh; or set require_landmarks: false)"
+            )
+        return None, None
+    _check_landmark_names(name, lms, tpl.landmarks)
+    shared = [n for n in tpl.landmarks if n in lms]
+    if len(shared) < 3:
+        raise DegenerateInputError(
+            f"scan {name!r}: {len(shared)} landmark name(s) shared with the template "
+            f"(need 3 for the similarity alignment); scan has {sorted(lms)[:8]}"
+        )
+    return {n: int(tpl.landmarks[n]) for n in shared}, {n: lms[n] for n in shared}
+
+
+def _qc_summary(qc: Mapping[str, Any]) -> dict[str, Any]:
+    """A registration's QC as JSON values: its numbers, and its verdict with the failures."""
+    out: dict[str, Any] = {k: float(v) for k, v in qc.items() if isinstance(v, (int, float))}
+    if "passed" in qc:
+        out["passed"] = bool(qc["passed"])
+        out["failures"] = [str(r) for r in qc["failures"]]
+    return out
+
+
+def _write_outputs(
+    task: Mapping[str, Any], tpl: Mesh, scan: Mesh, vertices: torch.Tensor, record: dict[str, Any]
+) -> None:
+    """Write the registered mesh, its colours and, last, the registered-item file."""
+    out = Path(record["file"])
+    if task.get("save_meshes", True):
+        from torchcranio.io import save_mesh
+
+        with atomic_write(out.with_suffix(".ply")) as tmp:
+            save_mesh((vertices, tpl.triangles), tmp)
+    if (task.get("texture") or {}).get("mode"):
+        from torchcranio.pipeline.texture import write_item_texture
+
+        record["texture_file"] = write_item_texture(task["texture"], tpl, scan, vertices, out)
+    _write_registered(out, vertices, record)  # last: its presence means "finished"
+
+
 def register_item(task: Mapping[str, Any]) -> dict[str, Any]:
     """Register the template to one scan and write the result (never raises).
 
@@ -390,22 +442,7 @@ def register_item(task: Mapping[str, Any]) -> dict[str, Any]:
         with _torch_threads(task.get("threads")):
             tpl = load_template(task["template"])
             scan, lms = _read_scan(task)
-            if lms is None and task.get("require_landmarks", True):
-                raise ParameterError(
-                    f"scan {name!r}: no landmark file found (expected <name>.json, <name>.pp or "
-                    "<name>_landmarks.json next to the mesh; or set require_landmarks: false)"
-                )
-            tpl_lms = None
-            if lms is not None:
-                _check_landmark_names(name, lms, tpl.landmarks)
-                shared = [n for n in tpl.landmarks if n in lms]
-                if len(shared) < 3:
-                    raise DegenerateInputError(
-                        f"scan {name!r}: {len(shared)} landmark name(s) shared with the template "
-                        f"(need 3 for the similarity alignment); scan has {sorted(lms)[:8]}"
-                    )
-                tpl_lms = {n: int(tpl.landmarks[n]) for n in shared}
-                lms = {n: lms[n] for n in shared}
+            tpl_lms, lms = _landmark_pairs(name, lms, tpl, task.get("require_landmarks", True))
             method, stage_options = registration_options(task)
             result = register(
                 tpl,
@@ -418,32 +455,17 @@ def register_item(task: Mapping[str, Any]) -> dict[str, Any]:
         vertices = result.vertices.detach().double()
         if not bool(torch.isfinite(vertices).all()):
             raise DegenerateInputError(f"scan {name!r}: the registration produced NaN vertices")
-        qc: dict[str, Any] = {
-            k: float(v) for k, v in result.qc.items() if isinstance(v, (int, float))
-        }
-        if "passed" in result.qc:
-            qc["passed"] = bool(result.qc["passed"])
-            qc["failures"] = [str(r) for r in result.qc["failures"]]
         if result.observed is not None:
             record["observed"] = observed_runs(result.observed)
         record.update(
             status="done",
-            qc=qc,
+            qc=_qc_summary(result.qc),
             timings={k: float(v) for k, v in result.timings.items()},
         )
         out = registered_path(task["output"], name)
         record["file"] = str(out)
         record["seconds"] = time.perf_counter() - start
-        if task.get("save_meshes", True):
-            from torchcranio.io import save_mesh
-
-            with atomic_write(out.with_suffix(".ply")) as tmp:
-                save_mesh((vertices, tpl.triangles), tmp)
-        if (task.get("texture") or {}).get("mode"):
-            from torchcranio.pipeline.texture import write_item_texture
-
-            record["texture_file"] = write_item_texture(task["texture"], tpl, scan, vertices, out)
-        _write_registered(out, vertices, record)  # last: its presence means "finished"
+        _write_outputs(task, tpl, scan, vertices, record)
     except Exception as exc:  # a bad scan is reported, never allowed to stop the batch
         record.update(
             status="failed",

@@ -88,36 +88,31 @@ def report_markdown(report: dict[str, Any]) -> str:
         )
     q = report.get("metrics") or {}
     if q.get("compactness"):
-        lines += [
-            "",
-            "## Model quality",
-            "",
-            "| m | compactness | generalisation (mm) | specificity (mm) |",
-            "|---|---|---|---|",
-        ]
-        gen = q.get("generalisation_mm") or []
-        spec = q.get("specificity_mm") or []
-        for i, c in enumerate(q["compactness"]):
-            gv = f"{gen[i]:.3f}" if i < len(gen) else ""
-            sv = f"{spec[i]:.3f}" if i < len(spec) else ""
-            lines.append(f"| {i + 1} | {c:.4f} | {gv} | {sv} |")
+        lines += _quality_table(
+            "Model quality", q, ("generalisation_mm", "specificity_mm"), "(mm)", 3
+        )
     t = q.get("texture") or {}
     if t.get("compactness"):
-        lines += [
-            "",
-            "## Texture model quality (RGB in [0, 1])",
-            "",
-            "| m | compactness | generalisation | specificity |",
-            "|---|---|---|---|",
-        ]
-        gen = t.get("generalisation") or []
-        spec = t.get("specificity") or []
-        for i, c in enumerate(t["compactness"]):
-            gv = f"{gen[i]:.4f}" if i < len(gen) else ""
-            sv = f"{spec[i]:.4f}" if i < len(spec) else ""
-            lines.append(f"| {i + 1} | {c:.4f} | {gv} | {sv} |")
+        lines += _quality_table(
+            "Texture model quality (RGB in [0, 1])", t, ("generalisation", "specificity"), "", 4
+        )
     if report.get("submodels"):
         from torchcranio.pipeline.submodels import submodels_markdown
 
         lines += submodels_markdown(report["submodels"])
     return "\n".join(lines) + "\n"
+
+
+def _quality_table(
+    title: str, curves: dict[str, Any], keys: tuple[str, str], unit: str, digits: int
+) -> list[str]:
+    """One row per component: compactness and the two error curves (shorter curves end early)."""
+    u = f" {unit}" if unit else ""
+    head = f"| m | compactness | generalisation{u} | specificity{u} |"
+    lines = ["", f"## {title}", "", head, "|---|---|---|---|"]
+    gen, spec = (curves.get(k) or [] for k in keys)
+    for i, c in enumerate(curves["compactness"]):
+        gv = f"{gen[i]:.{digits}f}" if i < len(gen) else ""
+        sv = f"{spec[i]:.{digits}f}" if i < len(spec) else ""
+        lines.append(f"| {i + 1} | {c:.4f} | {gv} | {sv} |")
+    return lines
