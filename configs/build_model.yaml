@@ -14,7 +14,7 @@ paths_relative_to: cwd
 scans: scans/
 
 # The output folder: registered/<scan>.safetensors (+ .ply) per finished scan, the model file,
-# report.json and report.md.
+# report.json and report.md, and cache/ (the template, so that a rerun need not make it again).
 output: build/
 
 # The template: the synthetic head at a geodesic resolution (synthetic: 30), or a mesh file with a

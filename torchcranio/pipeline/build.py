@@ -9,7 +9,10 @@ result written to ``<output>/registered/`` at once; a rerun skips the items whos
 with the same fingerprint; a scan that fails is recorded in the report and left out. The
 registered vertex sets are then aligned by generalised Procrustes and reduced by (weighted) PCA
 (:func:`torchcranio.build_model`), the model is saved natively and the report gives
-compactness, generalisation and specificity (:mod:`torchcranio.metrics`) and each scan's QC.
+compactness, generalisation and specificity (:mod:`torchcranio.metrics`) and each scan's QC
+(:mod:`~torchcranio.pipeline.modelling`, :mod:`~torchcranio.pipeline.report`). A fully resumed
+run reads the template, the model file and the metrics back from the output folder
+(:mod:`~torchcranio.pipeline.template_cache`).
 
 Items run in a loop by default, or in a process pool, or on a Dask cluster.
 """
@@ -218,7 +221,10 @@ def build_from_scans(
 
     Returns:
         :class:`BuildResult`. Written under ``output``: ``registered/<scan>.safetensors`` (and
-        ``.ply``) per finished scan, the model file, ``report.json`` and ``report.md``.
+        ``.ply``) per finished scan, the model file, ``report.json`` and ``report.md``, and
+        ``cache/`` (the template). A rerun reuses what is there and still matches its inputs:
+        the registered scans, the template, the model file and its metrics
+        (:mod:`torchcranio.pipeline.modelling`).
 
     Raises:
         DegenerateInputError: fewer than two scans were registered and passed QC (the report
