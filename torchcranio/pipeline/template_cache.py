@@ -50,7 +50,8 @@ def source_digest(entries: tuple[str, ...]) -> str:
     h = hashlib.sha256()
     for entry in entries:
         path = _PACKAGE / entry
-        for file in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
+        files = sorted(path.rglob("*.py")) if path.is_dir() else [path]
+        for file in (f for f in files if f.is_file()):  # an install without sources: skipped
             h.update(str(file.relative_to(_PACKAGE)).encode())
             h.update(file.read_bytes())
     return h.hexdigest()
