@@ -1,5 +1,7 @@
-"""Doctest names: the docstring examples of ``torchcranio`` run as doctests
-(``--doctest-modules``, configured in pyproject) and may use these small synthetic objects:
+"""Doctest names: small synthetic objects the docstring examples may use.
+
+The docstring examples of ``torchcranio`` run as doctests (``--doctest-modules``, configured
+in pyproject); these names are defined for them:
 
 - ``torch``, ``np``, ``torchcranio`` and ``tc`` (the package);
 - ``template`` (= ``tpl``): the synthetic head template at resolution 12 (1 423 vertices), with

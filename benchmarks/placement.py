@@ -204,8 +204,9 @@ def main() -> None:
     torch.set_num_threads(1)
     print("torch threads: 1 (the machine may be loaded: compare times within this run only)")
     if args.n:
-        synthetic(args.n, args.resolution, args.kinds.split(","), args.peer, args.verbose,
-                  args.budget)
+        synthetic(
+            args.n, args.resolution, args.kinds.split(","), args.peer, args.verbose, args.budget
+        )
     if args.real:
         real(args.real, args.resolution)
 

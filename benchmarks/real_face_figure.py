@@ -68,8 +68,10 @@ def main() -> None:
           f"counted; scan → registered surface median {float(e.median()):.2f} mm, "
           f"p95 {float(e.quantile(0.95)):.2f} mm, max {float(e.max()):.2f} mm; template → scan "
           f"p95 {q['template_to_scan_p95']:.2f} mm; {seconds:.1f} s; wrote {path}")  # fmt: skip
-    print(f"share of counted points within 1 mm: {100 * float((e <= 1).double().mean()):.1f} %; "
-          f"within 2 mm: {100 * float((e <= 2).double().mean()):.1f} %")
+    print(
+        f"share of counted points within 1 mm: {100 * float((e <= 1).double().mean()):.1f} %; "
+        f"within 2 mm: {100 * float((e <= 2).double().mean()):.1f} %"
+    )
 
 
 if __name__ == "__main__":

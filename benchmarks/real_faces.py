@@ -173,9 +173,11 @@ def main() -> None:
         print(f"| p90 over pairs | {np.percentile(med, 90):.2f} | {np.percentile(p90, 90):.2f} | |")
         print(f"| worst pair ({worst.replace('-', ' → ')}) | {rows[worst][0]:.2f} | "
               f"{rows[worst][1]:.2f} | |")  # fmt: skip
-        print(f"pairs meeting median ≤ 1.5 mm: {int((med <= 1.5).sum())} / {med.size}; "
-              f"p90 ≤ 3 mm: {int((p90 <= 3).sum())} / {p90.size}; "
-              f"both: {int(((med <= 1.5) & (p90 <= 3)).sum())} / {med.size}")
+        print(
+            f"pairs meeting median ≤ 1.5 mm: {int((med <= 1.5).sum())} / {med.size}; "
+            f"p90 ≤ 3 mm: {int((p90 <= 3).sum())} / {p90.size}; "
+            f"both: {int(((med <= 1.5) & (p90 <= 3)).sum())} / {med.size}"
+        )
 
 
 if __name__ == "__main__":
