@@ -91,7 +91,7 @@ def test_merged_model_seam_gap_files_and_onnx(models, tmp_path):
 
 
 def test_point_to_plane_icp_recovers_a_known_rigid_motion():
-    from torchcranio.building.merge import _axis_angle, point_to_plane_icp
+    from torchcranio.building.ear_alignment import _axis_angle, point_to_plane_icp
     from torchcranio.geometry.normals import vertex_normals
     from torchcranio.synthetic import ear_template
 
@@ -110,7 +110,8 @@ def test_point_to_plane_icp_recovers_a_known_rigid_motion():
 
 
 def test_merge_methods_and_icp_alignment(models):
-    from torchcranio.building.merge import Merger, _axis_angle
+    from torchcranio.building.ear_alignment import _axis_angle
+    from torchcranio.building.merge import Merger
 
     h, head, ear = models
     hm, em = head.mean.detach().double().numpy(), ear.mean.detach().double().numpy()
