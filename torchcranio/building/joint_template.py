@@ -28,7 +28,17 @@ import torch
 from torchcranio.building.ear_alignment import point_to_point_icp
 from torchcranio.errors import MeshError, ParameterError
 
-__all__ = ["JointTemplate", "joint_template", "stitch_loops"]
+__all__ = ["JointTemplate", "joint_template", "stitch_loops", "FOOTPRINT_MARGIN"]
+
+FOOTPRINT_MARGIN = 1.3
+"""The hole is widened to the placed ear's boundary scaled by this about its centroid.
+
+The clearance between the ear's boundary and the seam ring is what a sample's ear and head can
+differ by (after the rigid alignment) before the strip folds: with 1.15, 4 of 40 fresh
+full-size samples (7 055-vertex ear, 3 950-vertex head) and 19 of 40 at 3 383 / 2 528
+vertices folded somewhere on the strip; with 1.3 none did, and the template's own seam band is
+smoother (p95 dihedral 29° → 18° at full size); with 1.4 the long strip triangles fold again.
+"""
 
 
 def _mirror(x: np.ndarray) -> np.ndarray:
@@ -84,75 +94,154 @@ def _turn(o: np.ndarray, p: np.ndarray, q: np.ndarray) -> np.ndarray:
     )
 
 
-def stitch_loops(inner: Any, outer: Any, vertices: Any) -> np.ndarray:
-    """Triangulate the band between two closed vertex loops without folding it.
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True).clip(1e-300)
 
-    Each strip triangle has one edge on a loop and its third vertex on the other. Among
-    those triangulations, dynamic programming over the two loops (Fuchs, Kedem and Uselton
-    1977) finds the one of least total diagonal length whose triangles all turn
-    counter-clockwise when seen in the inner loop's best-fit plane, the plane oriented so that
-    the inner loop turns counter-clockwise (none folds back over either loop). Should no such
-    triangulation exist, it returns the one with the fewest folded triangles. The band starts
-    at the diagonal from ``inner[0]`` to the outer vertex nearest it in polar angle about the
-    inner loop's centroid. A greedy zipper (advance whichever loop gives the shorter next
-    diagonal) cannot promise this: between loops of different density and shape it runs out of
-    step and folds the strip.
+
+def _bend(n1: np.ndarray, n2: np.ndarray) -> np.ndarray:
+    """Bending cost of the edge between faces of unit normals n1, n2: 1 − cos θ, folds extra.
+
+    A fold (θ > 90°) costs more than any bending of a band without one.
+    """
+    cos = (n1 * n2).sum(-1)
+    return 1.0 - cos + _FOLD * (cos < 0)
+
+
+_FOLD = 1e3
+
+
+def _loop_start(a: np.ndarray, h: np.ndarray, pos: np.ndarray) -> int:
+    """The outer vertex nearest ``a[0]`` in polar angle about the inner loop's centroid.
+
+    Angles are measured in the inner loop's best-fit plane.
+    """
+    c = pos[a].mean(0)
+    _, _, vt = np.linalg.svd(pos[a] - c)
+    a2, h2 = (np.c_[(pos[x] - c) @ vt[0], (pos[x] - c) @ vt[1]] for x in (a, h))
+    turn = np.sign(_turn(np.zeros(2), a2, np.roll(a2, -1, 0)).sum())
+    angle = np.arctan2(turn * h2[:, 1], h2[:, 0]) - np.arctan2(turn * a2[0, 1], a2[0, 0])
+    return int(np.argmin(np.abs(np.angle(np.exp(1j * angle)))))
+
+
+def _edge_normals(loop: np.ndarray, faces: np.ndarray, fn: np.ndarray, reverse: bool) -> Any:
+    """(N, 3) normal of the existing face on each edge ``loop[k] → loop[k+1]`` (or reversed)."""
+    owner = {}
+    for k, (x, y, z) in enumerate(faces.tolist()):
+        owner[(x, y)] = owner[(y, z)] = owner[(z, x)] = k
+    nxt = np.roll(loop, -1)
+    pairs = zip(nxt.tolist(), loop.tolist()) if reverse else zip(loop.tolist(), nxt.tolist())
+    try:
+        return fn[[owner[e] for e in pairs]]
+    except KeyError as err:
+        raise MeshError(f"loops: the edge {err.args[0]} is on no face of `faces`") from None
+
+
+def _best_band(costs: dict[str, np.ndarray], na: int, nh: int) -> tuple[int, list[int]]:
+    """Cheapest monotone path of a-steps (0) and h-steps (1) from (0, 0) to (na, nh).
+
+    ``costs["own_a"]`` (na, nh + 1) and ``costs["own_h"]`` (na + 1, nh): each triangle's own
+    cost; ``costs[f"{p}{q}"]``: the bending across the diagonal between a triangle of kind p
+    and the next of kind q; ``costs["close"]`` (2, 2): between the last and the first. Returns
+    the cost and the steps.
+    """
+    inf = float("inf")
+    own = (costs["own_a"], costs["own_h"])
+    best: tuple[float, list[int]] = (inf, [])
+    for first in (0, 1):
+        total = np.full((2, na + 1, nh + 1), inf)
+        came = np.zeros((2, na + 1, nh + 1), np.int8)
+        total[first, 1 - first, first] = own[first][0, 0]
+        # Arriving at (i, j) by an a-step (last triangle A[i-1, j]) or an h-step (H[i, j-1]).
+        for i in range(na + 1):
+            for j in range(nh + 1):
+                if i and (i, j, first) != (1, 0, 0):
+                    x0 = total[0, i - 1, j] + own[0][i - 1, j] + costs["aa"][i - 1, j]
+                    x1 = total[1, i - 1, j] + own[0][i - 1, j] + costs["ha"][i - 1, j]
+                    total[0, i, j], came[0, i, j] = (x0, 0) if x0 <= x1 else (x1, 1)
+                if j and (i, j, first) != (0, 1, 1):
+                    x0 = total[0, i, j - 1] + own[1][i, j - 1] + costs["ah"][i, j - 1]
+                    x1 = total[1, i, j - 1] + own[1][i, j - 1] + costs["hh"][i, j - 1]
+                    total[1, i, j], came[1, i, j] = (x0, 0) if x0 <= x1 else (x1, 1)
+        for last in (0, 1):
+            cost = float(total[last, na, nh] + costs["close"][last, first])
+            if cost < best[0]:
+                steps, i, j, d = [], na, nh, last
+                while (i, j) != (0, 0):
+                    steps.append(d)
+                    d, i, j = int(came[d, i, j]), i - (d == 0), j - (d == 1)
+                best = (cost, steps[::-1])
+    return best
+
+
+def stitch_loops(
+    inner: Any, outer: Any, vertices: Any, faces: Any, *, length_weight: float = 0.05
+) -> np.ndarray:
+    """Triangulate the band between two closed vertex loops, bending it as little as possible.
+
+    Each strip triangle has one edge on a loop and its third vertex on the other (a band
+    triangulation). Among those, dynamic programming over the two loops (Fuchs, Kedem and
+    Uselton 1977) finds the one of least total bending ``Σ (1 − cos θ)`` over the strip's
+    edges (θ the dihedral angle: against the existing faces on the loops, and between
+    neighbouring strip triangles), plus ``length_weight`` times each diagonal's length over
+    the mean loop-to-loop distance; a fold (θ > 90°) costs more than any band without one.
+    The band starts at the diagonal from ``inner[0]`` to the outer vertex nearest it in polar
+    angle. A greedy zipper (advance whichever loop gives the shorter next diagonal) cannot
+    promise this: between loops of different density and shape it runs out of step and folds
+    the strip back over the inner loop.
 
     Args:
-        inner: (Na,) vertex ids of the inner loop (e.g. the ear's boundary, following its faces).
-        outer: (Nh,) vertex ids of the outer loop, running the same way round as ``inner``.
+        inner: (Na,) vertex ids of the inner loop, following the directed edges of its faces.
+        outer: (Nh,) vertex ids of the outer loop, running the same way round as ``inner``
+            (its faces hold the reversed edges ``outer[k+1] → outer[k]``).
         vertices: (V, 3) vertex positions.
+        faces: (F, 3) the existing faces along both loops, consistently wound.
+        length_weight: weight of the diagonals' length against the bending.
 
     Returns:
-        (Na + Nh, 3) int64 triangles ``(a_i, h_j, a_i+1)`` and ``(a_i, h_j, h_j+1)``: wound like
-        faces that hold the directed edges ``a_i → a_i+1`` and ``h_j+1 → h_j``.
+        (Na + Nh, 3) int64 triangles ``(a_i, h_j, a_i+1)`` and ``(a_i, h_j, h_j+1)``, wound
+        like ``faces``.
 
     Raises:
-        MeshError: a loop has fewer than 3 vertices.
+        MeshError: a loop has fewer than 3 vertices, or a loop edge is on no face.
     """
     a = np.asarray(inner, np.int64)
     h = np.asarray(outer, np.int64)
     pos = np.asarray(torch.as_tensor(vertices).double())
+    f = np.asarray(torch.as_tensor(faces).long())
     if len(a) < 3 or len(h) < 3:
         raise MeshError(f"loops: expected at least 3 vertices each, got {len(a)} and {len(h)}")
-    c = pos[a].mean(0)
-    _, _, vt = np.linalg.svd(pos[a] - c)
-    a2, h2 = (np.c_[(pos[x] - c) @ vt[0], (pos[x] - c) @ vt[1]] for x in (a, h))
-    if _turn(np.zeros(2), a2, np.roll(a2, -1, 0)).sum() < 0:
-        a2, h2 = a2 * [1.0, -1.0], h2 * [1.0, -1.0]
-    start = np.angle(np.exp(1j * (np.arctan2(h2[:, 1], h2[:, 0]) - np.arctan2(*a2[0, ::-1]))))
-    j0 = int(np.argmin(np.abs(start)))
-    h, h2 = np.roll(h, -j0), np.roll(h2, -j0, 0)
+    h = np.roll(h, -_loop_start(a, h, pos))
     na, nh = len(a), len(h)
-    ia, ih = np.arange(na + 1) % na, np.arange(nh + 1) % nh
-    # Step (i, j) → (i + 1, j): triangle (a_i, h_j, a_i+1); (i, j) → (i, j + 1): (a_i, h_j, h_j+1).
-    ok_a = _turn(a2[ia[:-1], None], h2[None, ih], a2[ia[1:], None]) > 0  # (Na, Nh + 1)
-    ok_h = _turn(a2[ia, None], h2[None, ih[:-1]], h2[None, ih[1:]]) > 0  # (Na + 1, Nh)
-    pa, ph = pos[a[ia]], pos[h[ih]]
-    diag_a = np.linalg.norm(pa[1:, None] - ph[None], axis=-1)
-    diag_h = np.linalg.norm(pa[:, None] - ph[None, 1:], axis=-1)
-    # A folded triangle costs more than any band of unfolded ones.
-    fold = 1.0 + diag_a.sum() + diag_h.sum()
-    cost_a, cost_h = diag_a + fold * ~ok_a, diag_h + fold * ~ok_h
-    total = np.full((na + 1, nh + 1), np.inf)
-    total[0, 0] = 0.0
-    from_a = np.zeros((na + 1, nh + 1), bool)
-    for i in range(na + 1):
-        for j in range(nh + 1):
-            if i:
-                total[i, j], from_a[i, j] = total[i - 1, j] + cost_a[i - 1, j], True
-            if j and total[i, j - 1] + cost_h[i, j - 1] < total[i, j]:
-                total[i, j], from_a[i, j] = total[i, j - 1] + cost_h[i, j - 1], False
-    tris = []
-    i, j = na, nh
-    while i or j:
-        if from_a[i, j]:
-            tris.append((a[ia[i - 1]], h[ih[j]], a[ia[i]]))
-            i -= 1
+    fn = _unit(np.cross(pos[f[:, 1]] - pos[f[:, 0]], pos[f[:, 2]] - pos[f[:, 0]]))
+    ea, eh = _edge_normals(a, f, fn, False), _edge_normals(h, f, fn, True)
+    pa, ph = pos[a[np.arange(na + 1) % na]], pos[h[np.arange(nh + 1) % nh]]
+    # A[i, j] = (a_i, h_j, a_i+1), (Na, Nh + 1); H[i, j] = (a_i, h_j, h_j+1), (Na + 1, Nh).
+    nA = _unit(np.cross(ph[None] - pa[:-1, None], pa[1:, None] - pa[:-1, None]))
+    nH = _unit(np.cross(ph[None, :-1] - pa[:, None], ph[None, 1:] - pa[:, None]))
+    dA = np.linalg.norm(pa[1:, None] - ph[None], axis=-1)
+    dH = np.linalg.norm(pa[:, None] - ph[None, 1:], axis=-1)
+    w = float(length_weight) / np.mean(np.r_[dA.min(1), dH.min(0)])
+    big = np.full((na + 1, nh + 1), _FOLD * 10.0)
+    costs = {"aa": big.copy(), "ha": big.copy(), "ah": big.copy(), "hh": big.copy()}
+    # Bending across the diagonal (a_i, h_j) between the previous triangle and the next.
+    costs["aa"][1:na] = _bend(nA[:-1], nA[1:])
+    costs["ha"][:na, 1:] = _bend(nH[:na], nA[:, 1:])
+    costs["ah"][1:, :nh] = _bend(nA[:, :nh], nH[1:])
+    costs["hh"][:, 1:nh] = _bend(nH[:, :-1], nH[:, 1:])
+    costs["own_a"] = _bend(ea[:, None], nA) + w * dA
+    costs["own_h"] = _bend(eh[None], nH) + w * dH
+    firsts, lasts = (nA[0, 0], nH[0, 0]), (nA[na - 1, nh], nH[na, nh - 1])
+    costs["close"] = np.array([[_bend(x, y) for y in firsts] for x in lasts])
+    _, steps = _best_band(costs, na, nh)
+    tris, i, j = [], 0, 0
+    for step in steps:
+        if step == 0:
+            tris.append((a[i % na], h[j % nh], a[(i + 1) % na]))
+            i += 1
         else:
-            tris.append((a[ia[i]], h[ih[j - 1]], h[ih[j]]))
-            j -= 1
-    return np.array(tris[::-1], np.int64)
+            tris.append((a[i % na], h[j % nh], h[(j + 1) % nh]))
+            j += 1
+    return np.array(tris, np.int64)
 
 
 def _cut(
@@ -274,7 +363,7 @@ def joint_template(
     placed_r = s * ev @ R.T + t
     # Widen the hole to the placed ear's footprint (plus a margin), so that the stitching
     # strip runs outwards from the ear's boundary everywhere instead of folding back.
-    inside = _footprint(hv, placed_r[ear_loop], margin=1.15)
+    inside = _footprint(hv, placed_r[ear_loop], margin=FOOTPRINT_MARGIN)
     reg_r = np.union1d(reg_r, np.setdiff1d(inside, sym[inside]))
     keep_faces, kept, new_index, ring_r = _cut(hf, reg_r, sym)
     placed_l = _mirror(placed_r)
@@ -287,7 +376,7 @@ def joint_template(
     h = [int(new_index[v]) for v in ring_r][::-1]
     kf = new_index[keep_faces]
     ef_r = ef + nh
-    strip_r = stitch_loops(a, h, pos)
+    strip_r = stitch_loops(a, h, pos, np.concatenate([kf, ef_r]))
     # Left side: the mirror image (reversed winding) through the vertex symmetry.
     jsym = np.empty(len(pos), np.int64)
     jsym[:nh] = new_index[sym[kept]]
