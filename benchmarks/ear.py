@@ -32,6 +32,7 @@ import argparse
 import os
 import time
 
+import numpy as np
 import torch
 
 import torchcranio
@@ -94,7 +95,7 @@ def model_quality(model, held_out: torch.Tensor, ms: list[int]) -> dict[str, lis
     }
 
 
-def merge_benchmark(ear_model, head_resolution: int, edit_rings: int = 4) -> None:
+def merge_benchmark(ear_model, head_resolution: int, edit_rings: int = 2) -> None:
     """The merge of §6.2 on a synthetic head model: seam gap, smoothness, ear change."""
     from torchcranio.synthetic import head_template, population
 
@@ -123,6 +124,33 @@ def merge_benchmark(ear_model, head_resolution: int, edit_rings: int = 4) -> Non
         f"fairing only: {r.rigid_dihedral_deg:.1f}°; plain head, all edges: "
         f"{r.head_dihedral_deg:.1f}°); generalisation to fresh merged samples "
         f"{r.generalisation_mm:.4f} mm vs training {r.training_mm:.4f} mm"
+    )
+    print(f"seam-band dihedral p50 / p95 / p99 {_q(r.seam_dihedral_percentiles)}° (head's own "
+          f"{_q(r.head_dihedral_percentiles)}°); {_template_band(head, ear_model, h)}")  # fmt: skip
+
+
+def _q(values) -> str:
+    return " / ".join(f"{v:.1f}" for v in values)
+
+
+def _template_band(head, ear_model, h) -> str:
+    """The joint template's own seam band: dihedral percentiles and folded strip triangles."""
+    from torchcranio.building.merge import Merger, dihedral_angles, joint_template
+
+    hm = head.mean.detach().double().numpy()
+    em = ear_model.mean.detach().double().numpy()
+    hf, hs = head.triangles.numpy(), head.sym.numpy()
+    j = joint_template(hm, hf, hs, h.regions["ear_r"], em, ear_model.triangles)
+    x, f = j.vertices.numpy(), j.triangles.numpy()
+    ang, edges = dihedral_angles(x, f)
+    ring = Merger(j, hm, em, hf, hs).ring_distance
+    band = ang[(ring[edges] <= 2).all(1)]
+    # A strip triangle folds back over the ear when it meets an ear face at more than 90°.
+    ear = set(j.ear_ids["right"].tolist()) | set(j.ear_ids["left"].tolist())
+    loop = np.isin(edges, list(ear)).all(1) & (ring[edges] == 1).all(1)
+    return (
+        f"joint template seam band p50 / p95 / max {_q(np.percentile(band, (50, 95, 100)))}°, "
+        f"{int((ang[loop] > 90).sum())} of {int(loop.sum())} ear-boundary edges folded (> 90°)"
     )
 
 

@@ -143,3 +143,81 @@ def test_merge_methods_and_icp_alignment(models):
     g_t = np.array([2.0, -1.0, 3.0])
     moved, _ = icp.place(em[None], (hm @ G.T + g_t)[None])
     np.testing.assert_allclose(moved[0], parts[0] @ G.T + g_t, atol=1e-6)
+
+
+def _strip_and_band_angles(x, joint, ring):
+    """Dihedral angles (degrees, trimesh) at the strip's edges and on the seam band."""
+    f = joint.triangles.numpy()
+    m = trimesh.Trimesh(x, f, process=False)
+    ang = np.rad2deg(m.face_adjacency_angles)
+    nh = joint.head_ids.numel()
+    strip = (f < nh).any(1) & (f >= nh).any(1)  # a head vertex and an ear vertex
+    at_strip = strip[m.face_adjacency].any(1)
+    band = (ring[m.face_adjacency_edges] <= 2).all(1)
+    return ang[at_strip], ang[band]
+
+
+def test_stitching_strip_does_not_fold_between_loops_of_different_density():
+    # A 1 531-vertex ear on a 3 950-vertex head: 146 boundary vertices against a 61-vertex
+    # ring, where a greedy zipper folded the strip back over the ear (p95 on the band 170°).
+    from torchcranio.building.merge import Merger
+    from torchcranio.synthetic import ear_template
+
+    h, e = head_template(20), ear_template(1.2)
+    j = joint_template(h.vertices, h.triangles, h.sym, h.regions["ear_r"], e.vertices, e.triangles)
+    hv, hf = h.vertices.double().numpy(), h.triangles.numpy()
+    ring = Merger(j, hv, e.vertices.double().numpy(), hf, h.sym.numpy()).ring_distance
+    strip, band = _strip_and_band_angles(j.vertices.numpy(), j, ring)
+    head = np.rad2deg(trimesh.Trimesh(hv, hf, process=False).face_adjacency_angles)
+    # Per side: the loop's edges, the ring's and one diagonal a strip triangle.
+    assert len(strip) == 2 * 2 * (len(j.ear_loop) + j.seam_ids["right"].numel())
+    assert strip.max() < 90.0  # no strip triangle folds against its neighbours
+    assert np.percentile(band, 95) <= np.percentile(head, 95)
+    m = trimesh.Trimesh(j.vertices.numpy(), j.triangles.numpy(), process=False)
+    assert m.is_winding_consistent
+    assert m.euler_number == trimesh.Trimesh(hv, hf, process=False).euler_number
+
+
+def test_merge_on_a_finer_head_closes_the_seam_and_smooths_the_band(models):
+    from torchcranio.building.merge import Merger
+
+    _, _, ear = models
+    h = head_template(20)
+    heads = population(8, seed=4, resolution=20)
+    base = build_model(heads.vertices, h.triangles, n_components=3)
+    head = LinearModel(base.mean, base.components, base.stddev, triangles=h.triangles,
+                       sym=h.sym, dtype=torch.float64)  # fmt: skip
+    hm, em = head.mean.detach().double().numpy(), ear.mean.detach().double().numpy()
+    hf, hs = h.triangles.numpy(), h.sym.numpy()
+    j = joint_template(hm, hf, hs, h.regions["ear_r"], em, ear.triangles)
+    merger = Merger(j, hm, em, hf, hs)
+    g = torch.Generator().manual_seed(7)
+    with torch.no_grad():
+        hx = head(torch.randn(8, 3, generator=g, dtype=torch.float64)).numpy()
+        ex = ear(torch.randn(8, 4, generator=g, dtype=torch.float64)).numpy()
+    out = merger.merge(hx, ex)
+    ring = merger.ring_distance
+    assert out["gap"].max() <= 0.05 < out["rigid_gap"].max()
+    far = np.concatenate([j.ear_ids["right"].numpy(), j.ear_ids["left"].numpy()])
+    far = far[ring[far] > 2]
+    assert np.linalg.norm(out["merged"][:, far] - out["rigid"][:, far], axis=-1).max() <= 0.2
+    # Where a sample's ear boundary reaches past the head's ring, the rigid alignment already
+    # folds the strip; the edit and the fairing smooth the band and unfold most of it.
+    merged = [_strip_and_band_angles(x, j, ring) for x in out["merged"]]
+    rigid = [_strip_and_band_angles(x, j, ring) for x in out["rigid"]]
+    folds = [sum(int((s > 90).sum()) for s, _ in a) for a in (merged, rigid)]
+    p95 = [np.percentile(np.concatenate([b for _, b in a]), 95) for a in (merged, rigid)]
+    assert folds[0] <= 0.5 * folds[1] and p95[0] < p95[1]
+
+
+def test_point_to_point_icp_recovers_a_known_rigid_motion():
+    from torchcranio.building.ear_alignment import _axis_angle, point_to_point_icp
+
+    rng = np.random.default_rng(3)
+    dst = rng.uniform(-20.0, 20.0, (400, 3))
+    R_true = _axis_angle(np.array([[0.03, 0.05, -0.02]]))[0]
+    t_true = np.array([0.4, -0.3, 0.2])
+    src = (dst - t_true) @ R_true  # R_true @ src + t_true = dst, point for point
+    R, t = point_to_point_icp(src, dst, trim=1.0, n_iter=60)
+    np.testing.assert_allclose(R, R_true, atol=1e-9)
+    np.testing.assert_allclose(t, t_true, atol=1e-9)
