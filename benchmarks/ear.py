@@ -410,6 +410,9 @@ def main() -> None:
     ap.add_argument("--speed-only", action="store_true", help="only the per-step speed")
     ap.add_argument("--image", default=None, help="PNG of the merge comparison")
     ap.add_argument("--picture-only", action="store_true", help="only the merge picture")
+    ap.add_argument(
+        "--merge-bootstrapped", action="store_true", help="only the merge of the bootstrapped model"
+    )
     args = ap.parse_args()
     if args.quick:
         c = ear_collection(args.seed, n_train=120, n_test=40, n_pairs=10, spacing=1.2)
@@ -430,6 +433,12 @@ def main() -> None:
         from torchcranio.building.ear import initial_ear_model
 
         merge_picture(initial_ear_model(c.meshes, c.triangles, ids), head_res, args.image)
+        return
+    if args.merge_bootstrapped:
+        boot = torchcranio.build_ear_model(
+            c.meshes, c.train_landmarks_2d, c.triangles, ids, max_rounds=args.rounds
+        )
+        merge_benchmark(boot.model, head_res)
         return
     speed_benchmark(c)
     if args.speed_only:

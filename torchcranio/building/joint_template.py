@@ -10,11 +10,12 @@ watertight where the head was, consistently wound and exactly symmetric (the lef
 the right).
 
 The strip joins two loops of very different density (at full size 319 ear boundary vertices
-against a 61-vertex head ring). It is the triangulation between them, of the band type (each
-triangle has one edge on a loop and its third vertex on the other) and shortest in total
-diagonal length, found by dynamic programming over the two loops (Fuchs, Kedem and Uselton
-1977) among the triangulations that never fold: seen in the ear's plane, every strip triangle
-turns the same way as the ear's faces.
+against a 66-vertex head ring). It is the band triangulation between them (each triangle has one
+edge on a loop and its third vertex on the other) that bends least against the ear's and the
+head's faces and across its own diagonals, found by dynamic programming over the two loops
+(:func:`stitch_loops`). A greedy zipper, which advances whichever loop gives the shorter next
+diagonal, runs out of step between such loops: at full size it folded two thirds of the strip
+back over the ear (dihedral angles of 150-176° along the ear's boundary).
 """
 
 from __future__ import annotations

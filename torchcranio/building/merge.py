@@ -1,9 +1,9 @@
 """Merging an ear model into a head model (thesis §6.2), as one linear model.
 
 1. **Joint template** (§6.2.1, :mod:`torchcranio.building.joint_template`): the head's ear
-   regions cut out, the ear mean placed on each hole and stitched to it by a strip that never
-   folds; the hole's loop is the ring of seam vertices shared by the ear part and the head part
-   (eq. 6.6).
+   regions cut out, the ear mean placed on each hole and stitched to it by the strip of
+   triangles that bends least; the hole's loop is the ring of seam vertices shared by the ear
+   part and the head part (eq. 6.6).
 2. **Per sample** (§6.2.2-6.2.3, :mod:`torchcranio.building.seam_editing`): rigid alignment of
    the ear (closed-form fit of the seam ring, or trimmed point-to-plane ICP,
    :mod:`torchcranio.building.ear_alignment`), then seam editing, eq. 6.7, and implicit fairing
