@@ -221,3 +221,27 @@ def test_point_to_point_icp_recovers_a_known_rigid_motion():
     R, t = point_to_point_icp(src, dst, trim=1.0, n_iter=60)
     np.testing.assert_allclose(R, R_true, atol=1e-9)
     np.testing.assert_allclose(t, t_true, atol=1e-9)
+
+
+def test_stitch_loops_triangulates_a_flat_annulus_without_folding():
+    from torchcranio.building.joint_template import stitch_loops
+
+    # A fan inside the inner loop (17 vertices) and a ring of faces outside the outer one (6):
+    # the band between them is flat, so every strip triangle faces +z like its neighbours.
+    na, nh = 17, 6
+    ang_a = 2 * np.pi * np.arange(na) / na
+    ang_h = 2 * np.pi * (np.arange(nh) + 0.3) / nh
+    pts = np.r_[[[0.0, 0.0, 0.0]], np.c_[10 * np.cos(ang_a), 10 * np.sin(ang_a), 0 * ang_a],
+                np.c_[25 * np.cos(ang_h), 25 * np.sin(ang_h), 0 * ang_h],
+                np.c_[40 * np.cos(ang_h), 40 * np.sin(ang_h), 0 * ang_h]]  # fmt: skip
+    a, h, o = 1 + np.arange(na), 1 + na + np.arange(nh), 1 + na + nh + np.arange(nh)
+    fan = np.c_[np.zeros(na, np.int64), a, np.roll(a, -1)]
+    ring = np.r_[np.c_[np.roll(h, -1), h, o], np.c_[np.roll(h, -1), o, np.roll(o, -1)]]
+    tris = stitch_loops(a, h, pts, np.r_[fan, ring])
+    assert tris.shape == (na + nh, 3)
+    normals = np.cross(pts[tris[:, 1]] - pts[tris[:, 0]], pts[tris[:, 2]] - pts[tris[:, 0]])
+    assert (normals[:, 2] > 0).all()
+    whole = trimesh.Trimesh(pts, np.r_[fan, ring, tris], process=False)
+    assert whole.is_winding_consistent and whole.euler_number == 1  # a disc, no overlap
+    # Flat and without overlaps: the areas add up to the outer hexagon's, exactly.
+    np.testing.assert_allclose(whole.area, 1.5 * np.sqrt(3.0) * 40.0**2, rtol=1e-12)

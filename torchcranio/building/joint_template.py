@@ -99,16 +99,13 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True).clip(1e-300)
 
 
-def _bend(n1: np.ndarray, n2: np.ndarray) -> np.ndarray:
-    """Bending cost of the edge between faces of unit normals n1, n2: 1 − cos θ, folds extra.
+def _bend(n1: np.ndarray, n2: np.ndarray, fold: float) -> np.ndarray:
+    """Bending cost of the edge between faces of unit normals n1, n2: 1 − cos θ, + ``fold``.
 
-    A fold (θ > 90°) costs more than any bending of a band without one.
+    ``fold`` is added where the faces fold (θ > 90°).
     """
     cos = (n1 * n2).sum(-1)
-    return 1.0 - cos + _FOLD * (cos < 0)
-
-
-_FOLD = 1e3
+    return 1.0 - cos + fold * (cos < 0)
 
 
 def _loop_start(a: np.ndarray, h: np.ndarray, pos: np.ndarray) -> int:
@@ -137,7 +134,7 @@ def _edge_normals(loop: np.ndarray, faces: np.ndarray, fn: np.ndarray, reverse: 
         raise MeshError(f"loops: the edge {err.args[0]} is on no face of `faces`") from None
 
 
-def _best_band(costs: dict[str, np.ndarray], na: int, nh: int) -> tuple[int, list[int]]:
+def _best_band(costs: dict[str, np.ndarray], na: int, nh: int) -> tuple[float, list[int]]:
     """Cheapest monotone path of a-steps (0) and h-steps (1) from (0, 0) to (na, nh).
 
     ``costs["own_a"]`` (na, nh + 1) and ``costs["own_h"]`` (na + 1, nh): each triangle's own
@@ -222,17 +219,20 @@ def stitch_loops(
     dA = np.linalg.norm(pa[1:, None] - ph[None], axis=-1)
     dH = np.linalg.norm(pa[:, None] - ph[None, 1:], axis=-1)
     w = float(length_weight) / np.mean(np.r_[dA.min(1), dH.min(0)])
-    big = np.full((na + 1, nh + 1), _FOLD * 10.0)
-    costs = {"aa": big.copy(), "ha": big.copy(), "ah": big.copy(), "hh": big.copy()}
+    # A fold costs more than the whole band's bending and length could without one: each of
+    # its 2 (Na + Nh) edges bends by at most 1, and there are Na + Nh diagonals.
+    fold = 1.0 + (na + nh) * (2.0 + w * max(dA.max(), dH.max()))
+    never = np.full((na + 1, nh + 1), np.inf)  # transitions from states no path reaches
+    costs = {"aa": never.copy(), "ha": never.copy(), "ah": never.copy(), "hh": never.copy()}
     # Bending across the diagonal (a_i, h_j) between the previous triangle and the next.
-    costs["aa"][1:na] = _bend(nA[:-1], nA[1:])
-    costs["ha"][:na, 1:] = _bend(nH[:na], nA[:, 1:])
-    costs["ah"][1:, :nh] = _bend(nA[:, :nh], nH[1:])
-    costs["hh"][:, 1:nh] = _bend(nH[:, :-1], nH[:, 1:])
-    costs["own_a"] = _bend(ea[:, None], nA) + w * dA
-    costs["own_h"] = _bend(eh[None], nH) + w * dH
+    costs["aa"][1:na] = _bend(nA[:-1], nA[1:], fold)
+    costs["ha"][:na, 1:] = _bend(nH[:na], nA[:, 1:], fold)
+    costs["ah"][1:, :nh] = _bend(nA[:, :nh], nH[1:], fold)
+    costs["hh"][:, 1:nh] = _bend(nH[:, :-1], nH[:, 1:], fold)
+    costs["own_a"] = _bend(ea[:, None], nA, fold) + w * dA
+    costs["own_h"] = _bend(eh[None], nH, fold) + w * dH
     firsts, lasts = (nA[0, 0], nH[0, 0]), (nA[na - 1, nh], nH[na, nh - 1])
-    costs["close"] = np.array([[_bend(x, y) for y in firsts] for x in lasts])
+    costs["close"] = np.array([[_bend(x, y, fold) for y in firsts] for x in lasts])
     _, steps = _best_band(costs, na, nh)
     tris, i, j = [], 0, 0
     for step in steps:
