@@ -11,13 +11,21 @@ each scanned whole and face-only (``synthetic.scan(..., partial="face")``), then
 uniformly random rotation (scipy's ``Rotation.random``) and shifted by up to 200 mm. The
 template is ``head_template(resolution)``.
 
-Per scan:
-- landmark error: the template's landmarks mapped through the placement against the scan's true
-  landmarks (mean over all of them, the cranium's included for a face-only scan); success below
-  5 mm. It includes the subject's shape difference from the template, which no similarity
-  removes: the "oracle" column is the same error for the best similarity from the true landmarks.
+Per scan (all errors are the mean over the template's landmarks, millimetres):
+- landmark error (the issue's literal criterion, success below 5 mm): the template's landmarks
+  mapped through the placement against the scan's true landmarks (the cranium's included for a
+  face-only scan). It includes the subject's shape difference from the template, which no
+  similarity removes: the "oracle" column is the same error for the best similarity from the
+  true landmarks, and even that is below 5 mm for only about 90-94 % of the subjects.
 - pose error: the template's landmarks mapped through the placement against the same landmarks
-  mapped through that oracle similarity (the pose alone); success below 5 mm.
+  mapped through that oracle similarity; success below 5 mm. A surface fit has another optimum
+  than the landmark fit: point-to-point or point-to-plane ICP converged from the oracle pose
+  itself lies more than 5 mm from it for a third of the subjects.
+- placement success (the criterion for a placement, "same optimum as from the true pose"): the
+  placement against the placement's own final refinement (trimmed similarity ICP, the same
+  steps) started from the oracle similarity, below 5 mm. This is what a landmark-free search can
+  reach: it found the optimum of its surface fit that lies at the true pose, and not a flipped,
+  turned or shrunken one. The "gross" column counts rotations more than 15° off the oracle.
 
 Peer: plain similarity CPD from the identity (``cpd.rigid(template, scan, scale=True)`` on 1000
 points each, what ``register`` did without landmarks before), timed in the same run on the first
@@ -47,7 +55,7 @@ from torchcranio.registration.placement import place
 from torchcranio.synthetic import head_template, population
 from torchcranio.synthetic.scan import scan
 
-FRESH = 90_210  # seeds from here on are used by no test
+FRESH = 90_210  # seeds from here on are used by no test (the report set; --first-seed changes it)
 REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"
 
 
@@ -67,13 +75,13 @@ def _peer(tpl: torch.Tensor, x: torch.Tensor, seed: int):
     return res.R.double(), res.s.double(), res.t.double()
 
 
-def _refined_oracle(v, x, R0, s0, t0):
+def _refined_oracle(v, x, R0, s0, t0, steps):
     """Run the placement's own final refinement (trimmed ICP) from the oracle similarity.
 
     This is the pose the search should find, with the subject's shape difference left in.
     """
     tree = cKDTree(v.numpy())
-    R, s, t = placement._icp(tree, v, x, R0.double(), float(s0), t0.double(), 40, keep=0.9)
+    R, s, t = placement._icp(tree, v, x, R0.double(), float(s0), t0.double(), steps, keep=0.9)
     return R, s, t
 
 
@@ -105,9 +113,11 @@ def synthetic(
     names = list(tpl.landmarks)
     ids = torch.tensor([tpl.landmarks[k] for k in names])
     pop = population(n, seed=FRESH, resolution=resolution)
-    print(f"template: {tpl.n_vertices} vertices; {n} fresh subjects (ages 1-90), each kind")
+    print(f"template: {tpl.n_vertices} vertices; {n} fresh subjects (ages 1-90, seeds {FRESH}-"
+          f"{FRESH + n - 1}), each kind")
     print(
-        "| scans | method | landmark < 5 mm | pose < 5 mm | same basin as the oracle (< 5 mm) "
+        "| scans | method | landmark < 5 mm | pose < 5 mm | placement success: same optimum as "
+        "from the oracle (< 5 mm) "
         "| gross (rotation > 15°) | landmark error median / p95 (mm) | oracle landmark error "
         "median (mm) | pose error median / p95 (mm) | s / scan |"
     )
@@ -132,7 +142,7 @@ def synthetic(
             R0, s0, t0 = procrustes(v[ids], true, scale=True)
             best = s0 * v[ids] @ R0.T + t0
             oracle.append(float((best - true).norm(dim=1).mean()))
-            Rr, sr, tr = _refined_oracle(v, x, R0, s0, t0)
+            Rr, sr, tr = _refined_oracle(v, x, R0, s0, t0, 4 * 40)  # place()'s final ICP
             refined = sr * v[ids] @ Rr.T + tr
             for method in rec if i < peer else ["placement"]:
                 t_start = time.perf_counter()
@@ -200,7 +210,10 @@ def main() -> None:
     ap.add_argument("--peer", type=int, default=50, help="scans of each kind the peer runs on")
     ap.add_argument("--verbose", action="store_true", help="one line per scan")
     ap.add_argument("--budget", type=float, default=float("inf"), help="seconds per kind")
+    ap.add_argument("--first-seed", type=int, default=FRESH, help="first subject's seed")
     args = ap.parse_args()
+    global FRESH
+    FRESH = args.first_seed
     torch.set_num_threads(1)
     print("torch threads: 1 (the machine may be loaded: compare times within this run only)")
     if args.n:

@@ -464,5 +464,5 @@ def place(
             if best is None or score < best[0]:
                 best = (score, R1, s1, t1)
     _, R, s, t = best
-    R, s, t = _icp(tree, tpl, x_f, R, s, t, final_steps, keep=0.9)
+    R, s, t = _icp(tree, tpl, x_f, R, s, t, 4 * final_steps, keep=0.9)
     return Placement(R, torch.tensor(s, dtype=torch.float64), t, _score(tree, x_f, R, s, t, cap))
