@@ -42,12 +42,15 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, default=12)
     ap.add_argument("--method", default="cpd_lb")
     ap.add_argument("--first-seed", type=int, default=500)
+    ap.add_argument("--fills", default="template,model,none", help="fills to run")
+    ap.add_argument("--no-full", action="store_true", help="skip the full-head landmark runs")
     args = ap.parse_args()
     train = population(60, seed=90_000, resolution=args.resolution)
     tpl = train.template
     model = build_model(train.vertices, triangles=tpl.triangles, dtype=torch.float64)
     face = region_mask(tpl, FACE)
-    rows: dict[str, list] = {k: [] for k in ("template", "model", None)}
+    fills = [None if f == "none" else f for f in args.fills.split(",")]
+    rows: dict[str | None, list] = {k: [] for k in fills}
     s2t, held, given, secs = [], [], [], []
     for k in range(args.subjects):
         seed = args.first_seed + k
@@ -68,6 +71,8 @@ def main() -> None:
                 e = two_sided_error(sc.vertices, res.vertices, tpl.triangles, sc.triangles,
                                     res.observed & face)  # fmt: skip
                 s2t.append(e["scan_to_template"]["p95"])
+        if args.no_full:
+            continue
         full = scan(pop.vertices[0], seed=seed, template=tpl, atlas_size=0)
         names = list(FACE_LANDMARKS)
         ids = torch.tensor([tpl.landmarks[n] for n in names])
@@ -90,14 +95,17 @@ def main() -> None:
               f"per subject median {np.median(worst):.1f} max {worst.max():.1f}; within 5 %: "
               f"{(worst <= 5).mean():.0%}, within 10 %: {(worst <= 10).mean():.0%}; QC passed "
               f"{np.mean([p for _, p in r]):.0%}")  # fmt: skip
-    print(
-        f"face regions, scan → surface p95 (fill=template): median {np.median(s2t):.2f} mm, "
-        f"max {np.max(s2t):.2f} mm"
-    )
-    print(
-        f"full heads, 5 landmarks given: given residual max {np.max(given):.3f} mm; held-out "
-        f"landmarks median per subject: median {np.median(held):.2f} mm, max {np.max(held):.2f}"
-    )
+    if s2t:
+        print(
+            f"face regions, scan → surface p95 (fill=template): median {np.median(s2t):.2f} mm, "
+            f"max {np.max(s2t):.2f} mm"
+        )
+    if given:
+        print(
+            f"full heads, 5 landmarks given: given residual max {np.max(given):.3f} mm; held-out "
+            f"landmarks median per subject: median {np.median(held):.2f} mm, max "
+            f"{np.max(held):.2f}"
+        )
 
 
 if __name__ == "__main__":

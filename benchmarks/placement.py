@@ -202,6 +202,7 @@ def real(rotations: int, resolution: int) -> None:
 
 def main() -> None:
     """Run the benchmark."""
+    global FRESH
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=200, help="scans of each kind")
     ap.add_argument("--resolution", type=int, default=16, help="template resolution")
@@ -212,7 +213,6 @@ def main() -> None:
     ap.add_argument("--budget", type=float, default=float("inf"), help="seconds per kind")
     ap.add_argument("--first-seed", type=int, default=FRESH, help="first subject's seed")
     args = ap.parse_args()
-    global FRESH
     FRESH = args.first_seed
     torch.set_num_threads(1)
     print("torch threads: 1 (the machine may be loaded: compare times within this run only)")

@@ -60,6 +60,12 @@ _FINE_MIN_COS = 0.0
 _MUTUAL_EDGES = 3.0
 # Alternations of rigid pose and model coefficients in fill="model".
 _MODEL_FILL_ROUNDS = 4
+# Observation-noise variance (mm²) of fill="model". The registered supported vertices are off
+# by 1-3 mm, mostly by sliding along the surface, and those errors are shared by whole patches,
+# not independent per vertex as the conditioning assumes: at 1 mm² the conditional mean fitted
+# them with the cranium's modes (head height off by a median 8 % on face-only scans, fresh
+# subjects, benchmarks/partial_scans.py); at 100 mm² it keeps to the modes the face determines.
+_MODEL_FILL_NOISE = 100.0
 
 
 def _rms_radius(v: torch.Tensor) -> float:
@@ -249,12 +255,23 @@ def continue_deformation(
     return out
 
 
+def _inner(mask: torch.Tensor, triangles: torch.Tensor) -> torch.Tensor:
+    """(V,) bool: ``mask`` without its outer ring (vertices with an edge leaving the mask)."""
+    from torchcranio.geometry import edges
+
+    e = edges(triangles)
+    cut = e[mask[e[:, 0]] != mask[e[:, 1]]].reshape(-1)
+    out = mask.clone()
+    out[cut] = False
+    return out
+
+
 def model_fill(
     vertices: torch.Tensor,
     triangles: torch.Tensor,
     observed: torch.Tensor,
     model: Any,
-    noise: float = 1.0,
+    noise: float = _MODEL_FILL_NOISE,
 ) -> torch.Tensor:
     """The unsupported vertices from a shape model's conditional mean given the supported ones.
 
@@ -271,7 +288,9 @@ def model_fill(
         triangles: (F, 3) int64.
         observed: (V,) bool, the supported vertices.
         model: a :class:`~torchcranio.models.linear.LinearModel` on the template's topology.
-        noise: observation-noise variance of the conditioning, mm².
+        noise: observation-noise variance of the conditioning, mm² (default 100: the
+            registration's errors are correlated over the surface, so an independent per-vertex
+            noise must be large for the model not to fit them).
 
     Returns:
         (V, 3).
@@ -286,6 +305,11 @@ def model_fill(
     obs = observed.bool()
     if int(obs.sum()) < 3:
         raise DegenerateInputError("fill='model': fewer than 3 supported vertices")
+    # The outer ring of the supported part is left to the model too: the scan's rim pulls those
+    # vertices, and their mismatch, kept and spread by the continuation, tilted the cranium.
+    inner = _inner(obs, triangles)
+    if 2 * int(inner.sum()) >= int(obs.sum()):
+        obs = inner
     ids = obs.nonzero()[:, 0]
     v = vertices.double()
     # Pose and shape together: the rigid pose of the part is fitted to the model's current
