@@ -70,10 +70,11 @@ def test_face_only_scan_keeps_the_head_size(face_subject, face_model):
         _size_errors(pop, tpl, sc, res["template"]),
         _size_errors(pop, tpl, sc, res["model"]),
     )
-    # The target for fill="model" is 5 %; on this population the cranium varies by
-    # modes the face does not carry, and the conditional mean misses the height by ~8 %.
+    # The bounds: 10 % with the template's continuation, 5 % with the model's
+    # conditional mean (this subject: 5.0 % and 2.2 %; with pose and shape alternated instead of
+    # fitted jointly the model missed the height by ~8 %).
     assert max(tmpl.values()) <= 0.10, tmpl
-    assert max(model.values()) <= 0.10, model
+    assert max(model.values()) <= 0.05, model
     # Without a fill the head folds onto the face, and QC says so.
     assert _size_errors(pop, tpl, sc, res[None])["head_length"] > 0.3
     bad = res[None].qc
@@ -88,6 +89,28 @@ def test_face_only_scan_keeps_the_head_size(face_subject, face_model):
         # Two-sided: the face is reached, not just lain on.
         assert good.qc["scan_to_surface_p95"] <= 1.5
         assert good.qc["landmark_residual_max"] <= 1.0
+
+
+@pytest.mark.slow
+def test_face_only_head_size_bounds_on_a_second_subject(face_subject, face_model):
+    # A second fixed subject for the same bounds. Not every subject meets them (the rates over
+    # fresh subjects are in benchmarks/partial_scans.py and the README): the registration's
+    # error on the face carries into the cranium. This guards the fills against regressions.
+    from torchcranio.synthetic import population
+    from torchcranio.synthetic.scan import scan
+
+    tpl = face_subject[1]
+    pop = population(1, seed=4, resolution=8)
+    sc = scan(pop.vertices[0], seed=0, template=tpl, partial="face", atlas_size=0)
+    kept = {n: sc.landmarks[n] for n in FACE_LANDMARKS}
+    sc.landmarks.clear()
+    sc.landmarks.update(kept)
+    tmpl = _size_errors(pop, tpl, sc, register(tpl, sc, method="cpd_lb", fill="template"))
+    model = _size_errors(
+        pop, tpl, sc, register(tpl, sc, method="cpd_lb", fill="model", model=face_model)
+    )
+    assert max(tmpl.values()) <= 0.10, tmpl  # measured 9.2 %
+    assert max(model.values()) <= 0.05, model  # measured 0.9 %
 
 
 @pytest.mark.slow
@@ -182,3 +205,31 @@ def test_a_full_head_is_supported_over_its_cranium(seed):
     assert float(mask.double().mean()) >= 0.95
     # What is left is the neck's cut rim.
     assert float(mask[tpl.regions["neck"]].double().mean()) < 1.0
+
+
+def test_model_fill_recovers_a_shape_in_the_model_span():
+    # Ground truth by construction: a shape the model spans exactly, turned and shifted; given its
+    # face (noise-free conditioning), the fill returns the whole head in the scan's pose.
+    from scipy.spatial.transform import Rotation
+
+    from torchcranio.building.build import build_model
+    from torchcranio.registration.partial import model_fill
+    from torchcranio.synthetic import population
+
+    train = population(12, seed=300, resolution=8)
+    tpl = train.template
+    model = build_model(train.vertices, triangles=tpl.triangles, dtype=torch.float64)
+    shape = model(torch.linspace(-1.5, 1.5, model.n_components, dtype=torch.float64))
+    rot = torch.from_numpy(Rotation.from_rotvec([0.2, -0.4, 0.1]).as_matrix())
+    posed = shape @ rot.T + torch.tensor([5.0, -3.0, 12.0], dtype=torch.float64)
+    face = region_mask(tpl, FACE_REGIONS)
+    out = model_fill(posed, tpl.triangles, face, model, noise=1e-9)
+    assert float((out - posed).norm(dim=1).max()) < 1e-6
+    # The default noise shrinks towards the mean but keeps the given part where it is.
+    out = model_fill(posed, tpl.triangles, face, model)
+    inner = face.clone()
+    from torchcranio.geometry import edges
+
+    e = edges(tpl.triangles)
+    inner[e[face[e[:, 0]] != face[e[:, 1]]].reshape(-1)] = False
+    assert torch.allclose(out[inner], posed[inner], atol=1e-9)

@@ -58,14 +58,13 @@ _MIN_COS = 0.5
 # and a match that is not mutual within a few template edges rule a vertex out.
 _FINE_MIN_COS = 0.0
 _MUTUAL_EDGES = 3.0
-# Alternations of rigid pose and model coefficients in fill="model".
-_MODEL_FILL_ROUNDS = 4
-# Observation-noise variance (mm²) of fill="model". The registered supported vertices are off
-# by 1-3 mm, mostly by sliding along the surface, and those errors are shared by whole patches,
-# not independent per vertex as the conditioning assumes: at 1 mm² the conditional mean fitted
-# them with the cranium's modes (head height off by a median 8 % on face-only scans, fresh
-# subjects, benchmarks/partial_scans.py); at 100 mm² it keeps to the modes the face determines.
-_MODEL_FILL_NOISE = 100.0
+# Gauss-Newton steps of the joint rigid pose and model coefficients in fill="model".
+_MODEL_FILL_ROUNDS = 10
+# Observation-noise variance (mm²) of fill="model": the registered supported vertices are off
+# by 1-3 mm, mostly by sliding along the surface. At 1 mm² the conditional mean fitted those
+# errors with the cranium's modes (face-only scans, fresh subjects: head height off by a median
+# 5.6 %, against 4.6 % at 10 mm²; benchmarks/partial_scans.py).
+_MODEL_FILL_NOISE = 10.0
 
 
 def _rms_radius(v: torch.Tensor) -> float:
@@ -266,6 +265,61 @@ def _inner(mask: torch.Tensor, triangles: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def _pose_and_shape(
+    model: Any, part: torch.Tensor, ids: torch.Tensor, noise: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The rigid pose of a part in the model's frame and the posterior mean, fitted jointly.
+
+    With the pose held, the posterior mean on the part is ``m + H (y - m)`` (``H`` the
+    hat matrix of :meth:`reconstruct_partial`) and the MAP objective minimised over the
+    coefficients is ``(y - m)ᵀ W (I - H) (y - m)`` (W the model's mass). The pose's six
+    infinitesimal motions enter it linearly, so each Gauss-Newton step solves a 6 × 6 system
+    whose columns are passed through ``I - H`` by one batched ``reconstruct_partial``.
+    Alternating pose (Procrustes onto the reconstruction) and shape instead converges slowly:
+    a pose error is half explained by the shape each round, and four rounds left a shape that
+    the model spans exactly 25 mm off.
+
+    Args:
+        model: the :class:`~torchcranio.models.linear.LinearModel`.
+        part: (n, 3) the supported vertices, scan frame.
+        ids: (n,) their vertex ids.
+        noise: observation-noise variance, mm².
+
+    Returns:
+        ``(R, t, recon)``: ``part @ R.T + t`` in the model's frame, and the (V, 3) posterior mean.
+    """
+    from scipy.spatial.transform import Rotation
+
+    from torchcranio.geometry.procrustes import procrustes
+
+    dtype = model.mean.dtype
+    mean_a = model.mean.reshape(-1, 3)[ids].double()
+    mass = torch.ones(len(ids), dtype=torch.float64)
+    if getattr(model, "weights", None) is not None:
+        mass = model.weights.reshape(-1)[ids].double()
+    R, _, t = procrustes(part, mean_a, scale=False)
+    R, t = R.double(), t.double()
+    eye = torch.eye(3, dtype=torch.float64)
+    for _ in range(_MODEL_FILL_ROUNDS):
+        y = part @ R.T + t
+        c = y.mean(0)
+        cols = [y - mean_a]
+        cols += [torch.cross(eye[k].expand_as(y), y - c, dim=1) for k in range(3)]
+        cols += [eye[k].expand_as(y) for k in range(3)]
+        z = torch.stack(cols)  # (7, n, 3): the residual and the six rigid motions
+        hz = model.reconstruct_partial((mean_a + z).to(dtype), ids, noise=noise)
+        qz = (z - (hz.double()[:, ids] - mean_a)) * mass[:, None]  # W (I - H) z
+        gram = torch.einsum("inj,knj->ik", z[1:], qz[1:])
+        grad = torch.einsum("inj,nj->i", z[1:], qz[0])
+        step = -torch.linalg.solve(gram + 1e-12 * torch.trace(gram) * torch.eye(6), grad)
+        turn = torch.from_numpy(Rotation.from_rotvec(step[:3].numpy()).as_matrix())
+        R, t = turn @ R, (t - c) @ turn.T + c + step[3:]
+        if float(step.abs().max()) < 1e-9:
+            break
+    recon = model.reconstruct_partial((part @ R.T + t).to(dtype), ids, noise=noise).double()
+    return R, t, recon
+
+
 def model_fill(
     vertices: torch.Tensor,
     triangles: torch.Tensor,
@@ -288,15 +342,12 @@ def model_fill(
         triangles: (F, 3) int64.
         observed: (V,) bool, the supported vertices.
         model: a :class:`~torchcranio.models.linear.LinearModel` on the template's topology.
-        noise: observation-noise variance of the conditioning, mm² (default 100: the
-            registration's errors are correlated over the surface, so an independent per-vertex
-            noise must be large for the model not to fit them).
+        noise: observation-noise variance of the conditioning, mm² (default 10: about the
+            registration's error on the supported part, squared).
 
     Returns:
         (V, 3).
     """
-    from torchcranio.geometry.procrustes import procrustes
-
     mean = model.mean.reshape(-1, 3)
     if mean.shape[0] != vertices.shape[0]:
         raise ShapeError(
@@ -312,15 +363,7 @@ def model_fill(
         obs = inner
     ids = obs.nonzero()[:, 0]
     v = vertices.double()
-    # Pose and shape together: the rigid pose of the part is fitted to the model's current
-    # reconstruction, not to its mean (a face posed on the mean face tilts by the subject's own
-    # shape, and a small tilt of the face is a large error at the back of the head).
-    recon = mean.double()
-    for _ in range(_MODEL_FILL_ROUNDS):
-        R, _, t = procrustes(v[ids], recon[ids], scale=False)
-        R, t = R.double(), t.double()
-        in_model = v @ R.T + t
-        recon = model.reconstruct_partial(in_model[ids].to(mean.dtype), ids, noise=noise).double()
+    R, t, recon = _pose_and_shape(model, v[ids], ids, noise)
     back = (recon - t) @ R
     # Keep the supported vertices; carry the posterior's mismatch there to the rest smoothly.
     return continue_deformation(back, v, triangles, obs).to(vertices.dtype)
