@@ -26,6 +26,15 @@ the right pose only when the scan is already roughly upright and facing the temp
    and the lowest score wins. The cap is in the scan's unit for every candidate, and the scale
    is held in 0.6–1.6: a cap that shrank with the template, or a free scale, let a shrunken
    template in a corner of the scan win.
+5. The winner gets a final trimmed ICP on more points, run to convergence (four times
+   ``final_steps``): point-to-point ICP creeps along a shallow valley of rotation, and stopping
+   it early left 2-5 % of the full heads several millimetres short of the optimum that the same
+   ICP reaches from the true pose.
+
+A surface fit is not a landmark fit: the subject's shape differs from the template's, and the
+similarity that fits the surfaces best puts the landmarks a few millimetres (median about 4 mm
+over the 26 landmarks) from the similarity that fits them best, whatever the ICP variant
+(point-to-plane ICP, measured, lands no closer). ``benchmarks/placement.py`` reports both.
 
 :func:`unit_factor` reads a scan's length unit from its size against the template's (both are
 heads: a scan in metres is a thousand times smaller) and returns the factor to millimetres.
@@ -393,7 +402,7 @@ def place(
         final_points: scan points the final refinement uses.
         iterations: EM iteration cap of each refined start's CPD.
         icp_steps: ICP steps per start.
-        final_steps: ICP steps per refined start.
+        final_steps: ICP steps per refined start (the winner's last ICP runs four times as many).
         w: CPD's uniform outlier weight in [0, 1): the share of scan points the template need not
             explain.
         seed: seed of the subsampling.
