@@ -27,15 +27,14 @@ N_GOOD = 4
 
 
 @pytest.fixture(scope="module")
-def scans(tmp_path_factory):
+def scans(tmp_path_factory, scan_writer):
     folder = tmp_path_factory.mktemp("scans")
-    pop = population(N_GOOD, seed=3, resolution=RES)
-    truth = {}
-    for i in range(N_GOOD):
-        s = scan(pop.vertices[i], seed=10 + i, noise=0.2, density=12)
-        save_mesh(s, folder / f"head_{i}.ply")
-        save_landmarks(s.landmarks, folder / f"head_{i}.json")
-        truth[f"head_{i}"] = (pop.vertices[i] @ s.rotation.T + s.translation, s.landmarks)
+    written = scan_writer(folder, N_GOOD, population_seed=3, scan_seed=10, resolution=RES)
+    truth = {
+        f"head_{i}": (v @ s.rotation.T + s.translation, s.landmarks)
+        for i, (v, s) in enumerate(written)
+    }
+    s = written[-1][1]
     # A corrupt scan: a PLY header followed by garbage, with a valid landmark file.
     (folder / "broken.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\n\x00\x13garbage")
     save_landmarks(s.landmarks, folder / "broken.json")

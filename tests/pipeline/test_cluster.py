@@ -21,9 +21,7 @@ import torch
 
 distributed = pytest.importorskip("dask.distributed")
 
-from torchcranio.io import save_landmarks, save_mesh  # noqa: E402
 from torchcranio.pipeline import build_from_scans  # noqa: E402
-from torchcranio.synthetic import population, scan  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 RES = 8
@@ -38,13 +36,9 @@ def _free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def scans(tmp_path_factory):
+def scans(tmp_path_factory, scan_writer):
     folder = tmp_path_factory.mktemp("scans")
-    pop = population(N_SCANS, seed=7, resolution=RES)
-    for i in range(N_SCANS):
-        s = scan(pop.vertices[i], seed=60 + i, noise=0.2, density=12)
-        save_mesh(s, folder / f"head_{i}.ply")
-        save_landmarks(s.landmarks, folder / f"head_{i}.json")
+    scan_writer(folder, N_SCANS, population_seed=7, scan_seed=60, resolution=RES)
     return folder
 
 

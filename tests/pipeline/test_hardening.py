@@ -14,23 +14,18 @@ import pytest
 import torch
 
 from torchcranio.errors import OutputError, ParameterError
-from torchcranio.io import save_landmarks, save_mesh
+from torchcranio.io import save_mesh
 from torchcranio.pipeline import build as build_module
 from torchcranio.pipeline import build_from_scans, jobs, load_config, read_registered
-from torchcranio.synthetic import population, scan
 
 RES = 8
 N = 3
 
 
 @pytest.fixture(scope="module")
-def scans(tmp_path_factory):
+def scans(tmp_path_factory, scan_writer):
     folder = tmp_path_factory.mktemp("scans")
-    pop = population(N, seed=4, resolution=RES)
-    for i in range(N):
-        s = scan(pop.vertices[i], seed=20 + i, noise=0.2, density=12)
-        save_mesh(s, folder / f"head_{i}.ply")
-        save_landmarks(s.landmarks, folder / f"head_{i}.json")
+    scan_writer(folder, N, population_seed=4, scan_seed=20, resolution=RES)
     return folder
 
 

@@ -19,8 +19,6 @@ import pytest
 
 psutil = pytest.importorskip("psutil")
 
-from torchcranio.io import save_landmarks, save_mesh  # noqa: E402
-from torchcranio.synthetic import population, scan  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 RES = 8
@@ -29,13 +27,11 @@ START_TIMEOUT = 180.0  # spawning two workers that import torch, on a loaded mac
 
 
 @pytest.fixture(scope="module")
-def scans(tmp_path_factory):
+def scans(tmp_path_factory, scan_writer):
     folder = tmp_path_factory.mktemp("scans")
-    pop = population(N_SCANS, seed=6, resolution=RES)
-    for i in range(N_SCANS):
-        s = scan(pop.vertices[i], seed=40 + i, noise=0.2, density=12)
-        save_mesh(s, folder / f"head_{i:02d}.ply")
-        save_landmarks(s.landmarks, folder / f"head_{i:02d}.json")
+    scan_writer(
+        folder, N_SCANS, population_seed=6, scan_seed=40, resolution=RES, name="head_{i:02d}"
+    )
     return folder
 
 

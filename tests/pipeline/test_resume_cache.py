@@ -16,24 +16,20 @@ import torch
 
 import torchcranio
 from torchcranio.cli import main
-from torchcranio.io import load_mesh, save_landmarks, save_mesh
+from torchcranio.io import load_mesh, save_mesh
 from torchcranio.pipeline import build as build_module
 from torchcranio.pipeline import build_from_scans, modelling, template_cache
 from torchcranio.pipeline.template_cache import CACHE_FOLDER, cached_template, template_key
-from torchcranio.synthetic import head_template, population, scan
+from torchcranio.synthetic import head_template
 
 RES = 8  # 634-vertex template: registration well under a second per scan
 N = 3
 
 
 @pytest.fixture(scope="module")
-def scans(tmp_path_factory):
+def scans(tmp_path_factory, scan_writer):
     folder = tmp_path_factory.mktemp("scans")
-    pop = population(N, seed=41, resolution=RES)
-    for i in range(N):
-        s = scan(pop.vertices[i], seed=50 + i, noise=0.2, density=8)
-        save_mesh(s, folder / f"head_{i}.ply")
-        save_landmarks(s.landmarks, folder / f"head_{i}.json")
+    scan_writer(folder, N, population_seed=41, scan_seed=50, resolution=RES, density=8)
     return folder
 
 
