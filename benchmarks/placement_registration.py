@@ -64,7 +64,8 @@ def run(n: int, resolution: int, kinds: list[str], verbose: bool) -> None:
     tpl = head_template(resolution)
     pop = population(n, seed=FRESH, resolution=resolution)
     print(f"template: {tpl.n_vertices} vertices; {n} fresh subjects (population({n}, seed="
-          f"{FRESH}), scan and rotation seeds {FRESH}-{FRESH + n - 1}), cpd_lb, fine stage")  # fmt: skip
+          f"{FRESH}), scan and rotation seeds {FRESH}-{FRESH + n - 1}), cpd_lb, fine "
+          "stage")  # fmt: skip
     print("| scans | landmarks scored | landmark error < 5 mm, no landmarks, any pose | "
           "median / p95 (mm) | QC passed | own pose: < 5 mm | own pose: median / p95 (mm) | "
           "s / scan (no landmarks) |")  # fmt: skip
@@ -99,12 +100,15 @@ def run(n: int, resolution: int, kinds: list[str], verbose: bool) -> None:
 
 def main() -> None:
     """Run the benchmark."""
+    global FRESH
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=100, help="scans of each kind")
     ap.add_argument("--resolution", type=int, default=12, help="template resolution")
     ap.add_argument("--kinds", default="full,face", help="scan kinds: full, face")
     ap.add_argument("--verbose", action="store_true", help="one line per scan")
+    ap.add_argument("--seed", type=int, default=FRESH, help="population seed (another cohort)")
     args = ap.parse_args()
+    FRESH = args.seed
     run(args.n, args.resolution, args.kinds.split(","), args.verbose)
 
 
