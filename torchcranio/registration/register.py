@@ -19,19 +19,32 @@ each mesh.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 import torch
 
-from torchcranio._checks import as_tensor, check_finite, check_indices
 from torchcranio._progress import progress_bar
-from torchcranio.errors import DegenerateInputError, MeshError, ParameterError, ShapeError
-from torchcranio.registration._fit import facing_subset, random_subset
+from torchcranio.errors import ParameterError, ShapeError
+from torchcranio.registration._coarse import (
+    _Clock,
+    _coarse_cpd_lb,
+    _coarse_icpd,
+    _coarse_sacpd,
+    _coarse_support,
+    _fine_support,
+    _rigid_without_landmarks,
+    _similarity,
+)
 from torchcranio.registration._preflight import check_landmark_mapping, check_scan_and_landmarks
+from torchcranio.registration._scan_input import (
+    _faces_first,
+    _is_single_scan,
+    _read_scan,
+    _Scan,
+    _template_landmarks,
+)
 from torchcranio.registration.options import MethodOptions, resolve_method
 from torchcranio.registration.placement import unit_factor
 from torchcranio.structures import Mesh, as_mesh
@@ -116,127 +129,6 @@ class RegistrationBatch(list):
             for k, v in r.timings.items():
                 out[k] = out.get(k, 0.0) + v
         return out
-
-
-@dataclass
-class _Scan:
-    points: torch.Tensor
-    triangles: torch.Tensor | None
-    landmarks: dict[str, Any]
-
-
-def _read_scan(obj: Any, name: str) -> _Scan:
-    """A scan given as a mesh-like object or a bare (N, 3) point cloud."""
-    if isinstance(obj, (torch.Tensor, np.ndarray)):
-        p = as_tensor(obj, name)
-        p = p if p.is_floating_point() else p.double()
-        if p.dim() != 2 or p.shape[1] != 3:
-            raise ShapeError(f"{name}: expected an (N, 3) point cloud, got {tuple(p.shape)}")
-        check_finite(p, name)
-        return _Scan(p, None, {})
-    if hasattr(obj, "vertices") and not (hasattr(obj, "triangles") or hasattr(obj, "faces")):
-        p = as_tensor(obj.vertices, f"{name}.vertices")
-        p = p if p.is_floating_point() else p.double()
-        if p.dim() != 2 or p.shape[1] != 3:
-            raise ShapeError(f"{name}.vertices: expected (N, 3), got {tuple(p.shape)}")
-        check_finite(p, f"{name}.vertices")
-        return _Scan(p, None, dict(getattr(obj, "landmarks", None) or {}))
-    mesh = as_mesh(_faces_first(obj), name)
-    tri = mesh.triangles if mesh.triangles.numel() else None
-    return _Scan(mesh.vertices, tri, dict(mesh.landmarks))
-
-
-def _faces_first(obj: Any) -> Any:
-    """A ``trimesh.Trimesh`` as a (vertices, faces) tuple.
-
-    Its ``.triangles`` are (F, 3, 3) corner coordinates, not indices.
-    """
-    if not isinstance(obj, Mesh) and hasattr(obj, "faces") and hasattr(obj, "vertices"):
-        return (obj.vertices, obj.faces)
-    return obj
-
-
-def _is_single_scan(obj: Any) -> bool:
-    if isinstance(obj, (torch.Tensor, np.ndarray)):
-        return obj.ndim == 2
-    if isinstance(obj, tuple) and len(obj) == 2:
-        first = obj[0]
-        return isinstance(first, (torch.Tensor, np.ndarray)) and first.ndim == 2
-    return not isinstance(obj, (list, tuple))
-
-
-def _template_landmarks(
-    template: Mesh, scan: _Scan, template_landmarks: Any, scan_landmarks: Any
-) -> tuple[torch.Tensor | None, torch.Tensor | None, list[str] | None]:
-    """Matched (L,) template vertex ids, (L, 3) scan positions and their names (when known)."""
-    dtype = template.vertices.dtype
-    if template_landmarks is None and scan_landmarks is None:
-        names = [n for n in template.landmarks if n in scan.landmarks]
-        if not names:
-            return None, None, None
-        ids = torch.tensor([int(template.landmarks[n]) for n in names])
-        pos = torch.stack(
-            [as_tensor(scan.landmarks[n], f"scan.landmarks[{n!r}]", dtype=dtype) for n in names]
-        )
-        return ids, pos, names
-    if template_landmarks is None or scan_landmarks is None:
-        raise ParameterError(
-            "template_landmarks and scan_landmarks: give both (matched by order) or neither"
-        )
-    if isinstance(scan_landmarks, Mapping):
-        if not isinstance(template_landmarks, Mapping):
-            raise ParameterError(
-                "scan_landmarks: a name → position mapping needs template_landmarks as a "
-                "name → vertex index mapping"
-            )
-        names = [n for n in template_landmarks if n in scan_landmarks]
-        ids = torch.tensor([int(template_landmarks[n]) for n in names])
-        pos = torch.stack(
-            [as_tensor(scan_landmarks[n], "scan_landmarks", dtype=dtype) for n in names]
-        )
-        return check_indices(ids, template.n_vertices, "template_landmarks"), pos, names
-    ids = check_indices(template_landmarks, template.n_vertices, "template_landmarks")
-    pos = as_tensor(scan_landmarks, "scan_landmarks", dtype=dtype)
-    if pos.shape != (ids.numel(), 3):
-        raise ShapeError(f"scan_landmarks: expected ({ids.numel()}, 3), got {tuple(pos.shape)}")
-    check_finite(pos, "scan_landmarks")
-    inv = {int(i): n for n, i in template.landmarks.items()}
-    names = [inv.get(int(i)) for i in ids]
-    return ids, pos, (names if all(n is not None for n in names) else None)
-
-
-class _Clock:
-    def __init__(self) -> None:
-        self.timings: dict[str, float] = {}
-        self._t = time.perf_counter()
-
-    def lap(self, stage: str) -> None:
-        now = time.perf_counter()
-        self.timings[stage] = self.timings.get(stage, 0.0) + now - self._t
-        self._t = now
-
-
-def _similarity(
-    template: torch.Tensor, ids: torch.Tensor, pos: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    from torchcranio.geometry.procrustes import procrustes
-
-    if ids.numel() < 3:
-        raise ParameterError(
-            f"landmarks: a similarity alignment needs at least 3 landmarks, got {ids.numel()}"
-        )
-    R, s, t = procrustes(template[ids], pos, scale=True)
-    return R.to(template.dtype), torch.as_tensor(s, dtype=template.dtype), t.to(template.dtype)
-
-
-def _rigid_without_landmarks(
-    template: torch.Tensor, points: torch.Tensor, max_points: int | None, seed: int
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Similarity from the template to a scan with no landmarks, in any pose (placement.py)."""
-    from torchcranio.registration.placement import place
-
-    R, s, t, _ = place(template, points, final_points=max_points or points.shape[0], seed=seed)
-    return R.to(template.dtype), s.to(template.dtype), t.to(template.dtype)
 
 
 def _register_one(
@@ -362,252 +254,6 @@ def _register_one(
     return RegistrationResult(
         vertices, template.triangles, method, clock.timings, qc, per_vertex, stages, observed
     )
-
-
-def _coarse_icpd(
-    template: Mesh,
-    x: torch.Tensor,
-    aligned: torch.Tensor,
-    fit: torch.Tensor | None,
-    lm_ids: torch.Tensor | None,
-    lm_pos: torch.Tensor | None,
-    lm_names: list[str] | None,
-    opts: dict[str, Any],
-    stages: dict[str, torch.Tensor],
-    qc: dict[str, float],
-    clock: _Clock,
-) -> torch.Tensor:
-    """Run ICPD's coarse stage (adaptive template, GP fit, ICPD); return (V, 3) vertices."""
-    from torchcranio.registration.adaptive_template import (
-        adaptive_template,
-        part_landmarks,
-        posterior_template,
-    )
-    from torchcranio.registration.gpmm import gp_fit, template_basis
-    from torchcranio.registration.icpd import icpd
-
-    v0 = template.vertices
-    start = aligned
-    if opts["adapt"] == "lb" and lm_ids is not None and template.regions:
-        if lm_names is not None:
-            parts = part_landmarks(lm_names, opts["parts"])
-        else:  # names unknown: a part is placed by the landmarks lying in its region
-            parts = {}
-            for part in opts["parts"] or ():
-                if part in template.regions:
-                    inside = torch.isin(lm_ids, template.regions[part])
-                    parts[part] = inside.nonzero()[:, 0].tolist()
-        start = adaptive_template(
-            aligned,
-            template.triangles,
-            template.regions,
-            lm_ids,
-            lm_pos,
-            parts,
-            stiffness=opts["adapt_stiffness"],
-        ).vertices
-        stages["adapted"] = start
-        clock.lap("adapt")
-    if opts["adapt"] == "posterior" and lm_ids is not None:  # eq. 4.2-4.3
-        start = posterior_template(aligned, lm_ids, lm_pos, template.regions).vertices
-        stages["adapted"] = start
-        clock.lap("adapt")
-    if opts["gp_fit"]:  # GP coefficients fitted to the scan, before ICPD and LB
-        basis = template_basis(v0, template.regions)
-        start = gp_fit(start, x, basis, lm_ids, lm_pos).vertices
-        stages["gp_fit"] = start
-        clock.lap("gp_fit")
-    res = icpd(
-        start if fit is None else start[fit],
-        x,
-        max_iter=opts["max_loops"],
-        tol=opts["icpd_tol"],
-        hysteresis=opts["icpd_hysteresis"],
-        beta=opts["beta"],
-        lam=opts["lam"],
-        w=opts["w"],
-        trim=opts["trim"],
-        low_rank=opts["low_rank"],
-        max_points=opts["max_points"],
-        seed=opts["seed"],
-    )
-    deformed = _continue(start, res.points, template.triangles, fit)
-    qc["loops"] = float(res.loops)
-    qc["changed_fraction"] = res.changed[-1] / (v0.shape[0] if fit is None else int(fit.sum()))
-    clock.lap("icpd")
-    return deformed
-
-
-def _coarse_cpd_lb(
-    template: Mesh,
-    x: torch.Tensor,
-    aligned: torch.Tensor,
-    fit: torch.Tensor | None,
-    opts: dict[str, Any],
-    qc: dict[str, float],
-    clock: _Clock,
-) -> torch.Tensor:
-    """Run CPD-LB's coarse stage (CPD affine, then nonrigid); return (V, 3) vertices."""
-    from torchcranio.registration import cpd
-
-    v0 = template.vertices
-    g = torch.Generator().manual_seed(opts["seed"])
-    a = random_subset(v0.shape[0], opts["max_points"], g)
-    if fit is not None:  # CPD's source: supported vertices only
-        ids = fit.nonzero()[:, 0]
-        pick = random_subset(ids.numel(), opts["max_points"], g)
-        a = ids if pick is None else ids[pick]
-    b = None if a is None else facing_subset(aligned[a], x)
-    res = cpd.affine(aligned if a is None else aligned[a], x if b is None else x[b], w=opts["w"])
-    deformed = (res.points if a is None else res.transform(aligned)).to(v0.dtype)
-    deformed = _continue(aligned, deformed, template.triangles, fit, full=True)
-    qc["iterations"] = float(res.iterations)
-    clock.lap("cpd_affine")
-    if opts["cpd_nonrigid"]:
-        # Appendix B, step 5: CPD-nonrigid refines the affine fit before the projection.
-        src = deformed if a is None else deformed[a]
-        low_rank = opts["low_rank"]
-        res = cpd.nonrigid(
-            src,
-            x if b is None else x[b],
-            beta=opts["beta"],
-            lam=opts["lam"],
-            w=opts["w"],
-            low_rank=None if low_rank is None else min(low_rank, src.shape[0] - 1),
-        )
-        moved = (res.points if a is None else res.transform(deformed)).to(v0.dtype)
-        deformed = _continue(deformed, moved, template.triangles, fit, full=True)
-        clock.lap("cpd_nonrigid")
-    return deformed
-
-
-def _coarse_sacpd(
-    template: Mesh,
-    x: torch.Tensor,
-    similarity: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
-    fit: torch.Tensor | None,
-    opts: dict[str, Any],
-    stages: dict[str, torch.Tensor],
-    qc: dict[str, float],
-    clock: _Clock,
-) -> torch.Tensor:
-    """Run SA-CPD in the template's frame; return the (V, 3) vertices in the scan's frame."""
-    from torchcranio.registration.sacpd import sacpd
-
-    v0 = template.vertices
-    R, s, t = similarity
-    if template.sym is None:
-        raise MeshError("method='sacpd_lb': the template has no .sym (mirror permutation)")
-    # The data go to the template's frame (symmetry plane x = 0); the template keeps it.
-    x_t = ((x - t) @ R) / s
-    sym, sub = template.sym, None
-    if fit is not None:  # a subset closed under the mirror pairs, re-indexed
-        from torchcranio.registration.partial import symmetric_closure
-
-        keep = symmetric_closure(fit, template.sym)
-        sub = keep.nonzero()[:, 0]
-        new = torch.full((v0.shape[0],), -1, dtype=torch.long)
-        new[sub] = torch.arange(sub.numel())
-        sym = new[template.sym[sub]]
-    res = sacpd(
-        v0 if sub is None else v0[sub],
-        x_t,
-        sym,
-        w=opts["w"],
-        beta=opts["beta"],
-        lam=opts["lam"],
-        max_points=opts["max_points"],
-        trim=opts["trim"],
-        low_rank=opts["low_rank"],
-        seed=opts["seed"],
-    )
-    points = res.points
-    if sub is not None:  # the rest continued in the template's frame: still symmetric
-        keep_sub = torch.zeros_like(fit)
-        keep_sub[sub] = True
-        points = _continue(v0, points, template.triangles, keep_sub)
-    stages["symmetric"] = points
-    on_target = points @ res.R.transpose(-1, -2) + res.t.unsqueeze(-2)
-    deformed = s * on_target @ R.T + t
-    qc["iterations"] = float(res.iterations[0])
-    clock.lap("sacpd")
-    return deformed
-
-
-def _coarse_support(template: Mesh, aligned: torch.Tensor, scan: _Scan, opts: dict) -> torch.Tensor:
-    """(V,) bool: the vertices the scan supports after the similarity alignment.
-
-    When ``template_region`` is given, that region instead.
-    """
-    from torchcranio.registration.partial import region_mask, support_mask
-
-    if opts["template_region"] is not None:
-        return region_mask(template, opts["template_region"])
-    mask = support_mask(aligned, template.triangles, scan.points.to(aligned.dtype), scan.triangles)
-    if int(mask.sum()) < 10 and opts["fill"] is not None:
-        raise DegenerateInputError(
-            f"the scan supports {int(mask.sum())} of {template.n_vertices} template vertices "
-            "after the similarity alignment: the template and scan do not overlap (landmarks, "
-            "pose or units?)"
-        )
-    return mask
-
-
-def _fine_support(
-    template: Mesh,
-    deformed: torch.Tensor,
-    aligned: torch.Tensor,
-    scan: _Scan,
-    support: torch.Tensor,
-    opts: dict,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The observed mask after the coarse stage, and the deformed template.
-
-    In the template, the vertices that lost their support are continued again (fill given). Without
-    a fill the mask is the coarse stage's: after every vertex was pulled onto the scan, distance
-    tells nothing.
-    """
-    from torchcranio.registration.partial import support_mask
-
-    if opts["fill"] is None:
-        return support, deformed
-    observed = support_mask(
-        deformed, template.triangles, scan.points.to(deformed.dtype), scan.triangles, stage="fine"
-    )
-    observed &= support
-    if int(observed.sum()) < 10:  # the coarse stage's support is the better guess
-        observed = support.clone()
-    if not bool(observed.all()):
-        deformed = _continue(aligned, deformed, template.triangles, observed, full=True)
-    if opts["fill"] == "model" and not bool(observed.all()):
-        from torchcranio.registration.partial import model_fill
-
-        deformed = model_fill(deformed, template.triangles, observed, opts["model"])
-    return observed, deformed
-
-
-def _continue(
-    rest: torch.Tensor,
-    moved: torch.Tensor,
-    triangles: torch.Tensor,
-    fit: torch.Tensor | None,
-    full: bool = False,
-) -> torch.Tensor:
-    """``moved`` with the vertices outside ``fit`` continued smoothly from ``rest``.
-
-    ``moved`` holds the fitted vertices only, or all when ``full``
-    (:func:`~torchcranio.registration.partial.continue_deformation`); ``moved`` itself when nothing
-    was left out.
-    """
-    if fit is None:
-        return moved
-    from torchcranio.registration.partial import continue_deformation
-
-    if not full:
-        whole = rest.clone()
-        whole[fit] = moved.to(rest.dtype)
-        moved = whole
-    return continue_deformation(rest, moved, triangles, fit)
 
 
 def _landmark_constraints(
