@@ -176,14 +176,20 @@ def main() -> None:
             parts = [f"{n} {statistics.median(r[f'held_{n}'] for r in rows):.1f}" for n in held]
             print(f"  {case:16s} " + ", ".join(parts))
         print()
-    print("per region, median over subjects of the per-subject median TCE (mm):")
+    print("per region, per-subject median TCE (mm): median over subjects / worst subject")
+    names = [n for n in REGION_NAMES if any(n in r for rows in results.values() for r in rows)]
+    print("| case | " + " | ".join(names) + " |")
+    print("|---|" + "---|" * len(names))
     for case, rows in results.items():
         parts = []
-        for name in REGION_NAMES:
+        for name in names:
             vals = [r[name] for r in rows if name in r]
-            if vals:
-                parts.append(f"{name} {statistics.median(vals):.2f}")
-        print(f"  {case:16s} " + ", ".join(parts))
+            parts.append(f"{statistics.median(vals):.2f} / {max(vals):.2f}" if vals else "-")
+        print(f"| {case} | " + " | ".join(parts) + " |")
+    print()
+    print("per subject, median TCE (mm):")
+    for case, rows in results.items():
+        print(f"  {case:16s} " + " ".join(f"{r['all']:.2f}" for r in rows))
 
 
 if __name__ == "__main__":

@@ -85,7 +85,6 @@ def _check_options(
     max_angle: float,
     step: str,
     max_distance: float | None,
-    move_tol: float = 0.0,
 ) -> tuple[float, ...]:
     """Check :func:`fine_fit`'s numeric options; return the stiffness schedule."""
     alphas = _check_schedule(schedule)
@@ -93,7 +92,6 @@ def _check_options(
         ("landmark_weight", landmark_weight),
         ("point_weight", point_weight),
         ("hold", hold),
-        ("move_tol", move_tol),
     ):
         if not (math.isfinite(float(value)) and float(value) >= 0):
             raise ParameterError(f"{name}: expected a finite number >= 0, got {value!r}")

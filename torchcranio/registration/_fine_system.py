@@ -219,12 +219,12 @@ def _on_boundary(bary: np.ndarray, tri: np.ndarray, boundary: np.ndarray) -> np.
 
 
 class SurfaceIndex:
-    """Closest points on a fixed triangle mesh, its search tree built once.
+    """Closest points on a triangle mesh, its search tree built once.
 
-    The fine stage queries the scan once per solve with the moving template; libigl's AABB tree
-    (when installed) is built here once instead of on every query. Without libigl each query
-    goes through :func:`~torchcranio.geometry.point_to_surface`. Either way the closest point,
-    its triangle and barycentric coordinates are those of ``point_to_surface``.
+    The fine stage queries the fixed scan once per solve with the moving template; libigl's AABB
+    tree (when installed) is built here once instead of on every query. The barycentric
+    coordinates are those of libigl's closest point in its triangle. Without libigl each query
+    goes through :func:`~torchcranio.geometry.point_to_surface` (the same closest points).
 
     Args:
         vertices: (N, 3) float64 numpy, the mesh's vertices.
@@ -248,20 +248,44 @@ class SurfaceIndex:
         Returns:
             distance (P,), closest point (P, 3), triangle (P,) and barycentric (P, 3), numpy.
         """
-        from torchcranio.geometry import point_to_surface
-        from torchcranio.geometry.distance import closest_point_on_triangles
-
         q = np.ascontiguousarray(points, dtype=np.float64)
         if self._tree is None:
+            from torchcranio.geometry import point_to_surface
+
             mesh = torch.from_numpy(self.vertices), torch.from_numpy(self.triangles)
             proj = point_to_surface(torch.from_numpy(q), *mesh)
             return (
-                proj.distance.numpy(), proj.point.numpy(), proj.triangle.numpy(),
+                proj.distance.numpy(),
+                proj.point.numpy(),
+                proj.triangle.numpy(),
                 proj.barycentric.numpy(),
-            )  # fmt: skip
-        tri = np.asarray(self._tree.squared_distance(self.vertices, self.triangles, q)[1], np.int64)
-        xyz = torch.from_numpy(self.vertices[self.triangles[tri]])  # (P, 3, 3)
-        bary = closest_point_on_triangles(torch.from_numpy(q), xyz[:, 0], xyz[:, 1], xyz[:, 2])
-        point = (bary.unsqueeze(-1) * xyz).sum(-2)
-        dist = (torch.from_numpy(q) - point).norm(dim=-1)
-        return dist.numpy(), point.numpy(), tri, bary.numpy()
+            )
+        _, tri, point = self._tree.squared_distance(self.vertices, self.triangles, q)
+        tri = np.asarray(tri, np.int64)
+        point = np.asarray(point, np.float64)
+        bary = _barycentric(point, self.vertices[self.triangles[tri]])
+        return np.linalg.norm(q - point, axis=1), point, tri, bary
+
+
+def _barycentric(point: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """Barycentric coordinates (P, 3) of points (P, 3) lying on triangles (P, 3, 3).
+
+    Clipped to [0, 1] and renormalised (the points lie on the triangles up to rounding); a
+    degenerate triangle gives its nearest corner.
+    """
+    a = corners[:, 0]
+    e0, e1, e2 = corners[:, 1] - a, corners[:, 2] - a, point - a
+    d00, d01, d11 = (e0 * e0).sum(1), (e0 * e1).sum(1), (e1 * e1).sum(1)
+    d20, d21 = (e2 * e0).sum(1), (e2 * e1).sum(1)
+    den = d00 * d11 - d01 * d01
+    ok = den > 1e-300
+    safe = np.where(ok, den, 1.0)
+    v = np.where(ok, (d11 * d20 - d01 * d21) / safe, 0.0)
+    w = np.where(ok, (d00 * d21 - d01 * d20) / safe, 0.0)
+    bary = np.clip(np.stack([1.0 - v - w, v, w], 1), 0.0, 1.0)
+    bary /= np.maximum(bary.sum(1, keepdims=True), 1e-300)
+    bad = ~ok
+    if bad.any():  # degenerate: the nearest corner
+        dist = np.linalg.norm(corners[bad] - point[bad, None], axis=2)
+        bary[bad] = np.eye(3)[dist.argmin(1)]
+    return bary

@@ -28,8 +28,7 @@ stiff stages had not yet undone, and measured worse than the stiffness term alon
 one point-to-plane solve over the 3V unknowns by conjugate gradients, preconditioned with a
 sparse Cholesky factorisation of the per-vertex (V, V) normal matrix. That factorisation is the
 costliest part of a step; it is made at the first step of each stiffness and reused by the next
-ones (a preconditioner need not be exact: the solve still meets its tolerance), and a stage
-stops early once a step moves the vertices by less than ``move_tol`` on average.
+ones (a preconditioner need not be exact: the solve still meets its tolerance).
 """
 
 from __future__ import annotations
@@ -66,6 +65,7 @@ from torchcranio.registration._fine_system import (
 
 __all__ = [
     "DEFAULT_SCHEDULE",
+    "STAGE_SCHEDULE",
     "FineFit",
     "fine_fit",
     "fine_stage",
@@ -187,22 +187,18 @@ def _reverse_pairs(
         triangles (K, 3), barycentrics (K, 3), points on the template (K, 3), scan points (K, 3)
         and their normals (K, 3).
     """
-    from torchcranio.geometry import point_to_surface
-
     q = scan.points[scan.reverse]
-    back = point_to_surface(torch.from_numpy(q), torch.from_numpy(cur), torch.from_numpy(fnp))
-    tri = fnp[back.triangle.numpy()]
-    bary = back.barycentric.numpy()
+    bd, p, tri_id, bary = SurfaceIndex(cur, fnp).query(q)
+    tri = fnp[tri_id]
     tn = _unit((tpl_n[tri] * bary[:, :, None]).sum(1))
     qn = scan.normals[scan.reverse]
-    bd = back.distance.numpy()
     good = (bd <= _cut(bd, gates.max_distance, gates.floor)) & ((tn * qn).sum(1) >= gates.cos_max)
     # Scan points closest to the template's boundary (its neck cut) are dropped.
     good &= ~_on_boundary(bary, tri, boundary)
     if gates.observed is not None:
         good &= gates.observed[tri].all(1)
     g = np.flatnonzero(good)
-    return tri[g], bary[g], back.point.numpy()[g], q[g], qn[g]
+    return tri[g], bary[g], p[g], q[g], qn[g]
 
 
 class _Stiffness(NamedTuple):
@@ -281,7 +277,6 @@ def fine_fit(
     affine_reference: bool = True,
     step: str = "plane",
     cg_tol: float = 1e-5,
-    move_tol: float = 0.0,
     seed: int = 0,
     observed: Any = None,
 ) -> FineFit:
@@ -322,8 +317,6 @@ def fine_fit(
             is now (a normal-projection step: one (V, V) solve, no conjugate gradients, but a
             slide is undone only slowly, since the tangential position is held each step).
         cg_tol: relative residual at which the conjugate gradients stop.
-        move_tol: a stage ends before its ``iterations`` once a step moves the vertices by less
-            than this on average (millimetres; 0 runs every iteration).
         seed: seed of that subset.
         observed: optional (V,) bool, the vertices the scan supports
             (:mod:`torchcranio.registration.partial`): only they take template → scan pairs,
@@ -355,7 +348,6 @@ def fine_fit(
     ref = _check_reference(reference, v, affine_reference)
     alphas = _check_options(
         schedule, landmark_weight, point_weight, hold, iterations, max_angle, step, max_distance,
-        move_tol,
     )  # fmt: skip
     lm_ids, lm_pos = _check_landmarks(landmark_ids, landmark_targets, n_v)
     fnp = f.numpy()
@@ -405,11 +397,14 @@ def fine_fit(
                 }
             )
             current = np.ascontiguousarray(new)
-            if moved < move_tol:  # this stiffness has converged
-                break
     final = torch.from_numpy(current)
     out = final.to(as_tensor(vertices, "vertices").dtype)
     return FineFit(out, flipped_triangles(final, ref, f), history, time.perf_counter() - start)
+
+
+# The schedule register() runs after the GP start: with the template already near the scan, the
+# stiffest stage of DEFAULT_SCHEDULE only costs time (benchmarks/registration_accuracy.py).
+STAGE_SCHEDULE: tuple[float, ...] = (10.0, 3.0, 1.0)
 
 
 def fine_stage(
@@ -426,10 +421,17 @@ def fine_stage(
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """The fine stage as :func:`~torchcranio.registration.register` runs it after the LB projection.
 
-    The stiffness term keeps the deformation of ``reference`` (default the similarity-aligned
-    template, ``stages["aligned"]``) smooth; ``options`` (True or a mapping of :func:`fine_fit`
-    keywords) override the defaults; only the ``observed`` vertices (all when None) are pulled
-    onto the scan. Records the input as ``stages["projected"]``.
+    On a whole scan with triangles it starts from a Gaussian-process fit of the similarity-
+    aligned template ``stages["aligned"]`` to the scan's surface, point to plane
+    (:func:`~torchcranio.registration.gp_plane.gp_plane_fit`, recorded as
+    ``stages["gp_plane"]``; ``gp_prior=False`` in ``options`` starts from ``vertices`` instead):
+    its tangential placement of smooth regions (cranium, neck) is the prior's, where the coarse
+    stages leave them slid. The stiffness term keeps the deformation of ``reference`` (default
+    ``stages["aligned"]``) smooth; ``options`` (True or a mapping of :func:`fine_fit` keywords)
+    override the defaults (``schedule``: :data:`STAGE_SCHEDULE` after the GP start,
+    :data:`DEFAULT_SCHEDULE` otherwise); only the ``observed``
+    vertices (all when None) are pulled onto the scan. Records the input as
+    ``stages["projected"]``.
 
     Returns:
         (V, 3) refined vertices and QC numbers (``fine_flipped``: triangles turned over).
@@ -440,15 +442,28 @@ def fine_stage(
         raise ParameterError(
             f"fine: unknown options {sorted(unknown)}; expected some of {sorted(_STAGE_OPTIONS)}"
         )
+    gp_prior = bool(kw.pop("gp_prior", True))
     stages["projected"] = vertices
+    aligned = stages.get("aligned", vertices)
+    start = vertices
+    if gp_prior and observed is None and triangles is not None and triangles.numel():
+        kw.setdefault("schedule", STAGE_SCHEDULE)
+        from torchcranio.registration.gp_plane import gp_plane_fit
+        from torchcranio.registration.gpmm import template_basis
+
+        basis = template_basis(template.vertices, template.regions or None)
+        start = gp_plane_fit(
+            aligned, template.triangles, points, triangles, basis, lm_ids, lm_pos, noise=16.0
+        ).vertices.to(vertices.dtype)
+        stages["gp_plane"] = start
     out = fine_fit(
-        vertices,
+        start,
         template.triangles,
         points,
         triangles,
         lm_ids,
         lm_pos,
-        reference=stages.get("aligned", vertices) if reference is None else reference,
+        reference=aligned if reference is None else reference,
         observed=observed,
         **kw,
     )
@@ -469,6 +484,6 @@ _STAGE_OPTIONS = {
     "affine_reference",
     "step",
     "cg_tol",
-    "move_tol",
     "seed",
+    "gp_prior",
 }
