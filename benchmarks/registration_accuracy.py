@@ -11,10 +11,12 @@ Per subject it prints the median true correspondence error (TCE) of every result
 and the error of the held-out landmarks (those not given); then the distribution over subjects:
 median of the per-subject medians, worst subject, held-out landmark errors, and the median time
 with its ratio to the peer's. ``--given face5`` gives only the four eye corners and the nose tip
-(what a face scanner's software marks).
+(what a face scanner's software marks). ``--gp both`` runs the fine stage twice on every subject,
+from the GP point-to-plane start (``+fine+gp``) and without it (``+fine-gp``); ``on``/``off``
+runs one of them; ``default`` (the default) the fine stage's own default.
 
     python benchmarks/registration_accuracy.py [--seeds 1000-1019] [--resolution 12]
-        [--given 12|face5|name,name,...]
+        [--given 12|face5|name,name,...] [--gp default|both|on|off] [--threads 1]
 """
 
 from __future__ import annotations
@@ -97,10 +99,16 @@ def main() -> None:
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--no-peer", action="store_true", help="skip trimesh's NICP")
     parser.add_argument("--given", default="12", help="landmarks given: N first, face5, names")
+    parser.add_argument("--gp", default="default", choices=("default", "both", "on", "off"))
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
     args = parser.parse_args()
+    fines: dict[str, object] = {"+fine": True}
+    if args.gp != "default":
+        gp = {"both": (True, False), "on": (True,), "off": (False,)}[args.gp]
+        fines = {("+fine+gp" if g else "+fine-gp"): {"gp_prior": g} for g in gp}
     given = _given(args.given)
     held = [n for n in LANDMARK_NAMES if n not in given]
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     methods = args.methods.split(",")
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"torch threads {torch.get_num_threads()}, load average {load:.1f}")
@@ -127,13 +135,14 @@ def main() -> None:
         lm = torch.stack([sc.landmarks[n] for n in given])
         print(f"subject {seed}: template {tpl.n_vertices}, scan {sc.vertices.shape[0]} points")
         for method in methods:
-            start = time.perf_counter()
-            res = register(tpl, sc, ids, lm, method=method, fine=True)
-            total = time.perf_counter() - start
-            fine_s = res.timings.get("fine", 0.0)
-            coarse = _errors(res.stages["projected"], tpl, sc, label, held)
-            record(method, coarse, total - fine_s)
-            record(method + "+fine", _errors(res.vertices, tpl, sc, label, held), total)
+            for k, (suffix, fine) in enumerate(fines.items()):
+                start = time.perf_counter()
+                res = register(tpl, sc, ids, lm, method=method, fine=fine)
+                total = time.perf_counter() - start
+                if k == 0:  # the coarse result is the same for every fine variant
+                    coarse = _errors(res.stages["projected"], tpl, sc, label, held)
+                    record(method, coarse, total - res.timings.get("fine", 0.0))
+                record(method + suffix, _errors(res.vertices, tpl, sc, label, held), total)
         if not args.no_peer:
             peer_s, peer_v = _peer(tpl, sc, ids, lm)
             record("nricp_amberg", _errors(peer_v, tpl, sc, label, held), peer_s)

@@ -244,3 +244,34 @@ def test_fine_stage_does_not_depend_on_the_thread_count():
     finally:
         torch.set_num_threads(before)
     torch.testing.assert_close(one, two, rtol=0, atol=1e-8)
+
+
+def test_fine_stage_starts_from_the_gp_plane_fit_on_a_whole_scan():
+    # The GP point-to-plane start (gp_prior, the default) is recorded and already beats the LB
+    # projection; gp_prior=False and a point cloud (no surface to fit) start from the projection.
+    from torchcranio.metrics.correspondence import true_correspondence_error
+    from torchcranio.registration import register
+    from torchcranio.synthetic import population
+    from torchcranio.synthetic.scan import scan
+
+    pop = population(1, seed=3, resolution=8)
+    tpl = pop.template
+    sc = scan(pop.vertices[0], seed=2, template=tpl)
+
+    def tce(v):
+        return float(
+            true_correspondence_error(
+                v, tpl.triangles, sc.vertices, sc.source_triangle, sc.source_barycentric
+            ).median()
+        )
+
+    on = register(tpl, sc, method="cpd_lb")
+    off = register(tpl, sc, method="cpd_lb", fine={"gp_prior": False})
+    assert "gp_plane" in on.stages and "gp_plane" not in off.stages
+    assert tce(on.stages["gp_plane"]) < 0.7 * tce(on.stages["projected"])
+    assert tce(on.vertices) <= tce(off.vertices) + 0.05
+    names = list(sc.landmarks)[:8]
+    ids = torch.tensor([tpl.landmarks[n] for n in names])
+    pos = torch.stack([sc.landmarks[n] for n in names])
+    cloud = register(tpl, sc.vertices, ids, pos, method="cpd_lb")
+    assert "gp_plane" not in cloud.stages

@@ -403,7 +403,8 @@ def fine_fit(
 
 
 # The schedule register() runs after the GP start: with the template already near the scan, the
-# stiffest stage of DEFAULT_SCHEDULE only costs time (benchmarks/registration_accuracy.py).
+# stiffest stage of DEFAULT_SCHEDULE costs time and accuracy (tuning seeds 3000-3019: median /
+# worst subject 1.00 / 1.55 mm with this schedule, 1.11 / 1.71 mm with DEFAULT_SCHEDULE).
 STAGE_SCHEDULE: tuple[float, ...] = (10.0, 3.0, 1.0)
 
 
@@ -421,17 +422,23 @@ def fine_stage(
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """The fine stage as :func:`~torchcranio.registration.register` runs it after the LB projection.
 
-    On a whole scan with triangles it starts from a Gaussian-process fit of the similarity-
-    aligned template ``stages["aligned"]`` to the scan's surface, point to plane
+    On a whole scan with triangles and landmarks it starts from a Gaussian-process fit of the
+    similarity-aligned template ``stages["aligned"]`` to the scan's surface, point to plane
     (:func:`~torchcranio.registration.gp_plane.gp_plane_fit`, recorded as
     ``stages["gp_plane"]``; ``gp_prior=False`` in ``options`` starts from ``vertices`` instead):
     its tangential placement of smooth regions (cranium, neck) is the prior's, where the coarse
-    stages leave them slid. The stiffness term keeps the deformation of ``reference`` (default
-    ``stages["aligned"]``) smooth; ``options`` (True or a mapping of :func:`fine_fit` keywords)
-    override the defaults (``schedule``: :data:`STAGE_SCHEDULE` after the GP start,
-    :data:`DEFAULT_SCHEDULE` otherwise); only the ``observed``
-    vertices (all when None) are pulled onto the scan. Records the input as
-    ``stages["projected"]``.
+    stages leave them slid. Measured (``benchmarks/registration_accuracy.py --gp both``, 12 face
+    landmarks, ``cpd_lb``), median / worst subject's median true correspondence error: seeds
+    1000-1019 1.22 / 2.19 mm with the GP start, 1.49 / 2.73 mm without; seeds 4000-4019 1.19 /
+    1.62 against 1.29 / 2.33 mm; 1.03-1.07× the time a scan once the template's basis is cached
+    (the first scan of a template computes it, about 1.5 s at 1 423 vertices). A partial scan
+    (``observed`` given), a point cloud or a scan without landmarks starts from ``vertices``.
+
+    The stiffness term keeps the deformation of ``reference`` (default ``stages["aligned"]``)
+    smooth; ``options`` (True or a mapping of :func:`fine_fit` keywords) override the defaults
+    (``schedule``: :data:`STAGE_SCHEDULE` after the GP start, :data:`DEFAULT_SCHEDULE`
+    otherwise); only the ``observed`` vertices (all when None) are pulled onto the scan. Records
+    the input as ``stages["projected"]``.
 
     Returns:
         (V, 3) refined vertices and QC numbers (``fine_flipped``: triangles turned over).
@@ -446,14 +453,17 @@ def fine_stage(
     stages["projected"] = vertices
     aligned = stages.get("aligned", vertices)
     start = vertices
-    if gp_prior and observed is None and triangles is not None and triangles.numel():
+    # Measured with landmarks only: landmark-free on real faces it was worse (the face pair of
+    # tests/registration/test_real_faces.py: median 2.37 mm against 1.53 mm without it).
+    whole = observed is None and triangles is not None and bool(triangles.numel())
+    if gp_prior and whole and lm_ids is not None and lm_ids.numel():
         kw.setdefault("schedule", STAGE_SCHEDULE)
         from torchcranio.registration.gp_plane import gp_plane_fit
         from torchcranio.registration.gpmm import template_basis
 
         basis = template_basis(template.vertices, template.regions or None)
         start = gp_plane_fit(
-            aligned, template.triangles, points, triangles, basis, lm_ids, lm_pos, noise=16.0
+            aligned, template.triangles, points, triangles, basis, lm_ids, lm_pos
         ).vertices.to(vertices.dtype)
         stages["gp_plane"] = start
     out = fine_fit(

@@ -82,8 +82,10 @@ def gp_plane_fit(
             template (V rows).
         landmark_ids: optional (L,) int64 template vertex ids.
         landmarks: (L, 3) float tensor, millimetres, their scan positions.
-        noise: variance of a point-to-plane pair, mm². Measured on synthetic subjects (seeds
-            3000-3019, used by no test): 4 fitted better than 1 or 16.
+        noise: variance of a point-to-plane pair, mm². Tuned on synthetic subjects (seeds
+            3000-3019, used by no test nor reported figure) as the fine stage's start: median /
+            worst subject's true correspondence error after the fine stage 0.97 / 1.45 mm with
+            4, 1.03 / 1.41 with 2, 1.00 / 1.55 with 16, 1.01 / 1.68 with 64.
         landmark_noise: variance of a landmark, mm².
         iterations: closest-point / least-squares iterations.
         max_angle: pairs whose normals differ by more than this (degrees) are dropped, and so
