@@ -247,8 +247,8 @@ def test_fine_stage_does_not_depend_on_the_thread_count():
 
 
 def test_fine_stage_starts_from_the_gp_plane_fit_on_a_whole_scan():
-    # The GP point-to-plane start (gp_prior, the default) is recorded and already beats the LB
-    # projection; gp_prior=False and a point cloud (no surface to fit) start from the projection.
+    # The GP point-to-plane start (gp_prior=True, opt-in) is recorded and already beats the LB
+    # projection; the default and a point cloud (no surface to fit) start from the projection.
     from torchcranio.metrics.correspondence import true_correspondence_error
     from torchcranio.registration import register
     from torchcranio.synthetic import population
@@ -265,13 +265,13 @@ def test_fine_stage_starts_from_the_gp_plane_fit_on_a_whole_scan():
             ).median()
         )
 
-    on = register(tpl, sc, method="cpd_lb")
-    off = register(tpl, sc, method="cpd_lb", fine={"gp_prior": False})
+    on = register(tpl, sc, method="cpd_lb", fine={"gp_prior": True})
+    off = register(tpl, sc, method="cpd_lb")
     assert "gp_plane" in on.stages and "gp_plane" not in off.stages
     assert tce(on.stages["gp_plane"]) < 0.7 * tce(on.stages["projected"])
     assert tce(on.vertices) <= tce(off.vertices) + 0.05
     names = list(sc.landmarks)[:8]
     ids = torch.tensor([tpl.landmarks[n] for n in names])
     pos = torch.stack([sc.landmarks[n] for n in names])
-    cloud = register(tpl, sc.vertices, ids, pos, method="cpd_lb")
+    cloud = register(tpl, sc.vertices, ids, pos, method="cpd_lb", fine={"gp_prior": True})
     assert "gp_plane" not in cloud.stages

@@ -402,9 +402,10 @@ def fine_fit(
     return FineFit(out, flipped_triangles(final, ref, f), history, time.perf_counter() - start)
 
 
-# The schedule register() runs after the GP start: with the template already near the scan, the
-# stiffest stage of DEFAULT_SCHEDULE costs time and accuracy (tuning seeds 3000-3019: median /
-# worst subject 1.00 / 1.55 mm with this schedule, 1.11 / 1.71 mm with DEFAULT_SCHEDULE).
+# The schedule fine_stage() runs after the GP start (gp_prior=True): with the template already
+# near the scan, the stiffest stage of DEFAULT_SCHEDULE cost time and accuracy at 1 423 vertices
+# (tuning seeds 3000-3019: median / worst subject 1.00 / 1.55 mm with this schedule, 1.11 /
+# 1.71 mm with DEFAULT_SCHEDULE).
 STAGE_SCHEDULE: tuple[float, ...] = (10.0, 3.0, 1.0)
 
 
@@ -422,17 +423,21 @@ def fine_stage(
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """The fine stage as :func:`~torchcranio.registration.register` runs it after the LB projection.
 
-    On a whole scan with triangles and landmarks it starts from a Gaussian-process fit of the
-    similarity-aligned template ``stages["aligned"]`` to the scan's surface, point to plane
-    (:func:`~torchcranio.registration.gp_plane.gp_plane_fit`, recorded as
-    ``stages["gp_plane"]``; ``gp_prior=False`` in ``options`` starts from ``vertices`` instead):
-    its tangential placement of smooth regions (cranium, neck) is the prior's, where the coarse
-    stages leave them slid. Measured (``benchmarks/registration_accuracy.py --gp both``, 12 face
+    With ``gp_prior=True`` in ``options`` (off by default), on a whole scan with triangles and
+    landmarks, it starts from a Gaussian-process fit of the similarity-aligned template
+    ``stages["aligned"]`` to the scan's surface, point to plane
+    (:func:`~torchcranio.registration.gp_plane.gp_plane_fit`, recorded as ``stages["gp_plane"]``)
+    instead of ``vertices``: its tangential placement of smooth regions (cranium, neck) is the
+    prior's, where the coarse stages leave them slid. A partial scan (``observed`` given), a
+    point cloud or a scan without landmarks starts from ``vertices`` regardless. Measured
+    (``benchmarks/registration_accuracy.py --gp both``, 1 423-vertex template, 12 face
     landmarks, ``cpd_lb``), median / worst subject's median true correspondence error: seeds
     1000-1019 1.22 / 2.19 mm with the GP start, 1.49 / 2.73 mm without; seeds 4000-4019 1.19 /
     1.62 against 1.29 / 2.33 mm; 1.03-1.07× the time a scan once the template's basis is cached
-    (the first scan of a template computes it, about 1.5 s at 1 423 vertices). A partial scan
-    (``observed`` given), a point cloud or a scan without landmarks starts from ``vertices``.
+    (the first scan of a template computes it, about 1.7 s at 1 423 vertices, 5 s at 10 101).
+    It is off by default because on the 10 101-vertex template of ``benchmarks/registration.py``
+    (seed 7, 28 736-point scan) it was worse: 1.46 against 1.16 mm with 12 landmarks, 1.31
+    against 0.75 mm with all 26; and landmark-free on real faces (2.37 against 1.53 mm).
 
     The stiffness term keeps the deformation of ``reference`` (default ``stages["aligned"]``)
     smooth; ``options`` (True or a mapping of :func:`fine_fit` keywords) override the defaults
@@ -449,12 +454,13 @@ def fine_stage(
         raise ParameterError(
             f"fine: unknown options {sorted(unknown)}; expected some of {sorted(_STAGE_OPTIONS)}"
         )
-    gp_prior = bool(kw.pop("gp_prior", True))
+    gp_prior = bool(kw.pop("gp_prior", False))
     stages["projected"] = vertices
     aligned = stages.get("aligned", vertices)
     start = vertices
     # Measured with landmarks only: landmark-free on real faces it was worse (the face pair of
     # tests/registration/test_real_faces.py: median 2.37 mm against 1.53 mm without it).
+    # Off by default: worse on a 10 101-vertex template (see the docstring).
     whole = observed is None and triangles is not None and bool(triangles.numel())
     if gp_prior and whole and lm_ids is not None and lm_ids.numel():
         kw.setdefault("schedule", STAGE_SCHEDULE)

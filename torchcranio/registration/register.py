@@ -337,13 +337,12 @@ def register(
             ``passed`` / ``failures`` verdict in ``res.qc``.
         fine: run the final fine stage after the LB projection (non-rigid ICP with decreasing
             stiffness, :func:`torchcranio.registration.fine.fine_fit`): True, False, or a
-            mapping of its options (``schedule``, ``iterations``, ``gp_prior``, ...). On a
-            whole scan it starts from a Gaussian-process point-to-plane fit
-            (:func:`torchcranio.registration.fine.fine_stage`; ``gp_prior=False`` starts from
-            the LB projection). Over 20 fresh synthetic subjects
-            (``benchmarks/registration_accuracy.py``, seeds 1000-1019, ``cpd_lb``, 12
-            landmarks) it takes the median true correspondence error from 3.9 to 1.2 mm (1.5 mm
-            with ``gp_prior=False``). On by default; its result does not depend on the number
+            mapping of its options (``schedule``, ``iterations``, ``gp_prior``, ...). Over 20
+            fresh synthetic subjects (``benchmarks/registration_accuracy.py``, seeds 1000-1019,
+            ``cpd_lb``, 12 landmarks) it takes the median true correspondence error from 3.9 to
+            1.5 mm (1.2 mm with ``gp_prior=True``, a Gaussian-process point-to-plane start:
+            :func:`torchcranio.registration.fine.fine_stage`, opt-in, worse on a dense
+            template). On by default; its result does not depend on the number
             of torch threads (to about 1e-12 mm).
         units: the scans' length unit, "mm", "cm" or "m"; None reads it from each scan's size
             against the template's (:func:`~torchcranio.registration.placement.unit_factor`).
