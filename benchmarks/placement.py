@@ -113,8 +113,10 @@ def synthetic(
     names = list(tpl.landmarks)
     ids = torch.tensor([tpl.landmarks[k] for k in names])
     pop = population(n, seed=FRESH, resolution=resolution)
-    print(f"template: {tpl.n_vertices} vertices; {n} fresh subjects (ages 1-90, seeds {FRESH}-"
-          f"{FRESH + n - 1}), each kind")
+    print(
+        f"template: {tpl.n_vertices} vertices; {n} fresh subjects (ages 1-90, seeds {FRESH}-"
+        f"{FRESH + n - 1}), each kind"
+    )
     print(
         "| scans | method | landmark < 5 mm | pose < 5 mm | placement success: same optimum as "
         "from the oracle (< 5 mm) "

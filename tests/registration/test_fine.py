@@ -47,6 +47,17 @@ def test_a_registered_mesh_is_a_fixed_point():
     assert int(out.flipped.sum()) == 0
 
 
+def test_no_supported_vertex_leaves_the_mesh_unchanged():
+    # A partial scan whose support came out empty (a failed landmark-free placement) gives no
+    # pair and holds nothing: the stage returns its input instead of failing to assemble an
+    # empty system; register's QC then rejects the result.
+    v, f = _sphere(2)
+    none = torch.zeros(v.shape[0], dtype=torch.bool)
+    out = fine_fit(v, f, _smooth_warp(v), f, schedule=(10.0, 1.0), observed=none)
+    torch.testing.assert_close(out.vertices, v, atol=0, rtol=0)
+    assert out.history == []
+
+
 @pytest.fixture(scope="module")
 def warped():
     v, f = _sphere(2)

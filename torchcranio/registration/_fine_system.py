@@ -81,6 +81,11 @@ class _Assembly:
         self._C3: list[np.ndarray] = []
         self._W3: list[np.ndarray] = []
 
+    @property
+    def empty(self) -> bool:
+        """Whether no row has been added since the last :meth:`clear`."""
+        return not self._S
+
     def _add(self, S: sp.csr_matrix, C: np.ndarray, w: float) -> None:
         self._S.append(S)
         self._C.append(C)

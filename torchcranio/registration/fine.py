@@ -384,6 +384,8 @@ def fine_fit(
                 asm.hold(np.arange(n_v), current, held, tpl_n, float(hold))
             if lm_ids is not None and landmark_weight > 0:
                 asm.points(lm_ids.numpy(), lm_pos.numpy(), float(landmark_weight))
+            if asm.empty:  # nothing pairs or holds: the stiffness alone keeps the surface
+                break
             new, cg_steps, factor = _solve(asm, alpha, stiff, factor, backend, cg_tol)
             moved = float(np.linalg.norm(new - current, axis=1).mean())
             history.append(
