@@ -121,3 +121,37 @@ def test_symmetry_frame_of_a_face_only_scan(tpl, seed):
     frame, _, residual = symmetry_frame(x)
     assert abs(float(frame[:, 0] @ rot[:, 0])) > 0.99
     assert residual < 3.0
+
+
+def test_a_face_only_scan_is_placed_by_the_template_region_it_covers(tpl):
+    # A face scan that the whole template fits back to front (its face matched to the smooth
+    # back of the head: found by benchmarks/placement_registration.py, subject 50 of its first
+    # cohort, which the README's figures no longer use). Placing only the template_region the
+    # scan covers faces it the right way; register then passes QC with the landmarks met.
+    import math
+
+    from torchcranio.registration import CPDLB
+    from torchcranio.registration.partial import region_mask
+    from torchcranio.structures import Mesh
+    from torchcranio.synthetic import population
+    from torchcranio.synthetic.scan import scan
+
+    face = ["face", "eyes", "nose", "mouth"]
+    pop = population(100, seed=91_000, resolution=12)
+    sc = scan(pop.vertices[50], seed=91_050, partial="face", template=tpl, atlas_size=0)
+    x = sc.vertices.double()
+
+    def angle(R: torch.Tensor) -> float:  # the scan is in the head frame: R should be I
+        return math.degrees(math.acos(max(-1.0, min(1.0, (float(torch.trace(R)) - 1) / 2))))
+
+    assert angle(place(tpl.vertices.double(), x, seed=50).R) > 90.0
+    # Not flipped (a yaw of about 25° is left, which register's rigid and non-rigid stages undo).
+    assert angle(place(tpl.vertices.double()[region_mask(tpl, face)], x, seed=50).R) < 45.0
+    res = register(
+        tpl, Mesh(sc.vertices, sc.triangles), method=CPDLB(seed=50), template_region=face
+    )
+    assert res.qc["passed"], res.qc["failures"]
+    names = [n for n in sc.landmarks if bool(region_mask(tpl, face)[tpl.landmarks[n]])]
+    ids = torch.tensor([tpl.landmarks[n] for n in names])
+    true = torch.stack([torch.as_tensor(sc.landmarks[n]).double() for n in names])
+    assert float((res.vertices.double()[ids] - true).norm(dim=1).mean()) < 5.0

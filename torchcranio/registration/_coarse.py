@@ -44,13 +44,23 @@ def _similarity(
 
 
 def _rigid_without_landmarks(
-    template: torch.Tensor, points: torch.Tensor, max_points: int | None, seed: int
+    template: Mesh, points: torch.Tensor, opts: dict[str, Any]
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Similarity from the template to a scan with no landmarks, in any pose (placement.py)."""
+    """Similarity from the template to a scan with no landmarks, in any pose (placement.py).
+
+    With ``template_region`` given, only that part of the template is placed: a face-only
+    scan scored against the whole head can fit its back as well as its face (a smooth convex
+    cap either way), and the region says which one the scan shows.
+    """
+    from torchcranio.registration.partial import region_mask
     from torchcranio.registration.placement import place
 
-    R, s, t, _ = place(template, points, final_points=max_points or points.shape[0], seed=seed)
-    return R.to(template.dtype), s.to(template.dtype), t.to(template.dtype)
+    v = template.vertices
+    if opts["template_region"] is not None:
+        v = v[region_mask(template, opts["template_region"])]
+    n_final = opts["max_points"] or points.shape[0]
+    R, s, t, _ = place(v, points.to(v.dtype), final_points=n_final, seed=opts["seed"])
+    return R.to(v.dtype), s.to(v.dtype), t.to(v.dtype)
 
 
 def _coarse_icpd(

@@ -152,7 +152,7 @@ def _register_one(
     if lm_ids is not None:
         R, s, t = _similarity(v0, lm_ids, lm_pos)
     else:
-        R, s, t = _rigid_without_landmarks(v0, x, opts["max_points"], opts["seed"])
+        R, s, t = _rigid_without_landmarks(template, x, opts)
     aligned = s * v0 @ R.T + t
     stages["aligned"] = aligned
     # Partial coverage: the coarse stage fits only the vertices the scan supports (a fill given).
@@ -321,6 +321,8 @@ def register(
             vertex ids / a (V,) bool mask. None detects them after the similarity alignment and
             again after the coarse stage (distance, normal agreement, closest point inside the
             scan's rim, mutual matching; :func:`torchcranio.registration.partial.support_mask`).
+            Without landmarks, only this region is placed on the scan (a face-only scan placed
+            against the whole head can fit its back).
         fill: what the vertices the scan does not support do (they are never pulled onto it):
             ``"template"`` follows the supported part's deformation with its smoothest
             (Laplace-Beltrami) continuation; ``"model"`` takes a shape model's conditional mean
