@@ -13,10 +13,12 @@ median of the per-subject medians, worst subject, held-out landmark errors, and 
 with its ratio to the peer's. ``--given face5`` gives only the four eye corners and the nose tip
 (what a face scanner's software marks). ``--gp both`` runs the fine stage twice on every subject,
 from the GP point-to-plane start (``+fine+gp``) and without it (``+fine-gp``); ``on``/``off``
-runs one of them; ``default`` (the default) the fine stage's own default.
+runs one of them; ``default`` (the default) the fine stage's own default. ``--gp-noise`` sets
+the GP start's pair variance (``fine={"gp_noise": ...}``, mm² at 1 423 vertices).
 
     python benchmarks/registration_accuracy.py [--seeds 1000-1019] [--resolution 12]
         [--given 12|face5|name,name,...] [--gp default|both|on|off] [--threads 1]
+        [--gp-noise 4.0] [--density 55 --scan-seed 1]  (the scan of benchmarks/registration.py)
 """
 
 from __future__ import annotations
@@ -92,6 +94,15 @@ def _peer(tpl, sc, ids: torch.Tensor, lm: torch.Tensor) -> tuple[float, torch.Te
     return time.perf_counter() - start, torch.as_tensor(out, dtype=tpl.vertices.dtype)
 
 
+def _fines(gp_arg: str, gp_noise: float | None) -> dict[str, object]:
+    """The fine-stage variants run on every subject, by case suffix."""
+    extra = {} if gp_noise is None else {"gp_noise": gp_noise}
+    if gp_arg == "default":
+        return {"+fine": extra or True}
+    gp = {"both": (True, False), "on": (True,), "off": (False,)}[gp_arg]
+    return {("+fine+gp" if g else "+fine-gp"): {"gp_prior": g, **extra} for g in gp}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", default="1000-1019", help="population seeds, a-b or a,b,c")
@@ -101,11 +112,11 @@ def main() -> None:
     parser.add_argument("--given", default="12", help="landmarks given: N first, face5, names")
     parser.add_argument("--gp", default="default", choices=("default", "both", "on", "off"))
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--gp-noise", type=float, default=None, help="fine gp_noise (mm²)")
+    parser.add_argument("--density", type=int, default=None, help="scan density (None: default)")
+    parser.add_argument("--scan-seed", type=int, default=0, help="scan seed")
     args = parser.parse_args()
-    fines: dict[str, object] = {"+fine": True}
-    if args.gp != "default":
-        gp = {"both": (True, False), "on": (True,), "off": (False,)}[args.gp]
-        fines = {("+fine+gp" if g else "+fine-gp"): {"gp_prior": g} for g in gp}
+    fines = _fines(args.gp, args.gp_noise)
     given = _given(args.given)
     held = [n for n in LANDMARK_NAMES if n not in given]
     torch.set_num_threads(args.threads)
@@ -129,7 +140,9 @@ def main() -> None:
     for seed in _seeds(args.seeds):
         pop = population(1, seed=seed, resolution=args.resolution)
         tpl = pop.template
-        sc = make_scan(pop.vertices[0], seed=0, template=tpl, atlas_size=0)
+        sc = make_scan(
+            pop.vertices[0], seed=args.scan_seed, template=tpl, atlas_size=0, density=args.density
+        )
         label = tpl.region_of()[tpl.triangles[sc.source_triangle, 0]]
         ids = torch.tensor([tpl.landmarks[n] for n in given])
         lm = torch.stack([sc.landmarks[n] for n in given])

@@ -286,3 +286,32 @@ def test_fine_stage_starts_from_the_gp_plane_fit_on_a_whole_scan():
     pos = torch.stack([sc.landmarks[n] for n in names])
     cloud = register(tpl, sc.vertices, ids, pos, method="cpd_lb", fine={"gp_prior": True})
     assert "gp_plane" not in cloud.stages
+
+
+def test_gp_start_scales_its_pair_variance_with_the_template_size(monkeypatch):
+    # The GP start's pair variance is gp_noise per pair of a GP_NOISE_VERTICES-vertex template,
+    # scaled by V / GP_NOISE_VERTICES (the data term per unit of surface); a bad one is refused.
+    from torchcranio.registration import gp_plane, register
+    from torchcranio.registration.fine import GP_NOISE, GP_NOISE_VERTICES
+    from torchcranio.synthetic import population
+    from torchcranio.synthetic.scan import scan
+
+    seen = []
+    real = gp_plane.gp_plane_fit
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["noise"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(gp_plane, "gp_plane_fit", spy)
+    pop = population(1, seed=3, resolution=8)
+    tpl = pop.template
+    sc = scan(pop.vertices[0], seed=2, template=tpl)
+    register(tpl, sc, method="cpd_lb", fine={"gp_prior": True})
+    register(tpl, sc, method="cpd_lb", fine={"gp_prior": True, "gp_noise": 2.0})
+    v = tpl.n_vertices
+    assert v != GP_NOISE_VERTICES
+    assert seen == pytest.approx([GP_NOISE * v / GP_NOISE_VERTICES, 2.0 * v / GP_NOISE_VERTICES])
+    for bad in (0.0, -1.0, True, "4"):
+        with pytest.raises(ParameterError, match="gp_noise"):
+            register(tpl, sc, method="cpd_lb", fine={"gp_prior": True, "gp_noise": bad})

@@ -65,6 +65,8 @@ from torchcranio.registration._fine_system import (
 
 __all__ = [
     "DEFAULT_SCHEDULE",
+    "GP_NOISE",
+    "GP_NOISE_VERTICES",
     "STAGE_SCHEDULE",
     "FineFit",
     "fine_fit",
@@ -410,6 +412,21 @@ def fine_fit(
 # 1.71 mm with DEFAULT_SCHEDULE).
 STAGE_SCHEDULE: tuple[float, ...] = (10.0, 3.0, 1.0)
 
+# The GP start's variance of a point-to-plane pair (mm², gp_plane_fit's ``noise``) on a template
+# of GP_NOISE_VERTICES vertices, where it was tuned (seeds 3000-3019). A template of V vertices
+# has about V pairs: fit with a fixed per-pair variance, a denser template's data term outweighs
+# the same prior V / GP_NOISE_VERTICES times over and the fit follows closest points that the
+# prior would have corrected (most of the GP start's deficit at 10 101 vertices). The variance
+# is scaled by V / GP_NOISE_VERTICES, so that the data term counts per unit of surface area, the
+# same at every resolution. Tuning seeds 3000-3004 at 10 101 vertices (12 landmarks; median /
+# worst subject, mm): GP start alone 0.99 / 1.03 scaled, 1.29 / 1.44 unscaled; after the fine
+# stage 0.83 / 0.99 scaled, 0.85 / 1.19 unscaled, 1.18 / 1.52 without the GP start (26
+# landmarks: 0.71 / 0.88, 0.81 / 0.90, 0.80 / 1.07); at 3 950 vertices 0.82 / 1.22, 0.86 / 1.24,
+# 1.08 / 1.33. Rank 200 instead of 100 gave 0.82 / 0.94 at 10 101 (not adopted: the basis costs
+# twice as much); pair variances 2 and 8 instead of 4 gave 0.83 / 1.01 and 0.83 / 1.02.
+GP_NOISE: float = 4.0
+GP_NOISE_VERTICES: int = 1423
+
 
 def fine_stage(
     vertices: torch.Tensor,
@@ -437,9 +454,17 @@ def fine_stage(
     1000-1019 1.22 / 2.19 mm with the GP start, 1.49 / 2.73 mm without; seeds 4000-4019 1.19 /
     1.62 against 1.29 / 2.33 mm; 1.03-1.07× the time a scan once the template's basis is cached
     (the first scan of a template computes it, about 1.7 s at 1 423 vertices, 5 s at 10 101).
-    It is off by default because on the 10 101-vertex template of ``benchmarks/registration.py``
-    (seed 7, 28 736-point scan) it was worse: 1.46 against 1.16 mm with 12 landmarks, 1.31
-    against 0.75 mm with all 26; and landmark-free on real faces (2.37 against 1.53 mm).
+    The pair variance is ``gp_noise`` (default :data:`GP_NOISE`) scaled by V /
+    :data:`GP_NOISE_VERTICES`, so that the data term weighs the same against the prior per unit
+    of surface at every resolution (unchanged at 1 423 vertices). Unscaled, the 10 101-vertex
+    template of ``benchmarks/registration.py`` (28 736-point scan) lost to the default: seed 7,
+    1.46 against 1.16 mm with 12 landmarks, 1.31 against 0.75 mm with all 26. Scaled, over seeds
+    7 and 1000-1002 (median / worst subject): 0.97 / 1.20 mm against the default's 1.59 / 2.19
+    with 12 landmarks (unscaled 0.81 / 1.46), 0.70 / 0.99 against 0.70 / 0.75 with 26 (unscaled
+    0.85 / 1.31). It stays off by default because seed 7 is still worse (1.20 against 1.16,
+    0.99 against 0.75 mm: cranium and neck, where the prior's smooth tangential placement is
+    further from the truth than the coarse stage's), and landmark-free on real faces (2.37
+    against 1.53 mm).
 
     The stiffness term keeps the deformation of ``reference`` (default ``stages["aligned"]``)
     smooth; ``options`` (True or a mapping of :func:`fine_fit` keywords) override the defaults
@@ -457,12 +482,17 @@ def fine_stage(
             f"fine: unknown options {sorted(unknown)}; expected some of {sorted(_STAGE_OPTIONS)}"
         )
     gp_prior = bool(kw.pop("gp_prior", False))
+    gp_noise = kw.pop("gp_noise", GP_NOISE)
+    if isinstance(gp_noise, bool) or not isinstance(gp_noise, (int, float)) or not gp_noise > 0:
+        raise ParameterError(
+            f"fine: gp_noise: expected a positive variance (mm²), got {gp_noise!r}"
+        )
     stages["projected"] = vertices
     aligned = stages.get("aligned", vertices)
     start = vertices
     # Measured with landmarks only: landmark-free on real faces it was worse (the face pair of
     # tests/registration/test_real_faces.py: median 2.37 mm against 1.53 mm without it).
-    # Off by default: worse on a 10 101-vertex template (see the docstring).
+    # Off by default: mixed on a 10 101-vertex template (see the docstring).
     whole = observed is None and triangles is not None and bool(triangles.numel())
     if gp_prior and whole and lm_ids is not None and lm_ids.numel():
         kw.setdefault("schedule", STAGE_SCHEDULE)
@@ -470,8 +500,9 @@ def fine_stage(
         from torchcranio.registration.gpmm import template_basis
 
         basis = template_basis(template.vertices, template.regions or None)
+        noise = gp_noise * template.vertices.shape[0] / GP_NOISE_VERTICES
         start = gp_plane_fit(
-            aligned, template.triangles, points, triangles, basis, lm_ids, lm_pos
+            aligned, template.triangles, points, triangles, basis, lm_ids, lm_pos, noise=noise
         ).vertices.to(vertices.dtype)
         stages["gp_plane"] = start
     out = fine_fit(
@@ -504,4 +535,5 @@ _STAGE_OPTIONS = {
     "cg_tol",
     "seed",
     "gp_prior",
+    "gp_noise",
 }

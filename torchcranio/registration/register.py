@@ -341,7 +341,7 @@ def register(
             fresh synthetic subjects (``benchmarks/registration_accuracy.py``, seeds 1000-1019,
             ``cpd_lb``, 12 landmarks) it takes the median true correspondence error from 3.9 to
             1.5 mm (1.2 mm with ``gp_prior=True``, a Gaussian-process point-to-plane start:
-            :func:`torchcranio.registration.fine.fine_stage`, opt-in, worse on a dense
+            :func:`torchcranio.registration.fine.fine_stage`, opt-in, mixed on a dense
             template). On by default; its result does not depend on the number
             of torch threads (to about 1e-12 mm).
         units: the scans' length unit, "mm", "cm" or "m"; None reads it from each scan's size
