@@ -11,9 +11,14 @@ import numpy as np
 import pytest
 import torch
 
-from torchcranio.errors import ParameterError
+from torchcranio.errors import ParameterError, ShapeError
 from torchcranio.registration import register
-from torchcranio.registration.partial import continue_deformation, region_mask, support_mask
+from torchcranio.registration.partial import (
+    continue_deformation,
+    region_mask,
+    support_mask,
+    unsupported_area,
+)
 from torchcranio.registration.qc import head_sizes
 
 FACE_LANDMARKS = ("exocanthion_l", "exocanthion_r", "endocanthion_l", "endocanthion_r", "pronasale")
@@ -233,3 +238,87 @@ def test_model_fill_recovers_a_shape_in_the_model_span():
     e = edges(tpl.triangles)
     inner[e[face[e[:, 0]] != face[e[:, 1]]].reshape(-1)] = False
     assert torch.allclose(out[inner], posed[inner], atol=1e-9)
+
+
+def _aligned_support(tpl, sc, names):
+    """The template after the landmark similarity, and the scan's coarse support there."""
+    from torchcranio.registration.register import _similarity
+
+    ids = torch.tensor([tpl.landmarks[n] for n in names])
+    R, s, t = _similarity(tpl.vertices, ids, torch.stack([sc.landmarks[n] for n in names]))
+    aligned = s * tpl.vertices @ R.T + t
+    return aligned, support_mask(aligned, tpl.triangles, sc.vertices, sc.triangles)
+
+
+@pytest.fixture(scope="module")
+def head_1423():
+    from torchcranio.synthetic import population
+
+    pop = population(1, seed=61, resolution=12)
+    assert pop.template.n_vertices == 1423
+    return pop
+
+
+@pytest.mark.parametrize(
+    "kind, whole",
+    [("whole", True), ("ears", True), ("face", False), ("left", False), ("front", False)],
+)
+def test_whole_scans_are_told_from_partial_ones(head_1423, kind, whole):
+    # Gaps near supported vertices (the neck's cut rim, holes behind the ears) leave a whole head;
+    # a face or a half-head leaves a large region far from any supported vertex.
+    from torchcranio.registration.register import _WHOLE_SCAN_FAR_AREA, _is_whole_scan
+    from torchcranio.synthetic import LANDMARK_NAMES
+    from torchcranio.synthetic.scan import scan
+
+    tpl = head_1423.template
+    kw = {"holes": ("ears",)} if kind == "ears" else {} if kind == "whole" else {"partial": kind}
+    sc = scan(head_1423.vertices[0], seed=0, template=tpl, atlas_size=0, **kw)
+    names = FACE_LANDMARKS if kind == "face" else LANDMARK_NAMES[:12]
+    aligned, mask = _aligned_support(tpl, sc, names)
+    far = unsupported_area(aligned, tpl.triangles, mask)
+    assert _is_whole_scan(aligned, tpl.triangles, mask) is whole
+    if whole:  # well inside the limit
+        assert far < 0.25 * _WHOLE_SCAN_FAR_AREA
+    else:  # a half-head lacks about 0.3-0.45 of the surface so, a face scan 0.6-0.75
+        assert far > (0.55 if kind == "face" else 0.28)
+    if kind == "ears":  # the former rule (a supported-vertex fraction of 0.95) said partial
+        assert float(mask.double().mean()) < 0.95
+
+
+def test_unsupported_area_edge_cases(head_1423):
+    tpl = head_1423.template
+    v = tpl.vertices.double()
+    everything = torch.ones(tpl.n_vertices, dtype=torch.bool)
+    assert unsupported_area(v, tpl.triangles, everything) == 0.0
+    assert unsupported_area(v, tpl.triangles, ~everything) == 1.0
+    # Scale-free: the default distance follows the head's size.
+    half = v[:, 0] > 0
+    got = unsupported_area(v, tpl.triangles, half)
+    assert abs(unsupported_area(2.5 * v, tpl.triangles, half) - got) < 1e-9
+    assert 0.3 < got < 0.5
+    with pytest.raises(ShapeError):
+        unsupported_area(v, tpl.triangles, half[:-1])
+
+
+@pytest.mark.slow
+def test_a_whole_head_on_a_dense_template_is_whole():
+    # 10 101 vertices: the ear folds' many small vertices left this whole head 0.944 of the
+    # vertices supported, and the former 0.95 fraction rule sent it down the partial path. The
+    # same half-head mask is as far unsupported as on the 1 423-vertex template.
+    from torchcranio.registration.register import _is_whole_scan
+    from torchcranio.synthetic import LANDMARK_NAMES, head_template, population
+    from torchcranio.synthetic.scan import scan
+
+    pop = population(1, seed=5003, resolution=32)
+    tpl = pop.template
+    assert tpl.n_vertices == 10101
+    sc = scan(pop.vertices[0], seed=0, template=tpl, atlas_size=0)
+    aligned, mask = _aligned_support(tpl, sc, LANDMARK_NAMES[:12])
+    assert float(mask.double().mean()) < 0.95
+    assert unsupported_area(aligned, tpl.triangles, mask) < 0.01
+    assert _is_whole_scan(aligned, tpl.triangles, mask)
+    coarse = head_template(12)
+    dense, sparse = tpl.vertices.double(), coarse.vertices.double()
+    a = unsupported_area(dense, tpl.triangles, dense[:, 0] > 0)
+    b = unsupported_area(sparse, coarse.triangles, sparse[:, 0] > 0)
+    assert abs(a - b) < 0.05

@@ -32,6 +32,7 @@ from torchcranio.errors import DegenerateInputError, ParameterError, ShapeError
 __all__ = [
     "FILLS",
     "support_mask",
+    "unsupported_area",
     "region_mask",
     "symmetric_closure",
     "continue_deformation",
@@ -58,6 +59,13 @@ _MIN_COS = 0.5
 # and a match that is not mutual within a few template edges rule a vertex out.
 _FINE_MIN_COS = 0.0
 _MUTUAL_EDGES = 3.0
+# unsupported_area: template surface farther than this fraction of the template's RMS radius
+# (about 18 mm on an adult head) from every supported vertex. A whole head's gaps (the neck's
+# cut rim, ear folds, scanner holes) lie within it of the supported surface; a face or half-head
+# scan leaves the cranium or a side of the head beyond it. At a tenth of the radius (10 mm) the
+# largest hole gave 0.26 of the surface and the smallest half-head 0.35 (1.3 times as much); at
+# a fifth 0.17 and 0.29 (1.7 times; benchmarks/whole_scan_rule.py, seeds 5000-5009).
+_FAR_DISTANCE = 0.20
 # Gauss-Newton steps of the joint rigid pose and model coefficients in fill="model".
 _MODEL_FILL_ROUNDS = 10
 # Observation-noise variance (mm²) of fill="model": the registered supported vertices are off
@@ -159,6 +167,49 @@ def support_mask(
         ids = ok.nonzero()[:, 0]
         ok[ids[~mutual]] = False
     return ok
+
+
+def unsupported_area(
+    vertices: torch.Tensor,
+    triangles: torch.Tensor,
+    supported: torch.Tensor,
+    distance: float | None = None,
+) -> float:
+    """Fraction of the template's surface that is unsupported and far from the supported part.
+
+    Each vertex carries a third of the area of its triangles (the barycentric vertex area, so the
+    number does not depend on the template's resolution); summed are the vertices outside
+    ``supported`` whose nearest supported vertex lies farther than ``distance``. A whole scan's
+    neck rim, holes and ear folds lie close to supported vertices and add little; the cranium a
+    face scan lacks adds most of the head.
+
+    Args:
+        vertices: (V, 3) float tensor, millimetres, the template in the scan's frame.
+        triangles: (F, 3) int64 template triangles.
+        supported: (V,) bool, e.g. :func:`support_mask`.
+        distance: millimetres; default 20 % of the template's RMS radius (about 18 mm on an
+            adult head).
+
+    Returns:
+        A float in [0, 1]; 1 when no vertex is supported.
+    """
+    from torchcranio.geometry import nearest_neighbours, triangle_areas
+
+    v = as_tensor(vertices, "vertices").double()
+    f = as_tensor(triangles, "triangles").long()
+    m = as_tensor(supported, "supported").bool()
+    if m.shape != (v.shape[0],):
+        raise ShapeError(f"supported: expected ({v.shape[0]},), got {tuple(m.shape)}")
+    if distance is None:
+        distance = _FAR_DISTANCE * _rms_radius(v)
+    if not bool(m.any()):
+        return 1.0
+    area = torch.zeros(v.shape[0], dtype=v.dtype)
+    area.index_add_(0, f.reshape(-1), (triangle_areas(v, f) / 3.0).repeat_interleave(3))
+    far = torch.zeros_like(m)
+    if not bool(m.all()):
+        far[~m] = nearest_neighbours(v[~m], v[m]).distance.reshape(-1) > distance
+    return float(area[far].sum() / area.sum().clamp_min(1e-300))
 
 
 def region_mask(template: Any, template_region: Any) -> torch.Tensor:

@@ -55,10 +55,19 @@ METHODS = ("icpd", "cpd_lb", "sacpd_lb")
 # Weight of a landmark constraint in the LB projection against 1 for a scan constraint: large
 # enough that a landmark is met to a small fraction of a millimetre (a hard constraint).
 _HARD_LANDMARK_WEIGHT = 1e6
-# A scan supporting at least this fraction of the template after the alignment (a whole head:
-# only the neck rim and small holes unsupported) runs the coarse stage on every vertex, whose
-# outlier term covers the small gaps; the LB projection still constrains supported vertices only.
-_WHOLE_SCAN_SUPPORT = 0.95
+# A whole scan runs the coarse stage on every vertex, whose outlier term covers its gaps; the LB
+# projection still constrains supported vertices only. A scan is whole when, after the
+# alignment, less than this fraction of the template's surface is unsupported and farther than
+# a fifth of its RMS radius from every supported vertex (partial.unsupported_area): the neck's
+# cut rim, ear folds and scanner holes lie near supported vertices; the cranium a face scan
+# lacks, or the side a half-head lacks, does not. Synthetic scans at 1 423 and 10 101 vertices
+# (12 landmarks, 5 for face-only; benchmarks/whole_scan_rule.py, chosen on seeds 5000-5009,
+# checked on 3000-3009 and 4000-4009): whole heads 0.000-0.022, with top, chin or ear holes
+# 0.000-0.165, half-heads 0.287-0.493, face-only 0.577-0.742. The former rule, a fraction of
+# 0.95 of the vertices supported, depended on the resolution (ear folds of many small vertices:
+# whole heads 0.953-0.987 of 1 423 vertices, 0.944-0.991 of 10 101) and sent scans with holes
+# (0.77-0.97) down the partial path; both measured worse there (true correspondence error).
+_WHOLE_SCAN_FAR_AREA = 0.22
 
 
 @dataclass
@@ -158,8 +167,8 @@ def _register_one(
     # Partial coverage: the coarse stage fits only the vertices the scan supports (a fill given).
     support = _coarse_support(template, aligned, scan, opts)
     fit = support if opts["fill"] is not None else None
-    if fit is not None and float(fit.double().mean()) >= _WHOLE_SCAN_SUPPORT:
-        fit = None  # (nearly) the whole template is supported: the coarse stage as measured
+    if fit is not None and _is_whole_scan(aligned, template.triangles, fit):
+        fit = None  # a whole head (gaps near supported vertices): the coarse stage as measured
     clock.lap("align")
 
     if method == "icpd":
@@ -254,6 +263,19 @@ def _register_one(
     return RegistrationResult(
         vertices, template.triangles, method, clock.timings, qc, per_vertex, stages, observed
     )
+
+
+def _is_whole_scan(aligned: torch.Tensor, triangles: torch.Tensor, support: torch.Tensor) -> bool:
+    """Whether a scan covers the whole head (see ``_WHOLE_SCAN_FAR_AREA``).
+
+    Args:
+        aligned: (V, 3) the template after the alignment, in the scan's frame.
+        triangles: (F, 3) int64 template triangles.
+        support: (V,) bool, the vertices the scan supports there.
+    """
+    from torchcranio.registration.partial import unsupported_area
+
+    return unsupported_area(aligned, triangles, support) < _WHOLE_SCAN_FAR_AREA
 
 
 def _landmark_constraints(
