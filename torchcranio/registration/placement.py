@@ -13,11 +13,16 @@ the right pose only when the scan is already roughly upright and facing the temp
    freedom, the steps sample the third, so the starts cover every orientation.
 3. Each start gets its best translation on a grid, coarse then finer, with the two symmetry
    planes kept together (a face-only scan sits at the template's face, not at its centre),
-   scored by a tabulated distance field of the template. The best starts whose rotations differ
-   by at least 30° are refined by a short one-sided similarity ICP (scan → template, trimmed):
-   the runners-up of one pose are its neighbours on the grid of turns, and keeping only those
-   once dropped the right pose of a face that a flipped pose outranked before refinement. The
-   best distinct poses of those get a similarity CPD
+   scored by a tabulated distance field of the template, at the template's own size and, for
+   the scan's best mirror plane, also at the scan's size over the template's (RMS radii) when
+   that is more than 5 % from 1: a child's whole head searched at the adult template's size
+   alone ranked its right rotations below flipped ones after the short ICP (which converges
+   slowly in scale), and they were dropped; a part of a head is smaller than its size says, so
+   size 1 stays. The best starts whose rotations differ by at least 30° are refined by a short
+   one-sided similarity ICP (scan → template, trimmed): the runners-up of one pose are its
+   neighbours on the grid of turns, and keeping only those once dropped the right pose of a
+   face that a flipped pose outranked before refinement. The best distinct poses of those get
+   a similarity CPD
    (:func:`torchcranio.registration.cpd.rigid`, the template as the mixture and the scan as the
    data, with an outlier weight) and a longer ICP, and a longer ICP alone.
 4. Every refined start is scored by the mean distance from the scan's points to the placed
@@ -68,6 +73,8 @@ _SCORE_CAP = 0.1
 # about 0.75 of an adult template, a large adult's 1.15. Outside, ICP can shrink the template into
 # a corner of the scan or blow it up around it.
 _SCALE_RANGE = (0.6, 1.6)
+# The coarse search also tries the scan's size ratio as the scale when it is this far from 1.
+_SCALE_APART = 1.05
 # Starts refined further must differ by at least this rotation (degrees).
 _MIN_ANGLE = 30.0
 
@@ -275,12 +282,15 @@ def _search(
     rotations: list[torch.Tensor],
     step: float,
     reach: float,
-) -> list[tuple[float, torch.Tensor, torch.Tensor]]:
-    """Find each rotation's best translation (s = 1), the scan's symmetry plane on the template's.
+    scale: float = 1.0,
+) -> list[tuple[float, torch.Tensor, float, torch.Tensor]]:
+    """Find each rotation's best translation at a scale, the scan's mirror plane on the template's.
 
     The scan's plane centre slides over a grid in the template's plane (a part of a
     head need not sit at the head's centre), coarse first (spacing ``2 * step``), then finer
-    (``step / 2``) round each rotation's best coarse offset. Returns (score, R, t) per rotation.
+    (``step / 2``) round each rotation's best coarse offset. The scan is divided by ``scale`` (the
+    template's scale on the scan), so the score is in the template's unit at every scale.
+    Returns (score, R, scale, t) per rotation.
     """
     a1, a2 = f_tpl[:, 1].numpy(), f_tpl[:, 2].numpy()
 
@@ -292,14 +302,24 @@ def _search(
     fine = plane(torch.linspace(-step, step, 5, dtype=torch.float64))
     out = []
     for R in rotations:
-        q = ((scan - c_scan) @ R + c_tpl).numpy()  # (P, 3): the scan in the template's frame
+        q = ((scan - c_scan) @ R / scale + c_tpl).numpy()  # (P, 3): the scan, template's frame
         cost = field(q[None] + coarse[:, None]).mean(1)  # (G,)
         around = coarse[int(cost.argmin())] + fine
         cost = field(q[None] + around[:, None]).mean(1)
         k = int(cost.argmin())
-        t = c_scan - (c_tpl + torch.from_numpy(around[k])) @ R.T
-        out.append((float(cost[k]), R, t))
+        t = c_scan - scale * (c_tpl + torch.from_numpy(around[k])) @ R.T
+        out.append((float(cost[k]), R, scale, t))
     return out
+
+
+def _search_scales(scan: torch.Tensor, radius: float) -> list[float]:
+    """Give the scales the coarse search tries: 1, and the scan's size over the template's.
+
+    The size ratio (RMS radii, held in :data:`_SCALE_RANGE`) is the scale of a whole head; a
+    part of a head is smaller than its size says, so scale 1 is always tried as well.
+    """
+    r = min(max(_rms_radius(scan) / radius, _SCALE_RANGE[0]), _SCALE_RANGE[1])
+    return [1.0] if abs(math.log(r)) < math.log(_SCALE_APART) else [1.0, r]
 
 
 def _score(
@@ -451,17 +471,19 @@ def place(
     field = _DistanceField(tpl, radius / 20, cap)
 
     # Every start: its best translation on a coarse grid (distance field), then a short ICP, at
-    # the template's own size — the scan is in the template's unit, and a size ratio misleads
-    # for part of a head. Only distinct rotations go on: the best starts of one pose are its
-    # neighbours on the grid of turns, and the right pose may rank below a flipped one here.
+    # the template's own size (a size ratio misleads for part of a head) and, for the best mirror
+    # plane, at the size ratio too (a whole head that is not the template's size). Only distinct
+    # rotations go on: the best starts of one pose are its neighbours on the grid of turns, and
+    # the right pose may rank below a flipped one here.
     found = []
-    for f_scan, c_scan, _ in scan_frames:
-        found += _search(field, x_g, c_scan, f_tpl, c_tpl, _starts(f_tpl, f_scan, turns),
-                         radius / 8, 1.2 * radius)  # fmt: skip
+    for k, (f_scan, c_scan, _) in enumerate(scan_frames):
+        for s0 in _search_scales(x, radius) if k == 0 else [1.0]:
+            found += _search(field, x_g, c_scan, f_tpl, c_tpl, _starts(f_tpl, f_scan, turns),
+                             radius / 8, 1.2 * radius, s0)  # fmt: skip
     found.sort(key=lambda c: c[0])
     tried = []
-    for _, R0, t0 in _diverse(found, 3 * keep, _MIN_ANGLE):
-        R, s, t = _icp(tree, tpl, x_s, R0, 1.0, t0, icp_steps)
+    for _, R0, s0, t0 in _diverse(found, 3 * keep, _MIN_ANGLE):
+        R, s, t = _icp(tree, tpl, x_s, R0, s0, t0, icp_steps)
         tried.append((_score(tree, x_s, R, s, t, cap), R, s, t))
     tried.sort(key=lambda c: c[0])
     # The best few distinct poses: ICP alone, and CPD then ICP (CPD's wider basin suits whole
