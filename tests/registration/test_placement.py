@@ -155,3 +155,30 @@ def test_a_face_only_scan_is_placed_by_the_template_region_it_covers(tpl):
     ids = torch.tensor([tpl.landmarks[n] for n in names])
     true = torch.stack([torch.as_tensor(sc.landmarks[n]).double() for n in names])
     assert float((res.vertices.double()[ids] - true).norm(dim=1).mean()) < 5.0
+
+
+def test_a_child_head_is_not_placed_back_to_front(tpl):
+    # A whole head of a girl of 8.9 years, about 0.91 of the template's size, in its own pose
+    # (found by benchmarks/placement_registration.py, subject 14 of its first cohort). Searched
+    # at the template's size alone, the right rotations scored below flipped ones after the
+    # short ICP and were dropped: the placement came out turned by 180°, and register met the
+    # landmarks 150 mm off with QC passed. The search at the scan's size ratio keeps them.
+    from torchcranio.geometry.procrustes import procrustes
+    from torchcranio.registration import CPDLB
+    from torchcranio.registration.placement import _angle
+    from torchcranio.structures import Mesh
+    from torchcranio.synthetic import population
+    from torchcranio.synthetic.scan import scan
+
+    pop = population(100, seed=91_000, resolution=12)
+    sc = scan(pop.vertices[14], seed=91_014, template=tpl, atlas_size=0)
+    names = list(tpl.landmarks)
+    ids = torch.tensor([tpl.landmarks[n] for n in names])
+    true = torch.stack([torch.as_tensor(sc.landmarks[n]).double() for n in names])
+    # The similarity that fits the landmarks best turns the template by about 24° (a child's
+    # proportions differ from the adult template's): the placement is judged against it.
+    oracle = procrustes(tpl.vertices.double()[ids], true, scale=True)[0].double()
+    placed = place(tpl.vertices.double(), sc.vertices.double(), final_points=1000, seed=14)
+    assert _angle(placed.R, oracle) < 15.0
+    res = register(tpl, Mesh(sc.vertices, sc.triangles), method=CPDLB(seed=14))
+    assert float((res.vertices.double()[ids] - true).norm(dim=1).mean()) < 5.0
