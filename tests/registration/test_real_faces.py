@@ -63,12 +63,9 @@ def test_real_face_true_correspondence_error(bench):
     )
     fine, ok = mod.carried_error(ra.vertices, rb.vertices, faces["f66"], faces["m18"], f)
     assert float(ok.double().mean()) > 0.85  # measured 0.94
-    # Measured (f66 -> m18, resolution 24, landmark-free): median 1.68 -> 1.53 mm with the fine
-    # stage, p90 4.15 -> 2.74 mm: on the line of the 1.5 / 3 mm targets (met on 35 of the 132
-    # ordered pairs; benchmarks/real_faces.py and the README). The fine stage's gain is mostly in
-    # the tail: the coarse median was 1.93 mm (p90 4.57) before the placement's search at the
-    # scan's size ratio placed f66 closer, and the fine result is the same either way.
+    # Measured (f66 -> m18, resolution 24, landmark-free): median 1.93 -> 1.53 mm with the fine
+    # stage, p90 4.57 -> 2.74 mm: on the line of the 1.5 / 3 mm targets (met on 35 of the 132
+    # ordered pairs; benchmarks/real_faces.py and the README).
     assert float(fine[ok].median()) <= 1.6
     assert float(fine[ok].quantile(0.9)) <= 3.0
-    assert float(fine[ok].median()) < float(coarse[ok_c].median())
-    assert float(fine[ok].quantile(0.9)) < 0.8 * float(coarse[ok_c].quantile(0.9))
+    assert float(fine[ok].median()) < 0.8 * float(coarse[ok_c].median())
