@@ -13,16 +13,17 @@ the right pose only when the scan is already roughly upright and facing the temp
    freedom, the steps sample the third, so the starts cover every orientation.
 3. Each start gets its best translation on a grid, coarse then finer, with the two symmetry
    planes kept together (a face-only scan sits at the template's face, not at its centre),
-   scored by a tabulated distance field of the template, at the template's own size and, for
-   the scan's best mirror plane, also at the scan's size over the template's (RMS radii) when
-   that is more than 5 % from 1: a child's whole head searched at the adult template's size
-   alone ranked its right rotations below flipped ones after the short ICP (which converges
-   slowly in scale), and they were dropped; a part of a head is smaller than its size says, so
-   size 1 stays. The best starts whose rotations differ by at least 30° are refined by a short
-   one-sided similarity ICP (scan → template, trimmed): the runners-up of one pose are its
-   neighbours on the grid of turns, and keeping only those once dropped the right pose of a
-   face that a flipped pose outranked before refinement. The best distinct poses of those get
-   a similarity CPD
+   scored by a tabulated distance field of the template at the template's own size. The best
+   starts whose rotations differ by at least 30° are refined by a short one-sided similarity
+   ICP (scan → template, trimmed): the runners-up of one pose are its neighbours on the grid of
+   turns, and keeping only those once dropped the right pose of a face that a flipped pose
+   outranked before refinement. When the scan's size over the template's (RMS radii) is more
+   than 5 % from 1, the scan's best mirror plane is searched at that scale too, and its best
+   distinct starts join the refined ones: a child's whole head searched at the adult template's
+   size alone ranked its right rotations below flipped ones after the short ICP (which
+   converges slowly in scale), and they were dropped. They join rather than replace: a part of
+   a head reads larger or smaller than its scale. The best distinct poses of those get a
+   similarity CPD
    (:func:`torchcranio.registration.cpd.rigid`, the template as the mixture and the scan as the
    data, with an outlier weight) and a longer ICP, and a longer ICP alone.
 4. Every refined start is scored by the mean distance from the scan's points to the placed
@@ -315,8 +316,9 @@ def _search(
 def _search_scales(scan: torch.Tensor, radius: float) -> list[float]:
     """Give the scales the coarse search tries: 1, and the scan's size over the template's.
 
-    The size ratio (RMS radii, held in :data:`_SCALE_RANGE`) is the scale of a whole head; a
-    part of a head is smaller than its size says, so scale 1 is always tried as well.
+    The size ratio (RMS radii, held in :data:`_SCALE_RANGE`) is about the scale of a whole
+    head; a part of a head reads larger or smaller than its scale, so scale 1 always comes
+    first. The ratio is left out when it is within :data:`_SCALE_APART` of 1.
     """
     r = min(max(_rms_radius(scan) / radius, _SCALE_RANGE[0]), _SCALE_RANGE[1])
     return [1.0] if abs(math.log(r)) < math.log(_SCALE_APART) else [1.0, r]
@@ -420,8 +422,9 @@ def place(
         scan: (N, 3) scan points in the same unit (see :func:`unit_factor`), any pose; a full
             head or a part of one (a face-only scan, a half head).
         turns: starts per normal sign, evenly spaced about the symmetry normal (2 × turns starts).
-        keep: the starts refined further: the best ``2 * keep`` of the coarse search get a
-            short ICP, the best ``keep`` of those a CPD and a longer ICP.
+        keep: the starts refined further: the best ``3 * keep`` distinct ones of the coarse
+            search (and ``keep`` more at the scan's size ratio, see above) get a short ICP, the
+            best ``keep`` of those a CPD and a longer ICP.
         max_points: scan points (and template points for CPD) that the starts use.
         final_points: scan points the final refinement uses.
         iterations: EM iteration cap of each refined start's CPD.
@@ -471,18 +474,25 @@ def place(
     field = _DistanceField(tpl, radius / 20, cap)
 
     # Every start: its best translation on a coarse grid (distance field), then a short ICP, at
-    # the template's own size (a size ratio misleads for part of a head) and, for the best mirror
-    # plane, at the size ratio too (a whole head that is not the template's size). Only distinct
+    # the template's own size (a size ratio misleads for part of a head). Only distinct
     # rotations go on: the best starts of one pose are its neighbours on the grid of turns, and
     # the right pose may rank below a flipped one here.
     found = []
-    for k, (f_scan, c_scan, _) in enumerate(scan_frames):
-        for s0 in _search_scales(x, radius) if k == 0 else [1.0]:
-            found += _search(field, x_g, c_scan, f_tpl, c_tpl, _starts(f_tpl, f_scan, turns),
-                             radius / 8, 1.2 * radius, s0)  # fmt: skip
+    for f_scan, c_scan, _ in scan_frames:
+        found += _search(field, x_g, c_scan, f_tpl, c_tpl, _starts(f_tpl, f_scan, turns),
+                         radius / 8, 1.2 * radius)  # fmt: skip
     found.sort(key=lambda c: c[0])
+    starts = _diverse(found, 3 * keep, _MIN_ANGLE)
+    # The size-ratio starts come in addition (their own best distinct ones), never in place of
+    # the template-size ones: on a face scan the ratio overstates the scale, and a ratio start
+    # that outranked the same rotation at size 1 once led the ICP to a worse optimum.
+    for s0 in _search_scales(x, radius)[1:]:
+        f_scan, c_scan, _ = scan_frames[0]
+        more = _search(field, x_g, c_scan, f_tpl, c_tpl, _starts(f_tpl, f_scan, turns),
+                       radius / 8, 1.2 * radius, s0)  # fmt: skip
+        starts += _diverse(sorted(more, key=lambda c: c[0]), keep, _MIN_ANGLE)
     tried = []
-    for _, R0, s0, t0 in _diverse(found, 3 * keep, _MIN_ANGLE):
+    for _, R0, s0, t0 in starts:
         R, s, t = _icp(tree, tpl, x_s, R0, s0, t0, icp_steps)
         tried.append((_score(tree, x_s, R, s, t, cap), R, s, t))
     tried.sort(key=lambda c: c[0])
