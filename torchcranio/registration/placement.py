@@ -13,11 +13,17 @@ the right pose only when the scan is already roughly upright and facing the temp
    freedom, the steps sample the third, so the starts cover every orientation.
 3. Each start gets its best translation on a grid, coarse then finer, with the two symmetry
    planes kept together (a face-only scan sits at the template's face, not at its centre),
-   scored by a tabulated distance field of the template. The best starts whose rotations differ
-   by at least 30° are refined by a short one-sided similarity ICP (scan → template, trimmed):
-   the runners-up of one pose are its neighbours on the grid of turns, and keeping only those
-   once dropped the right pose of a face that a flipped pose outranked before refinement. The
-   best distinct poses of those get a similarity CPD
+   scored by a tabulated distance field of the template at the template's own size. The best
+   starts whose rotations differ by at least 30° are refined by a short one-sided similarity
+   ICP (scan → template, trimmed): the runners-up of one pose are its neighbours on the grid of
+   turns, and keeping only those once dropped the right pose of a face that a flipped pose
+   outranked before refinement. When the scan's size over the template's (RMS radii) is more
+   than 5 % from 1, the scan's best mirror plane is searched at that scale too, and its best
+   distinct starts join the refined ones: a child's whole head searched at the adult template's
+   size alone ranked its right rotations below flipped ones after the short ICP (which
+   converges slowly in scale), and they were dropped. They join rather than replace: a part of
+   a head reads larger or smaller than its scale. The best distinct poses of those get a
+   similarity CPD
    (:func:`torchcranio.registration.cpd.rigid`, the template as the mixture and the scan as the
    data, with an outlier weight) and a longer ICP, and a longer ICP alone.
 4. Every refined start is scored by the mean distance from the scan's points to the placed
@@ -68,6 +74,8 @@ _SCORE_CAP = 0.1
 # about 0.75 of an adult template, a large adult's 1.15. Outside, ICP can shrink the template into
 # a corner of the scan or blow it up around it.
 _SCALE_RANGE = (0.6, 1.6)
+# The coarse search also tries the scan's size ratio as the scale when it is this far from 1.
+_SCALE_APART = 1.05
 # Starts refined further must differ by at least this rotation (degrees).
 _MIN_ANGLE = 30.0
 
@@ -275,12 +283,15 @@ def _search(
     rotations: list[torch.Tensor],
     step: float,
     reach: float,
-) -> list[tuple[float, torch.Tensor, torch.Tensor]]:
-    """Find each rotation's best translation (s = 1), the scan's symmetry plane on the template's.
+    scale: float = 1.0,
+) -> list[tuple[float, torch.Tensor, float, torch.Tensor]]:
+    """Find each rotation's best translation at a scale, the scan's mirror plane on the template's.
 
     The scan's plane centre slides over a grid in the template's plane (a part of a
     head need not sit at the head's centre), coarse first (spacing ``2 * step``), then finer
-    (``step / 2``) round each rotation's best coarse offset. Returns (score, R, t) per rotation.
+    (``step / 2``) round each rotation's best coarse offset. The scan is divided by ``scale`` (the
+    template's scale on the scan), so the score is in the template's unit at every scale.
+    Returns (score, R, scale, t) per rotation.
     """
     a1, a2 = f_tpl[:, 1].numpy(), f_tpl[:, 2].numpy()
 
@@ -292,14 +303,25 @@ def _search(
     fine = plane(torch.linspace(-step, step, 5, dtype=torch.float64))
     out = []
     for R in rotations:
-        q = ((scan - c_scan) @ R + c_tpl).numpy()  # (P, 3): the scan in the template's frame
+        q = ((scan - c_scan) @ R / scale + c_tpl).numpy()  # (P, 3): the scan, template's frame
         cost = field(q[None] + coarse[:, None]).mean(1)  # (G,)
         around = coarse[int(cost.argmin())] + fine
         cost = field(q[None] + around[:, None]).mean(1)
         k = int(cost.argmin())
-        t = c_scan - (c_tpl + torch.from_numpy(around[k])) @ R.T
-        out.append((float(cost[k]), R, t))
+        t = c_scan - scale * (c_tpl + torch.from_numpy(around[k])) @ R.T
+        out.append((float(cost[k]), R, scale, t))
     return out
+
+
+def _search_scales(scan: torch.Tensor, radius: float) -> list[float]:
+    """Give the scales the coarse search tries: 1, and the scan's size over the template's.
+
+    The size ratio (RMS radii, held in :data:`_SCALE_RANGE`) is about the scale of a whole
+    head; a part of a head reads larger or smaller than its scale, so scale 1 always comes
+    first. The ratio is left out when it is within :data:`_SCALE_APART` of 1.
+    """
+    r = min(max(_rms_radius(scan) / radius, _SCALE_RANGE[0]), _SCALE_RANGE[1])
+    return [1.0] if abs(math.log(r)) < math.log(_SCALE_APART) else [1.0, r]
 
 
 def _score(
@@ -400,8 +422,9 @@ def place(
         scan: (N, 3) scan points in the same unit (see :func:`unit_factor`), any pose; a full
             head or a part of one (a face-only scan, a half head).
         turns: starts per normal sign, evenly spaced about the symmetry normal (2 × turns starts).
-        keep: the starts refined further: the best ``2 * keep`` of the coarse search get a
-            short ICP, the best ``keep`` of those a CPD and a longer ICP.
+        keep: the starts refined further: the best ``3 * keep`` distinct ones of the coarse
+            search (and ``keep`` more at the scan's size ratio, see above) get a short ICP, the
+            best ``keep`` of those a CPD and a longer ICP.
         max_points: scan points (and template points for CPD) that the starts use.
         final_points: scan points the final refinement uses.
         iterations: EM iteration cap of each refined start's CPD.
@@ -451,17 +474,26 @@ def place(
     field = _DistanceField(tpl, radius / 20, cap)
 
     # Every start: its best translation on a coarse grid (distance field), then a short ICP, at
-    # the template's own size — the scan is in the template's unit, and a size ratio misleads
-    # for part of a head. Only distinct rotations go on: the best starts of one pose are its
-    # neighbours on the grid of turns, and the right pose may rank below a flipped one here.
+    # the template's own size (a size ratio misleads for part of a head). Only distinct
+    # rotations go on: the best starts of one pose are its neighbours on the grid of turns, and
+    # the right pose may rank below a flipped one here.
     found = []
     for f_scan, c_scan, _ in scan_frames:
         found += _search(field, x_g, c_scan, f_tpl, c_tpl, _starts(f_tpl, f_scan, turns),
                          radius / 8, 1.2 * radius)  # fmt: skip
     found.sort(key=lambda c: c[0])
+    starts = _diverse(found, 3 * keep, _MIN_ANGLE)
+    # The size-ratio starts come in addition (their own best distinct ones), never in place of
+    # the template-size ones: on a face scan the ratio overstates the scale, and a ratio start
+    # that outranked the same rotation at size 1 once led the ICP to a worse optimum.
+    for s0 in _search_scales(x, radius)[1:]:
+        f_scan, c_scan, _ = scan_frames[0]
+        more = _search(field, x_g, c_scan, f_tpl, c_tpl, _starts(f_tpl, f_scan, turns),
+                       radius / 8, 1.2 * radius, s0)  # fmt: skip
+        starts += _diverse(sorted(more, key=lambda c: c[0]), keep, _MIN_ANGLE)
     tried = []
-    for _, R0, t0 in _diverse(found, 3 * keep, _MIN_ANGLE):
-        R, s, t = _icp(tree, tpl, x_s, R0, 1.0, t0, icp_steps)
+    for _, R0, s0, t0 in starts:
+        R, s, t = _icp(tree, tpl, x_s, R0, s0, t0, icp_steps)
         tried.append((_score(tree, x_s, R, s, t, cap), R, s, t))
     tried.sort(key=lambda c: c[0])
     # The best few distinct poses: ICP alone, and CPD then ICP (CPD's wider basin suits whole
