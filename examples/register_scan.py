@@ -7,9 +7,9 @@ scan is simulated, the true position of every template vertex on it is known.
     python examples/register_scan.py --quick [--method cpd_lb|icpd|sacpd_lb]
 
 The check compares the median true correspondence error (each scan point's true place on the
-registered template against the point; thesis §4.7.1) with the README's benchmark figures
-(10 101-vertex template): 1.5 times them at the full resolution here (8 302 vertices), and twice
-them with ``--quick``, whose 1 423-vertex template cannot follow the surface as closely.
+registered template against the point; thesis §4.7.1) with the README's figures for this
+example, per method and resolution (8 302 vertices, or 1 423 with ``--quick``), with a 25 %
+margin like every example.
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ from torchcranio.metrics import true_correspondence_error
 from torchcranio.registration.register import register
 from torchcranio.synthetic import head_template, population, scan
 
-# Median true correspondence error (mm) in the README's registration benchmark.
-README_TCE_MM = {"cpd_lb": 2.15, "icpd": 1.70, "sacpd_lb": 1.64}
+# Median true correspondence error (mm) of this example, as the README states it: (full, --quick).
+README_TCE_MM = {"cpd_lb": (1.14, 1.29), "icpd": (1.20, 1.30), "sacpd_lb": (1.12, 1.29)}
 
 
 def main() -> int:
@@ -45,11 +45,12 @@ def main() -> int:
     tce = tce[torch.isfinite(tce)]  # outliers have no true place
     print(f"template {tpl.n_vertices} vertices, scan {s.vertices.shape[0]} vertices")
     print(result.summary())
-    limit = (2.0 if args.quick else 1.5) * README_TCE_MM[args.method]
+    stated = README_TCE_MM[args.method][1 if args.quick else 0]
+    limit = 1.25 * stated
     median = float(tce.median())
     print(
         f"true correspondence error: mean {float(tce.mean()):.2f} mm, median {median:.2f} mm "
-        f"(limit {limit:.2f} mm: README {README_TCE_MM[args.method]} mm at 10 101 vertices)"
+        f"(limit {limit:.2f} mm: README {stated} mm, {tpl.n_vertices} vertices)"
     )
     ok = (
         bool(torch.isfinite(result.vertices).all())
