@@ -193,7 +193,7 @@ def unsupported_area(
     Returns:
         A float in [0, 1]; 1 when no vertex is supported.
     """
-    from torchcranio.geometry import nearest_neighbours, triangle_areas
+    from torchcranio.geometry import mass_matrix, nearest_neighbours
 
     v = as_tensor(vertices, "vertices").double()
     f = as_tensor(triangles, "triangles").long()
@@ -204,8 +204,7 @@ def unsupported_area(
         distance = _FAR_DISTANCE * _rms_radius(v)
     if not bool(m.any()):
         return 1.0
-    area = torch.zeros(v.shape[0], dtype=v.dtype)
-    area.index_add_(0, f.reshape(-1), (triangle_areas(v, f) / 3.0).repeat_interleave(3))
+    area = mass_matrix(v, f, "barycentric").values()  # (V,): the coalesced diagonal
     far = torch.zeros_like(m)
     if not bool(m.all()):
         far[~m] = nearest_neighbours(v[~m], v[m]).distance.reshape(-1) > distance

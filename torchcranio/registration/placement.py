@@ -313,15 +313,15 @@ def _search(
     return out
 
 
-def _search_scales(scan: torch.Tensor, radius: float) -> list[float]:
-    """Give the scales the coarse search tries: 1, and the scan's size over the template's.
+def _size_ratio(scan: torch.Tensor, radius: float) -> float | None:
+    """The scan's size over the template's, the coarse search's second scale; None near 1.
 
-    The size ratio (RMS radii, held in :data:`_SCALE_RANGE`) is about the scale of a whole
-    head; a part of a head reads larger or smaller than its scale, so scale 1 always comes
-    first. The ratio is left out when it is within :data:`_SCALE_APART` of 1.
+    The ratio of RMS radii (held in :data:`_SCALE_RANGE`) is about the scale of a whole head; a
+    part of a head reads larger or smaller than its scale, so the search at scale 1 always runs
+    too. None when the ratio is within :data:`_SCALE_APART` of 1.
     """
     r = min(max(_rms_radius(scan) / radius, _SCALE_RANGE[0]), _SCALE_RANGE[1])
-    return [1.0] if abs(math.log(r)) < math.log(_SCALE_APART) else [1.0, r]
+    return None if abs(math.log(r)) < math.log(_SCALE_APART) else r
 
 
 def _score(
@@ -486,10 +486,11 @@ def place(
     # The size-ratio starts come in addition (their own best distinct ones), never in place of
     # the template-size ones: on a face scan the ratio overstates the scale, and a ratio start
     # that outranked the same rotation at size 1 once led the ICP to a worse optimum.
-    for s0 in _search_scales(x, radius)[1:]:
+    ratio = _size_ratio(x, radius)
+    if ratio is not None:  # the scan's best mirror plane only
         f_scan, c_scan, _ = scan_frames[0]
         more = _search(field, x_g, c_scan, f_tpl, c_tpl, _starts(f_tpl, f_scan, turns),
-                       radius / 8, 1.2 * radius, s0)  # fmt: skip
+                       radius / 8, 1.2 * radius, ratio)  # fmt: skip
         starts += _diverse(sorted(more, key=lambda c: c[0]), keep, _MIN_ANGLE)
     tried = []
     for _, R0, s0, t0 in starts:
