@@ -22,7 +22,7 @@ psutil = pytest.importorskip("psutil")
 
 ROOT = Path(__file__).resolve().parents[2]
 RES = 8
-N_SCANS = 10
+N_SCANS = 20
 START_TIMEOUT = 180.0  # spawning two workers that import torch, on a loaded machine
 
 
@@ -67,7 +67,10 @@ def _workers_busy(job: subprocess.Popen, out: Path) -> list:
         kids = parent.children(recursive=True)
         workers = [p for p in kids if "spawn_main" in " ".join(p.cmdline())]
         done = list((out / "registered").glob("*.safetensors"))
-        if len(workers) == 2 and done and len(done) < N_SCANS - 2:
+        # Signal while most scans are still pending: under heavy load this process may be
+        # starved for seconds while the workers run on, and a job that has already finished
+        # exits 0 whatever it is sent.
+        if len(workers) == 2 and done and len(done) <= N_SCANS // 2:
             return kids
         time.sleep(0.1)
     raise AssertionError("the pool never started working")
