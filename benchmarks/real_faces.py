@@ -16,6 +16,7 @@ method, and the fine stage.
 
     python benchmarks/real_faces.py                       # every face, every ordered pair
     python benchmarks/real_faces.py --faces f18,m66,f46,m36,f66,m18 --method cpd_lb
+    python benchmarks/real_faces.py --schedule 30,10,3,1,0.3     # the fine stage's stiffnesses
 """
 
 from __future__ import annotations
@@ -133,8 +134,10 @@ def main() -> None:
     parser.add_argument("--resolution", type=int, default=24)
     parser.add_argument("--crop", type=float, default=15.0, help="mm around the moved template")
     parser.add_argument("--fill", default="template", help="register's fill: template or none")
+    parser.add_argument("--schedule", default=None, help="fine stage stiffnesses, e.g. 30,10,3,1")
     args = parser.parse_args()
     fill = None if args.fill == "none" else args.fill
+    fine = {"schedule": [float(a) for a in args.schedule.split(",")]} if args.schedule else True
     if not DATA.exists():
         raise SystemExit(f"no real faces at {DATA}")
     torch.set_num_threads(1)  # small solves: threads only contend on a loaded machine
@@ -144,11 +147,11 @@ def main() -> None:
     tip = lms["pronasale"]
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"face template {v.shape[0]} vertices; faces 30204 vertices; method {args.method} "
-          f"+ fine, fill={fill}; load average {load:.1f} (times are pessimistic)")  # fmt: skip
+          f"+ fine {fine}, fill={fill}; load average {load:.1f}")  # fmt: skip
     reg, secs = {}, []
     for n in names:
         reg[n], dt = register_face(v, t, tip, faces[n], faces["triangles"], args.method, args.crop,
-                                   fill=fill)  # fmt: skip
+                                   fine=fine, fill=fill)  # fmt: skip
         secs.append(dt)
         qc = reg[n].qc
         print(f"  {n}: {dt:.1f} s, two-sided p95 {qc['scan_to_surface_p95']:.2f} / "
