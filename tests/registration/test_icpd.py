@@ -80,3 +80,41 @@ def test_hysteresis_lets_the_selection_settle():
     assert tce(settled.points) <= 1.1 * tce(plain.points)
     with pytest.raises(ParameterError, match="hysteresis"):
         icpd(start, sc.vertices, hysteresis=-0.1)
+
+
+def test_warm_start_refines_in_few_em_iterations_at_the_same_accuracy():
+    # After the first loop the template is on the scan: a loop that starts CPD from the last
+    # σ² on a fixed kernel basis needs one or two EM iterations where a fresh CPD anneals again.
+    from torchcranio.geometry.procrustes import procrustes
+    from torchcranio.synthetic import population
+    from torchcranio.synthetic.scan import scan
+
+    pop = population(1, seed=1, resolution=12)
+    tpl = pop.template
+    sc = scan(pop.vertices[0], seed=0, template=tpl)
+    names = list(tpl.landmarks)
+    ids = torch.tensor([tpl.landmarks[n] for n in names])
+    R, s, t = procrustes(tpl.vertices[ids], torch.stack([sc.landmarks[n] for n in names]))
+    start = s * tpl.vertices @ R.T + t
+    kw = {"max_iter": 12, "tol": 1e-3, "beta": 2.0, "lam": 3.0, "trim": 3.0, "hysteresis": 0.2}
+    kw |= {"max_points": 1000, "low_rank": 30}
+    cold = icpd(start, sc.vertices, **kw)
+    warm = icpd(start, sc.vertices, warm_start=True, **kw)
+    assert len(warm.iterations) == warm.loops and len(cold.iterations) == cold.loops
+    assert warm.iterations[0] == cold.iterations[0] > 5  # the first loop is the same CPD
+    assert max(warm.iterations[1:]) <= 3 < min(cold.iterations[1:])
+    assert sum(warm.iterations) < 0.5 * sum(cold.iterations)
+    assert warm.converged
+
+    def tce(points):
+        return float(
+            true_correspondence_error(
+                points, tpl.triangles, sc.vertices, sc.source_triangle, sc.source_barycentric
+            ).median()
+        )
+
+    assert tce(warm.points) <= tce(cold.points) + 0.1
+    # Without the low-rank kernel only σ² is carried over (cpd.nonrigid every loop).
+    kw["max_iter"] = 3
+    full = icpd(start, sc.vertices, warm_start=True, **{**kw, "low_rank": None})
+    assert max(full.iterations[1:]) <= 3 < full.iterations[0]

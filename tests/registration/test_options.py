@@ -106,6 +106,7 @@ def test_entry_errors(small):
         (ICPD, {"parts": {"nose": "pronasale"}}, r"ICPD\.parts"),
         (ICPD, {"adapt_stiffness": 0}, r"ICPD\.adapt_stiffness"),
         (ICPD, {"gp_fit": "yes"}, r"ICPD\.gp_fit"),
+        (ICPD, {"warm_start": 1}, r"ICPD\.warm_start"),
         (CPDLB, {"max_points": 5}, r"CPDLB\.max_points"),
         (CPDLB, {"nonrigid": 1}, r"CPDLB\.nonrigid"),
         (CPDLB, {"seed": -1}, r"CPDLB\.seed"),
@@ -138,6 +139,19 @@ def test_lam_defaults_differ_on_purpose():
     for fn in (cpd.nonrigid, icpd, sacpd):
         assert inspect.signature(fn).parameters["lam"].default == 2.0
     assert ICPD().beta == CPDLB().beta == SACPDLB().beta == 2.0
+
+
+def test_warm_start_is_on_in_register_and_off_stand_alone(small):
+    # register(): the loops after the first refine (measured as fast and as accurate, see
+    # ICPD's docstring); the stand-alone icpd() keeps Algorithm 1's full CPD every loop.
+    assert ICPD().warm_start is True
+    assert inspect.signature(icpd).parameters["warm_start"].default is False
+    tpl, sc = small
+    opts = ICPD(max_iter=3, tol=0.0, max_points=200, adapt=None)
+    warm = _quiet(register, tpl, sc, method=opts, fine=False)
+    cold = _quiet(register, tpl, sc, method=opts.replace(warm_start=False), fine=False)
+    assert warm.qc["loops"] == cold.qc["loops"] == 3.0
+    assert not torch.allclose(warm.stages["deformed"], cold.stages["deformed"], atol=1e-6)
 
 
 def test_config_maps_onto_the_dataclasses(tmp_path):

@@ -122,6 +122,7 @@ def _coarse_icpd(
         max_iter=opts["max_loops"],
         tol=opts["icpd_tol"],
         hysteresis=opts["icpd_hysteresis"],
+        warm_start=opts["warm_start"],
         beta=opts["beta"],
         lam=opts["lam"],
         w=opts["w"],

@@ -273,6 +273,7 @@ OPTION_CHECKS: dict[str, Callable[[str, Any], None]] = {
     "max_loops": _integer(1),
     "icpd_tol": _number(0.0, closed=True),
     "icpd_hysteresis": _number(0.0, closed=True),
+    "warm_start": _flag,
     "trim": _number(0.0, none=True),
     "max_distance": _number(0.0, none=True),
     "project_onto": _choice("surface", "vertices"),

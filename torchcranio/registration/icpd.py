@@ -19,12 +19,24 @@ can run on a random subset of the template, its displacement field being evaluat
 vertex afterwards (speed on full-resolution templates). A third, also off by default, is
 hysteresis in the selection: a vertex halfway between two scan points keeps the one it had unless
 the other is clearly nearer, so that such ties stop flipping and the 0.1 % rule can be met.
+
+A fourth, also off by default, is speed: the warm start. Each loop of Algorithm 1 runs a whole
+CPD-nonrigid, annealing σ² down from the spread of the point sets; after the first loop the
+template is already on the scan, and that annealing redoes the coarse fit every loop (about 22
+EM iterations each on the 10 101-vertex benchmark). With ``warm_start`` the loops after the
+first only refine: CPD starts from the previous loop's final σ² (its EM then stops after one or
+two iterations), and with ``low_rank`` it runs on the kernel's leading eigenfunctions computed
+once, at the start of the second loop, on the CPD vertices (a Nyström extension evaluated once
+at every template vertex), instead of a new eigendecomposition and a new (M × subset) kernel
+evaluation every loop. The kernel is wide (``beta`` in units of the template's size) and the
+later loops move the template by millimetres, so the fixed kernel is the loop's own to within
+that motion.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 
@@ -45,12 +57,92 @@ class ICPDResult:
         loops: number of ICPD loops run.
         converged: whether fewer than ``tol × M`` selections changed in the last loop.
         changed: per loop, the number of nearest-neighbour selections that changed.
+        iterations: per loop, the EM iterations of its CPD-nonrigid.
     """
 
     points: torch.Tensor
     loops: int
     converged: bool
     changed: list[int] = field(default_factory=list)
+    iterations: list[int] = field(default_factory=list)
+
+
+class _Basis(NamedTuple):
+    """The kernel of the refinement loops, fixed at the start of the second loop.
+
+    ``kernel`` holds the leading eigenpairs of the Gaussian kernel on the CPD vertices (the
+    subset, normalised frame) and ``field`` (M, k) their Nyström extensions at every template
+    vertex, so that a displacement ``Q c`` of the subset is ``field @ c`` everywhere.
+    """
+
+    sub: torch.Tensor
+    kernel: Any
+    field: torch.Tensor
+
+
+def _basis(y: torch.Tensor, sub: torch.Tensor, beta: float, rank: int) -> _Basis:
+    from torchcranio.registration import cpd
+    from torchcranio.registration.cpd_kernel import kernel_matmul
+
+    yn, mu, scale = cpd.normalise(y[sub])
+    kernel = cpd.low_rank_kernel(yn, beta, min(rank, sub.numel() - 1))
+    c = yn.mean(0)  # centred before the kernel, as NonrigidResult.transform
+    field = kernel_matmul((y - mu) / scale - c, kernel.support - c, kernel.extension, beta)
+    return _Basis(sub, kernel, field)
+
+
+def _refine(
+    y: torch.Tensor,
+    target: torch.Tensor,
+    keep: torch.Tensor,
+    basis: _Basis,
+    lam: float,
+    w: float,
+    sigma2: float,
+    max_iter: int,
+    tol: float,
+) -> tuple[torch.Tensor, float, int]:
+    """One refinement loop's CPD-nonrigid on the fixed basis, from the previous loop's σ².
+
+    Args:
+        y: (M, D) template vertices; the CPD sources are ``y[basis.sub]``.
+        target: (S, D) one target per subset vertex (the rows of dropped pairs unused).
+        keep: (S,) bool, the subset vertices whose pair survived the trim.
+        basis: the fixed kernel basis (:func:`_basis`).
+        lam: CPD-nonrigid regularisation weight.
+        w: CPD's uniform outlier weight in [0, 1).
+        sigma2: starting σ², caller's units squared.
+        max_iter: EM iteration cap.
+        tol: change of σ² (normalised frame) that stops EM, as in ``cpd.nonrigid``.
+
+    Returns:
+        ``(moved (M, D), final σ² in the caller's units squared, EM iterations)``.
+    """
+    from torchcranio.registration import cpd
+    from torchcranio.registration.cpd_estep import e_step_batched
+
+    src = y[basis.sub]
+    _, mu_y, sy = cpd.normalise(src[keep])
+    xn, mu_x, sx = cpd.normalise(target[keep])
+    yn = (src - mu_y) / sy
+    s2 = torch.tensor([sigma2 / float(sx) ** 2], dtype=torch.float64)
+    floor = 1e-10 if y.dtype == torch.float64 else 1e-6
+    disp = torch.zeros_like(yn)
+    it = 0
+    while it < max_iter:
+        it += 1
+        post = e_step_batched(xn[None], (yn + disp)[None], s2, w, y_mask=keep[None])
+        post = cpd.Posterior(p1=post.p1[0], pt1=post.pt1[0], px=post.px[0], np=post.np[0])
+        _, disp = cpd.update_nonrigid(yn, post, lam * float(s2), basis.kernel)
+        ssq = float(cpd.residual_sum(xn, yn + disp, post))
+        new = max(ssq / (max(float(post.np), 1e-300) * y.shape[1]), floor)
+        done = abs(new - float(s2)) <= tol
+        s2 = torch.tensor([new], dtype=torch.float64)
+        if done:
+            break
+    coef = basis.kernel.q.transpose(-1, -2) @ disp
+    moved = ((y - mu_y) / sy + basis.field @ coef) * sx + mu_x
+    return moved.to(y.dtype), float(s2) * float(sx) ** 2, it
 
 
 def _inliers(dist: torch.Tensor, trim: float | None) -> torch.Tensor | None:
@@ -77,6 +169,7 @@ def icpd(
     max_points: int | None = None,
     seed: int = 0,
     hysteresis: float = 0.0,
+    warm_start: bool = False,
 ) -> ICPDResult:
     """ICPD registration of an aligned (and adapted) template to a scan (Algorithm 1, steps 4-16).
 
@@ -104,6 +197,9 @@ def icpd(
             points otherwise swap them at every small move, and the count of changed
             selections then levels off at 0.5-2 % instead of reaching ``tol``; 0 re-selects the
             plain nearest neighbour every time, as the thesis.
+        warm_start: loops after the first start CPD-nonrigid from the previous loop's σ²
+            and, with ``low_rank``, keep the kernel basis of the second loop (see the module
+            notes); False runs a full CPD-nonrigid every loop, as the thesis.
 
     Returns:
         :class:`ICPDResult`.
@@ -134,6 +230,7 @@ def icpd(
     index = NearestNeighbourIndex(x)
     sub = random_subset(m, max_points, torch.Generator().manual_seed(seed))
     changed: list[int] = []
+    iterations: list[int] = []
     converged = False
     loops = 0
 
@@ -150,6 +247,8 @@ def icpd(
         )
 
     nn = select(y, None)
+    s2_prev: float | None = None
+    basis: _Basis | None = None
     while loops < max_iter:
         loops += 1
         s_old = nn.index
@@ -161,24 +260,40 @@ def icpd(
         nn = select(y, s_old)
         keep = _inliers(nn.distance, trim)
         ids = torch.arange(m) if sub is None else sub
-        if keep is not None:  # the source keeps only vertices whose pair survived the trim
-            ids = ids[keep[ids]]
-        res = cpd.nonrigid(
-            y[ids],
-            x[nn.index[ids]],
-            beta=beta,
-            lam=lam,
-            w=w,
-            max_iter=cpd_max_iter,
-            tol=cpd_tol,
-            low_rank=None if low_rank is None else min(low_rank, ids.numel() - 1),
-        )
-        y = (res.points if ids.numel() == m else res.transform(y)).to(y.dtype)
+        k_sub = None if keep is None else keep[ids]
+        if k_sub is not None and int(k_sub.sum()) < 4:
+            k_sub = None
+        if warm_start and s2_prev is not None and low_rank is not None:
+            # A refinement loop: from the last σ², on the kernel basis of the second loop.
+            if basis is None:
+                basis = _basis(y, ids, beta, low_rank)
+            if k_sub is None:
+                k_sub = torch.ones(ids.numel(), dtype=torch.bool)
+            y, s2_prev, n_it = _refine(
+                y, x[nn.index[ids]], k_sub, basis, lam, w, s2_prev, cpd_max_iter, cpd_tol
+            )
+        else:
+            if k_sub is not None:  # the source keeps only vertices whose pair survived the trim
+                ids = ids[k_sub]
+            res = cpd.nonrigid(
+                y[ids],
+                x[nn.index[ids]],
+                beta=beta,
+                lam=lam,
+                w=w,
+                max_iter=cpd_max_iter,
+                tol=cpd_tol,
+                sigma2=s2_prev if warm_start else None,
+                low_rank=None if low_rank is None else min(low_rank, ids.numel() - 1),
+            )
+            s2_prev, n_it = float(res.sigma2), int(res.iterations)
+            y = (res.points if ids.numel() == m else res.transform(y)).to(y.dtype)
         # Steps 12-15: stop once the selection has stabilised.
         nn = select(y, nn.index)
         n_changed = int((nn.index != s_old).sum())
         changed.append(n_changed)
+        iterations.append(n_it)
         if n_changed < tol * m:
             converged = True
             break
-    return ICPDResult(y, loops, converged, changed)
+    return ICPDResult(y, loops, converged, changed, iterations)

@@ -134,6 +134,17 @@ class ICPD(MethodOptions):
             1-2.5 % on the synthetic scans; 0 gives the plain nearest neighbour of Algorithm 1.
         trim: leave out nearest-neighbour pairs longer than ``trim`` (> 1) × their median
             (holes, outliers); None keeps every pair as in the thesis.
+        warm_start: the loops after the first refine instead of re-running a whole
+            CPD-nonrigid: they start from the previous loop's σ² and use the kernel basis of
+            the second loop (:func:`~torchcranio.registration.icpd.icpd`). On by default: on
+            the 10 101-vertex benchmark scan (``benchmarks/registration.py``, 1 thread) the
+            ICPD stage took 0.8 s instead of 3.7 s (12 loops of one or two EM iterations after
+            the first, instead of 10 loops of 22), the final median TCE 0.812 mm against
+            0.810; over fresh subjects 6000-6009 (``benchmarks/registration_accuracy.py``,
+            1 423 vertices) the ICPD stage took 0.5 s instead of 6.9 s a scan, with the fine
+            stage's median / worst subject 1.03 / 2.88 mm against 1.04 / 2.87 (before it:
+            2.37 / 4.16 against 2.32 / 4.12). False: a whole CPD-nonrigid every loop, as
+            Algorithm 1.
         adapt: the adaptive template (needs landmarks): "lb" (or True) LB mesh editing of the
             parts (eq. 4.1; needs the template's ``.regions``), "posterior" the GP posterior
             mean given the landmarks (eq. 4.2-4.3), None (or False) none. Stored as "lb",
@@ -163,6 +174,7 @@ class ICPD(MethodOptions):
     tol: float = 1e-3
     hysteresis: float = 0.2
     trim: float | None = 3.0
+    warm_start: bool = True
     adapt: bool | str | None = "lb"
     gp_fit: bool = False
     parts: Any = None
@@ -175,6 +187,7 @@ class ICPD(MethodOptions):
         _number(0.0, 1.0, closed=True)("ICPD.tol", self.tol)
         _number(0.0, closed=True)("ICPD.hysteresis", self.hysteresis)
         _number(1.0, none=True)("ICPD.trim", self.trim)
+        _flag("ICPD.warm_start", self.warm_start)
         OPTION_CHECKS["adapt"]("ICPD.adapt", self.adapt)
         _flag("ICPD.gp_fit", self.gp_fit)
         OPTION_CHECKS["parts"]("ICPD.parts", None if self.parts is None else _as_mapping(self))

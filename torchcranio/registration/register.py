@@ -377,8 +377,9 @@ def register(
         method_keywords: deprecated: the method's options as flat keywords (``beta``,
             ``lam``, ``w``, ``max_points``, ``low_rank``, ``seed``, ``adapt``, ``gp_fit``,
             ``parts``, ``adapt_stiffness``, ``max_loops``, ``icpd_tol``, ``icpd_hysteresis``,
-            ``trim``, ``cpd_nonrigid``) beside a method name; they warn (DeprecationWarning) and
-            give the same result as the dataclass. Keywords another method takes are ignored.
+            ``warm_start``, ``trim``, ``cpd_nonrigid``) beside a method name; they warn
+            (DeprecationWarning) and give the same result as the dataclass. Keywords another
+            method takes are ignored.
 
     Returns:
         A :class:`RegistrationResult` for one scan, a :class:`RegistrationBatch` for several.
