@@ -143,7 +143,8 @@ class ICPD(MethodOptions):
             0.810; over fresh subjects 6000-6009 (``benchmarks/registration_accuracy.py``,
             1 423 vertices) the ICPD stage took 0.5 s instead of 6.9 s a scan, with the fine
             stage's median / worst subject 1.03 / 2.88 mm against 1.04 / 2.87 (before it:
-            2.37 / 4.16 against 2.32 / 4.12). False: a whole CPD-nonrigid every loop, as
+            2.37 / 4.16 against 2.32 / 4.12); at 10 101 vertices (seeds 6000-6003) 0.96 /
+            1.37 mm against 0.97 / 1.37. False: a whole CPD-nonrigid every loop, as
             Algorithm 1.
         adapt: the adaptive template (needs landmarks): "lb" (or True) LB mesh editing of the
             parts (eq. 4.1; needs the template's ``.regions``), "posterior" the GP posterior
