@@ -9,6 +9,10 @@ error (TCE) and the mean nearest-point error both ways (template → scan, scan 
 surface) of each result (synthetic ground truth).
 
     python benchmarks/registration.py [--quick] [--repeats N] [--no-peer] [--methods cpd_lb]
+        [--threads 2]
+
+``--threads 1`` suits a shared machine: threaded torch loses most there (a busy core stalls
+every parallel region), so compare ratios from one run.
 """
 
 from __future__ import annotations
@@ -61,8 +65,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=None, help="runs per case (median)")
     parser.add_argument("--no-peer", action="store_true", help="skip trimesh's NICP")
     parser.add_argument("--methods", default="icpd,cpd_lb,sacpd_lb")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads")
     args = parser.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     resolution, density = (16, 25) if args.quick else (32, 55)
     repeats = args.repeats or (3 if args.quick else 1)
 
