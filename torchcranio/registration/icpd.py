@@ -126,7 +126,7 @@ def _refine(
     xn, mu_x, sx = cpd.normalise(target[keep])
     yn = (src - mu_y) / sy
     s2 = torch.tensor([sigma2 / float(sx) ** 2], dtype=torch.float64)
-    floor = 1e-10 if y.dtype == torch.float64 else 1e-6
+    floor = 1e-10 if y.dtype == torch.float64 else 1e-6  # cpd.nonrigid's default σ² floor
     disp = torch.zeros_like(yn)
     it = 0
     while it < max_iter:
