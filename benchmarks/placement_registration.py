@@ -40,8 +40,13 @@ FACE = ["face", "eyes", "nose", "mouth"]
 
 
 def _pose(k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    rot = torch.from_numpy(Rotation.random(random_state=FRESH + k).as_matrix())
-    rng = np.random.default_rng(FRESH + k)
+    return _pose_for(FRESH, k)
+
+
+def _pose_for(seed: int, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Scan ``k``'s rotation (3, 3) and shift (3,) in the cohort of ``seed``."""
+    rot = torch.from_numpy(Rotation.random(random_state=seed + k).as_matrix())
+    rng = np.random.default_rng(seed + k)
     d = rng.normal(size=3)
     return rot, torch.from_numpy(d / np.linalg.norm(d) * 200.0 * rng.uniform() ** (1 / 3))
 
@@ -59,8 +64,11 @@ def _error(res_vertices: torch.Tensor, tpl: Mesh, names: list[str], true: dict) 
     return float((res_vertices.double()[ids] - want).norm(dim=1).mean())
 
 
-def run(n: int, resolution: int, kinds: list[str], verbose: bool) -> None:
-    """Register ``n`` fresh turned scans of each kind without landmarks; print the table."""
+def run(n: int, resolution: int, kinds: list[str], verbose: bool, own_pose: bool = True) -> None:
+    """Register ``n`` fresh turned scans of each kind without landmarks; print the table.
+
+    ``own_pose=False`` skips the own-pose reference (its columns read nan).
+    """
     tpl = head_template(resolution)
     pop = population(n, seed=FRESH, resolution=resolution)
     print(f"template: {tpl.n_vertices} vertices; {n} fresh subjects (population({n}, seed="
@@ -68,12 +76,13 @@ def run(n: int, resolution: int, kinds: list[str], verbose: bool) -> None:
           "stage")  # fmt: skip
     print("| scans | landmarks scored | landmark error < 5 mm, no landmarks, any pose | "
           "median / p95 (mm) | QC passed | own pose: < 5 mm | own pose: median / p95 (mm) | "
-          "s / scan (no landmarks) |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|")
+          "s / scan (no landmarks) | wrong (>= 5 mm) but QC passed | placement retried | "
+          "mean s / scan |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for kind in kinds:
         names = list(tpl.landmarks) if kind == "full" else _face_names(tpl)
         region = None if kind == "full" else FACE
-        free, given, passed, times = [], [], [], []
+        free, given, passed, times, retried = [], [], [], [], []
         for i in range(n):
             sc = scan(pop.vertices[i], seed=FRESH + i, partial=None if kind == "full" else "face",
                       template=tpl, atlas_size=0)  # fmt: skip
@@ -85,17 +94,24 @@ def run(n: int, resolution: int, kinds: list[str], verbose: bool) -> None:
             times.append(time.perf_counter() - start)
             free.append(_error(res.vertices, tpl, names, true))
             passed.append(bool(res.qc["passed"]))
-            own = Mesh(sc.vertices, sc.triangles)  # no landmarks, the head frame
-            ref = register(tpl, own, method=CPDLB(seed=i), template_region=region)
-            given.append(_error(ref.vertices, tpl, names, sc.landmarks))
+            retried.append(res.qc.get("placement_retried", 0.0) == 1.0)
+            given.append(float("nan"))
+            if own_pose:
+                own = Mesh(sc.vertices, sc.triangles)  # no landmarks, the head frame
+                ref = register(tpl, own, method=CPDLB(seed=i), template_region=region)
+                given[-1] = _error(ref.vertices, tpl, names, sc.landmarks)
             if verbose:
-                print(f"  {kind} {i}: any pose {free[-1]:.2f} mm (QC {passed[-1]}), own pose "
-                      f"{given[-1]:.2f} mm, {times[-1]:.1f} s", flush=True)  # fmt: skip
+                print(f"  {kind} {i}: any pose {free[-1]:.2f} mm (QC {passed[-1]}, retried "
+                      f"{retried[-1]}), own pose {given[-1]:.2f} mm, {times[-1]:.1f} s",
+                      flush=True)  # fmt: skip
         f, g = np.array(free), np.array(given)
+        own = (f"{100 * (g < 5).mean():.1f} % | {np.median(g):.2f} / {np.percentile(g, 95):.2f}"
+               if own_pose else "- | -")  # fmt: skip
         print(f"| {kind} ({n}) | {len(names)} | {100 * (f < 5).mean():.1f} % | "
               f"{np.median(f):.2f} / {np.percentile(f, 95):.2f} | {100 * np.mean(passed):.0f} % | "
-              f"{100 * (g < 5).mean():.1f} % | {np.median(g):.2f} / {np.percentile(g, 95):.2f} | "
-              f"{statistics.median(times):.2f} |")  # fmt: skip
+              f"{own} | "
+              f"{statistics.median(times):.2f} | {int(((f >= 5) & np.array(passed)).sum())} | "
+              f"{sum(retried)} | {statistics.mean(times):.2f} |")  # fmt: skip
 
 
 def main() -> None:
@@ -106,10 +122,11 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, default=12, help="template resolution")
     ap.add_argument("--kinds", default="full,face", help="scan kinds: full, face")
     ap.add_argument("--verbose", action="store_true", help="one line per scan")
+    ap.add_argument("--no-own-pose", action="store_true", help="skip the own-pose reference")
     ap.add_argument("--seed", type=int, default=FRESH, help="population seed (another cohort)")
     args = ap.parse_args()
     FRESH = args.seed
-    run(args.n, args.resolution, args.kinds.split(","), args.verbose)
+    run(args.n, args.resolution, args.kinds.split(","), args.verbose, not args.no_own_pose)
 
 
 if __name__ == "__main__":

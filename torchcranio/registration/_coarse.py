@@ -45,12 +45,13 @@ def _similarity(
 
 def _rigid_without_landmarks(
     template: Mesh, points: torch.Tensor, opts: dict[str, Any]
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Similarity from the template to a scan with no landmarks, in any pose (placement.py).
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float]:
+    """Similarity ``(R, s, t)`` and its placement score, template to a scan in any pose.
 
-    With ``template_region`` given, only that part of the template is placed: a face-only
-    scan scored against the whole head can fit its back as well as its face (a smooth convex
-    cap either way), and the region says which one the scan shows.
+    The landmark-free placement (placement.py). With ``template_region`` given, only that part
+    of the template is placed: a face-only scan scored against the whole head can fit its back
+    as well as its face (a smooth convex cap either way), and the region says which one the
+    scan shows.
     """
     from torchcranio.registration.partial import region_mask
     from torchcranio.registration.placement import place
@@ -59,8 +60,8 @@ def _rigid_without_landmarks(
     if opts["template_region"] is not None:
         v = v[region_mask(template, opts["template_region"])]
     n_final = opts["max_points"] or points.shape[0]
-    R, s, t, _ = place(v, points.to(v.dtype), final_points=n_final, seed=opts["seed"])
-    return R.to(v.dtype), s.to(v.dtype), t.to(v.dtype)
+    R, s, t, score = place(v, points.to(v.dtype), final_points=n_final, seed=opts["seed"])
+    return R.to(v.dtype), s.to(v.dtype), t.to(v.dtype), score
 
 
 def _coarse_icpd(

@@ -60,7 +60,7 @@ from torchcranio.errors import ParameterError, ShapeError, UnitsError
 if TYPE_CHECKING:
     from scipy.spatial import cKDTree
 
-__all__ = ["Placement", "place", "symmetry_frame", "unit_factor", "UNITS"]
+__all__ = ["Placement", "place", "symmetry_frame", "turned_placements", "unit_factor", "UNITS"]
 
 # Length units a scan may come in → factor to millimetres.
 UNITS: dict[str, float] = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
@@ -514,3 +514,55 @@ def place(
     _, R, s, t = best
     R, s, t = _icp(tree, tpl, x_f, R, s, t, 4 * final_steps, keep=0.9)
     return Placement(R, torch.tensor(s, dtype=torch.float64), t, _score(tree, x_f, R, s, t, cap))
+
+
+def turned_placements(
+    template: Any,
+    scan: Any,
+    placement: tuple[torch.Tensor, Any, torch.Tensor],
+    *,
+    points: int = 1000,
+    steps: int = 160,
+    seed: int = 0,
+) -> list[Placement]:
+    """The placement turned half a turn about each axis of the template's symmetry frame.
+
+    The poses :func:`place` can confuse with the right one keep the symmetry planes together: the
+    template back to front (half a turn about its vertical axis), upside down, or both. Each is
+    refined by the trimmed ICP of :func:`place`'s last step and scored as there.
+
+    Args:
+        template: (V, 3) template vertices (the part placed).
+        scan: (N, 3) scan points, the template's unit.
+        placement: ``(R, s, t)`` with ``s * template @ R.T + t`` on the scan.
+        points: scan points the ICP and the score use.
+        steps: ICP steps per turned placement.
+        seed: seed of the subsampling.
+
+    Returns:
+        three :class:`Placement`, lowest score first.
+    """
+    from scipy.spatial import cKDTree
+
+    from torchcranio.registration._fit import random_subset
+
+    tpl, x = _points(template, "template"), _points(scan, "scan")
+    g = torch.Generator().manual_seed(seed)
+    idx = random_subset(x.shape[0], points, g)
+    x_f = x if idx is None else x[idx]
+    idx = random_subset(tpl.shape[0], 2000, g)
+    frame, _, _ = symmetry_frame(tpl if idx is None else tpl[idx])
+    tree = cKDTree(tpl.numpy())
+    cap = _SCORE_CAP * _rms_radius(tpl)
+    R, s, t = (torch.as_tensor(a, dtype=torch.float64) for a in placement)
+    c = tpl.mean(0)
+    out = []
+    for k in range(3):
+        a = frame[:, k]
+        Q = 2.0 * torch.outer(a, a) - torch.eye(3, dtype=torch.float64)  # half a turn about a
+        # s * (c + (v - c) Q) Rᵀ + t: the same scale, turned about the template's centre.
+        R1, s1, t1 = R @ Q, float(s), t + float(s) * (c - c @ Q) @ R.T
+        R1, s1, t1 = _icp(tree, tpl, x_f, R1, s1, t1, steps, keep=0.9)
+        out.append(Placement(R1, torch.tensor(s1, dtype=torch.float64), t1,
+                             _score(tree, x_f, R1, s1, t1, cap)))  # fmt: skip
+    return sorted(out, key=lambda p: p.score)

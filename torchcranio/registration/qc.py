@@ -22,6 +22,10 @@ Facts (all distances in millimetres):
   (:func:`torchcranio.metrics.two_sided_error`).
 - ``landmark_residual_max`` / ``_median``: distance of each given landmark's vertex to its scan
   position.
+- ``landmark_free_p95`` (registrations of a whole scan without landmarks only, set by
+  :func:`~torchcranio.registration.register`): ``scan_to_surface_p95`` again, under its own,
+  tighter limit. A template placed back to front fits every part of the head a little wrong
+  and passes the general limit; this one catches it (:mod:`torchcranio.registration._retry`).
 """
 
 from __future__ import annotations
@@ -53,6 +57,11 @@ QC_LIMITS: dict[str, float] = {
     "max_template_to_scan_p95": 3.0,
     # Given landmarks, millimetres.
     "max_landmark_residual": 2.0,
+    # A whole scan registered without landmarks: scan-to-surface p95, millimetres. Placed back to
+    # front, a head's registration ends at 1.3-2.4 mm (benchmarks/placement_flip.py, 95 000:
+    # 1.32-2.10 mm over 80 forced back-to-front registrations; the right ones 0.30-0.51 mm,
+    # 0.65-0.75 mm with 0.3 mm scan noise). Noisier scans need a higher limit (qc_limits).
+    "max_landmark_free_p95": 1.0,
 }
 
 _SIZES = {
@@ -206,4 +215,13 @@ def verdict(
     above("scan_to_surface_p95", "max_scan_to_surface_p95", " mm")
     above("template_to_scan_p95", "max_template_to_scan_p95", " mm")
     above("landmark_residual_max", "max_landmark_residual", " mm")
+    fit = facts.get("landmark_free_p95")
+    if fit is not None and fit == fit and fit > lim["max_landmark_free_p95"]:
+        out.append(
+            f"landmark_free_p95 {fit:.3g} mm > max_landmark_free_p95 "
+            f"{lim['max_landmark_free_p95']:g} mm: registered without landmarks, the template fits "
+            "the whole scan too loosely for the right pose (placed back to front or upside down, "
+            "even after trying the turned placements?); give a few landmarks, or raise the limit "
+            "for a noisy scan"
+        )
     return not out, out

@@ -10,7 +10,9 @@ Three methods of the thesis, each followed by LB-regularised projection (§4.3.3
   similarity, symmetry-aware CPD, LB projection. Needs a template with symmetric topology.
 
 Without landmarks, every method starts from the landmark-free placement of
-:func:`.placement.place` (any pose).
+:func:`.placement.place` (any pose); a whole scan whose registration fits too loosely for the
+right pose is registered again from the placement turned back to front or upside down, and the
+better fit is kept (:mod:`._retry`).
 
 Every result carries its vertices in the scan's frame, the time of each stage and quality
 numbers (nearest-point and landmark errors), so that a batch can be screened without looking at
@@ -86,7 +88,10 @@ class RegistrationResult:
             given), ``constrained_fraction`` (vertices with a mutual nearest neighbour in the LB
             projection), per method ``loops`` / ``iterations``, the facts of
             :mod:`torchcranio.registration.qc` (head size against the scaled template, triangle
-            distortion, supported fraction, two-sided errors, landmark residuals) and their
+            distortion, supported fraction, two-sided errors, landmark residuals; without
+            landmarks, ``placement_score``, on a whole scan ``landmark_free_p95``, and
+            ``placement_retried`` with, when retried, ``placement_kept`` and
+            ``placement_other_p95``: :mod:`torchcranio.registration._retry`) and their
             verdict: ``passed`` (bool) and ``failures`` (list of reasons, empty when passed).
         observed: (V,) bool, the template vertices the scan supports (see
             :mod:`torchcranio.registration.partial`); with a fill, only these were fitted to
@@ -150,25 +155,52 @@ def _register_one(
     opts: dict[str, Any],
     clock: _Clock,
 ) -> RegistrationResult:
+    v0 = template.vertices
+    x = scan.points.to(v0.dtype)
+    # Global similarity from the landmarks (Algorithm 1, steps 1-2; §5.2.1).
+    if lm_ids is not None:
+        similarity = _similarity(v0, lm_ids, lm_pos)
+        return _register_from(template, scan, similarity, lm_ids, lm_pos, lm_names, method, opts,
+                              clock)  # fmt: skip
+    from torchcranio.registration._retry import retry_turned
+
+    *similarity, score = _rigid_without_landmarks(template, x, opts)
+    res = _register_from(template, scan, tuple(similarity), None, None, None, method, opts, clock)
+    res.qc["placement_score"] = score
+
+    def again(sim: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> RegistrationResult:
+        return _register_from(template, scan, sim, None, None, None, method, opts, _Clock())
+
+    return retry_turned(res, template, x, tuple(similarity), opts, again, clock)
+
+
+def _register_from(
+    template: Mesh,
+    scan: _Scan,
+    similarity: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    lm_ids: torch.Tensor | None,
+    lm_pos: torch.Tensor | None,
+    lm_names: list[str] | None,
+    method: str,
+    opts: dict[str, Any],
+    clock: _Clock,
+) -> RegistrationResult:
+    """Register from a similarity ``(R, s, t)`` (template to scan): every stage after it."""
     from torchcranio.registration.lb_projection import lb_projection
 
     v0 = template.vertices
     x = scan.points.to(v0.dtype)
     stages: dict[str, torch.Tensor] = {}
     qc: dict[str, float] = {}
-
-    # Global similarity from the landmarks (Algorithm 1, steps 1-2; §5.2.1).
-    if lm_ids is not None:
-        R, s, t = _similarity(v0, lm_ids, lm_pos)
-    else:
-        R, s, t = _rigid_without_landmarks(template, x, opts)
+    R, s, t = similarity
     aligned = s * v0 @ R.T + t
     stages["aligned"] = aligned
     # Partial coverage: the coarse stage fits only the vertices the scan supports (a fill given).
     support = _coarse_support(template, aligned, scan, opts)
-    fit = support if opts["fill"] is not None else None
-    if fit is not None and _is_whole_scan(aligned, template.triangles, fit):
-        fit = None  # a whole head (gaps near supported vertices): the coarse stage as measured
+    # A whole head (gaps near supported vertices): the coarse stage as measured, on every vertex.
+    need = opts["fill"] is not None or lm_ids is None  # landmark-free: its own QC limit
+    whole = need and _is_whole_scan(aligned, template.triangles, support)
+    fit = support if opts["fill"] is not None and not whole else None
     clock.lap("align")
 
     if method == "icpd":
@@ -255,6 +287,8 @@ def _register_one(
             template_to_scan=per_vertex,  # measured above: not again
         )
     )
+    if lm_ids is None and whole:
+        qc["landmark_free_p95"] = qc["scan_to_surface_p95"]  # its own limit (_retry.py)
     limits = dict(opts["qc_limits"] or {})
     if opts["landmark_weight"] == 0:  # landmarks only placed the template: no residual to meet
         limits.setdefault("max_landmark_residual", float("inf"))

@@ -1,0 +1,106 @@
+"""Landmark-free registration tried again from the turned placements (registration/_retry.py).
+
+A head the placement keeps back to front is registered again from the placement turned half a
+turn, and the better two-sided fit is kept; a registration still that loose fails QC
+(``landmark_free_p95``); a right registration is neither retried nor flagged. Fixed seeds,
+template resolution 12.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+import torchcranio.registration._retry as retry
+from torchcranio.registration import CPDLB, register
+from torchcranio.registration.qc import QC_LIMITS, verdict
+from torchcranio.structures import Mesh
+from torchcranio.synthetic import head_template, population
+from torchcranio.synthetic.scan import scan
+
+FACE = ["face", "eyes", "nose", "mouth"]
+
+
+@pytest.fixture(scope="module")
+def tpl():
+    return head_template(12)
+
+
+def _error(res, tpl, sc, names) -> float:
+    ids = torch.tensor([tpl.landmarks[k] for k in names])
+    want = torch.stack([torch.as_tensor(sc.landmarks[k]).double() for k in names])
+    return float((res.vertices.double()[ids] - want).norm(dim=1).mean())
+
+
+@pytest.fixture(scope="module")
+def back_to_front(tpl):
+    """An adult (42.6 years) whose whole head the placement keeps back to front, upright."""
+    pop = population(200, seed=92_000, resolution=12)
+    sc = scan(pop.vertices[120], seed=92_120, template=tpl, atlas_size=0)
+    return sc, Mesh(sc.vertices, sc.triangles)
+
+
+def test_a_head_placed_back_to_front_is_registered_again_the_right_way_round(tpl, back_to_front):
+    sc, mesh = back_to_front
+    res = register(tpl, mesh, method=CPDLB(seed=120))
+    assert _error(res, tpl, sc, list(tpl.landmarks)) < 5.0  # back to front: about 167 mm
+    assert res.qc["placement_retried"] == 1.0
+    assert res.qc["placement_kept"] == 1.0  # the turned placement's registration
+    assert res.qc["landmark_free_p95"] < QC_LIMITS["max_landmark_free_p95"]
+    assert res.qc["placement_other_p95"] > 1.5  # the first, back-to-front registration
+    assert res.qc["passed"], res.qc["failures"]
+    assert res.timings["placement_retry"] > 0.0
+
+
+def test_a_registration_still_back_to_front_fails_qc(tpl, back_to_front, monkeypatch):
+    sc, mesh = back_to_front
+    monkeypatch.setattr(retry, "RETRY_P95", math.inf)  # no retry: the first placement stays
+    res = register(tpl, mesh, method=CPDLB(seed=120))
+    assert _error(res, tpl, sc, list(tpl.landmarks)) > 100.0
+    assert res.qc["scan_to_surface_p95"] < QC_LIMITS["max_scan_to_surface_p95"]  # not enough
+    assert not res.qc["passed"]
+    assert any(f.startswith("landmark_free_p95") for f in res.qc["failures"])
+    assert res.qc["landmark_free_p95"] > 1.5
+    assert res.qc["placement_retried"] == 0.0
+
+
+@pytest.mark.parametrize(
+    ("i", "kind"), [(10, "child"), (5, "holes"), (8, "face")], ids=["child", "holes", "face"]
+)
+def test_a_right_registration_is_not_retried_nor_flagged(tpl, i, kind):
+    pop = population(12, seed=97_000, resolution=12)
+    extra = {"holes": {"holes": ("top", "chin", "ears")}, "face": {"partial": "face"}}
+    sc = scan(pop.vertices[i], seed=97_000 + i, template=tpl, atlas_size=0, **extra.get(kind, {}))
+    if kind == "child":
+        assert float(pop.age[i]) < 12.0
+    res = register(tpl, Mesh(sc.vertices, sc.triangles), method=CPDLB(seed=i),
+                   template_region=FACE if kind == "face" else None)  # fmt: skip
+    names = list(tpl.landmarks)
+    if kind == "face":
+        face = set().union(*(set(tpl.regions[r].tolist()) for r in FACE))
+        names = [k for k in names if int(tpl.landmarks[k]) in face]
+    assert _error(res, tpl, sc, names) < 5.0
+    assert res.qc["placement_retried"] == 0.0
+    assert "placement_retry" not in res.timings
+    if kind == "face":  # a partial scan: placed by its template_region, not checked
+        assert "landmark_free_p95" not in res.qc
+    else:
+        assert res.qc["landmark_free_p95"] < retry.RETRY_P95
+    assert res.qc["passed"], res.qc["failures"]
+
+
+def test_the_landmark_free_limit_in_the_verdict():
+    ok, failures = verdict({"landmark_free_p95": 0.9 * QC_LIMITS["max_landmark_free_p95"]}, True)
+    assert ok and not failures
+    ok, failures = verdict({"landmark_free_p95": 2.0}, True)
+    assert not ok and "back to front" in failures[0]
+    assert verdict({"landmark_free_p95": 2.0}, True, {"max_landmark_free_p95": 2.5})[0]
+
+
+def test_registration_with_landmarks_has_no_landmark_free_fact(tpl):
+    sc = scan(tpl.vertices, seed=4, template=tpl, atlas_size=0)
+    res = register(tpl, sc, method=CPDLB(seed=4), fine=False)
+    assert "landmark_free_p95" not in res.qc
+    assert "placement_retried" not in res.qc

@@ -1,0 +1,100 @@
+"""Landmark-free registration: a second try from the turned placements when the fit looks wrong.
+
+The landmark-free placement (:func:`~torchcranio.registration.placement.place`) scores a pose by
+a one-sided, capped distance, and the back of a head fits the template's face nearly as well as
+its face does: now and then it keeps the template back to front, and everything after it
+registers the wrong parts of the head to each other. The finished registration gives it away:
+the right way round, a whole synthetic head ends with a scan-to-surface p95 of at most about
+half a millimetre, back to front of 1.3 mm or more (``benchmarks/placement_flip.py``). A whole
+scan's registration whose ``landmark_free_p95`` (that p95, :mod:`torchcranio.registration.qc`)
+exceeds :data:`RETRY_P95` is registered again from the placement turned half a turn about an
+axis of the template's symmetry frame
+(:func:`~torchcranio.registration.placement.turned_placements`; the best-scored :data:`RETRIES`
+of the three), and the result with the better two-sided fit (the lower sum of
+``scan_to_surface_p95`` and ``template_to_scan_p95``) is kept. Its ``qc`` says so:
+``placement_retried`` (1.0 or 0.0), ``placement_kept`` (0 for the first placement, k for the
+k-th turned one) and ``placement_other_p95`` (the lowest ``scan_to_surface_p95`` among the
+results not kept). Scans under the limit pay nothing. Face-only and other partial scans are not
+retried (their right registrations reach 1.65 mm, measured, above a whole head's back-to-front
+ones, and ``template_region`` places a face-only scan).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+# Above this landmark_free_p95 (millimetres) the registration is tried again from the turned
+# placements: between the right whole heads' largest (0.51 mm) and the back-to-front ones'
+# smallest (1.32 mm) over population(40, seed=95 000), whole and with holes
+# (benchmarks/placement_flip.py), near their geometric mean (0.82 mm).
+RETRY_P95 = 0.8
+# The turned placements registered, best placement score first.
+RETRIES = 1
+
+Similarity = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+
+
+def _pick(results: list[Any]) -> int:
+    """Index of the result with the best two-sided fit (the first on ties)."""
+    fits = [float(r.qc["scan_to_surface_p95"] + r.qc["template_to_scan_p95"]) for r in results]
+    return min(range(len(fits)), key=lambda k: fits[k])
+
+
+def retry_turned(
+    res: Any,
+    template: Any,
+    points: torch.Tensor,
+    similarity: Similarity,
+    opts: dict[str, Any],
+    again: Callable[[Similarity], Any],
+    clock: Any,
+) -> Any:
+    """The registration ``res``, or a better one from a turned placement (module docstring).
+
+    Args:
+        res: the :class:`~torchcranio.registration.register.RegistrationResult` from the
+            placement ``similarity``.
+        template: the template :class:`~torchcranio.Mesh`.
+        points: (N, 3) scan points, millimetres.
+        similarity: ``(R, s, t)`` of the placement.
+        opts: the registration's options (``template_region``, ``max_points``, ``seed``).
+        again: registers from another similarity, returning a result.
+        clock: the registration's clock; the retry's time is its ``placement_retry`` stage.
+
+    Returns:
+        the kept result, its ``qc`` with ``placement_retried`` (and, when retried,
+        ``placement_kept`` and ``placement_other_p95``); its verdict is its own.
+    """
+    from torchcranio.registration.partial import region_mask
+    from torchcranio.registration.placement import turned_placements
+
+    res.qc["placement_retried"] = 0.0
+    fit = res.qc.get("landmark_free_p95")
+    if fit is None or not fit > RETRY_P95:
+        return res
+    start = time.perf_counter()
+    v = template.vertices
+    if opts["template_region"] is not None:
+        v = v[region_mask(template, opts["template_region"])]
+    n_points = opts["max_points"] or points.shape[0]
+    turned = turned_placements(
+        v.double(), points.double(), similarity, points=n_points, seed=opts["seed"]
+    )
+    results = [res]
+    for p in turned[:RETRIES]:
+        dtype = template.vertices.dtype
+        results.append(again((p.R.to(dtype), p.s.to(dtype), p.t.to(dtype))))
+        results[-1].qc["placement_score"] = p.score
+    kept = _pick(results)
+    out = results[kept]
+    others = [float(r.qc["scan_to_surface_p95"]) for k, r in enumerate(results) if k != kept]
+    out.qc["placement_retried"] = 1.0
+    out.qc["placement_kept"] = float(kept)
+    out.qc["placement_other_p95"] = min(others)
+    clock.timings["placement_retry"] = time.perf_counter() - start
+    out.timings = clock.timings
+    return out
