@@ -50,6 +50,7 @@ def test_a_head_placed_back_to_front_is_registered_again_the_right_way_round(tpl
     assert res.qc["placement_kept"] == 1.0  # the turned placement's registration
     assert res.qc["landmark_free_p95"] < QC_LIMITS["max_landmark_free_p95"]
     assert res.qc["placement_other_p95"] > 1.5  # the first, back-to-front registration
+    assert res.qc["placement_margin"] > 3.0
     assert res.qc["passed"], res.qc["failures"]
     assert res.timings["placement_retry"] > 0.0
 
@@ -91,12 +92,50 @@ def test_a_right_registration_is_not_retried_nor_flagged(tpl, i, kind):
     assert res.qc["passed"], res.qc["failures"]
 
 
+def test_a_noisy_scan_may_be_retried_but_passes_by_its_margin(tpl):
+    """0.5 mm noise lifts a right registration's p95 to about 1 mm: retried, kept, passed."""
+    pop = population(12, seed=97_000, resolution=12)
+    sc = scan(pop.vertices[1], seed=97_001, noise=0.5, template=tpl, atlas_size=0)
+    res = register(tpl, Mesh(sc.vertices, sc.triangles), method=CPDLB(seed=1))
+    assert _error(res, tpl, sc, list(tpl.landmarks)) < 5.0
+    assert res.qc["landmark_free_p95"] > retry.RETRY_P95
+    assert res.qc["placement_retried"] == 1.0 and res.qc["placement_kept"] == 0.0
+    assert res.qc["placement_margin"] > QC_LIMITS["min_placement_margin"]
+    assert res.qc["passed"], res.qc["failures"]
+
+
+def test_a_pose_neither_way_round_fails_qc_by_its_margin(tpl):
+    """A head placed 57° off (no half turn mends it): both registrations fit alike loosely."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    pop = population(100, seed=96_000, resolution=12)
+    sc = scan(pop.vertices[54], seed=96_054, template=tpl, atlas_size=0)
+    rot = torch.from_numpy(Rotation.random(random_state=96_054).as_matrix())
+    rng = np.random.default_rng(96_054)
+    d = rng.normal(size=3)
+    shift = torch.from_numpy(d / np.linalg.norm(d) * 200.0 * rng.uniform() ** (1 / 3))
+    res = register(tpl, Mesh(sc.vertices.double() @ rot.T + shift, sc.triangles),
+                   method=CPDLB(seed=54))  # fmt: skip
+    true = {k: torch.as_tensor(v).double() @ rot.T + shift for k, v in sc.landmarks.items()}
+    ids = torch.tensor([tpl.landmarks[k] for k in true])
+    err = float((res.vertices.double()[ids] - torch.stack(list(true.values()))).norm(dim=1).mean())
+    assert err > 20.0  # wrong: the retry cannot mend it, QC must say so
+    assert res.qc["placement_retried"] == 1.0
+    assert res.qc["placement_margin"] < QC_LIMITS["min_placement_margin"]
+    assert not res.qc["passed"]
+    assert any(f.startswith("placement_margin") for f in res.qc["failures"])
+
+
 def test_the_landmark_free_limit_in_the_verdict():
     ok, failures = verdict({"landmark_free_p95": 0.9 * QC_LIMITS["max_landmark_free_p95"]}, True)
     assert ok and not failures
     ok, failures = verdict({"landmark_free_p95": 2.0}, True)
     assert not ok and "back to front" in failures[0]
     assert verdict({"landmark_free_p95": 2.0}, True, {"max_landmark_free_p95": 2.5})[0]
+    ok, failures = verdict({"landmark_free_p95": 0.5, "placement_margin": 1.05}, True)
+    assert not ok and failures[0].startswith("placement_margin")
+    assert verdict({"landmark_free_p95": 0.5, "placement_margin": 1.8}, True)[0]
 
 
 def test_registration_with_landmarks_has_no_landmark_free_fact(tpl):

@@ -13,8 +13,11 @@ axis of the template's symmetry frame
 of the three), and the result with the better two-sided fit (the lower sum of
 ``scan_to_surface_p95`` and ``template_to_scan_p95``) is kept. Its ``qc`` says so:
 ``placement_retried`` (1.0 or 0.0), ``placement_kept`` (0 for the first placement, k for the
-k-th turned one) and ``placement_other_p95`` (the lowest ``scan_to_surface_p95`` among the
-results not kept). Scans under the limit pay nothing. Face-only and other partial scans are not
+k-th turned one), ``placement_other_p95`` (the lowest ``scan_to_surface_p95`` among the
+results not kept) and ``placement_margin`` (that over the kept one's: near 1, neither pose fits
+clearly better, and QC fails it). Scans under the limit pay nothing; a noisy scan (0.5 mm per
+coordinate: right registrations at 0.98-1.06 mm) pays one more registration, and its margin
+(1.74-2.17, measured) passes. Face-only and other partial scans are not
 retried (their right registrations reach 1.65 mm, measured, above a whole head's back-to-front
 ones, and ``template_region`` places a face-only scan).
 """
@@ -67,10 +70,12 @@ def retry_turned(
 
     Returns:
         the kept result, its ``qc`` with ``placement_retried`` (and, when retried,
-        ``placement_kept`` and ``placement_other_p95``); its verdict is its own.
+        ``placement_kept``, ``placement_other_p95`` and ``placement_margin``, and the verdict
+        again with the margin).
     """
     from torchcranio.registration.partial import region_mask
     from torchcranio.registration.placement import turned_placements
+    from torchcranio.registration.qc import verdict
 
     res.qc["placement_retried"] = 0.0
     fit = res.qc.get("landmark_free_p95")
@@ -95,6 +100,10 @@ def retry_turned(
     out.qc["placement_retried"] = 1.0
     out.qc["placement_kept"] = float(kept)
     out.qc["placement_other_p95"] = min(others)
+    out.qc["placement_margin"] = min(others) / max(float(out.qc["scan_to_surface_p95"]), 1e-12)
+    out.qc["passed"], out.qc["failures"] = verdict(
+        out.qc, opts["fill"] is not None, opts["qc_limits"]
+    )
     clock.timings["placement_retry"] = time.perf_counter() - start
     out.timings = clock.timings
     return out

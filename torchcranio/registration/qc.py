@@ -26,6 +26,8 @@ Facts (all distances in millimetres):
   :func:`~torchcranio.registration.register`): ``scan_to_surface_p95`` again, under its own,
   tighter limit. A template placed back to front fits every part of the head a little wrong
   and passes the general limit; this one catches it (:mod:`torchcranio.registration._retry`).
+- ``placement_margin`` (set by that retry, when it ran): the best other registration's
+  ``scan_to_surface_p95`` over the kept one's.
 """
 
 from __future__ import annotations
@@ -60,8 +62,13 @@ QC_LIMITS: dict[str, float] = {
     # A whole scan registered without landmarks: scan-to-surface p95, millimetres. Placed back to
     # front, a head's registration ends at 1.3-2.4 mm (benchmarks/placement_flip.py, 95 000:
     # 1.32-2.10 mm over 80 forced back-to-front registrations; the right ones 0.30-0.51 mm,
-    # 0.65-0.75 mm with 0.3 mm scan noise). Noisier scans need a higher limit (qc_limits).
-    "max_landmark_free_p95": 1.0,
+    # 0.64-0.75 mm with 0.3 mm scan noise, 0.98-1.06 mm with 0.5 mm). Above it, the fit is too
+    # loose for the right pose whatever the retry (_retry.py) found; noisier scans need more.
+    "max_landmark_free_p95": 1.5,
+    # After the retry from the turned placements: the best other result's p95 over the kept
+    # one's. Near 1, neither pose fits clearly better (95 000: 1.74-2.17 for right, noisy
+    # registrations; a pose 57 degrees off on 96 000, 1.01).
+    "min_placement_margin": 1.3,
 }
 
 _SIZES = {
@@ -223,5 +230,13 @@ def verdict(
             "the whole scan too loosely for the right pose (placed back to front or upside down, "
             "even after trying the turned placements?); give a few landmarks, or raise the limit "
             "for a noisy scan"
+        )
+    margin = facts.get("placement_margin")
+    if margin is not None and margin == margin and margin < lim["min_placement_margin"]:
+        out.append(
+            f"placement_margin {margin:.3g} < min_placement_margin "
+            f"{lim['min_placement_margin']:g}: registered without landmarks from the placement "
+            "and from it turned half a turn, neither fits the scan clearly better (the pose is "
+            "ambiguous, or wrong both ways); give a few landmarks"
         )
     return not out, out
