@@ -20,6 +20,7 @@ after.
 
     python benchmarks/placement_flip.py --n 40 --seed 95000 --kinds full,holes,noisy,face
     python benchmarks/placement_flip.py --n 40 --seed 95000 --verbose --out /tmp/flip.jsonl
+    python benchmarks/placement_flip.py --n 20 --kinds full,holes --no-fine   # fine=False
 
 Subjects: ``population(n, seed)``; scan noise and rotations take seeds ``seed + i``.
 """
@@ -50,7 +51,9 @@ KINDS = {
 }
 
 
-def measure(n: int, seed: int, kinds: list[str], resolution: int, verbose: bool) -> list[dict]:
+def measure(
+    n: int, seed: int, kinds: list[str], resolution: int, verbose: bool, fine: bool = True
+) -> list[dict]:
     """Register each scan with the retry forced; one record per scan with both registrations."""
     tpl = head_template(resolution)
     pop = population(n, seed=seed, resolution=resolution)
@@ -67,7 +70,7 @@ def measure(n: int, seed: int, kinds: list[str], resolution: int, verbose: bool)
             turned = Mesh(sc.vertices.double() @ rot.T + shift, sc.triangles)
             true = {k: torch.as_tensor(sc.landmarks[k]).double() @ rot.T + shift for k in names}
             start = time.perf_counter()
-            res = register(tpl, turned, method=CPDLB(seed=i), template_region=region)
+            res = register(tpl, turned, method=CPDLB(seed=i), template_region=region, fine=fine)
             took = time.perf_counter() - start
             row = {"kind": kind, "i": i, "age": float(pop.age[i]), "seconds": took, "runs": []}
             for r in seen.pop() if seen else [res]:
@@ -130,8 +133,10 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, default=12, help="template resolution")
     ap.add_argument("--out", default=None, help="write the records here (JSON lines)")
     ap.add_argument("--verbose", action="store_true", help="one line per scan")
+    ap.add_argument("--no-fine", action="store_true", help="register with fine=False")
     args = ap.parse_args()
-    rows = measure(args.n, args.seed, args.kinds.split(","), args.resolution, args.verbose)
+    rows = measure(args.n, args.seed, args.kinds.split(","), args.resolution, args.verbose,
+                   not args.no_fine)  # fmt: skip
     if args.out:
         with open(args.out, "w") as fh:
             fh.writelines(json.dumps(r) + "\n" for r in rows)

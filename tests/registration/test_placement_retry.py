@@ -143,3 +143,11 @@ def test_registration_with_landmarks_has_no_landmark_free_fact(tpl):
     res = register(tpl, sc, method=CPDLB(seed=4), fine=False)
     assert "landmark_free_p95" not in res.qc
     assert "placement_retried" not in res.qc
+
+
+def test_without_the_fine_stage_there_is_no_retry_nor_check(tpl, back_to_front):
+    """The limits are the fine stage's: without it, right and back-to-front fits overlap."""
+    _, mesh = back_to_front
+    res = register(tpl, mesh, method=CPDLB(seed=120), fine=False)
+    assert "landmark_free_p95" not in res.qc
+    assert res.qc["placement_retried"] == 0.0

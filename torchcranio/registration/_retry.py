@@ -19,7 +19,10 @@ clearly better, and QC fails it). Scans under the limit pay nothing; a noisy sca
 coordinate: right registrations at 0.98-1.06 mm) pays one more registration, and its margin
 (1.74-2.17, measured) passes. Face-only and other partial scans are not
 retried (their right registrations reach 1.65 mm, measured, above a whole head's back-to-front
-ones, and ``template_region`` places a face-only scan).
+ones, and ``template_region`` places a face-only scan), nor are registrations with
+``fine=False``: without the fine stage the p95 of a right pose (0.73-1.55 mm) and of a
+back-to-front one (1.35-2.41 mm) overlap, and so do the margins (right ones from 1.07;
+``population(20, seed=95 000)``, whole and with holes).
 """
 
 from __future__ import annotations

@@ -287,8 +287,8 @@ def _register_from(
             template_to_scan=per_vertex,  # measured above: not again
         )
     )
-    if lm_ids is None and whole:
-        qc["landmark_free_p95"] = qc["scan_to_surface_p95"]  # its own limit (_retry.py)
+    if lm_ids is None and whole and opts["fine"]:  # its own limit, measured after the fine stage
+        qc["landmark_free_p95"] = qc["scan_to_surface_p95"]  # (_retry.py)
     limits = dict(opts["qc_limits"] or {})
     if opts["landmark_weight"] == 0:  # landmarks only placed the template: no residual to meet
         limits.setdefault("max_landmark_residual", float("inf"))
