@@ -22,6 +22,13 @@ Facts (all distances in millimetres):
   (:func:`torchcranio.metrics.two_sided_error`).
 - ``landmark_residual_max`` / ``_median``: distance of each given landmark's vertex to its scan
   position.
+- ``landmark_free_p95`` (registrations of a whole scan without landmarks, with the fine stage,
+  only; set by :func:`~torchcranio.registration.register`): ``scan_to_surface_p95`` again,
+  under its own, tighter limit. A template placed back to front fits every part of the head a
+  little wrong and passes the general limit; this one catches it
+  (:mod:`torchcranio.registration._retry`).
+- ``placement_margin`` (set by that retry, when it ran): the best other registration's
+  ``scan_to_surface_p95`` over the kept one's.
 """
 
 from __future__ import annotations
@@ -53,6 +60,16 @@ QC_LIMITS: dict[str, float] = {
     "max_template_to_scan_p95": 3.0,
     # Given landmarks, millimetres.
     "max_landmark_residual": 2.0,
+    # A whole scan registered without landmarks: scan-to-surface p95, millimetres. Placed back to
+    # front, a head's registration ends at 1.3-2.4 mm (benchmarks/placement_flip.py, 95 000:
+    # 1.32-2.10 mm over 80 forced back-to-front registrations; the right ones 0.30-0.51 mm,
+    # 0.64-0.75 mm with 0.3 mm scan noise, 0.98-1.06 mm with 0.5 mm). Above it, the fit is too
+    # loose for the right pose whatever the retry (_retry.py) found; noisier scans need more.
+    "max_landmark_free_p95": 1.5,
+    # After the retry from the turned placements: the best other result's p95 over the kept
+    # one's. Near 1, neither pose fits clearly better (95 000: 1.74-2.17 for right, noisy
+    # registrations; a pose 57 degrees off on 96 000, 1.01).
+    "min_placement_margin": 1.3,
 }
 
 _SIZES = {
@@ -206,4 +223,21 @@ def verdict(
     above("scan_to_surface_p95", "max_scan_to_surface_p95", " mm")
     above("template_to_scan_p95", "max_template_to_scan_p95", " mm")
     above("landmark_residual_max", "max_landmark_residual", " mm")
+    fit = facts.get("landmark_free_p95")
+    if fit is not None and fit == fit and fit > lim["max_landmark_free_p95"]:
+        out.append(
+            f"landmark_free_p95 {fit:.3g} mm > max_landmark_free_p95 "
+            f"{lim['max_landmark_free_p95']:g} mm: registered without landmarks, the template fits "
+            "the whole scan too loosely for the right pose (placed back to front or upside down, "
+            "even after trying the turned placements?); give a few landmarks, or raise the limit "
+            "for a noisy scan"
+        )
+    margin = facts.get("placement_margin")
+    if margin is not None and margin == margin and margin < lim["min_placement_margin"]:
+        out.append(
+            f"placement_margin {margin:.3g} < min_placement_margin "
+            f"{lim['min_placement_margin']:g}: registered without landmarks from the placement "
+            "and from it turned half a turn, neither fits the scan clearly better (the pose is "
+            "ambiguous, or wrong both ways); give a few landmarks"
+        )
     return not out, out
