@@ -151,3 +151,27 @@ def test_without_the_fine_stage_there_is_no_retry_nor_check(tpl, back_to_front):
     res = register(tpl, mesh, method=CPDLB(seed=120), fine=False)
     assert "landmark_free_p95" not in res.qc
     assert res.qc["placement_retried"] == 0.0
+
+
+def test_openness_of_closed_and_open_surfaces(tpl):
+    # Closed forms: a closed surface's area vectors cancel (0), a flat patch's add up (1), a
+    # half sphere's sum to the disc it stands on over its area, pi r² / 2 pi r² = 0.5.
+    import trimesh
+
+    box = trimesh.creation.box()
+    assert retry.openness(torch.as_tensor(box.vertices), torch.as_tensor(box.faces)) < 1e-12
+    square = torch.tensor([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=torch.float64)
+    assert retry.openness(square, torch.tensor([[0, 1, 2], [0, 2, 3]])) == pytest.approx(1.0)
+    ball = trimesh.creation.icosphere(subdivisions=4)
+    upper = ball.vertices[ball.faces].mean(1)[:, 2] > 0
+    half = torch.as_tensor(ball.faces[upper])
+    assert retry.openness(torch.as_tensor(ball.vertices), half) == pytest.approx(0.5, abs=0.03)
+    # The head template is checked and retried (its neck opening: 0.077 measured), its face part
+    # is not (0.61 measured).
+    assert retry.closed_template(tpl)
+    face = torch.zeros(tpl.n_vertices, dtype=torch.bool)
+    for name in FACE:
+        face[tpl.regions[name]] = True
+    new = torch.cumsum(face.long(), 0) - 1
+    tri = new[tpl.triangles[face[tpl.triangles].all(1)]]
+    assert not retry.closed_template(Mesh(tpl.vertices[face], tri))

@@ -63,6 +63,11 @@ def test_real_face_true_correspondence_error(bench):
     )
     fine, ok = mod.carried_error(ra.vertices, rb.vertices, faces["f66"], faces["m18"], f)
     assert float(ok.double().mean()) > 0.85  # measured 0.94
+    # An open face template is not retried from a turned placement, nor failed by its margin: a
+    # face fits the wrong way up about as well (f18: within 6 %), so that margin failed right ones.
+    for res in (ra, rb):
+        assert res.qc["passed"], res.qc["failures"]
+        assert res.qc["placement_retried"] == 0.0 and "landmark_free_p95" not in res.qc
     # Measured (f66 -> m18, resolution 24, landmark-free): median 1.93 -> 1.53 mm with the fine
     # stage, p90 4.57 -> 2.74 mm: on the line of the 1.5 / 3 mm targets (met on 35 of the 132
     # ordered pairs; benchmarks/real_faces.py and the README).

@@ -22,7 +22,9 @@ retried (their right registrations reach 1.65 mm, measured, above a whole head's
 ones, and ``template_region`` places a face-only scan), nor are registrations with
 ``fine=False``: without the fine stage the p95 of a right pose (0.73-1.55 mm) and of a
 back-to-front one (1.35-2.41 mm) overlap, and so do the margins (right ones from 1.07;
-``population(20, seed=95 000)``, whole and with holes).
+``population(20, seed=95 000)``, whole and with holes). Nor is an open template such as the
+face part of a head (:func:`openness` at least :data:`MAX_OPENNESS`): the wrong way up or round,
+a face fits a face about as well as the right way.
 """
 
 from __future__ import annotations
@@ -40,13 +42,49 @@ import torch
 RETRY_P95 = 0.8
 # The turned placements registered, best placement score first.
 RETRIES = 1
+# Only a template that closes round its centre is checked and retried (openness below this). An
+# open patch, such as the face part of a head, fits a face the wrong way up or round about as
+# well both ways as the right way: the real face f18 (benchmarks/real_faces.py) registered
+# from its placement and from the turned one gave a two-sided fit within 6 %, so the margin
+# would fail a right registration. Openness of the synthetic head template 0.07 at every
+# resolution (its neck opening; the detailed style 0.07), of its face part 0.59-0.61.
+MAX_OPENNESS = 0.25
 
 Similarity = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
 
+def openness(vertices: torch.Tensor, triangles: torch.Tensor) -> float:
+    """How open a surface is: 0 for a closed one, near 0.5 for a half sphere, 1 for a flat patch.
+
+    The length of the summed area vectors over the summed areas. A closed surface's area vectors
+    cancel; an open one's add up to the area vector of its hole(s) (Stokes' theorem).
+
+    Args:
+        vertices: (V, 3) float tensor.
+        triangles: (F, 3) int64.
+
+    Returns:
+        a number in [0, 1].
+    """
+    from torchcranio.geometry import face_normals
+
+    area = face_normals(vertices.double(), triangles, normalized=False)  # (F, 3), 2A n
+    return float(area.sum(0).norm() / area.norm(dim=1).sum().clamp_min(1e-300))
+
+
+def closed_template(template: Any) -> bool:
+    """Whether a template closes round its centre enough for the retry (:data:`MAX_OPENNESS`)."""
+    return openness(template.vertices, template.triangles) < MAX_OPENNESS
+
+
+def _fit(result: Any) -> float:
+    """The two-sided fit of a result: the sum of its p95s both ways, millimetres."""
+    return float(result.qc["scan_to_surface_p95"] + result.qc["template_to_scan_p95"])
+
+
 def _pick(results: list[Any]) -> int:
     """Index of the result with the best two-sided fit (the first on ties)."""
-    fits = [float(r.qc["scan_to_surface_p95"] + r.qc["template_to_scan_p95"]) for r in results]
+    fits = [_fit(r) for r in results]
     return min(range(len(fits)), key=lambda k: fits[k])
 
 
@@ -99,11 +137,12 @@ def retry_turned(
         results[-1].qc["placement_score"] = p.score
     kept = _pick(results)
     out = results[kept]
-    others = [float(r.qc["scan_to_surface_p95"]) for k, r in enumerate(results) if k != kept]
+    others = [k for k in range(len(results)) if k != kept]
     out.qc["placement_retried"] = 1.0
     out.qc["placement_kept"] = float(kept)
-    out.qc["placement_other_p95"] = min(others)
-    out.qc["placement_margin"] = min(others) / max(float(out.qc["scan_to_surface_p95"]), 1e-12)
+    other = min(float(results[k].qc["scan_to_surface_p95"]) for k in others)
+    out.qc["placement_other_p95"] = other
+    out.qc["placement_margin"] = other / max(float(out.qc["scan_to_surface_p95"]), 1e-12)
     out.qc["passed"], out.qc["failures"] = verdict(
         out.qc, opts["fill"] is not None, opts["qc_limits"]
     )

@@ -23,8 +23,9 @@ Facts (all distances in millimetres):
 - ``landmark_residual_max`` / ``_median``: distance of each given landmark's vertex to its scan
   position.
 - ``landmark_free_p95`` (registrations of a whole scan without landmarks, with the fine stage,
-  only; set by :func:`~torchcranio.registration.register`): ``scan_to_surface_p95`` again,
-  under its own, tighter limit. A template placed back to front fits every part of the head a
+  of a template that closes round its centre, only; set by
+  :func:`~torchcranio.registration.register`): ``scan_to_surface_p95`` again, under its own,
+  tighter limit. A template placed back to front fits every part of the head a
   little wrong and passes the general limit; this one catches it
   (:mod:`torchcranio.registration._retry`).
 - ``placement_margin`` (set by that retry, when it ran): the best other registration's

@@ -89,7 +89,8 @@ class RegistrationResult:
             projection), per method ``loops`` / ``iterations``, the facts of
             :mod:`torchcranio.registration.qc` (head size against the scaled template, triangle
             distortion, supported fraction, two-sided errors, landmark residuals; without
-            landmarks, ``placement_score``, on a whole scan ``landmark_free_p95``, and
+            landmarks, ``placement_score``, on a whole scan and a closed template (not a
+            face patch) ``landmark_free_p95``, and
             ``placement_retried`` with, when retried, ``placement_kept`` and
             ``placement_other_p95``: :mod:`torchcranio.registration._retry`) and their
             verdict: ``passed`` (bool) and ``failures`` (list of reasons, empty when passed).
@@ -271,6 +272,7 @@ def _register_from(
     if lm_ids is not None:
         qc["landmark_error"] = float(landmark_error(vertices, lm_ids, lm_pos, "mean"))
     qc["constrained_fraction"] = float(proj.constrained.double().mean())
+    from torchcranio.registration._retry import closed_template
     from torchcranio.registration.qc import quality_checks, verdict
 
     qc.update(
@@ -287,8 +289,9 @@ def _register_from(
             template_to_scan=per_vertex,  # measured above: not again
         )
     )
-    if lm_ids is None and whole and opts["fine"]:  # its own limit, measured after the fine stage
-        qc["landmark_free_p95"] = qc["scan_to_surface_p95"]  # (_retry.py)
+    if lm_ids is None and whole and opts["fine"] and closed_template(template):
+        # Its own limit, measured after the fine stage (_retry.py); not for an open template.
+        qc["landmark_free_p95"] = qc["scan_to_surface_p95"]
     limits = dict(opts["qc_limits"] or {})
     if opts["landmark_weight"] == 0:  # landmarks only placed the template: no residual to meet
         limits.setdefault("max_landmark_residual", float("inf"))
