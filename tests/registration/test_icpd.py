@@ -49,9 +49,8 @@ def test_icpd_validates_input(setting):
         icpd(tpl.vertices[None], sc.vertices)
 
 
-def test_hysteresis_lets_the_selection_settle():
-    # Vertices halfway between two scan points swap them at every small move: without
-    # hysteresis the changed count stays above 0.1 % on this subject; with it the loop stops.
+def _landmark_aligned_subject():
+    """Subject 1 at resolution 12, its clean scan, and the template aligned by its landmarks."""
     from torchcranio.geometry.procrustes import procrustes
     from torchcranio.synthetic import population
     from torchcranio.synthetic.scan import scan
@@ -62,22 +61,28 @@ def test_hysteresis_lets_the_selection_settle():
     names = list(tpl.landmarks)
     ids = torch.tensor([tpl.landmarks[n] for n in names])
     R, s, t = procrustes(tpl.vertices[ids], torch.stack([sc.landmarks[n] for n in names]))
-    start = s * tpl.vertices @ R.T + t
+    return tpl, sc, s * tpl.vertices @ R.T + t
+
+
+def _tce(points, tpl, sc) -> float:
+    return float(
+        true_correspondence_error(
+            points, tpl.triangles, sc.vertices, sc.source_triangle, sc.source_barycentric
+        ).median()
+    )
+
+
+def test_hysteresis_lets_the_selection_settle():
+    # Vertices halfway between two scan points swap them at every small move: without
+    # hysteresis the changed count stays above 0.1 % on this subject; with it the loop stops.
+    tpl, sc, start = _landmark_aligned_subject()
     kw = {"max_iter": 12, "tol": 1e-3, "beta": 2.0, "lam": 3.0, "trim": 3.0}
     kw |= {"max_points": 1000, "low_rank": 30}
     plain = icpd(start, sc.vertices, **kw)
     settled = icpd(start, sc.vertices, hysteresis=0.2, **kw)
     assert settled.converged and settled.changed[-1] < 1e-3 * tpl.n_vertices
     assert not plain.converged and plain.changed[-1] > settled.changed[-1]
-
-    def tce(points):
-        return float(
-            true_correspondence_error(
-                points, tpl.triangles, sc.vertices, sc.source_triangle, sc.source_barycentric
-            ).median()
-        )
-
-    assert tce(settled.points) <= 1.1 * tce(plain.points)
+    assert _tce(settled.points, tpl, sc) <= 1.1 * _tce(plain.points, tpl, sc)
     with pytest.raises(ParameterError, match="hysteresis"):
         icpd(start, sc.vertices, hysteresis=-0.1)
 
@@ -85,17 +90,7 @@ def test_hysteresis_lets_the_selection_settle():
 def test_warm_start_refines_in_few_em_iterations_at_the_same_accuracy():
     # After the first loop the template is on the scan: a loop that starts CPD from the last
     # σ² on a fixed kernel basis needs one or two EM iterations where a fresh CPD anneals again.
-    from torchcranio.geometry.procrustes import procrustes
-    from torchcranio.synthetic import population
-    from torchcranio.synthetic.scan import scan
-
-    pop = population(1, seed=1, resolution=12)
-    tpl = pop.template
-    sc = scan(pop.vertices[0], seed=0, template=tpl)
-    names = list(tpl.landmarks)
-    ids = torch.tensor([tpl.landmarks[n] for n in names])
-    R, s, t = procrustes(tpl.vertices[ids], torch.stack([sc.landmarks[n] for n in names]))
-    start = s * tpl.vertices @ R.T + t
+    tpl, sc, start = _landmark_aligned_subject()
     kw = {"max_iter": 12, "tol": 1e-3, "beta": 2.0, "lam": 3.0, "trim": 3.0, "hysteresis": 0.2}
     kw |= {"max_points": 1000, "low_rank": 30}
     cold = icpd(start, sc.vertices, **kw)
@@ -105,15 +100,7 @@ def test_warm_start_refines_in_few_em_iterations_at_the_same_accuracy():
     assert max(warm.iterations[1:]) <= 3 < min(cold.iterations[1:])
     assert sum(warm.iterations) < 0.5 * sum(cold.iterations)
     assert warm.converged
-
-    def tce(points):
-        return float(
-            true_correspondence_error(
-                points, tpl.triangles, sc.vertices, sc.source_triangle, sc.source_barycentric
-            ).median()
-        )
-
-    assert tce(warm.points) <= tce(cold.points) + 0.1
+    assert _tce(warm.points, tpl, sc) <= _tce(cold.points, tpl, sc) + 0.1
     # Without the low-rank kernel only σ² is carried over (cpd.nonrigid every loop).
     kw["max_iter"] = 3
     full = icpd(start, sc.vertices, warm_start=True, **{**kw, "low_rank": None})
