@@ -53,15 +53,22 @@ def _rigid_without_landmarks(
     as well as its face (a smooth convex cap either way), and the region says which one the
     scan shows.
     """
-    from torchcranio.registration.partial import region_mask
     from torchcranio.registration.placement import place
+
+    v = _placed_part(template, opts)
+    n_final = opts["max_points"] or points.shape[0]
+    R, s, t, score = place(v, points.to(v.dtype), final_points=n_final, seed=opts["seed"])
+    return R.to(v.dtype), s.to(v.dtype), t.to(v.dtype), score
+
+
+def _placed_part(template: Mesh, opts: dict[str, Any]) -> torch.Tensor:
+    """The template vertices the landmark-free placement places: (V', 3), ``template_region``'s."""
+    from torchcranio.registration.partial import region_mask
 
     v = template.vertices
     if opts["template_region"] is not None:
         v = v[region_mask(template, opts["template_region"])]
-    n_final = opts["max_points"] or points.shape[0]
-    R, s, t, score = place(v, points.to(v.dtype), final_points=n_final, seed=opts["seed"])
-    return R.to(v.dtype), s.to(v.dtype), t.to(v.dtype), score
+    return v
 
 
 def _coarse_icpd(

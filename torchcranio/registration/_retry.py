@@ -114,7 +114,7 @@ def retry_turned(
         ``placement_kept``, ``placement_other_p95`` and ``placement_margin``, and the verdict
         again with the margin).
     """
-    from torchcranio.registration.partial import region_mask
+    from torchcranio.registration._coarse import _placed_part
     from torchcranio.registration.placement import turned_placements
     from torchcranio.registration.qc import verdict
 
@@ -123,13 +123,11 @@ def retry_turned(
     if fit is None or not fit > RETRY_P95:
         return res
     start = time.perf_counter()
-    v = template.vertices
-    if opts["template_region"] is not None:
-        v = v[region_mask(template, opts["template_region"])]
     n_points = opts["max_points"] or points.shape[0]
     turned = turned_placements(
-        v.double(), points.double(), similarity, points=n_points, seed=opts["seed"]
-    )
+        _placed_part(template, opts).double(), points.double(), similarity, points=n_points,
+        seed=opts["seed"],
+    )  # fmt: skip
     results = [res]
     for p in turned[:RETRIES]:
         dtype = template.vertices.dtype

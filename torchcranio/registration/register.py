@@ -91,8 +91,9 @@ class RegistrationResult:
             distortion, supported fraction, two-sided errors, landmark residuals; without
             landmarks, ``placement_score``, on a whole scan and a closed template (not a
             face patch) ``landmark_free_p95``, and
-            ``placement_retried`` with, when retried, ``placement_kept`` and
-            ``placement_other_p95``: :mod:`torchcranio.registration._retry`) and their
+            ``placement_retried`` with, when retried, ``placement_kept``,
+            ``placement_other_p95`` and ``placement_margin``:
+            :mod:`torchcranio.registration._retry`) and their
             verdict: ``passed`` (bool) and ``failures`` (list of reasons, empty when passed).
         observed: (V,) bool, the template vertices the scan supports (see
             :mod:`torchcranio.registration.partial`); with a fill, only these were fitted to
