@@ -57,7 +57,10 @@ def _rigid_without_landmarks(
 
     v = _placed_part(template, opts)
     n_final = opts["max_points"] or points.shape[0]
-    R, s, t, score = place(v, points.to(v.dtype), final_points=n_final, seed=opts["seed"])
+    R, s, t, score = place(
+        v, points.to(v.dtype), final_points=n_final, seed=opts["seed"],
+        rim=_placed_rim(template, opts),
+    )  # fmt: skip
     return R.to(v.dtype), s.to(v.dtype), t.to(v.dtype), score
 
 
@@ -69,6 +72,24 @@ def _placed_part(template: Mesh, opts: dict[str, Any]) -> torch.Tensor:
     if opts["template_region"] is not None:
         v = v[region_mask(template, opts["template_region"])]
     return v
+
+
+def _placed_rim(template: Mesh, opts: dict[str, Any]) -> torch.Tensor:
+    """(V',) bool: the vertices of :func:`_placed_part` on its boundary (its triangles' edges).
+
+    A ``template_region``'s own edge counts: the scan beyond it is not the region's.
+    """
+    from torchcranio.registration._fine_system import _boundary_vertices
+    from torchcranio.registration.partial import region_mask
+
+    f, n = template.triangles, template.vertices.shape[0]
+    if opts["template_region"] is None:
+        return torch.from_numpy(_boundary_vertices(f.numpy(), n))
+    keep = region_mask(template, opts["template_region"])
+    new = torch.full((n,), -1, dtype=torch.int64)
+    new[keep] = torch.arange(int(keep.sum()))
+    part = new[f[keep[f].all(1)]]
+    return torch.from_numpy(_boundary_vertices(part.numpy(), int(keep.sum())))
 
 
 def _coarse_icpd(

@@ -114,7 +114,7 @@ def retry_turned(
         ``placement_kept``, ``placement_other_p95`` and ``placement_margin``, and the verdict
         again with the margin).
     """
-    from torchcranio.registration._coarse import _placed_part
+    from torchcranio.registration._coarse import _placed_part, _placed_rim
     from torchcranio.registration.placement import turned_placements
     from torchcranio.registration.qc import verdict
 
@@ -126,7 +126,7 @@ def retry_turned(
     n_points = opts["max_points"] or points.shape[0]
     turned = turned_placements(
         _placed_part(template, opts).double(), points.double(), similarity, points=n_points,
-        seed=opts["seed"],
+        seed=opts["seed"], rim=_placed_rim(template, opts),
     )  # fmt: skip
     results = [res]
     for p in turned[:RETRIES]:

@@ -107,6 +107,16 @@ def _points(x: Any, name: str) -> torch.Tensor:
     return p
 
 
+def _rim(rim: Any, n: int) -> np.ndarray | None:
+    """The optional (n,) bool rim mask as numpy; None when not given or empty."""
+    if rim is None:
+        return None
+    out = as_tensor(rim, "rim").bool().reshape(-1).numpy()
+    if out.shape != (n,):
+        raise ShapeError(f"rim: expected a ({n},) bool mask, got {tuple(out.shape)}")
+    return out if out.any() else None
+
+
 def _rms_radius(p: torch.Tensor) -> float:
     return float((p - p.mean(0)).square().sum(-1).mean().sqrt())
 
@@ -384,19 +394,27 @@ def _icp(
     t: torch.Tensor,
     steps: int,
     keep: float = 0.8,
+    rim: np.ndarray | None = None,
 ) -> tuple[torch.Tensor, float, torch.Tensor]:
     """Refine a similarity by trimmed one-sided ICP.
 
     Each scan point is paired with its nearest template vertex, the worst ``1 - keep`` of the
     pairs are dropped (parts of the scan the template does not cover), and the similarity is
-    refitted in closed form (Umeyama).
+    refitted in closed form (Umeyama). With ``rim`` ((V,) bool, the template's boundary
+    vertices), a scan point nearest to a rim vertex lies beyond the template's edge and is
+    dropped first: paired, the scan beyond a face patch's edge stretched the patch over it.
     """
     p, x = tpl.numpy(), scan.numpy()
     Rn, tn = R.numpy(), t.numpy()
     n_keep = max(3, int(keep * x.shape[0]))
     for _ in range(steps):
         d, idx = tpl_tree.query((x - tn) @ Rn / s)
+        if rim is not None:
+            d = np.where(rim[idx], np.inf, d)
         k = np.argpartition(d, n_keep - 1)[:n_keep]
+        k = k[np.isfinite(d[k])]
+        if k.size < 3:  # every pair on the rim: nothing to fit
+            break
         Rn, s, tn = _umeyama(p[idx[k]], x[k])
     return torch.from_numpy(Rn), s, torch.from_numpy(tn)
 
@@ -414,6 +432,7 @@ def place(
     final_steps: int = 40,
     w: float = 0.2,
     seed: int = 0,
+    rim: Any = None,
 ) -> Placement:
     """Place a template on a scan in any pose, without landmarks (module docstring).
 
@@ -433,6 +452,11 @@ def place(
         w: CPD's uniform outlier weight in [0, 1): the share of scan points the template need not
             explain.
         seed: seed of the subsampling.
+        rim: optional (V,) bool, the template's boundary vertices (the edge of a face patch,
+            a head's neck cut). The ICP leaves out the scan points nearest to them: they lie
+            beyond the template's edge, and paired they scale the template up over a scan that
+            reaches further than it (a face patch placed on a face with ears and neck grew by
+            3-18 % with the scan's extent; with the rim, by under 1 %).
 
     Returns:
         :class:`Placement` ``(R, s, t, score)`` with ``s * template @ R.T + t`` on the scan.
@@ -446,6 +470,7 @@ def place(
 
     tpl = _points(template, "template")
     x = _points(scan, "scan")
+    rim_np = _rim(rim, tpl.shape[0])
     counts = {"turns": (turns, 1), "keep": (keep, 1), "max_points": (max_points, 10),
               "final_points": (final_points, 10), "iterations": (iterations, 1),
               "icp_steps": (icp_steps, 0), "final_steps": (final_steps, 0)}  # fmt: skip
@@ -494,7 +519,7 @@ def place(
         starts += _diverse(sorted(more, key=lambda c: c[0]), keep, _MIN_ANGLE)
     tried = []
     for _, R0, s0, t0 in starts:
-        R, s, t = _icp(tree, tpl, x_s, R0, s0, t0, icp_steps)
+        R, s, t = _icp(tree, tpl, x_s, R0, s0, t0, icp_steps, rim=rim_np)
         tried.append((_score(tree, x_s, R, s, t, cap), R, s, t))
     tried.sort(key=lambda c: c[0])
     # The best few distinct poses: ICP alone, and CPD then ICP (CPD's wider basin suits whole
@@ -507,12 +532,12 @@ def place(
                         init=(R, s, t))  # fmt: skip
         s_cpd = min(max(float(res.s), _SCALE_RANGE[0]), _SCALE_RANGE[1])
         for R1, s1, t1 in ((R, s, t), (res.R.double(), s_cpd, res.t.double())):
-            R1, s1, t1 = _icp(tree, tpl, x_s, R1, s1, t1, final_steps)
+            R1, s1, t1 = _icp(tree, tpl, x_s, R1, s1, t1, final_steps, rim=rim_np)
             score = _score(tree, x_f, R1, s1, t1, cap)
             if best is None or score < best[0]:
                 best = (score, R1, s1, t1)
     _, R, s, t = best
-    R, s, t = _icp(tree, tpl, x_f, R, s, t, 4 * final_steps, keep=0.9)
+    R, s, t = _icp(tree, tpl, x_f, R, s, t, 4 * final_steps, keep=0.9, rim=rim_np)
     return Placement(R, torch.tensor(s, dtype=torch.float64), t, _score(tree, x_f, R, s, t, cap))
 
 
@@ -524,6 +549,7 @@ def turned_placements(
     points: int = 1000,
     steps: int = 160,
     seed: int = 0,
+    rim: Any = None,
 ) -> list[Placement]:
     """The placement turned half a turn about each axis of the template's symmetry frame.
 
@@ -538,6 +564,7 @@ def turned_placements(
         points: scan points the ICP and the score use.
         steps: ICP steps per turned placement.
         seed: seed of the subsampling.
+        rim: optional (V,) bool, the template's boundary vertices (see :func:`place`).
 
     Returns:
         three :class:`Placement`, lowest score first.
@@ -547,6 +574,7 @@ def turned_placements(
     from torchcranio.registration._fit import random_subset
 
     tpl, x = _points(template, "template"), _points(scan, "scan")
+    rim_np = _rim(rim, tpl.shape[0])
     g = torch.Generator().manual_seed(seed)
     idx = random_subset(x.shape[0], points, g)
     x_f = x if idx is None else x[idx]
@@ -562,7 +590,7 @@ def turned_placements(
         Q = 2.0 * torch.outer(a, a) - torch.eye(3, dtype=torch.float64)  # half a turn about a
         # s * (c + (v - c) Q) Rᵀ + t: the same scale, turned about the template's centre.
         R1, s1, t1 = R @ Q, float(s), t + float(s) * (c - c @ Q) @ R.T
-        R1, s1, t1 = _icp(tree, tpl, x_f, R1, s1, t1, steps, keep=0.9)
+        R1, s1, t1 = _icp(tree, tpl, x_f, R1, s1, t1, steps, keep=0.9, rim=rim_np)
         out.append(Placement(R1, torch.tensor(s1, dtype=torch.float64), t1,
                              _score(tree, x_f, R1, s1, t1, cap)))  # fmt: skip
     return sorted(out, key=lambda p: p.score)
