@@ -14,6 +14,7 @@ import pytest
 import torch
 
 import torchcranio.registration._retry as retry
+import torchcranio.registration.placement as placement
 from torchcranio.registration import CPDLB, register
 from torchcranio.registration.qc import QC_LIMITS, verdict
 from torchcranio.structures import Mesh
@@ -35,11 +36,34 @@ def _error(res, tpl, sc, names) -> float:
 
 
 @pytest.fixture(scope="module")
-def back_to_front(tpl):
-    """An adult (42.6 years) whose whole head the placement keeps back to front, upright."""
+def adult(tpl):
+    """An adult (42.6 years), whole head, upright."""
     pop = population(200, seed=92_000, resolution=12)
     sc = scan(pop.vertices[120], seed=92_120, template=tpl, atlas_size=0)
     return sc, Mesh(sc.vertices, sc.triangles)
+
+
+@pytest.fixture
+def back_to_front(tpl, adult, monkeypatch):
+    """The adult, with a placement that hands the head on back to front.
+
+    The placement puts this head the right way round; it once kept it back to front (before it
+    left out the scan beyond the template's neck rim), which is what the retry is for. Here the
+    placement it finds is turned half a turn about the template's vertical axis (y) before the
+    registration goes on from it.
+    """
+    found = placement.place
+
+    def turned(template, scan, **kw):
+        p = found(template, scan, **kw)
+        c = template.mean(0)
+        q = torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=p.R.dtype))
+        R, s = p.R @ q, float(p.s)
+        t = p.t + s * (c - c @ q) @ p.R.T
+        return placement.Placement(R, p.s, t, p.score)
+
+    monkeypatch.setattr(placement, "place", turned)
+    return adult
 
 
 def test_a_head_placed_back_to_front_is_registered_again_the_right_way_round(tpl, back_to_front):
@@ -65,6 +89,14 @@ def test_a_registration_still_back_to_front_fails_qc(tpl, back_to_front, monkeyp
     assert any(f.startswith("landmark_free_p95") for f in res.qc["failures"])
     assert res.qc["landmark_free_p95"] > 1.5
     assert res.qc["placement_retried"] == 0.0
+
+
+def test_the_adult_is_placed_the_right_way_round(tpl, adult):
+    sc, mesh = adult
+    res = register(tpl, mesh, method=CPDLB(seed=120))
+    assert _error(res, tpl, sc, list(tpl.landmarks)) < 2.0
+    assert res.qc["placement_retried"] == 0.0
+    assert res.qc["passed"], res.qc["failures"]
 
 
 @pytest.mark.parametrize(
