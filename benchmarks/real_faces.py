@@ -110,7 +110,12 @@ def carried_error(on_a: torch.Tensor, on_b: torch.Tensor, face_a, face_b, triang
     return (on_b - carried).norm(dim=1), proj.distance <= 1.0
 
 
-def _pair_rows(faces, reg, names, stage):
+def pair_rows(faces, reg, names, stage):
+    """Every ordered pair A → B of ``names``: (median, p90, share of vertices on A).
+
+    ``reg`` maps a name to its registration result; ``stage`` is "coarse" (before the fine
+    stage) or "fine".
+    """
     f = faces["triangles"]
     rows = {}
     for a in names:
@@ -159,7 +164,7 @@ def main() -> None:
               flush=True)  # fmt: skip
     print(f"registration: median {np.median(secs):.1f} s a face")
     for stage in ("coarse", "fine"):
-        rows = _pair_rows(faces, reg, names, stage)
+        rows = pair_rows(faces, reg, names, stage)
         label = args.method + ("+fine" if stage == "fine" else "")
         print(f"\n{label}: pairs {len(rows)}")
         print("| pair | median (mm) | p90 (mm) | vertices on A |")

@@ -182,3 +182,35 @@ def test_a_child_head_is_not_placed_back_to_front(tpl):
     assert _angle(placed.R, oracle) < 15.0
     res = register(tpl, Mesh(sc.vertices, sc.triangles), method=CPDLB(seed=14))
     assert float((res.vertices.double()[ids] - true).norm(dim=1).mean()) < 5.0
+
+
+def test_the_rim_keeps_a_face_patch_its_size_on_a_scan_that_reaches_further(tpl):
+    # The face part of the template placed on a scan of its own head cut 25 mm beyond the face
+    # (as a face scan reaches round to the ears and under the chin): the true scale is 1. Paired
+    # with the patch's rim, the scan beyond it pulls the patch larger; left out, it does not.
+    from torchcranio.geometry import nearest_neighbours
+    from torchcranio.geometry.procrustes import procrustes
+    from torchcranio.registration._coarse import _placed_part, _placed_rim
+    from torchcranio.registration.partial import region_mask
+    from torchcranio.synthetic.scan import scan
+
+    opts = {"template_region": ["face", "eyes", "nose", "mouth"]}
+    part, rim = _placed_part(tpl, opts).double(), _placed_rim(tpl, opts)
+    inside = region_mask(tpl, opts["template_region"])
+    assert rim.shape == (part.shape[0],) and 0 < int(rim.sum()) < part.shape[0] // 4
+    sub = torch.cumsum(inside.long(), 0) - 1  # head vertex id → part vertex id
+    names = [n for n in tpl.landmarks if bool(inside[tpl.landmarks[n]])]
+    ids = torch.tensor([int(sub[tpl.landmarks[n]]) for n in names])
+    sc = scan(tpl.vertices, seed=3, template=tpl, atlas_size=0)
+    true = torch.stack([torch.as_tensor(sc.landmarks[n]).double() for n in names])
+    R, s, t = procrustes(part[ids], true, scale=True)
+    x = sc.vertices.double()
+    x = x[nearest_neighbours(x, s * part @ R.T + t).distance <= 25.0]
+
+    def landmark_error(p) -> float:
+        return float((float(p.s) * part[ids] @ p.R.T + p.t - true).norm(dim=1).mean())
+
+    plain, held = place(part, x, seed=3), place(part, x, seed=3, rim=rim)
+    assert float(plain.s) > 1.05 and landmark_error(plain) > 5.0  # measured 1.081, 7.1 mm
+    assert float(held.s) == pytest.approx(1.0, abs=0.02)  # measured 1.004
+    assert landmark_error(held) < 2.0  # measured 0.96 mm

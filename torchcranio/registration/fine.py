@@ -67,6 +67,7 @@ __all__ = [
     "DEFAULT_SCHEDULE",
     "GP_NOISE",
     "GP_NOISE_VERTICES",
+    "OPEN_SCHEDULE",
     "STAGE_SCHEDULE",
     "FineFit",
     "fine_fit",
@@ -77,6 +78,14 @@ __all__ = [
 # Stiffness α per stage (dimensionless: L holds cotangent weights, so L·X is in millimetres).
 # Measured on the synthetic population (benchmarks/registration_accuracy.py).
 DEFAULT_SCHEDULE: tuple[float, ...] = (30.0, 10.0, 3.0, 1.0)
+# The default of fine_stage() for an open template (a face patch; _retry.closed_template false):
+# one softer stage more brings the tips and rims of a real face onto its scan (scan → surface
+# p95 0.4-0.6 mm against 0.8-1.0 mm) and lowers its true correspondence error (the 12 real
+# faces of benchmarks/real_faces.py: median over the 132 pairs 1.44 against 1.51 mm). A closed
+# head keeps DEFAULT_SCHEDULE: its landmark-free check (_retry.py) is calibrated on that
+# schedule's fit, and the softer stage fitted a head placed back to front closely enough to
+# pass it; with landmarks it changed the synthetic heads' error by under 0.05 mm.
+OPEN_SCHEDULE: tuple[float, ...] = (30.0, 10.0, 3.0, 1.0, 0.3)
 
 
 class FineFit(NamedTuple):
@@ -468,9 +477,10 @@ def fine_stage(
 
     The stiffness term keeps the deformation of ``reference`` (default ``stages["aligned"]``)
     smooth; ``options`` (True or a mapping of :func:`fine_fit` keywords) override the defaults
-    (``schedule``: :data:`STAGE_SCHEDULE` after the GP start, :data:`DEFAULT_SCHEDULE`
-    otherwise); only the ``observed`` vertices (all when None) are pulled onto the scan. Records
-    the input as ``stages["projected"]``.
+    (``schedule``: :data:`STAGE_SCHEDULE` after the GP start, :data:`OPEN_SCHEDULE` for an
+    open template such as a face patch, :data:`DEFAULT_SCHEDULE` otherwise); only the
+    ``observed`` vertices (all when None) are pulled onto the scan. Records the input as
+    ``stages["projected"]``.
 
     Returns:
         (V, 3) refined vertices and QC numbers (``fine_flipped``: triangles turned over).
@@ -505,6 +515,10 @@ def fine_stage(
             aligned, template.triangles, points, triangles, basis, lm_ids, lm_pos, noise=noise
         ).vertices.to(vertices.dtype)
         stages["gp_plane"] = start
+    if "schedule" not in kw:
+        from torchcranio.registration._retry import closed_template
+
+        kw["schedule"] = DEFAULT_SCHEDULE if closed_template(template) else OPEN_SCHEDULE
     out = fine_fit(
         start,
         template.triangles,
