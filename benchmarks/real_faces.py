@@ -45,15 +45,15 @@ def load_faces(path: Path = DATA / "facefuns_composites.npz") -> dict[str, torch
     return out
 
 
-def face_template(resolution: int = 24):
-    """Cut the face regions out of the synthetic template.
+def face_template(resolution: int = 24, style: str = "classic"):
+    """Cut the face regions out of the synthetic template (``head_template``'s ``style``).
 
     Returns:
         ((V', 3) vertices, (F', 3) triangles, landmark name → sub-vertex id for those inside).
     """
     from torchcranio.synthetic import head_template
 
-    tpl = head_template(resolution)
+    tpl = head_template(resolution, style=style)
     keep = torch.zeros(tpl.n_vertices, dtype=torch.bool)
     for name in FACE_REGIONS:
         keep[tpl.regions[name]] = True
@@ -140,6 +140,7 @@ def main() -> None:
     parser.add_argument("--crop", type=float, default=15.0, help="mm around the moved template")
     parser.add_argument("--fill", default="template", help="register's fill: template or none")
     parser.add_argument("--schedule", default=None, help="fine stage stiffnesses, e.g. 30,10,3,1")
+    parser.add_argument("--style", default="classic", help="template style: classic or detailed")
     args = parser.parse_args()
     fill = None if args.fill == "none" else args.fill
     fine = {"schedule": [float(a) for a in args.schedule.split(",")]} if args.schedule else True
@@ -148,11 +149,11 @@ def main() -> None:
     torch.set_num_threads(1)  # small solves: threads only contend on a loaded machine
     faces = load_faces()
     names = [n for n in faces if n != "triangles"] if args.faces == "all" else args.faces.split(",")
-    v, t, lms = face_template(args.resolution)
+    v, t, lms = face_template(args.resolution, args.style)
     tip = lms["pronasale"]
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"face template {v.shape[0]} vertices; faces 30204 vertices; method {args.method} "
-          f"+ fine {fine}, fill={fill}; load average {load:.1f}")  # fmt: skip
+    print(f"face template ({args.style}) {v.shape[0]} vertices; faces 30204 vertices; method "
+          f"{args.method} + fine {fine}, fill={fill}; load average {load:.1f}")  # fmt: skip
     reg, secs = {}, []
     for n in names:
         reg[n], dt = register_face(v, t, tip, faces[n], faces["triangles"], args.method, args.crop,

@@ -315,3 +315,36 @@ def test_gp_start_scales_its_pair_variance_with_the_template_size(monkeypatch):
     for bad in (0.0, -1.0, True, "4"):
         with pytest.raises(ParameterError, match="gp_noise"):
             register(tpl, sc, method="cpd_lb", fine={"gp_prior": True, "gp_noise": bad})
+
+
+def test_an_open_template_ends_the_schedule_softer(monkeypatch):
+    # A closed head gets DEFAULT_SCHEDULE (its landmark-free check is calibrated on that fit),
+    # an open face patch OPEN_SCHEDULE, and a schedule given is kept either way.
+    from torchcranio.registration import fine, register
+    from torchcranio.structures import Mesh
+    from torchcranio.synthetic import head_template
+    from torchcranio.synthetic.scan import scan
+
+    seen = []
+    real = fine.fine_fit
+
+    def spy(*args, **kwargs):
+        seen.append(tuple(kwargs["schedule"]))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(fine, "fine_fit", spy)
+    tpl = head_template(8)
+    keep = torch.zeros(tpl.n_vertices, dtype=torch.bool)
+    for name in ("face", "eyes", "nose", "mouth"):
+        keep[tpl.regions[name]] = True
+    sub = torch.cumsum(keep.long(), 0) - 1
+    patch = Mesh(tpl.vertices[keep], sub[tpl.triangles[keep[tpl.triangles].all(1)]])
+    sc = scan(tpl.vertices, seed=1, template=tpl, atlas_size=0)
+    lms = {n: i for n, i in tpl.landmarks.items() if bool(keep[i])}
+    ids = torch.tensor([int(sub[i]) for i in lms.values()])
+    pos = torch.stack([torch.as_tensor(sc.landmarks[n]) for n in lms])
+    register(tpl, sc, method="cpd_lb")
+    register(patch, sc, ids, pos, method="cpd_lb")
+    register(patch, sc, ids, pos, method="cpd_lb", fine={"schedule": (10.0, 1.0)})
+    assert seen == [fine.DEFAULT_SCHEDULE, fine.OPEN_SCHEDULE, (10.0, 1.0)]
+    assert fine.OPEN_SCHEDULE[-1] < fine.DEFAULT_SCHEDULE[-1]

@@ -214,3 +214,10 @@ def test_the_rim_keeps_a_face_patch_its_size_on_a_scan_that_reaches_further(tpl)
     assert float(plain.s) > 1.05 and landmark_error(plain) > 5.0  # measured 1.081, 7.1 mm
     assert float(held.s) == pytest.approx(1.0, abs=0.02)  # measured 1.004
     assert landmark_error(held) < 2.0  # measured 0.96 mm
+
+
+def test_a_rim_of_the_wrong_length_is_refused(tpl):
+    from torchcranio.errors import ShapeError
+
+    with pytest.raises(ShapeError, match="rim"):
+        place(tpl.vertices, tpl.vertices, rim=torch.zeros(5, dtype=torch.bool))
