@@ -17,6 +17,11 @@ method, and the fine stage.
     python benchmarks/real_faces.py                       # every face, every ordered pair
     python benchmarks/real_faces.py --faces f18,m66,f46,m36,f66,m18 --method cpd_lb
     python benchmarks/real_faces.py --schedule 30,10,3,1,0.3     # the fine stage's stiffnesses
+    python benchmarks/real_faces.py --poses 3    # also each face turned and shifted 3 times
+
+With ``--poses K`` every cropped face is registered again K times, turned by a uniformly random
+rotation (scipy's ``Rotation.random``) and shifted (100 mm per axis, normal), and the result,
+turned back, is compared with the upright one: the landmark-free placement must not care.
 """
 
 from __future__ import annotations
@@ -97,6 +102,28 @@ def register_face(
     return res, time.perf_counter() - start
 
 
+def pose_differences(vertices, triangles, tip, scan_v, scan_f, method, crop, upright, poses,
+                     seed=0):  # fmt: skip
+    """Register the face in ``poses`` random poses; per pose, |turned back − upright| (V',).
+
+    Returns a list of ((V',) distances, QC passed) pairs.
+    """
+    from scipy.spatial.transform import Rotation
+
+    from torchcranio.registration import register
+
+    moved, pts, tri = crop_scan(vertices, tip, scan_v, scan_f, crop)
+    out = []
+    for k in range(poses):
+        rot = torch.from_numpy(Rotation.random(random_state=seed + k).as_matrix())
+        g = torch.Generator().manual_seed(seed + k)
+        shift = 100.0 * torch.randn(3, generator=g, dtype=torch.float64)
+        res = register((moved, triangles), (pts @ rot.T + shift, tri), method=method)
+        back = (res.vertices.double() - shift) @ rot
+        out.append(((back - upright.double()).norm(dim=1), bool(res.qc["passed"])))
+    return out
+
+
 def carried_error(on_a: torch.Tensor, on_b: torch.Tensor, face_a, face_b, triangles):
     """Measure per template vertex |position on B − its A position carried to B|.
 
@@ -141,6 +168,7 @@ def main() -> None:
     parser.add_argument("--fill", default="template", help="register's fill: template or none")
     parser.add_argument("--schedule", default=None, help="fine stage stiffnesses, e.g. 30,10,3,1")
     parser.add_argument("--style", default="classic", help="template style: classic or detailed")
+    parser.add_argument("--poses", type=int, default=0, help="random poses per face (0: none)")
     args = parser.parse_args()
     fill = None if args.fill == "none" else args.fill
     fine = {"schedule": [float(a) for a in args.schedule.split(",")]} if args.schedule else True
@@ -164,6 +192,18 @@ def main() -> None:
               f"{qc['template_to_scan_p95']:.2f} mm, QC passed {qc['passed']}",
               flush=True)  # fmt: skip
     print(f"registration: median {np.median(secs):.1f} s a face")
+    if args.poses:
+        meds, maxs, passed = [], [], []
+        for i, n in enumerate(names):
+            tried = pose_differences(v, t, tip, faces[n], faces["triangles"], args.method,
+                                     args.crop, reg[n].vertices, args.poses, 1000 * i)  # fmt: skip
+            for d, ok in tried:
+                meds.append(float(d.median()))
+                maxs.append(float(d.max()))
+                passed.append(ok)
+        print(f"random poses ({len(meds)}): turned back, to the upright registration: median "
+              f"{np.median(meds):.3f} mm (worst pose {max(meds):.3f}), max {max(maxs):.2f} mm; "
+              f"QC passed {sum(passed)} / {len(passed)}")  # fmt: skip
     for stage in ("coarse", "fine"):
         rows = pair_rows(faces, reg, names, stage)
         label = args.method + ("+fine" if stage == "fine" else "")
