@@ -473,7 +473,7 @@ def fine_stage(
     0.85 / 1.31). It stays off by default because seed 7 is still worse (1.20 against 1.16,
     0.99 against 0.75 mm: cranium and neck, where the prior's smooth tangential placement is
     further from the truth than the coarse stage's), and landmark-free on real faces (2.37
-    against 1.53 mm).
+    against 1.53 mm on the pair f66 → m18, before the placement's rim).
 
     The stiffness term keeps the deformation of ``reference`` (default ``stages["aligned"]``)
     smooth; ``options`` (True or a mapping of :func:`fine_fit` keywords) override the defaults
@@ -500,8 +500,8 @@ def fine_stage(
     stages["projected"] = vertices
     aligned = stages.get("aligned", vertices)
     start = vertices
-    # Measured with landmarks only: landmark-free on real faces it was worse (the face pair of
-    # tests/registration/test_real_faces.py: median 2.37 mm against 1.53 mm without it).
+    # Measured with landmarks only: landmark-free on real faces it was worse (the pair f66 -> m18
+    # of benchmarks/real_faces.py: median 2.37 mm against 1.53 mm without it, then).
     # Off by default: mixed on a 10 101-vertex template (see the docstring).
     whole = observed is None and triangles is not None and bool(triangles.numel())
     if gp_prior and whole and lm_ids is not None and lm_ids.numel():
