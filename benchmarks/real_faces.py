@@ -18,6 +18,7 @@ method, and the fine stage.
     python benchmarks/real_faces.py --faces f18,m66,f46,m36,f66,m18 --method cpd_lb
     python benchmarks/real_faces.py --schedule 30,10,3,1,0.3     # the fine stage's stiffnesses
     python benchmarks/real_faces.py --poses 3    # also each face turned and shifted 3 times
+    python benchmarks/real_faces.py --whole-head # the whole head, face regions as template_region
 
 With ``--poses K`` every cropped face is registered again K times, turned by a uniformly random
 rotation (scipy's ``Rotation.random``) and shifted (100 mm per axis, normal), and the result,
@@ -87,18 +88,32 @@ def crop_scan(vertices, tip, scan_v, scan_f, crop):
 
 
 def register_face(
-    vertices, triangles, tip, scan_v, scan_f, method, crop, fine=True, fill="template"
+    vertices, triangles, tip, scan_v, scan_f, method, crop, fine=True, fill="template", head=None
 ):
     """Register the face template to one face (landmark-free); returns the result and seconds.
 
     ``fill=None`` fits every template vertex to the scan: the cropped scan covers the whole face
-    template, so no vertex needs the partial-scan fill.
+    template, so no vertex needs the partial-scan fill. ``head`` (the whole template head and
+    the (V,) bool mask of its face vertices) registers the whole head instead, with the face
+    regions as ``template_region`` and the rest filled; the result keeps the face vertices.
     """
+    import dataclasses
+
     from torchcranio.registration import register
+    from torchcranio.structures import Mesh
 
     start = time.perf_counter()
     moved, pts, tri = crop_scan(vertices, tip, scan_v, scan_f, crop)
-    res = register((moved, triangles), (pts, tri), method=method, fine=fine, fill=fill)
+    if head is None:
+        res = register((moved, triangles), (pts, tri), method=method, fine=fine, fill=fill)
+        return res, time.perf_counter() - start
+    tpl, face = head
+    shifted = Mesh(tpl.vertices + (moved[0] - vertices[0]), tpl.triangles, landmarks=tpl.landmarks,
+                   regions=tpl.regions, sym=tpl.sym)  # fmt: skip
+    res = register(shifted, (pts, tri), method=method, fine=fine, fill=fill,
+                   template_region=list(FACE_REGIONS))  # fmt: skip
+    stages = {k: v[face] for k, v in res.stages.items() if v.shape[0] == face.shape[0]}
+    res = dataclasses.replace(res, vertices=res.vertices[face], stages=stages)
     return res, time.perf_counter() - start
 
 
@@ -169,7 +184,11 @@ def main() -> None:
     parser.add_argument("--schedule", default=None, help="fine stage stiffnesses, e.g. 30,10,3,1")
     parser.add_argument("--style", default="classic", help="template style: classic or detailed")
     parser.add_argument("--poses", type=int, default=0, help="random poses per face (0: none)")
+    parser.add_argument("--whole-head", action="store_true", help="the whole head, face regions "
+                        "as template_region")  # fmt: skip
     args = parser.parse_args()
+    if args.whole_head and args.poses:
+        raise SystemExit("--poses registers the face patch: leave out --whole-head")
     fill = None if args.fill == "none" else args.fill
     fine = {"schedule": [float(a) for a in args.schedule.split(",")]} if args.schedule else True
     if not DATA.exists():
@@ -179,13 +198,22 @@ def main() -> None:
     names = [n for n in faces if n != "triangles"] if args.faces == "all" else args.faces.split(",")
     v, t, lms = face_template(args.resolution, args.style)
     tip = lms["pronasale"]
+    head = None
+    if args.whole_head:
+        from torchcranio.synthetic import head_template
+
+        whole = head_template(args.resolution, style=args.style)
+        face = torch.zeros(whole.n_vertices, dtype=torch.bool)
+        for name in FACE_REGIONS:
+            face[whole.regions[name]] = True
+        head = (whole, face)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"face template ({args.style}) {v.shape[0]} vertices; faces 30204 vertices; method "
           f"{args.method} + fine {fine}, fill={fill}; load average {load:.1f}")  # fmt: skip
     reg, secs = {}, []
     for n in names:
         reg[n], dt = register_face(v, t, tip, faces[n], faces["triangles"], args.method, args.crop,
-                                   fine=fine, fill=fill)  # fmt: skip
+                                   fine=fine, fill=fill, head=head)  # fmt: skip
         secs.append(dt)
         qc = reg[n].qc
         print(f"  {n}: {dt:.1f} s, two-sided p95 {qc['scan_to_surface_p95']:.2f} / "
