@@ -184,13 +184,20 @@ def main() -> None:
     parser.add_argument("--schedule", default=None, help="fine stage stiffnesses, e.g. 30,10,3,1")
     parser.add_argument("--style", default="classic", help="template style: classic or detailed")
     parser.add_argument("--poses", type=int, default=0, help="random poses per face (0: none)")
+    parser.add_argument("--fine-iterations", type=int, default=None, help="fine stage's updates "
+                        "per stiffness (default 2)")  # fmt: skip
     parser.add_argument("--whole-head", action="store_true", help="the whole head, face regions "
                         "as template_region")  # fmt: skip
     args = parser.parse_args()
     if args.whole_head and args.poses:
         raise SystemExit("--poses registers the face patch: leave out --whole-head")
     fill = None if args.fill == "none" else args.fill
-    fine = {"schedule": [float(a) for a in args.schedule.split(",")]} if args.schedule else True
+    fine_kw: dict[str, object] = {}
+    if args.schedule:
+        fine_kw["schedule"] = [float(a) for a in args.schedule.split(",")]
+    if args.fine_iterations is not None:
+        fine_kw["iterations"] = args.fine_iterations
+    fine = fine_kw or True
     if not DATA.exists():
         raise SystemExit(f"no real faces at {DATA}")
     torch.set_num_threads(1)  # small solves: threads only contend on a loaded machine

@@ -9,7 +9,7 @@ error (TCE) and the mean nearest-point error both ways (template → scan, scan 
 surface) of each result (synthetic ground truth).
 
     python benchmarks/registration.py [--quick] [--repeats N] [--no-peer] [--methods cpd_lb]
-        [--threads 2]
+        [--threads 2] [--fine-iterations 4]
 
 ``--threads 1`` suits a shared machine: threaded torch loses most there (a busy core stalls
 every parallel region), so compare ratios from one run.
@@ -66,6 +66,8 @@ def main() -> None:
     parser.add_argument("--no-peer", action="store_true", help="skip trimesh's NICP")
     parser.add_argument("--methods", default="icpd,cpd_lb,sacpd_lb")
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument("--fine-iterations", type=int, default=None, help="fine stage's updates "
+                        "per stiffness (default 2)")  # fmt: skip
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     resolution, density = (16, 25) if args.quick else (32, 55)
@@ -84,8 +86,9 @@ def main() -> None:
     rows = []
     peer_times: list[float] = []
     peer_err = (float("nan"),) * 3
+    with_fine = True if args.fine_iterations is None else {"iterations": args.fine_iterations}
     for method in methods:
-        for fine in (True, False):
+        for fine in (with_fine, False):
             times, res = [], None
             for _ in range(repeats):
                 start = time.perf_counter()

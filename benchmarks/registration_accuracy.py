@@ -19,6 +19,7 @@ the GP start's pair variance (``fine={"gp_noise": ...}``, mm² at 1 423 vertices
     python benchmarks/registration_accuracy.py [--seeds 1000-1019] [--resolution 12]
         [--given 12|face5|name,name,...] [--gp default|both|on|off] [--threads 1]
         [--gp-noise 4.0] [--density 55 --scan-seed 1]  (the scan of benchmarks/registration.py)
+        [--fine-iterations 4]  (closest-point updates per stiffness of the fine stage)
 """
 
 from __future__ import annotations
@@ -94,9 +95,11 @@ def _peer(tpl, sc, ids: torch.Tensor, lm: torch.Tensor) -> tuple[float, torch.Te
     return time.perf_counter() - start, torch.as_tensor(out, dtype=tpl.vertices.dtype)
 
 
-def _fines(gp_arg: str, gp_noise: float | None) -> dict[str, object]:
+def _fines(gp_arg: str, gp_noise: float | None, iterations: int | None = None) -> dict[str, object]:
     """The fine-stage variants run on every subject, by case suffix."""
-    extra = {} if gp_noise is None else {"gp_noise": gp_noise}
+    extra: dict[str, object] = {} if gp_noise is None else {"gp_noise": gp_noise}
+    if iterations is not None:
+        extra["iterations"] = iterations
     if gp_arg == "default":
         return {"+fine": extra or True}
     gp = {"both": (True, False), "on": (True,), "off": (False,)}[gp_arg]
@@ -113,10 +116,12 @@ def main() -> None:
     parser.add_argument("--gp", default="default", choices=("default", "both", "on", "off"))
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--gp-noise", type=float, default=None, help="fine gp_noise (mm²)")
+    parser.add_argument("--fine-iterations", type=int, default=None, help="fine stage's updates "
+                        "per stiffness (default 2)")  # fmt: skip
     parser.add_argument("--density", type=int, default=None, help="scan density (None: default)")
     parser.add_argument("--scan-seed", type=int, default=0, help="scan seed")
     args = parser.parse_args()
-    fines = _fines(args.gp, args.gp_noise)
+    fines = _fines(args.gp, args.gp_noise, args.fine_iterations)
     given = _given(args.given)
     held = [n for n in LANDMARK_NAMES if n not in given]
     torch.set_num_threads(args.threads)
