@@ -391,6 +391,14 @@ def check_point_pair(
     return x, y, xb or yb
 
 
+def check_vertex_mask(mask: Any, n: int, name: str) -> torch.Tensor:
+    """Read a per-vertex mask as an (n,) bool tensor (nonzero is True); else a ShapeError."""
+    m = as_tensor(mask, name).bool().reshape(-1)
+    if m.shape != (n,):
+        raise ShapeError(f"{name}: expected ({n},) bool, got {tuple(m.shape)}")
+    return m
+
+
 def check_indices(idx: Any, n: int, name: str) -> torch.Tensor:
     """Validate a 1-D integer index tensor into a range of size ``n``; returns it as int64."""
     t = as_tensor(idx, name)

@@ -79,17 +79,15 @@ def _placed_rim(template: Mesh, opts: dict[str, Any]) -> torch.Tensor:
 
     A ``template_region``'s own edge counts: the scan beyond it is not the region's.
     """
-    from torchcranio.registration._fine_system import _boundary_vertices
+    from torchcranio.metrics.two_sided import boundary_vertices
     from torchcranio.registration.partial import region_mask
 
     f, n = template.triangles, template.vertices.shape[0]
     if opts["template_region"] is None:
-        return torch.from_numpy(_boundary_vertices(f.numpy(), n))
+        return boundary_vertices(f, n)
     keep = region_mask(template, opts["template_region"])
-    new = torch.full((n,), -1, dtype=torch.int64)
-    new[keep] = torch.arange(int(keep.sum()))
-    part = new[f[keep[f].all(1)]]
-    return torch.from_numpy(_boundary_vertices(part.numpy(), int(keep.sum())))
+    # The boundary of the region's own triangles, read on the region's vertices.
+    return boundary_vertices(f[keep[f].all(1)], n)[keep]
 
 
 def _coarse_icpd(

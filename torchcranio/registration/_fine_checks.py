@@ -19,6 +19,7 @@ from torchcranio._checks import (
     check_indices,
     check_points,
     check_triangles,
+    check_vertex_mask,
 )
 from torchcranio.errors import ParameterError, ShapeError
 
@@ -68,12 +69,7 @@ def _check_reference(reference: Any, v: torch.Tensor, affine_reference: bool) ->
 
 def _check_observed(observed: Any, n_v: int) -> np.ndarray | None:
     """The optional (V,) bool mask of supported vertices, as numpy."""
-    if observed is None:
-        return None
-    obs = as_tensor(observed, "observed").bool().reshape(-1).numpy()
-    if obs.shape != (n_v,):
-        raise ShapeError(f"observed: expected ({n_v},) bool, got {tuple(obs.shape)}")
-    return obs
+    return None if observed is None else check_vertex_mask(observed, n_v, "observed").numpy()
 
 
 def _check_options(

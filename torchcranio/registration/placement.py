@@ -54,7 +54,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 import torch
 
-from torchcranio._checks import as_tensor, check_finite
+from torchcranio._checks import as_tensor, check_finite, check_vertex_mask
 from torchcranio.errors import ParameterError, ShapeError, UnitsError
 
 if TYPE_CHECKING:
@@ -111,9 +111,7 @@ def _rim(rim: Any, n: int) -> np.ndarray | None:
     """The optional (n,) bool rim mask as numpy; None when not given or empty."""
     if rim is None:
         return None
-    out = as_tensor(rim, "rim").bool().reshape(-1).numpy()
-    if out.shape != (n,):
-        raise ShapeError(f"rim: expected a ({n},) bool mask, got {tuple(out.shape)}")
+    out = check_vertex_mask(rim, n, "rim").numpy()
     return out if out.any() else None
 
 
