@@ -20,6 +20,9 @@ the GP start's pair variance (``fine={"gp_noise": ...}``, mm² at 1 423 vertices
         [--given 12|face5|name,name,...] [--gp default|both|on|off] [--threads 1]
         [--gp-noise 4.0] [--density 55 --scan-seed 1]  (the scan of benchmarks/registration.py)
         [--fine-iterations 4]  (closest-point updates per stiffness of the fine stage)
+        [--model-prior 30 --model-from registered|truth]  (also the fine stage from a shape
+        model's fit: a model of 30 training subjects, seeds from 6000, built from their default
+        registrations or from their true vertices)
 """
 
 from __future__ import annotations
@@ -106,6 +109,33 @@ def _fines(gp_arg: str, gp_noise: float | None, iterations: int | None = None) -
     return {("+fine+gp" if g else "+fine-gp"): {"gp_prior": g, **extra} for g in gp}
 
 
+def _training_model(n: int, source: str, resolution: int, given, args):
+    """A shape model of ``n`` training subjects (seeds from 6000, used by no test nor subject).
+
+    ``source`` "registered": each training scan registered by default (``cpd_lb``, the same
+    landmarks given), as a user builds a first model from their scans; "truth": the subjects'
+    true vertices (the best case: a model in exact correspondence).
+    """
+    from torchcranio.building.build import build_model
+
+    train = population(n, seed=6000, resolution=resolution)
+    tpl = train.template
+    if source == "truth":
+        shapes = train.vertices.double()
+    else:
+        ids = torch.tensor([tpl.landmarks[name] for name in given])
+        regs = []
+        for k in range(n):
+            sc = make_scan(train.vertices[k], seed=args.scan_seed, template=tpl, atlas_size=0,
+                           density=args.density)  # fmt: skip
+            lm = torch.stack([sc.landmarks[name] for name in given])
+            regs.append(register(tpl, sc, ids, lm, method="cpd_lb").vertices.double())
+        shapes = torch.stack(regs)
+    model = build_model(shapes, tpl.triangles, n_components=min(n - 1, 40))
+    print(f"model prior: {n} training subjects ({source}), {model.n_components} components")
+    return model
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", default="1000-1019", help="population seeds, a-b or a,b,c")
@@ -118,6 +148,21 @@ def main() -> None:
     parser.add_argument("--gp-noise", type=float, default=None, help="fine gp_noise (mm²)")
     parser.add_argument("--fine-iterations", type=int, default=None, help="fine stage's updates "
                         "per stiffness (default 2)")  # fmt: skip
+    parser.add_argument(
+        "--model-prior",
+        type=int,
+        default=0,
+        help="also run the fine stage "
+        "from a shape model's fit (fine={'model_prior': True}), the model built "
+        "from this many training subjects (seeds from 6000; 0: not run)",
+    )
+    parser.add_argument(
+        "--model-from",
+        default="registered",
+        choices=("registered", "truth"),
+        help="the training shapes: their default registrations (landmarks "
+        "given as for the subjects) or their true vertices",
+    )
     parser.add_argument("--density", type=int, default=None, help="scan density (None: default)")
     parser.add_argument("--scan-seed", type=int, default=0, help="scan seed")
     args = parser.parse_args()
@@ -142,6 +187,10 @@ def main() -> None:
             f"  {case:16s} {seconds:6.1f} s  TCE {errors['all']:.2f}  ({regions}){lm}", flush=True
         )
 
+    model = None
+    if args.model_prior:
+        model = _training_model(args.model_prior, args.model_from, args.resolution, given, args)
+        fines["+fine+model"] = {"model_prior": True}
     for seed in _seeds(args.seeds):
         pop = population(1, seed=seed, resolution=args.resolution)
         tpl = pop.template
@@ -155,7 +204,7 @@ def main() -> None:
         for method in methods:
             for k, (suffix, fine) in enumerate(fines.items()):
                 start = time.perf_counter()
-                res = register(tpl, sc, ids, lm, method=method, fine=fine)
+                res = register(tpl, sc, ids, lm, method=method, fine=fine, model=model)
                 total = time.perf_counter() - start
                 if k == 0:  # the coarse result is the same for every fine variant
                     coarse = _errors(res.stages["projected"], tpl, sc, label, held)

@@ -70,6 +70,7 @@ __all__ = [
     "OPEN_SCHEDULE",
     "STAGE_SCHEDULE",
     "FineFit",
+    "check_stage_options",
     "fine_fit",
     "fine_stage",
     "flipped_triangles",
@@ -448,6 +449,7 @@ def fine_stage(
     options: bool | Mapping[str, Any],
     observed: torch.Tensor | None = None,
     reference: torch.Tensor | None = None,
+    model: Any = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """The fine stage as :func:`~torchcranio.registration.register` runs it after the LB projection.
 
@@ -475,6 +477,16 @@ def fine_stage(
     further from the truth than the coarse stage's), and landmark-free on real faces (2.37
     against 1.53 mm on the pair f66 → m18, before the placement's rim).
 
+    With ``model_prior=True`` (off by default; needs ``model``, a
+    :class:`~torchcranio.models.linear.LinearModel` on the template's topology) it starts from
+    the model's rigidly posed point-to-plane fit to the scan
+    (:func:`~torchcranio.registration.model_plane.model_plane_fit` from ``vertices``, recorded
+    as ``stages["model_plane"]``; pair variance ``model_noise``, default :data:`GP_NOISE`,
+    scaled like ``gp_noise``), with or without landmarks, and seeks a smooth deformation of that
+    fit (schedule :data:`STAGE_SCHEDULE`): the model, not the closest points, places the
+    cranium and neck, and a partial scan's unsupported part. Only the ``observed`` vertices are
+    paired in the model fit too.
+
     The stiffness term keeps the deformation of ``reference`` (default ``stages["aligned"]``)
     smooth; ``options`` (True or a mapping of :func:`fine_fit` keywords) override the defaults
     (``schedule``: :data:`STAGE_SCHEDULE` after the GP start, :data:`OPEN_SCHEDULE` for an
@@ -485,21 +497,28 @@ def fine_stage(
     Returns:
         (V, 3) refined vertices and QC numbers (``fine_flipped``: triangles turned over).
     """
-    kw = dict(options) if isinstance(options, Mapping) else {}
-    unknown = set(kw) - _STAGE_OPTIONS
-    if unknown:
-        raise ParameterError(
-            f"fine: unknown options {sorted(unknown)}; expected some of {sorted(_STAGE_OPTIONS)}"
-        )
+    kw = check_stage_options(options, model)
     gp_prior = bool(kw.pop("gp_prior", False))
     gp_noise = kw.pop("gp_noise", GP_NOISE)
-    if isinstance(gp_noise, bool) or not isinstance(gp_noise, (int, float)) or not gp_noise > 0:
-        raise ParameterError(
-            f"fine: gp_noise: expected a positive variance (mm²), got {gp_noise!r}"
-        )
+    model_prior = bool(kw.pop("model_prior", False))
+    model_noise = kw.pop("model_noise", GP_NOISE)
     stages["projected"] = vertices
     aligned = stages.get("aligned", vertices)
     start = vertices
+    has_surface = triangles is not None and bool(triangles.numel())
+    if model_prior and has_surface:
+        from torchcranio.registration.model_plane import model_plane_fit
+
+        kw.setdefault("schedule", STAGE_SCHEDULE)
+        noise = model_noise * template.vertices.shape[0] / GP_NOISE_VERTICES
+        start = model_plane_fit(
+            model, vertices, points, triangles, lm_ids, lm_pos, triangles=template.triangles,
+            observed=observed, noise=noise,
+        ).vertices.to(vertices.dtype)  # fmt: skip
+        stages["model_plane"] = start
+        # The deformation sought is the model fit's: its cranium and neck are placed by the
+        # model, and a partial scan's unsupported part is the model's prediction.
+        reference = start
     # Measured with landmarks only: landmark-free on real faces it was worse (the pair f66 -> m18
     # of benchmarks/real_faces.py: median 2.37 mm against 1.53 mm without it, then).
     # Off by default: mixed on a 10 101-vertex template (see the docstring).
@@ -533,6 +552,32 @@ def fine_stage(
     return out.vertices, {"fine_flipped": float(out.flipped.sum())}
 
 
+def check_stage_options(options: bool | Mapping[str, Any], model: Any = None) -> dict[str, Any]:
+    """Check :func:`fine_stage`'s ``options`` (True or a mapping); return them as a dict.
+
+    Raises:
+        ParameterError: an unknown option, a variance that is not positive, ``model_prior``
+            without a ``model``, or both starts (``gp_prior`` and ``model_prior``) asked for.
+    """
+    kw = dict(options) if isinstance(options, Mapping) else {}
+    unknown = set(kw) - _STAGE_OPTIONS
+    if unknown:
+        raise ParameterError(
+            f"fine: unknown options {sorted(unknown)}; expected some of {sorted(_STAGE_OPTIONS)}"
+        )
+    for name in ("gp_noise", "model_noise"):
+        val = kw.get(name, GP_NOISE)
+        if isinstance(val, bool) or not isinstance(val, (int, float)) or not val > 0:
+            raise ParameterError(f"fine: {name}: expected a positive variance (mm²), got {val!r}")
+    if kw.get("model_prior") and model is None:
+        raise ParameterError(
+            "fine: model_prior needs model= (a LinearModel on the template topology)"
+        )
+    if kw.get("model_prior") and kw.get("gp_prior"):
+        raise ParameterError("fine: model_prior and gp_prior are two starts: choose one")
+    return kw
+
+
 _STAGE_OPTIONS = {
     "schedule",
     "iterations",
@@ -550,4 +595,6 @@ _STAGE_OPTIONS = {
     "seed",
     "gp_prior",
     "gp_noise",
+    "model_prior",
+    "model_noise",
 }

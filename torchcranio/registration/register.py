@@ -259,6 +259,7 @@ def _register_from(
             # worse (benchmarks/registration_accuracy.py).
             observed=None if fit is None else observed,
             reference=None if fit is None else vertices,
+            model=opts["model"],
         )  # fmt: skip
         qc.update(fine_qc)
         clock.lap("fine")
@@ -390,7 +391,7 @@ def register(
             onto the scan, the behaviour before partial scans were handled (kept for
             comparison; QC flags it on a partial scan).
         model: a :class:`~torchcranio.models.linear.LinearModel` on the template's topology,
-            for ``fill="model"``.
+            for ``fill="model"`` and for the fine stage's ``model_prior`` start.
         landmark_weight: None makes the given landmarks hard constraints of the final LB
             projection (each ends within a small fraction of a millimetre of its scan position);
             a number makes them soft, with this weight against 1 for a scan constraint (0: not
@@ -404,8 +405,9 @@ def register(
             ``cpd_lb``, 12 landmarks) it takes the median true correspondence error from 3.9 to
             1.5 mm (1.2 mm with ``gp_prior=True``, a Gaussian-process point-to-plane start:
             :func:`torchcranio.registration.fine.fine_stage`, opt-in, mixed on a dense
-            template). On by default; its result does not depend on the number
-            of torch threads (to about 1e-12 mm).
+            template). ``model_prior=True`` starts it from a fit of ``model`` instead
+            (:func:`torchcranio.registration.model_plane.model_plane_fit`). On by default;
+            its result does not depend on the number of torch threads (to about 1e-12 mm).
         units: the scans' length unit, "mm", "cm" or "m"; None reads it from each scan's size
             against the template's (:func:`~torchcranio.registration.placement.unit_factor`).
             Scans and their landmarks are converted to millimetres, and so is the result
@@ -450,11 +452,16 @@ def register(
     if fill == "model" and model is None:
         raise ParameterError("fill='model' needs model= (a LinearModel on the template topology)")
     OPTION_CHECKS["fine"]("fine", fine)
+    if fine is not False:
+        from torchcranio.registration.fine import check_stage_options
+
+        check_stage_options(fine, model)
     tpl = as_mesh(_faces_first(template), "template")
     if model is not None and model.mean.reshape(-1, 3).shape[0] != tpl.n_vertices:
         raise ShapeError(
             f"model: {model.mean.reshape(-1, 3).shape[0]} vertices, the template has "
-            f"{tpl.n_vertices} (fill='model' needs the template's topology)"
+            f"{tpl.n_vertices} (fill='model' and the fine stage's model_prior need the "
+            "template's topology)"
         )
     opts = {
         **method_opts.register_options(),
