@@ -10,7 +10,9 @@ full-head scan with five face landmarks given; it prints:
   given, full-head scans), millimetres;
 - the QC verdict per fill.
 
-Run: ``python benchmarks/partial_scans.py [--subjects 10] [--resolution 12] [--method cpd_lb]``.
+Run: ``python benchmarks/partial_scans.py [--subjects 10] [--resolution 12] [--method cpd_lb]
+[--fills template,model,none,prior]`` (``prior``: the model fill with the fine stage started from
+the model's fit, ``fine={"model_prior": True}``).
 """
 
 from __future__ import annotations
@@ -62,7 +64,14 @@ def main() -> None:
         sc.landmarks.update(lms)
         for fill in rows:
             t0 = time.perf_counter()
-            res = register(tpl, sc, method=args.method, fill=fill, model=model)
+            # "prior": the model fill, and the fine stage started from the model's fit
+            # (fine={"model_prior": True}).
+            kw = (
+                {"fill": "model", "fine": {"model_prior": True}}
+                if fill == "prior"
+                else {"fill": fill}
+            )
+            res = register(tpl, sc, method=args.method, model=model, **kw)
             secs.append(time.perf_counter() - t0)
             got = head_sizes(_head_frame(res, sc), tpl.landmarks)
             err = {m: 100 * (got[m] / truth[m] - 1) for m in truth}

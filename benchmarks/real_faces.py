@@ -19,6 +19,7 @@ method, and the fine stage.
     python benchmarks/real_faces.py --schedule 30,10,3,1,0.3     # the fine stage's stiffnesses
     python benchmarks/real_faces.py --poses 3    # also each face turned and shifted 3 times
     python benchmarks/real_faces.py --whole-head # the whole head, face regions as template_region
+    python benchmarks/real_faces.py --model-prior  # a second pass from a model of the others
 
 With ``--poses K`` every cropped face is registered again K times, turned by a uniformly random
 rotation (scipy's ``Rotation.random``) and shifted (100 mm per axis, normal), and the result,
@@ -88,8 +89,9 @@ def crop_scan(vertices, tip, scan_v, scan_f, crop):
 
 
 def register_face(
-    vertices, triangles, tip, scan_v, scan_f, method, crop, fine=True, fill="template", head=None
-):
+    vertices, triangles, tip, scan_v, scan_f, method, crop, fine=True, fill="template", head=None,
+    model=None,
+):  # fmt: skip
     """Register the face template to one face (landmark-free); returns the result and seconds.
 
     ``fill=None`` fits every template vertex to the scan: the cropped scan covers the whole face
@@ -105,7 +107,8 @@ def register_face(
     start = time.perf_counter()
     moved, pts, tri = crop_scan(vertices, tip, scan_v, scan_f, crop)
     if head is None:
-        res = register((moved, triangles), (pts, tri), method=method, fine=fine, fill=fill)
+        res = register((moved, triangles), (pts, tri), method=method, fine=fine, fill=fill,
+                       model=model)  # fmt: skip
         return res, time.perf_counter() - start
     tpl, face = head
     shifted = Mesh(tpl.vertices + (moved[0] - vertices[0]), tpl.triangles, landmarks=tpl.landmarks,
@@ -173,6 +176,58 @@ def pair_rows(faces, reg, names, stage):
     return rows
 
 
+def leave_two_out_rows(faces, reg, names, template, tip, method, crop, fine_kw, fill):
+    """Every ordered pair A → B, both registered from a model of the other faces' registrations.
+
+    For each pair, a shape model is built (:func:`~torchcranio.building.build.build_model`,
+    GPA and PCA, every component) from the first-pass registrations ``reg`` of the faces other
+    than A and B, and A and B are registered again with the fine stage started from its fit
+    (``fine={"model_prior": True}``): a user's second pass with a model of their first, with
+    neither face of the pair in the model. Returns the rows of :func:`pair_rows` and the
+    median seconds a registration.
+    """
+    from torchcranio.building.build import build_model
+
+    v, t = template
+    rows, secs = {}, []
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            others = torch.stack([reg[n].vertices.double() for n in names if n not in (a, b)])
+            model = build_model(others, t, n_components=others.shape[0] - 1)
+            pair = {}
+            for n in (a, b):
+                pair[n], dt = register_face(v, t, tip, faces[n], faces["triangles"], method, crop,
+                                            fine={**fine_kw, "model_prior": True}, fill=fill,
+                                            model=model)  # fmt: skip
+                secs.append(dt)
+            rows.update(pair_rows(faces, pair, [a, b], "fine"))
+    return rows, float(np.median(secs))
+
+
+def print_rows(label: str, rows: dict) -> None:
+    """The pair table of one case: named pairs, the distribution over pairs, targets met."""
+    print(f"\n{label}: pairs {len(rows)}")
+    print("| pair | median (mm) | p90 (mm) | vertices on A |")
+    print("|---|---|---|---|")
+    for p in NAMED_PAIRS:
+        if p in rows:
+            med, p90, on = rows[p]
+            print(f"| {p.replace('-', ' → ')} | {med:.2f} | {p90:.2f} | {100 * on:.0f} % |")
+    med = np.array([r[0] for r in rows.values()])
+    p90 = np.array([r[1] for r in rows.values()])
+    worst = max(rows, key=lambda k: rows[k][0])
+    print(f"| all {len(rows)} ordered pairs: median of medians | {np.median(med):.2f} | "
+          f"{np.median(p90):.2f} | |")  # fmt: skip
+    print(f"| p90 over pairs | {np.percentile(med, 90):.2f} | {np.percentile(p90, 90):.2f} | |")
+    print(f"| worst pair ({worst.replace('-', ' → ')}) | {rows[worst][0]:.2f} | "
+          f"{rows[worst][1]:.2f} | |")  # fmt: skip
+    print(
+        f"pairs meeting median ≤ 1.5 mm: {int((med <= 1.5).sum())} / {med.size}; "
+        f"p90 ≤ 3 mm: {int((p90 <= 3).sum())} / {p90.size}; "
+        f"both: {int(((med <= 1.5) & (p90 <= 3)).sum())} / {med.size}"
+    )
+
+
 def main() -> None:
     """Run the benchmark."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -188,6 +243,8 @@ def main() -> None:
                         "per stiffness (default 2)")  # fmt: skip
     parser.add_argument("--whole-head", action="store_true", help="the whole head, face regions "
                         "as template_region")  # fmt: skip
+    parser.add_argument("--model-prior", action="store_true", help="also a second pass from a "
+                        "model of the other faces' registrations (leave the pair out)")  # fmt: skip
     args = parser.parse_args()
     if args.whole_head and args.poses:
         raise SystemExit("--poses registers the face patch: leave out --whole-head")
@@ -241,27 +298,14 @@ def main() -> None:
               f"QC passed {sum(passed)} / {len(passed)}")  # fmt: skip
     for stage in ("coarse", "fine"):
         rows = pair_rows(faces, reg, names, stage)
-        label = args.method + ("+fine" if stage == "fine" else "")
-        print(f"\n{label}: pairs {len(rows)}")
-        print("| pair | median (mm) | p90 (mm) | vertices on A |")
-        print("|---|---|---|---|")
-        for p in NAMED_PAIRS:
-            if p in rows:
-                med, p90, on = rows[p]
-                print(f"| {p.replace('-', ' → ')} | {med:.2f} | {p90:.2f} | {100 * on:.0f} % |")
-        med = np.array([r[0] for r in rows.values()])
-        p90 = np.array([r[1] for r in rows.values()])
-        worst = max(rows, key=lambda k: rows[k][0])
-        print(f"| all {len(rows)} ordered pairs: median of medians | {np.median(med):.2f} | "
-              f"{np.median(p90):.2f} | |")  # fmt: skip
-        print(f"| p90 over pairs | {np.percentile(med, 90):.2f} | {np.percentile(p90, 90):.2f} | |")
-        print(f"| worst pair ({worst.replace('-', ' → ')}) | {rows[worst][0]:.2f} | "
-              f"{rows[worst][1]:.2f} | |")  # fmt: skip
-        print(
-            f"pairs meeting median ≤ 1.5 mm: {int((med <= 1.5).sum())} / {med.size}; "
-            f"p90 ≤ 3 mm: {int((p90 <= 3).sum())} / {p90.size}; "
-            f"both: {int(((med <= 1.5) & (p90 <= 3)).sum())} / {med.size}"
-        )
+        print_rows(args.method + ("+fine" if stage == "fine" else ""), rows)
+    if args.model_prior:
+        if args.whole_head:
+            raise SystemExit("--model-prior registers the face patch: leave out --whole-head")
+        rows, sec = leave_two_out_rows(faces, reg, names, (v, t), tip, args.method, args.crop,
+                                       fine_kw, fill)  # fmt: skip
+        print(f"\nsecond pass: {sec:.1f} s a face (median)")
+        print_rows(args.method + "+fine+model (leave two out)", rows)
 
 
 if __name__ == "__main__":
