@@ -37,6 +37,10 @@ registration:
   # nonrigid (or cpd_nonrigid); sacpd_lb: trim), the rest are register()'s own keywords
   # (lb_stiffness, max_distance, project_onto, fill, template_region, fine, units, ...).
   options: {}
+  # 2: register every scan again, the fine stage started from a model of the first pass's
+  # accepted results (fine: {model_prior: true}; torchcranio.pipeline.second_pass); the model
+  # is built from the second pass. Needs 3 accepted first-pass scans (else the first pass is used).
+  passes: 1
 
 # Scans whose QC exceeds a limit (mm) are kept on disk but left out of the model (null: no limit).
 qc:

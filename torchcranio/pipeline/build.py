@@ -249,9 +249,14 @@ def build_from_scans(
     template = cached_template(spec, cfg.output, reuse=cfg.resume)
     tasks = _tasks(cfg)
     records, pending = _resume(tasks, cfg, template.n_vertices)
+    second: dict[str, Any] | None = None
     try:
         with cancel_on_sigterm():
             _run(pending, cfg, client, records)
+            items = [_qc_verdict(records[t["name"]], cfg) for t in tasks]
+            x, items = _read_accepted(items, template.n_vertices)
+            if cfg.registration["passes"] == 2:
+                x, items, second = _second_pass(cfg, client, tasks, items, x, template)
     except KeyboardInterrupt:
         # Ctrl-C or SIGTERM: the executor has cancelled what had not started; record what is
         # finished (on disk, resumed by the next run) and what is not, then stop.
@@ -264,11 +269,11 @@ def build_from_scans(
         exc.saved = sum(r["status"] in ("done", "resumed") for r in items)  # type: ignore[union-attr]
         exc.total = len(items)  # type: ignore[union-attr]
         raise
-    items = [_qc_verdict(records[t["name"]], cfg) for t in tasks]
-    x, items = _read_accepted(items, template.n_vertices)
     _check_coverage(items, cfg, template.n_vertices)
     model, model_path, model_info, metrics = model_step(x, items, cfg, template, template_key(spec))
     report = build_report(cfg, items, model_info, metrics, start)
+    if second is not None:
+        report["second_pass"] = second
     report_path = _write_report(cfg, report)
     if model is None:
         n = 0 if x is None else int(x.shape[0])
@@ -279,6 +284,47 @@ def build_from_scans(
             f"build_from_scans: {why}; see {report_path} for each scan's error"
         )
     return BuildResult(model, model_path, report, report_path, items)
+
+
+def _second_pass(
+    cfg: BuildConfig,
+    client: Any,
+    tasks: list[dict[str, Any]],
+    items: list[dict[str, Any]],
+    x: torch.Tensor | None,
+    template: Any,
+) -> tuple[torch.Tensor | None, list[dict[str, Any]], dict[str, Any]]:
+    """Register every scan again from a model of the first pass (``registration.passes: 2``).
+
+    Returns the accepted vertex sets and the records of the merged passes
+    (:func:`~torchcranio.pipeline.second_pass.merge_passes`), and the report's section.
+    """
+    from torchcranio.pipeline import second_pass as sp
+
+    n_first = 0 if x is None else int(x.shape[0])
+    if n_first < sp.MIN_SCANS:
+        why = f"{n_first} scan(s) accepted in the first pass, {sp.MIN_SCANS} needed for its model"
+        return x, items, {"run": False, "reason": why}
+    path, digest = sp.first_pass_model(x, template, cfg.output / CACHE_FOLDER)
+    again = sp.second_pass_tasks(tasks, cfg.output, path, digest)
+    folder = cfg.output / sp.SECOND_PASS_FOLDER / REGISTERED_FOLDER
+    folder.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(folder)
+    records, pending = _resume(again, cfg, template.n_vertices)
+    _run(pending, cfg, client, records)
+    verdicts = {t["name"]: _qc_verdict(records[t["name"]], cfg) for t in again}
+    x2, merged = _read_accepted(sp.merge_passes(items, verdicts), template.n_vertices)
+    kept = sum(r.get("first_pass") is None and r["name"] in verdicts for r in merged)
+    return (
+        x2,
+        merged,
+        {
+            "run": True,
+            "model": str(path),
+            "first_pass_accepted": n_first,
+            "first_pass_kept": kept,
+        },
+    )
 
 
 def _check_coverage(items: list[dict[str, Any]], cfg: BuildConfig, n_vertices: int) -> None:

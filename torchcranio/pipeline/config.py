@@ -37,7 +37,8 @@ DEFAULTS: dict[str, Any] = {
     "output": None,
     "template": {"synthetic": 30, "mesh": None, "landmarks": None, "regions": None},
     "require_landmarks": True,
-    "registration": {"method": "cpd_lb", "options": {}},
+    # passes: 2 registers every scan again from a model of the first pass's results.
+    "registration": {"method": "cpd_lb", "options": {}, "passes": 1},
     # registration_checks: reject a scan whose registration QC failed (res.qc["passed"]);
     # min_vertex_support: without a fill, refuse a model in which a template vertex is
     # supported by fewer than this fraction of the accepted scans.
@@ -393,7 +394,10 @@ def _registration(section: Mapping[str, Any]) -> dict[str, Any]:
         )
     # Every value checked against the option table, the method's options by its dataclass.
     split_options(section["method"], options, "config.registration.options")
-    return {"method": section["method"], "options": dict(options)}
+    from torchcranio.pipeline.second_pass import check_passes
+
+    passes = check_passes(section["passes"], options)
+    return {"method": section["method"], "options": dict(options), "passes": passes}
 
 
 def registration_options(registration: Mapping[str, Any]) -> tuple[Any, dict[str, Any]]:

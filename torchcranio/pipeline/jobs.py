@@ -211,7 +211,9 @@ def fingerprint(task: Mapping[str, Any]) -> str:
     """
     h = hashlib.sha256()
     keys = ("mesh", "landmarks", "template", "method", "options", "require_landmarks")
-    for key in keys + (("texture", "colour") if task.get("texture", {}).get("mode") else ()):
+    keys += ("texture", "colour") if task.get("texture", {}).get("mode") else ()
+    keys += ("prior_checksum",) if task.get("prior_checksum") else ()  # the second pass's model
+    for key in keys:
         h.update(key.encode())
         _hash_update(h, task.get(key))
     return h.hexdigest()[:32]
@@ -415,7 +417,9 @@ def register_item(task: Mapping[str, Any]) -> dict[str, Any]:
             ``landmarks`` (a path, a name → position mapping or None); ``template`` (the
             template section); ``method`` and ``options`` (for
             :func:`torchcranio.registration.register`); ``output`` (the job folder);
-            ``fingerprint``; ``require_landmarks``; ``save_meshes``; ``threads``.
+            ``fingerprint``; ``require_landmarks``; ``save_meshes``; ``threads``; for the
+            second pass (:mod:`torchcranio.pipeline.second_pass`) ``prior_model``, the
+            first-pass model file (``register(model=...)`` unless the options give one).
 
     Returns:
         A record: ``name``, ``status`` ("done" or "failed"), ``error`` (None or
@@ -444,6 +448,10 @@ def register_item(task: Mapping[str, Any]) -> dict[str, Any]:
             scan, lms = _read_scan(task)
             tpl_lms, lms = _landmark_pairs(name, lms, tpl, task.get("require_landmarks", True))
             method, stage_options = registration_options(task)
+            if task.get("prior_model"):  # the second pass: a model of the first's results
+                from torchcranio.io.model_files import load
+
+                stage_options.setdefault("model", load(task["prior_model"]))
             result = register(
                 tpl,
                 scan,

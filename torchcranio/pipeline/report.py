@@ -65,6 +65,12 @@ def report_markdown(report: dict[str, Any]) -> str:
         f"- registration: {report['config']['registration']['method']}",
         f"- model: {report['model']['file'] or 'not built'}",
     ]
+    second = report.get("second_pass")
+    if second:
+        lines.insert(-1, (
+            f"- second pass: from the first pass's model ({second['first_pass_accepted']} scans), "
+            f"{second['first_pass_kept']} scan(s) kept their first-pass result"
+        ) if second["run"] else f"- second pass: not run ({second['reason']})")  # fmt: skip
     m = report["model"]
     if m.get("n_components"):
         lines.append(

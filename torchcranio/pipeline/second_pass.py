@@ -1,0 +1,156 @@
+"""The model-building job's second registration pass, from a model of its first (thesis §6.1.5).
+
+With ``registration.passes: 2`` every scan is registered twice. The first pass is the ordinary
+one. From its accepted registrations a shape model is built (GPA and PCA,
+:func:`~torchcranio.building.build.build_model`) and saved as ``cache/first_pass_model.
+safetensors``; every scan is then registered again with the fine stage started from that
+model's fit to it (``fine={"model_prior": True}``,
+:func:`~torchcranio.registration.model_plane.model_plane_fit`), and the job's model is built
+from the second pass. It is one round of the bootstrapping of §6.1.5: the population's model
+places each scan's smooth, featureless parts where the other scans have them, so that the
+registrations agree with one another more closely. On the real faces of
+``benchmarks/real_faces.py --model-prior`` (a model of ten first-pass registrations) the
+median / p90 error between two faces went from 1.44 / 3.54 to 1.24 / 2.81 mm; on synthetic
+whole heads against the truth, less (1.49 / 2.73 → 1.43 / 2.67 mm with 30 scans), since a slide
+the first pass shares across scans is in the model too.
+
+The second pass writes to ``second_pass/registered/`` and resumes like the first: its
+fingerprint covers the first-pass model's checksum, so a changed first pass is registered
+again. A scan whose second pass fails or is rejected keeps its accepted first-pass result, with
+a note.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+
+__all__ = [
+    "FIRST_PASS_MODEL",
+    "MIN_SCANS",
+    "SECOND_PASS_FOLDER",
+    "check_passes",
+    "first_pass_model",
+    "merge_passes",
+    "second_pass_tasks",
+]
+
+SECOND_PASS_FOLDER = "second_pass"
+FIRST_PASS_MODEL = "first_pass_model.safetensors"
+# The fewest accepted first-pass scans whose model the second pass starts from: two make a
+# one-mode model, which says little more than their mean.
+MIN_SCANS = 3
+
+
+def check_passes(passes: Any, options: Mapping[str, Any]) -> int:
+    """Check ``registration.passes`` against the registration options; return it.
+
+    Raises:
+        ParameterError: not 1 or 2; two passes without a fine stage or with another start
+            (``gp_prior``); ``fine.model_prior`` asked for without ``options.model`` in one pass.
+    """
+    from torchcranio.errors import ParameterError
+    from torchcranio.registration.fine import check_stage_options
+
+    if passes not in (1, 2) or isinstance(passes, bool):
+        raise ParameterError(f"config.registration.passes: expected 1 or 2, got {passes!r}")
+    fine = options.get("fine", True)
+    extra = dict(fine) if isinstance(fine, Mapping) else {}
+    if passes == 1:
+        if extra.get("model_prior") and options.get("model") is None:
+            raise ParameterError(
+                "config.registration.options.fine.model_prior: needs options.model (a "
+                "LinearModel on the template topology), or registration.passes: 2 (a model "
+                "of the first pass)"
+            )
+        return 1
+    if fine is False:
+        raise ParameterError(
+            "config.registration.passes: 2 starts the fine stage from the first pass's model; "
+            "registration.options.fine: false leaves no fine stage"
+        )
+    check_stage_options({**extra, "model_prior": True}, model=True)
+    return 2
+
+
+def first_pass_model(x: torch.Tensor, template: Any, folder: Path) -> tuple[Path, str]:
+    """Build and save the model of the first pass's accepted registrations.
+
+    Args:
+        x: (S, V, 3) the accepted registrations, S ≥ :data:`MIN_SCANS`.
+        template: the job's template (its triangles and landmarks go with the model).
+        folder: where the file is written (the job's ``cache/``).
+
+    Returns:
+        The file's path and the SHA-256 of its bytes (what the second pass's results depend on).
+    """
+    from torchcranio.building.build import build_model
+    from torchcranio.pipeline.modelling import save_model
+
+    landmarks = {n: int(i) for n, i in template.landmarks.items() if isinstance(i, int)}
+    model = build_model(
+        x,
+        triangles=template.triangles,
+        landmarks=landmarks or None,
+        metadata={"pipeline": "torchcranio.pipeline second pass: the first pass's model"},
+        dtype=torch.float64,
+    )
+    path = folder / FIRST_PASS_MODEL
+    save_model(model, path)
+    return path, hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def second_pass_tasks(
+    tasks: list[dict[str, Any]], output: Path, model_path: Path, model_checksum: str
+) -> list[dict[str, Any]]:
+    """The first pass's tasks, set to register again from the first-pass model.
+
+    Items whose input was invalid are left out (they failed in the first pass already).
+    """
+    from torchcranio.pipeline.jobs import fingerprint
+
+    out = []
+    for task in tasks:
+        if "invalid" in task:
+            continue
+        options = dict(task["options"])
+        fine = options.get("fine", True)
+        options["fine"] = {**(dict(fine) if isinstance(fine, Mapping) else {}), "model_prior": True}
+        again = {k: v for k, v in task.items() if k not in ("fingerprint", "note")}
+        again.update(
+            options=options,
+            output=str(output / SECOND_PASS_FOLDER),
+            prior_model=str(model_path),
+            prior_checksum=model_checksum,
+        )
+        again["fingerprint"] = fingerprint(again)
+        out.append(again)
+    return out
+
+
+def merge_passes(
+    first: list[dict[str, Any]], second: Mapping[str, dict[str, Any]]
+) -> list[dict[str, Any]]:
+    """Per scan, the second pass's record; the first's (with a note) where that one failed.
+
+    Args:
+        first: the first pass's records (QC verdicts applied), in input order.
+        second: the second pass's records by scan name (QC verdicts applied).
+    """
+    accepted = ("done", "resumed")
+    out = []
+    for rec in first:
+        again = second.get(rec["name"])
+        if again is None:
+            out.append(rec)
+        elif again["status"] in accepted or rec["status"] not in accepted:
+            out.append({**again, "first_pass": {"status": rec["status"], "file": rec.get("file")}})
+        else:
+            why = again.get("error") or again["status"]
+            out.append({**rec, "note": f"second pass {again['status']} ({why}): the first "
+                        "pass's result is used"})  # fmt: skip
+    return out
