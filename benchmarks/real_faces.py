@@ -20,6 +20,7 @@ method, and the fine stage.
     python benchmarks/real_faces.py --poses 3    # also each face turned and shifted 3 times
     python benchmarks/real_faces.py --whole-head # the whole head, face regions as template_region
     python benchmarks/real_faces.py --model-prior  # a second pass from a model of the others
+    python benchmarks/real_faces.py --synthetic-prior 100  # the synthetic model as the prior
 
 With ``--poses K`` every cropped face is registered again K times, turned by a uniformly random
 rotation (scipy's ``Rotation.random``) and shifted (100 mm per axis, normal), and the result,
@@ -204,6 +205,20 @@ def leave_two_out_rows(faces, reg, names, template, tip, method, crop, fine_kw, 
     return rows, float(np.median(secs))
 
 
+def synthetic_face_model(n: int, resolution: int, style: str):
+    """The face part of a synthetic head model of ``n`` heads (seed 6000), on the face template."""
+    from torchcranio.synthetic import head_model, head_template
+
+    if style != "classic":
+        raise SystemExit("--synthetic-prior: the synthetic model is of the classic template")
+    tpl = head_template(resolution)
+    keep = torch.zeros(tpl.n_vertices, dtype=torch.bool)
+    for name in FACE_REGIONS:
+        keep[tpl.regions[name]] = True
+    model = head_model(n=n, resolution=resolution, seed=6000, n_components=min(n - 1, 50))
+    return model.subset(keep.nonzero()[:, 0])
+
+
 def print_rows(label: str, rows: dict) -> None:
     """The pair table of one case: named pairs, the distribution over pairs, targets met."""
     print(f"\n{label}: pairs {len(rows)}")
@@ -228,6 +243,29 @@ def print_rows(label: str, rows: dict) -> None:
     )
 
 
+def model_cases(args, faces, reg, names, template, tip, fine_kw, fill) -> None:
+    """The --model-prior and --synthetic-prior cases, after the first pass ``reg``."""
+    v, t = template
+    if args.whole_head and (args.model_prior or args.synthetic_prior):
+        raise SystemExit("--model-prior / --synthetic-prior register the face patch: leave out "
+                         "--whole-head")  # fmt: skip
+    if args.model_prior:
+        rows, sec = leave_two_out_rows(faces, reg, names, template, tip, args.method, args.crop,
+                                       fine_kw, fill)  # fmt: skip
+        print(f"\nsecond pass: {sec:.1f} s a face (median)")
+        print_rows(args.method + "+fine+model (leave two out)", rows)
+    if args.synthetic_prior:
+        model = synthetic_face_model(args.synthetic_prior, args.resolution, args.style)
+        other = {}
+        for n in names:
+            other[n], _ = register_face(v, t, tip, faces[n], faces["triangles"], args.method,
+                                        args.crop, fine={**fine_kw, "model_prior": True},
+                                        fill=fill, model=model)  # fmt: skip
+        failed = [n for n in names if not other[n].qc["passed"]]
+        print(f"\nsynthetic model prior: QC failed for {len(failed)} faces {failed}")
+        print_rows(args.method + "+fine+synthetic model", pair_rows(faces, other, names, "fine"))
+
+
 def main() -> None:
     """Run the benchmark."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -245,6 +283,9 @@ def main() -> None:
                         "as template_region")  # fmt: skip
     parser.add_argument("--model-prior", action="store_true", help="also a second pass from a "
                         "model of the other faces' registrations (leave the pair out)")  # fmt: skip
+    parser.add_argument("--synthetic-prior", type=int, default=0, help="also every face from "
+                        "the face part of synthetic.head_model(N) as the model prior (0: not "
+                        "run)")  # fmt: skip
     args = parser.parse_args()
     if args.whole_head and args.poses:
         raise SystemExit("--poses registers the face patch: leave out --whole-head")
@@ -299,13 +340,7 @@ def main() -> None:
     for stage in ("coarse", "fine"):
         rows = pair_rows(faces, reg, names, stage)
         print_rows(args.method + ("+fine" if stage == "fine" else ""), rows)
-    if args.model_prior:
-        if args.whole_head:
-            raise SystemExit("--model-prior registers the face patch: leave out --whole-head")
-        rows, sec = leave_two_out_rows(faces, reg, names, (v, t), tip, args.method, args.crop,
-                                       fine_kw, fill)  # fmt: skip
-        print(f"\nsecond pass: {sec:.1f} s a face (median)")
-        print_rows(args.method + "+fine+model (leave two out)", rows)
+    model_cases(args, faces, reg, names, (v, t), tip, fine_kw, fill)
 
 
 if __name__ == "__main__":
