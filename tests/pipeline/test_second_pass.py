@@ -8,9 +8,13 @@ import pytest
 import torch
 
 from torchcranio.errors import ParameterError
-from torchcranio.io.model_files import load
 from torchcranio.pipeline import build_from_scans, load_config, read_registered
-from torchcranio.pipeline.second_pass import FIRST_PASS_MODEL, SECOND_PASS_FOLDER, merge_passes
+from torchcranio.pipeline.second_pass import (
+    FIRST_PASS_SHAPES,
+    SECOND_PASS_FOLDER,
+    leave_one_out_model,
+    merge_passes,
+)
 
 RES = 8
 N = 5
@@ -53,12 +57,13 @@ def test_every_scan_is_registered_again_from_the_first_pass_model(scans, two_pas
     second = res.report["second_pass"]
     assert second == {
         "run": True,
-        "model": str(out / "cache" / FIRST_PASS_MODEL),
+        "shapes": str(out / "cache" / FIRST_PASS_SHAPES),
         "first_pass_accepted": N,
         "first_pass_kept": 0,
     }
-    first_model = load(out / "cache" / FIRST_PASS_MODEL)
-    assert first_model.n_components == N - 1
+    # Each scan's model leaves it out: N - 1 shapes, N - 2 modes.
+    own = leave_one_out_model(out / "cache" / FIRST_PASS_SHAPES, "head_0", res.model.triangles)
+    assert own.n_components == N - 2
     for item in res.items:
         assert item["status"] == "done"
         assert Path(item["file"]).parent == out / SECOND_PASS_FOLDER / "registered"
@@ -69,9 +74,10 @@ def test_every_scan_is_registered_again_from_the_first_pass_model(scans, two_pas
         assert again < 3.0 and first < 3.0
         assert again != first
     assert res.model.n_components == N - 1
-    assert "second pass: from the first pass's model (5 scans)" in res.report_path.with_suffix(
-        ".md"
-    ).read_text(encoding="utf-8")
+    assert (
+        "second pass: each scan from a model of the other 4 scans' first pass"
+        in res.report_path.with_suffix(".md").read_text(encoding="utf-8")
+    )
 
 
 def test_a_rerun_resumes_both_passes(scans, two_passes):

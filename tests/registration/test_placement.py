@@ -165,7 +165,7 @@ def test_a_child_head_is_not_placed_back_to_front(tpl):
     # landmarks 150 mm off with QC passed. The search at the scan's size ratio keeps them.
     from torchcranio.geometry.procrustes import procrustes
     from torchcranio.registration import CPDLB
-    from torchcranio.registration.placement import _angle
+    from torchcranio.registration._placement_search import _angle
     from torchcranio.structures import Mesh
     from torchcranio.synthetic import population
     from torchcranio.synthetic.scan import scan

@@ -50,6 +50,32 @@ def test_a_real_face_turned_upside_down_is_placed(bench):
     assert float(res.s) == pytest.approx(1.0, abs=0.1)  # measured 1.02
 
 
+@pytest.mark.parametrize("name", ["f18", "f26", "f36"])
+def test_a_whole_face_mask_is_placed_where_its_cropped_face_is(bench, name):
+    # The uncropped masks run on over the forehead and under the chin. The face patch once won
+    # slid 17-24 mm up the forehead and grown 11-18 % on these three, and register() put it
+    # there (QC passed): the search kept one translation per rotation, and the scan side's
+    # score favoured the slid one. Each rotation's next valley of translation is refined too
+    # now, and an open template is scored from both sides (cover=True, as register() sets it).
+    from torchcranio.metrics.two_sided import boundary_vertices
+    from torchcranio.registration.placement import place
+
+    mod, faces = bench
+    v, t, lms = mod.face_template(24)
+    tip = lms["pronasale"]
+    rim = boundary_vertices(t, v.shape[0])
+    _, cropped, _ = mod.crop_scan(v, tip, faces[name], faces["triangles"], 15.0)
+    right = place(v, cropped, rim=rim, cover=True)
+    whole = place(v, faces[name], rim=rim, cover=True)
+
+    def tip_apart(p) -> float:
+        return float((float(p.s) * v[tip] @ p.R.T + p.t - (float(right.s) * v[tip] @ right.R.T
+                                                             + right.t)).norm())  # fmt: skip
+
+    assert tip_apart(whole) < 2.0  # measured 0.9-1.1 mm
+    assert float(whole.s) == pytest.approx(float(right.s), abs=0.02)  # measured within 0.013
+
+
 @pytest.mark.slow
 def test_real_face_true_correspondence_error(bench):
     # Every face registered once, landmark-free; every ordered pair A -> B compared (132).

@@ -305,7 +305,8 @@ def _second_pass(
     if n_first < sp.MIN_SCANS:
         why = f"{n_first} scan(s) accepted in the first pass, {sp.MIN_SCANS} needed for its model"
         return x, items, {"run": False, "reason": why}
-    path, digest = sp.first_pass_model(x, template, cfg.output / CACHE_FOLDER)
+    names = [r["name"] for r in items if r["status"] in ("done", "resumed")]
+    path, digest = sp.first_pass_shapes(x, names, cfg.output / CACHE_FOLDER)
     again = sp.second_pass_tasks(tasks, cfg.output, path, digest)
     folder = cfg.output / sp.SECOND_PASS_FOLDER / REGISTERED_FOLDER
     folder.mkdir(parents=True, exist_ok=True)
@@ -320,7 +321,7 @@ def _second_pass(
         merged,
         {
             "run": True,
-            "model": str(path),
+            "shapes": str(path),
             "first_pass_accepted": n_first,
             "first_pass_kept": kept,
         },

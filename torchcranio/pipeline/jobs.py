@@ -212,7 +212,7 @@ def fingerprint(task: Mapping[str, Any]) -> str:
     h = hashlib.sha256()
     keys = ("mesh", "landmarks", "template", "method", "options", "require_landmarks")
     keys += ("texture", "colour") if task.get("texture", {}).get("mode") else ()
-    keys += ("prior_checksum",) if task.get("prior_checksum") else ()  # the second pass's model
+    keys += ("prior_checksum",) if task.get("prior_checksum") else ()  # the second pass's prior
     for key in keys:
         h.update(key.encode())
         _hash_update(h, task.get(key))
@@ -418,8 +418,9 @@ def register_item(task: Mapping[str, Any]) -> dict[str, Any]:
             template section); ``method`` and ``options`` (for
             :func:`torchcranio.registration.register`); ``output`` (the job folder);
             ``fingerprint``; ``require_landmarks``; ``save_meshes``; ``threads``; for the
-            second pass (:mod:`torchcranio.pipeline.second_pass`) ``prior_model``, the
-            first-pass model file (``register(model=...)`` unless the options give one).
+            second pass (:mod:`torchcranio.pipeline.second_pass`) ``prior_shapes``, the
+            first-pass shapes file (a model of the other scans' shapes is
+            ``register(model=...)`` unless the options give one).
 
     Returns:
         A record: ``name``, ``status`` ("done" or "failed"), ``error`` (None or
@@ -448,10 +449,11 @@ def register_item(task: Mapping[str, Any]) -> dict[str, Any]:
             scan, lms = _read_scan(task)
             tpl_lms, lms = _landmark_pairs(name, lms, tpl, task.get("require_landmarks", True))
             method, stage_options = registration_options(task)
-            if task.get("prior_model"):  # the second pass: a model of the first's results
-                from torchcranio.io.model_files import load
+            if task.get("prior_shapes"):  # the second pass: a model of the others' first
+                from torchcranio.pipeline.second_pass import leave_one_out_model
 
-                stage_options.setdefault("model", load(task["prior_model"]))
+                prior = leave_one_out_model(task["prior_shapes"], name, tpl.triangles)
+                stage_options.setdefault("model", prior)
             result = register(
                 tpl,
                 scan,

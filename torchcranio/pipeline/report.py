@@ -68,7 +68,8 @@ def report_markdown(report: dict[str, Any]) -> str:
     second = report.get("second_pass")
     if second:
         lines.insert(-1, (
-            f"- second pass: from the first pass's model ({second['first_pass_accepted']} scans), "
+            "- second pass: each scan from a model of the other "
+            f"{second['first_pass_accepted'] - 1} scans' first pass, "
             f"{second['first_pass_kept']} scan(s) kept their first-pass result"
         ) if second["run"] else f"- second pass: not run ({second['reason']})")  # fmt: skip
     m = report["model"]

@@ -1,21 +1,25 @@
 """The model-building job's second registration pass, from a model of its first (thesis §6.1.5).
 
 With ``registration.passes: 2`` every scan is registered twice. The first pass is the ordinary
-one. From its accepted registrations a shape model is built (GPA and PCA,
-:func:`~torchcranio.building.build.build_model`) and saved as ``cache/first_pass_model.
-safetensors``; every scan is then registered again with the fine stage started from that
-model's fit to it (``fine={"model_prior": True}``,
+one. Its accepted registrations are stacked in ``cache/first_pass_shapes.safetensors``; every
+scan is then registered again with the fine stage started from the fit of a shape model of the
+*other* scans' first-pass registrations (GPA and PCA,
+:func:`~torchcranio.building.build.build_model`, built in the worker;
+``fine={"model_prior": True}``,
 :func:`~torchcranio.registration.model_plane.model_plane_fit`), and the job's model is built
 from the second pass. It is one round of the bootstrapping of §6.1.5: the population's model
 places each scan's smooth, featureless parts where the other scans have them, so that the
-registrations agree with one another more closely. On the real faces of
-``benchmarks/real_faces.py --model-prior`` (a model of ten first-pass registrations) the
-median / p90 error between two faces went from 1.44 / 3.54 to 1.24 / 2.81 mm; on synthetic
-whole heads against the truth, less (1.49 / 2.73 → 1.43 / 2.67 mm with 30 scans), since a slide
-the first pass shares across scans is in the model too.
+registrations agree with one another more closely. The scan itself is left out of its model:
+a model of all S scans has S − 1 modes and reproduces each scan's own first pass, and the
+second pass then changed nothing measurable (the 12 real faces through this job,
+``benchmarks/real_faces_pipeline.py``: 1.40 / 3.36 → 1.38 / 3.34 mm, median / p90 error
+between two faces). With the pair left out (``benchmarks/real_faces.py --model-prior``) the
+same error went from 1.44 / 3.54 to 1.24 / 2.81 mm; on synthetic whole heads against the
+truth, less (1.49 / 2.73 → 1.43 / 2.67 mm with 30 scans), since a slide the first pass shares
+across scans is in the model too.
 
 The second pass writes to ``second_pass/registered/`` and resumes like the first: its
-fingerprint covers the first-pass model's checksum, so a changed first pass is registered
+fingerprint covers the first-pass shapes' checksum, so a changed first pass is registered
 again. A scan whose second pass fails or is rejected keeps its accepted first-pass result, with
 a note.
 """
@@ -23,6 +27,7 @@ a note.
 from __future__ import annotations
 
 import hashlib
+import json
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -30,17 +35,22 @@ from typing import Any
 import torch
 
 __all__ = [
-    "FIRST_PASS_MODEL",
+    "FIRST_PASS_SHAPES",
+    "MAX_SHAPES",
     "MIN_SCANS",
     "SECOND_PASS_FOLDER",
     "check_passes",
-    "first_pass_model",
+    "first_pass_shapes",
+    "leave_one_out_model",
     "merge_passes",
     "second_pass_tasks",
 ]
 
 SECOND_PASS_FOLDER = "second_pass"
-FIRST_PASS_MODEL = "first_pass_model.safetensors"
+FIRST_PASS_SHAPES = "first_pass_shapes.safetensors"
+# A scan's model is built from at most this many other scans (a fixed random choice per scan):
+# the PCA of S shapes costs O(S² V), once per scan.
+MAX_SHAPES = 200
 # The fewest accepted first-pass scans whose model the second pass starts from: two make a
 # one-mode model, which says little more than their mean.
 MIN_SCANS = 3
@@ -77,37 +87,67 @@ def check_passes(passes: Any, options: Mapping[str, Any]) -> int:
     return 2
 
 
-def first_pass_model(x: torch.Tensor, template: Any, folder: Path) -> tuple[Path, str]:
-    """Build and save the model of the first pass's accepted registrations.
+def first_pass_shapes(x: torch.Tensor, names: list[str], folder: Path) -> tuple[Path, str]:
+    """Stack the first pass's accepted registrations in one file, with their scans' names.
 
     Args:
         x: (S, V, 3) the accepted registrations, S ≥ :data:`MIN_SCANS`.
-        template: the job's template (its triangles and landmarks go with the model).
+        names: their S scan names.
         folder: where the file is written (the job's ``cache/``).
 
     Returns:
         The file's path and the SHA-256 of its bytes (what the second pass's results depend on).
     """
-    from torchcranio.building.build import build_model
-    from torchcranio.pipeline.modelling import save_model
+    from safetensors.torch import save_file
 
-    landmarks = {n: int(i) for n, i in template.landmarks.items() if isinstance(i, int)}
-    model = build_model(
-        x,
-        triangles=template.triangles,
-        landmarks=landmarks or None,
-        metadata={"pipeline": "torchcranio.pipeline second pass: the first pass's model"},
-        dtype=torch.float64,
-    )
-    path = folder / FIRST_PASS_MODEL
-    save_model(model, path)
+    from torchcranio._files import atomic_write
+
+    path = folder / FIRST_PASS_SHAPES
+    with atomic_write(path) as tmp:
+        save_file({"shapes": x.detach().double().contiguous()}, str(tmp),
+                  metadata={"names": json.dumps(list(names))})  # fmt: skip
     return path, hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def leave_one_out_model(path: str | Path, name: str, triangles: torch.Tensor) -> Any:
+    """The shape model of the first-pass registrations of every scan but ``name``.
+
+    At most :data:`MAX_SHAPES` of them, a fixed random choice per scan. GPA and PCA
+    (:func:`~torchcranio.building.build.build_model`), every component.
+
+    Raises:
+        FileFormatError: the file is not a readable first-pass shapes file.
+        DegenerateInputError: fewer than two other scans.
+    """
+    from safetensors import SafetensorError, safe_open
+
+    from torchcranio.building.build import build_model
+    from torchcranio.errors import DegenerateInputError, FileFormatError
+
+    try:
+        with safe_open(str(path), framework="pt") as fh:
+            names = json.loads((fh.metadata() or {})["names"])
+            shapes = fh.get_tensor("shapes")
+    except (SafetensorError, OSError, KeyError, ValueError, TypeError) as exc:
+        raise FileFormatError(f"{path}: not a readable first-pass shapes file ({exc})") from exc
+    if shapes.dim() != 3 or shapes.shape[0] != len(names) or shapes.shape[2] != 3:
+        raise FileFormatError(f"{path}: {len(names)} names for shapes {tuple(shapes.shape)}")
+    others = [k for k, n in enumerate(names) if n != name]
+    if len(others) < 2:
+        raise DegenerateInputError(f"second pass of {name!r}: fewer than two other scans")
+    if len(others) > MAX_SHAPES:
+        seed = int(hashlib.sha256(name.encode()).hexdigest()[:8], 16)
+        g = torch.Generator().manual_seed(seed)
+        others = sorted(
+            others[int(i)] for i in torch.randperm(len(others), generator=g)[:MAX_SHAPES]
+        )
+    return build_model(shapes[others], triangles=triangles, dtype=torch.float64)
+
+
 def second_pass_tasks(
-    tasks: list[dict[str, Any]], output: Path, model_path: Path, model_checksum: str
+    tasks: list[dict[str, Any]], output: Path, shapes_path: Path, shapes_checksum: str
 ) -> list[dict[str, Any]]:
-    """The first pass's tasks, set to register again from the first-pass model.
+    """The first pass's tasks, set to register again from the other scans' first pass.
 
     Items whose input was invalid are left out (they failed in the first pass already).
     """
@@ -124,8 +164,8 @@ def second_pass_tasks(
         again.update(
             options=options,
             output=str(output / SECOND_PASS_FOLDER),
-            prior_model=str(model_path),
-            prior_checksum=model_checksum,
+            prior_shapes=str(shapes_path),
+            prior_checksum=shapes_checksum,
         )
         again["fingerprint"] = fingerprint(again)
         out.append(again)

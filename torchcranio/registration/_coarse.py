@@ -59,7 +59,7 @@ def _rigid_without_landmarks(
     n_final = opts["max_points"] or points.shape[0]
     R, s, t, score = place(
         v, points.to(v.dtype), final_points=n_final, seed=opts["seed"],
-        rim=_placed_rim(template, opts),
+        rim=_placed_rim(template, opts), cover=_placed_open(template, opts),
     )  # fmt: skip
     return R.to(v.dtype), s.to(v.dtype), t.to(v.dtype), score
 
@@ -88,6 +88,22 @@ def _placed_rim(template: Mesh, opts: dict[str, Any]) -> torch.Tensor:
     keep = region_mask(template, opts["template_region"])
     # The boundary of the region's own triangles, read on the region's vertices.
     return boundary_vertices(f[keep[f].all(1)], n)[keep]
+
+
+def _placed_open(template: Mesh, opts: dict[str, Any]) -> bool:
+    """Whether :func:`_placed_part` is an open patch (a face), which the scan shows whole.
+
+    A closed head may meet a scan of part of it (a face-only scan); an open patch, a face
+    template or a face ``template_region``, is met by a scan of at least that much, and the
+    placement scores it from both sides (``placement.place(..., cover=True)``).
+    """
+    from torchcranio.registration._retry import MAX_OPENNESS, openness
+    from torchcranio.registration.partial import region_mask
+
+    f = template.triangles
+    if opts["template_region"] is not None:
+        f = f[region_mask(template, opts["template_region"])[f].all(1)]
+    return openness(template.vertices, f) >= MAX_OPENNESS
 
 
 def _coarse_icpd(

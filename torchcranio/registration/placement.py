@@ -56,6 +56,13 @@ import torch
 
 from torchcranio._checks import as_tensor, check_finite, check_vertex_mask
 from torchcranio.errors import ParameterError, ShapeError, UnitsError
+from torchcranio.registration._placement_search import (
+    _Cover,
+    _DistanceField,
+    _diverse,
+    _score,
+    _search,
+)
 
 if TYPE_CHECKING:
     from scipy.spatial import cKDTree
@@ -255,72 +262,6 @@ def _starts(f_tpl: torch.Tensor, f_scan: torch.Tensor, turns: int) -> list[torch
     return out
 
 
-class _DistanceField:
-    """Distance from any point to the nearest template vertex, tabulated on a voxel grid.
-
-    A coarse search evaluates it at millions of points. Distances are capped at ``cap``; the
-    grid reaches two caps beyond the template, so a point outside it reads the cap.
-    """
-
-    def __init__(self, tpl: torch.Tensor, voxel: float, cap: float) -> None:
-        from scipy.ndimage import distance_transform_edt
-
-        p = tpl.numpy()
-        self.lo = p.min(0) - 2 * cap
-        self.shape = np.ceil((p.max(0) + 2 * cap - self.lo) / voxel).astype(np.int64) + 1
-        free = np.ones(tuple(self.shape), dtype=bool)
-        ijk = np.rint((p - self.lo) / voxel).astype(np.int64)
-        free[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = False
-        self.table = np.minimum(distance_transform_edt(free) * voxel, cap).ravel()
-        self.strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1])
-        self.voxel = voxel
-
-    def __call__(self, q: np.ndarray) -> np.ndarray:
-        """(..., 3) points → (...) capped distances."""
-        ijk = np.rint((q - self.lo) / self.voxel).astype(np.int64)
-        np.clip(ijk, 0, self.shape - 1, out=ijk)
-        return self.table[ijk @ self.strides]
-
-
-def _search(
-    field: _DistanceField,
-    scan: torch.Tensor,
-    c_scan: torch.Tensor,
-    f_tpl: torch.Tensor,
-    c_tpl: torch.Tensor,
-    rotations: list[torch.Tensor],
-    step: float,
-    reach: float,
-    scale: float = 1.0,
-) -> list[tuple[float, torch.Tensor, float, torch.Tensor]]:
-    """Find each rotation's best translation at a scale, the scan's mirror plane on the template's.
-
-    The scan's plane centre slides over a grid in the template's plane (a part of a
-    head need not sit at the head's centre), coarse first (spacing ``2 * step``), then finer
-    (``step / 2``) round each rotation's best coarse offset. The scan is divided by ``scale`` (the
-    template's scale on the scan), so the score is in the template's unit at every scale.
-    Returns (score, R, scale, t) per rotation.
-    """
-    a1, a2 = f_tpl[:, 1].numpy(), f_tpl[:, 2].numpy()
-
-    def plane(r: torch.Tensor) -> np.ndarray:
-        g = torch.cartesian_prod(r, r).numpy()
-        return g[:, :1] * a1 + g[:, 1:] * a2  # (G, 3) offsets in the template's plane
-
-    coarse = plane(torch.arange(-reach, reach + step, 2 * step, dtype=torch.float64))
-    fine = plane(torch.linspace(-step, step, 5, dtype=torch.float64))
-    out = []
-    for R in rotations:
-        q = ((scan - c_scan) @ R / scale + c_tpl).numpy()  # (P, 3): the scan, template's frame
-        cost = field(q[None] + coarse[:, None]).mean(1)  # (G,)
-        around = coarse[int(cost.argmin())] + fine
-        cost = field(q[None] + around[:, None]).mean(1)
-        k = int(cost.argmin())
-        t = c_scan - scale * (c_tpl + torch.from_numpy(around[k])) @ R.T
-        out.append((float(cost[k]), R, scale, t))
-    return out
-
-
 def _size_ratio(scan: torch.Tensor, radius: float) -> float | None:
     """The scan's size over the template's, the coarse search's second scale; None near 1.
 
@@ -330,40 +271,6 @@ def _size_ratio(scan: torch.Tensor, radius: float) -> float | None:
     """
     r = min(max(_rms_radius(scan) / radius, _SCALE_RANGE[0]), _SCALE_RANGE[1])
     return None if abs(math.log(r)) < math.log(_SCALE_APART) else r
-
-
-def _score(
-    tpl_tree: cKDTree, scan: torch.Tensor, R: torch.Tensor, s: float, t: torch.Tensor, cap: float
-) -> float:
-    """Mean distance from the scan's points to the placed template, each capped at ``cap``.
-
-    The cap is in the scan's unit, the same for every candidate: a cap that shrank with the
-    template would reward a small template (every scan point beyond reach costs less).
-    """
-    q = (scan - t) @ R / s
-    d, _ = tpl_tree.query(q.numpy())
-    return float(np.minimum(d * s, cap).mean())
-
-
-def _angle(a: torch.Tensor, b: torch.Tensor) -> float:
-    """Angle of the rotation between two rotations, in degrees."""
-    cos = (float(torch.trace(a.T @ b)) - 1.0) / 2.0
-    return math.degrees(math.acos(max(-1.0, min(1.0, cos))))
-
-
-def _diverse(cands: list, k: int, min_angle: float) -> list:
-    """Pick the first ``k`` ranked candidates ``(score, R, ...)`` with distinct rotations.
-
-    Each pick lies at least ``min_angle`` degrees from every earlier one: the runners-up of one
-    pose are near copies of it, and a flipped pose must keep its chance to be refined.
-    """
-    out: list = []
-    for c in cands:
-        if all(_angle(c[1], o[1]) >= min_angle for o in out):
-            out.append(c)
-            if len(out) == k:
-                break
-    return out
 
 
 def _umeyama(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
@@ -431,6 +338,7 @@ def place(
     w: float = 0.2,
     seed: int = 0,
     rim: Any = None,
+    cover: bool = False,
 ) -> Placement:
     """Place a template on a scan in any pose, without landmarks (module docstring).
 
@@ -455,9 +363,15 @@ def place(
             beyond the template's edge, and paired they scale the template up over a scan that
             reaches further than it (a face patch placed on a face with ears and neck grew by
             3-18 % with the scan's extent; with the rim, by under 1 %).
+        cover: the scan shows all of the template (a face patch on a face scan): the refined
+            poses are also scored by the distance from the template to the scan, and poses slid
+            apart at one rotation are refined side by side (see ``_Cover``). Off for a template
+            that the scan may show only part of (a whole head on a face-only scan).
 
     Returns:
-        :class:`Placement` ``(R, s, t, score)`` with ``s * template @ R.T + t`` on the scan.
+        :class:`Placement` ``(R, s, t, score)`` with ``s * template @ R.T + t`` on the scan
+        (``score``: the scan side's mean capped distance, plus the template side's with
+        ``cover``).
 
     Example:
         >>> R, s, t, score = place(template.vertices, scan.vertices)
@@ -500,43 +414,56 @@ def place(
     # the template's own size (a size ratio misleads for part of a head). Only distinct
     # rotations go on: the best starts of one pose are its neighbours on the grid of turns, and
     # the right pose may rank below a flipped one here.
-    found = []
+    found, slid = [], []
     for f_scan, c_scan, _ in scan_frames:
-        found += _search(field, x_g, c_scan, f_tpl, c_tpl, _starts(f_tpl, f_scan, turns),
-                         radius / 8, 1.2 * radius)  # fmt: skip
+        rotations = _starts(f_tpl, f_scan, turns)
+        best, next_best = _search(field, x_g, c_scan, f_tpl, c_tpl, rotations, radius / 8,
+                                  1.2 * radius)  # fmt: skip
+        found += best
+        slid += next_best
     found.sort(key=lambda c: c[0])
     starts = _diverse(found, 3 * keep, _MIN_ANGLE)
+    # Each rotation's second valley of translation joins too (its best distinct few): the
+    # rotation-distinct picks above keep one translation per rotation.
+    starts += _diverse(sorted(slid, key=lambda c: c[0]), keep, _MIN_ANGLE)
     # The size-ratio starts come in addition (their own best distinct ones), never in place of
     # the template-size ones: on a face scan the ratio overstates the scale, and a ratio start
     # that outranked the same rotation at size 1 once led the ICP to a worse optimum.
     ratio = _size_ratio(x, radius)
     if ratio is not None:  # the scan's best mirror plane only
         f_scan, c_scan, _ = scan_frames[0]
-        more = _search(field, x_g, c_scan, f_tpl, c_tpl, _starts(f_tpl, f_scan, turns),
-                       radius / 8, 1.2 * radius, ratio)  # fmt: skip
+        more, _ = _search(field, x_g, c_scan, f_tpl, c_tpl, _starts(f_tpl, f_scan, turns),
+                          radius / 8, 1.2 * radius, ratio)  # fmt: skip
         starts += _diverse(sorted(more, key=lambda c: c[0]), keep, _MIN_ANGLE)
+    other = _Cover(tpl, x_f, cap, g) if cover else None
+
+    def score(points: torch.Tensor, R: torch.Tensor, s: float, t: torch.Tensor) -> float:
+        side = _score(tree, points, R, s, t, cap)
+        return side if other is None else side + other(R, s, t)
+
     tried = []
     for _, R0, s0, t0 in starts:
         R, s, t = _icp(tree, tpl, x_s, R0, s0, t0, icp_steps, rim=rim_np)
-        tried.append((_score(tree, x_s, R, s, t, cap), R, s, t))
+        tried.append((score(x_s, R, s, t), R, s, t))
     tried.sort(key=lambda c: c[0])
+    shift = radius / 3 if cover else None  # a slid pose keeps its chance (``_Cover``)
     # The best few distinct poses: ICP alone, and CPD then ICP (CPD's wider basin suits whole
     # heads; on part of a head it drifts, and the ICP after it takes that back), each scored on
     # the final points. The lowest score wins.
     best = None
-    for _, R, s, t in _diverse(tried, keep, _MIN_ANGLE / 2):
+    for _, R, s, t in _diverse(tried, keep, _MIN_ANGLE / 2, shift):
         sigma2 = max(_score(tree, x_s, R, s, t, float("inf")) ** 2, (0.02 * radius) ** 2)
         res = cpd.rigid(tpl_s, x_s, w=w, scale=True, max_iter=iterations, sigma2=sigma2,
                         init=(R, s, t))  # fmt: skip
         s_cpd = min(max(float(res.s), _SCALE_RANGE[0]), _SCALE_RANGE[1])
         for R1, s1, t1 in ((R, s, t), (res.R.double(), s_cpd, res.t.double())):
             R1, s1, t1 = _icp(tree, tpl, x_s, R1, s1, t1, final_steps, rim=rim_np)
-            score = _score(tree, x_f, R1, s1, t1, cap)
-            if best is None or score < best[0]:
-                best = (score, R1, s1, t1)
+            value = score(x_f, R1, s1, t1)
+            if best is None or value < best[0]:
+                best = (value, R1, s1, t1)
     _, R, s, t = best
     R, s, t = _icp(tree, tpl, x_f, R, s, t, 4 * final_steps, keep=0.9, rim=rim_np)
-    return Placement(R, torch.tensor(s, dtype=torch.float64), t, _score(tree, x_f, R, s, t, cap))
+    return Placement(R, torch.tensor(s, dtype=torch.float64), t, score(x_f, R, s, t))
 
 
 def turned_placements(
