@@ -97,7 +97,7 @@ def test_real_face_true_correspondence_error(bench):
     coarse = mod.pair_rows(faces, reg, names, "coarse")
     assert min(r[2] for r in fine.values()) > 0.85  # vertices that land on A; measured 1.00
     med = statistics.median(r[0] for r in fine.values())
-    # The target, median of the pair medians <= 1.5 mm: measured 1.44 (cpd_lb alone 2.23).
+    # The target, median of the pair medians <= 1.5 mm: measured 1.39 (cpd_lb alone 2.17).
     assert med <= 1.5
     assert med < 0.7 * statistics.median(r[0] for r in coarse.values())
-    assert statistics.median(r[1] for r in fine.values()) <= 3.7  # p90: measured 3.54
+    assert statistics.median(r[1] for r in fine.values()) <= 3.7  # p90: measured 3.53
