@@ -13,8 +13,9 @@ registrations agree with one another more closely. The scan itself is left out o
 a model of all S scans has S − 1 modes and reproduces each scan's own first pass, and the
 second pass then changed nothing measurable (the 12 real faces through this job,
 ``benchmarks/real_faces_pipeline.py``: 1.40 / 3.36 → 1.38 / 3.34 mm, median / p90 error
-between two faces; 1.27 / 2.83 mm with the scan left out). With the pair left out (``benchmarks/real_faces.py --model-prior``) the
-same error went from 1.39 / 3.53 to 1.21 / 2.70 mm; on synthetic whole heads against the
+between two faces; 1.27 / 2.83 mm with the scan left out). With the pair left out
+(``benchmarks/real_faces.py --model-prior``) the same error went from 1.39 / 3.53 to
+1.21 / 2.70 mm; on synthetic whole heads against the
 truth, less (1.49 / 2.73 → 1.43 / 2.67 mm with 30 scans), since a slide the first pass shares
 across scans is in the model too.
 
