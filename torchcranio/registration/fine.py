@@ -482,10 +482,10 @@ def fine_stage(
     the model's rigidly posed point-to-plane fit to the scan
     (:func:`~torchcranio.registration.model_plane.model_plane_fit` from ``vertices``, recorded
     as ``stages["model_plane"]``; pair variance ``model_noise``, default :data:`GP_NOISE`,
-    scaled like ``gp_noise``), with or without landmarks, and seeks a smooth deformation of that
-    fit (schedule :data:`STAGE_SCHEDULE`): the model, not the closest points, places the
-    cranium and neck, and a partial scan's unsupported part. Only the ``observed`` vertices are
-    paired in the model fit too.
+    scaled like ``gp_noise``; landmarks optional, a point cloud starts from ``vertices``), and
+    seeks a smooth deformation of that fit (schedule :data:`STAGE_SCHEDULE`): the model, not the
+    closest points, places the cranium and neck, and a partial scan's unsupported part. Only the
+    ``observed`` vertices are paired in the model fit too.
 
     The stiffness term keeps the deformation of ``reference`` (default ``stages["aligned"]``)
     smooth; ``options`` (True or a mapping of :func:`fine_fit` keywords) override the defaults
