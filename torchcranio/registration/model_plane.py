@@ -33,6 +33,7 @@ from torchcranio._checks import (
     check_vertex_mask,
 )
 from torchcranio.errors import ParameterError, ShapeError
+from torchcranio.registration.gp_plane import _check_variances
 
 __all__ = ["ModelPlaneFit", "model_plane_fit"]
 
@@ -53,16 +54,6 @@ class ModelPlaneFit(NamedTuple):
     rotation: torch.Tensor
     translation: torch.Tensor
     residual: float
-
-
-def _check_fit_options(noise: float, landmark_noise: float, iterations: int) -> None:
-    for name, val in (("noise", noise), ("landmark_noise", landmark_noise)):
-        if isinstance(val, bool) or not isinstance(val, (int, float)):
-            raise ParameterError(f"{name}: expected a positive variance (mm²), got {val!r}")
-        if not (math.isfinite(val) and val > 0):
-            raise ParameterError(f"{name}: expected a positive variance (mm²), got {val!r}")
-    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
-        raise ParameterError(f"iterations: expected an integer >= 1, got {iterations!r}")
 
 
 def _rotation(rotvec: np.ndarray) -> np.ndarray:
@@ -120,7 +111,7 @@ def model_plane_fit(
     from torchcranio.geometry.procrustes import procrustes
     from torchcranio.registration._fine_system import SurfaceIndex, _unit, _vertex_normals
 
-    _check_fit_options(noise, landmark_noise, iterations)
+    _check_variances(noise, landmark_noise, iterations)
     mean = as_tensor(model.mean, "model.mean", dtype=torch.float64).reshape(-1, 3)
     n_v = mean.shape[0]
     x0 = check_point_set(start, "start", dims=(3,)).double()
