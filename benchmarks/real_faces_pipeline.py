@@ -16,22 +16,12 @@ the second pass's model, as in a user's job.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import tempfile
 import time
 from pathlib import Path
 from types import SimpleNamespace
 
 import torch
-
-HERE = Path(__file__).resolve().parent
-
-
-def _bench():
-    spec = importlib.util.spec_from_file_location("real_faces", HERE / "real_faces.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def main() -> None:
@@ -40,7 +30,8 @@ def main() -> None:
     parser.add_argument("--resolution", type=int, default=24)
     parser.add_argument("--method", default="cpd_lb")
     args = parser.parse_args()
-    rf = _bench()
+    import real_faces as rf  # the sibling benchmark (benchmarks/ is on the path)
+
     if not rf.DATA.exists():
         raise SystemExit(f"no real faces at {rf.DATA}")
     from torchcranio.io import save_mesh

@@ -55,6 +55,21 @@ def _check_variances(noise: float, landmark_noise: float, iterations: int) -> No
         raise ParameterError(f"iterations: expected an integer >= 1, got {iterations!r}")
 
 
+def _check_landmark_pairs(
+    landmark_ids: Any, landmarks: Any, n_v: int
+) -> tuple[np.ndarray, np.ndarray] | tuple[None, None]:
+    """Optional (L,) vertex ids and their (L, 3) float64 scan positions, both or neither."""
+    if (landmark_ids is None) != (landmarks is None):
+        raise ParameterError("landmark_ids and landmarks: give both or neither")
+    if landmark_ids is None:
+        return None, None
+    ids = check_indices(landmark_ids, n_v, "landmark_ids").numpy()
+    lm = as_tensor(landmarks, "landmarks", dtype=torch.float64).numpy()
+    if lm.shape != (ids.size, 3):
+        raise ShapeError(f"landmarks: expected ({ids.size}, 3), got {tuple(lm.shape)}")
+    return ids, lm
+
+
 def gp_plane_fit(
     mean: Any,
     triangles: Any,
@@ -120,13 +135,8 @@ def gp_plane_fit(
     r = psi.shape[1]
     x0 = x0t.numpy()
     rows_l = rhs_l = None
-    if (landmark_ids is None) != (landmarks is None):
-        raise ParameterError("landmark_ids and landmarks: give both or neither")
-    if landmark_ids is not None:
-        ids = check_indices(landmark_ids, n_v, "landmark_ids").numpy()
-        lm = as_tensor(landmarks, "landmarks", dtype=torch.float64).numpy()
-        if lm.shape != (ids.size, 3):
-            raise ShapeError(f"landmarks: expected ({ids.size}, 3), got {tuple(lm.shape)}")
+    ids, lm = _check_landmark_pairs(landmark_ids, landmarks, n_v)
+    if ids is not None:
         # Row (l, j) of coordinate j of landmark l; columns (k, j) of B's flattening.
         rows_l = np.kron(psi[ids], np.eye(3)) / math.sqrt(landmark_noise)
         rhs_l = (lm - x0[ids]).reshape(-1) / math.sqrt(landmark_noise)

@@ -27,13 +27,12 @@ import torch
 
 from torchcranio._checks import (
     as_tensor,
-    check_indices,
     check_point_set,
     check_triangles,
     check_vertex_mask,
 )
 from torchcranio.errors import ParameterError, ShapeError
-from torchcranio.registration.gp_plane import _check_variances
+from torchcranio.registration.gp_plane import _check_landmark_pairs, _check_variances
 
 __all__ = ["ModelPlaneFit", "model_plane_fit"]
 
@@ -131,14 +130,7 @@ def model_plane_fit(
     sd = as_tensor(model.stddev, "model.stddev", dtype=torch.float64)
     psi = (comps.reshape(comps.shape[0], n_v, 3) * sd[:, None, None]).numpy()  # (K, V, 3)
     k = psi.shape[0]
-    ids = lm = None
-    if (landmark_ids is None) != (landmarks is None):
-        raise ParameterError("landmark_ids and landmarks: give both or neither")
-    if landmark_ids is not None:
-        ids = check_indices(landmark_ids, n_v, "landmark_ids").numpy()
-        lm = as_tensor(landmarks, "landmarks", dtype=torch.float64).numpy()
-        if lm.shape != (ids.size, 3):
-            raise ShapeError(f"landmarks: expected ({ids.size}, 3), got {tuple(lm.shape)}")
+    ids, lm = _check_landmark_pairs(landmark_ids, landmarks, n_v)
     R, _, t = procrustes(mean, x0, scale=False)
     R, t = R.double().numpy(), t.double().numpy()
     m = mean.numpy()
