@@ -3,7 +3,7 @@
 With ``registration.passes: 2`` every scan is registered twice. The first pass is the ordinary
 one. Its accepted registrations are stacked in ``cache/first_pass_shapes.safetensors``; every
 scan is then registered again with the fine stage started from the fit of a shape model of the
-*other* scans' first-pass registrations (GPA and PCA,
+*other* scans' first-pass registrations (aligned once by GPA, then a PCA per scan,
 :func:`~torchcranio.building.build.build_model`, built in the worker;
 ``fine={"model_prior": True}``,
 :func:`~torchcranio.registration.model_plane.model_plane_fit`), and the job's model is built
@@ -84,12 +84,18 @@ def check_passes(passes: Any, options: Mapping[str, Any]) -> int:
             "config.registration.passes: 2 starts the fine stage from the first pass's model; "
             "registration.options.fine: false leaves no fine stage"
         )
+    # The second pass's model is built from the first pass: only its presence is checked here.
     check_stage_options({**extra, "model_prior": True}, model=True)
     return 2
 
 
 def first_pass_shapes(x: torch.Tensor, names: list[str], folder: Path) -> tuple[Path, str]:
     """Stack the first pass's accepted registrations in one file, with their scans' names.
+
+    They are aligned once, by GPA (rigid, :func:`~torchcranio.geometry.gpa.
+    generalized_procrustes`), so that each scan's model is a PCA of the others alone: a GPA per
+    scan cost 1.8 s of a 2.0 s model at 200 shapes of 10 101 vertices, S times over. The one
+    alignment includes the scan itself; it moves the frame, not the modes.
 
     Args:
         x: (S, V, 3) the accepted registrations, S ≥ :data:`MIN_SCANS`.
@@ -102,10 +108,12 @@ def first_pass_shapes(x: torch.Tensor, names: list[str], folder: Path) -> tuple[
     from safetensors.torch import save_file
 
     from torchcranio._files import atomic_write
+    from torchcranio.geometry.gpa import generalized_procrustes
 
     path = folder / FIRST_PASS_SHAPES
+    aligned = generalized_procrustes(x.detach().double()).aligned.contiguous()
     with atomic_write(path) as tmp:
-        save_file({"shapes": x.detach().double().contiguous()}, str(tmp),
+        save_file({"shapes": aligned}, str(tmp),
                   metadata={"names": json.dumps(list(names))})  # fmt: skip
     return path, hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -113,8 +121,9 @@ def first_pass_shapes(x: torch.Tensor, names: list[str], folder: Path) -> tuple[
 def leave_one_out_model(path: str | Path, name: str, triangles: torch.Tensor) -> Any:
     """The shape model of the first-pass registrations of every scan but ``name``.
 
-    At most :data:`MAX_SHAPES` of them, a fixed random choice per scan. GPA and PCA
-    (:func:`~torchcranio.building.build.build_model`), every component.
+    At most :data:`MAX_SHAPES` of them, a fixed random choice per scan. PCA of the shapes as
+    :func:`first_pass_shapes` aligned them (:func:`~torchcranio.building.build.build_model`
+    with ``align=None``), every component.
 
     Raises:
         FileFormatError: the file is not a readable first-pass shapes file.
@@ -142,7 +151,7 @@ def leave_one_out_model(path: str | Path, name: str, triangles: torch.Tensor) ->
         others = sorted(
             others[int(i)] for i in torch.randperm(len(others), generator=g)[:MAX_SHAPES]
         )
-    return build_model(shapes[others], triangles=triangles, dtype=torch.float64)
+    return build_model(shapes[others], triangles=triangles, align=None, dtype=torch.float64)
 
 
 def second_pass_tasks(

@@ -80,14 +80,10 @@ def _placed_rim(template: Mesh, opts: dict[str, Any]) -> torch.Tensor:
     A ``template_region``'s own edge counts: the scan beyond it is not the region's.
     """
     from torchcranio.metrics.two_sided import boundary_vertices
-    from torchcranio.registration.partial import region_mask
 
-    f, n = template.triangles, template.vertices.shape[0]
-    if opts["template_region"] is None:
-        return boundary_vertices(f, n)
-    keep = region_mask(template, opts["template_region"])
-    # The boundary of the region's own triangles, read on the region's vertices.
-    return boundary_vertices(f[keep[f].all(1)], n)[keep]
+    keep, f = _placed_triangles(template, opts)
+    rim = boundary_vertices(f, template.vertices.shape[0])
+    return rim if keep is None else rim[keep]
 
 
 def _placed_open(template: Mesh, opts: dict[str, Any]) -> bool:
@@ -98,12 +94,24 @@ def _placed_open(template: Mesh, opts: dict[str, Any]) -> bool:
     placement scores it from both sides (``placement.place(..., cover=True)``).
     """
     from torchcranio.registration._retry import MAX_OPENNESS, openness
+
+    return openness(template.vertices, _placed_triangles(template, opts)[1]) >= MAX_OPENNESS
+
+
+def _placed_triangles(
+    template: Mesh, opts: dict[str, Any]
+) -> tuple[torch.Tensor | None, torch.Tensor]:
+    """The ``template_region`` vertex mask (None: the whole template) and its own triangles.
+
+    The triangles index the whole template's vertices; a region's are those with all three
+    corners in it, so that its own edge is a boundary.
+    """
     from torchcranio.registration.partial import region_mask
 
-    f = template.triangles
-    if opts["template_region"] is not None:
-        f = f[region_mask(template, opts["template_region"])[f].all(1)]
-    return openness(template.vertices, f) >= MAX_OPENNESS
+    if opts["template_region"] is None:
+        return None, template.triangles
+    keep = region_mask(template, opts["template_region"])
+    return keep, template.triangles[keep[template.triangles].all(1)]
 
 
 def _coarse_icpd(

@@ -522,7 +522,7 @@ def fine_stage(
     # Measured with landmarks only: landmark-free on real faces it was worse (the pair f66 -> m18
     # of benchmarks/real_faces.py: median 2.37 mm against 1.53 mm without it, then).
     # Off by default: mixed on a 10 101-vertex template (see the docstring).
-    whole = observed is None and triangles is not None and bool(triangles.numel())
+    whole = observed is None and has_surface
     if gp_prior and whole and lm_ids is not None and lm_ids.numel():
         kw.setdefault("schedule", STAGE_SCHEDULE)
         from torchcranio.registration.gp_plane import gp_plane_fit
